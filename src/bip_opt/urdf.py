@@ -214,14 +214,8 @@ def generate_urdf(params: BipParams | None = None) -> str:
 
 def default_urdf_path() -> Path:
     """Path of the shipped URDF (``robots/bip_planar.urdf``)."""
-    here = Path(__file__).resolve()
-    for base in (here.parents[2], here.parent):
-        cand = base / "robots" / "bip_planar.urdf"
-        if cand.exists():
-            return cand
-    from importlib.resources import files
-
-    return Path(str(files("bip_opt") / "robots" / "bip_planar.urdf"))
+    # src/bip_opt/robots links to the repository's robots/ and is packaged as data
+    return Path(__file__).resolve().parent / "robots" / "bip_planar.urdf"
 
 
 def main(argv=None) -> int:
