@@ -19,7 +19,8 @@ URDF = Path(__file__).resolve().parents[1] / "robots" / "bip_planar.urdf"
 
 def test_committed_urdf_is_the_generated_one():
     assert URDF.read_text() == generate_urdf(), "run: python -m bip_opt.urdf robots/bip_planar.urdf"
-    assert default_urdf_path().resolve() == URDF.resolve()
+    # the packaged copy (through src/bip_opt/robots) is the same file
+    assert default_urdf_path().read_text() == URDF.read_text()
 
 
 def test_pinocchio_and_yourdfpy_agree():
