@@ -1,0 +1,724 @@
+"""Two-point boundary value problems of the maximum principle, and penalty continuation.
+
+The necessary conditions of the Pontryagin maximum principle (Bessonnet, Chesse,
+Sardain 2004) are a two-point boundary value problem in y = (x, w), state x (2n) and
+costate w (2n), dimension ny = 4n (24 or 28):
+
+    dy/dt = Phi(t, y),    x(t0) = x0,  x(t1) = x1,  w free at both ends.
+
+Two solvers share one calling convention and one result type:
+
+* :func:`solve_bvp_scipy` -- a thin wrapper of :func:`scipy.integrate.solve_bvp`
+  (4th-order Hermite-Simpson / Lobatto IIIA collocation, residual-controlled mesh
+  refinement, at most 10 refinement passes of at most 8 Newton steps each).
+* :func:`solve_bvp_newton` -- the package's own sparse damped-Newton collocation in
+  the manner of Bertolazzi, Biral and Da Lio: the trapezoidal rule (2nd order, global
+  error O(h^2)), a block-bidiagonal sparse Jacobian assembled from the analytic
+  ``jac``, :func:`scipy.sparse.linalg.splu`, Armijo backtracking on the residual norm,
+  optional mesh refinement that only ever inserts nodes, and interior nodes that must
+  stay nodes (phase switch times) with one-sided evaluation of ``fun`` there.
+
+:func:`continuation` runs a sequence of problems (increasing penalty factors r), each
+warm-started from the previous solution on the previous mesh.
+
+Calling convention
+------------------
+``fun(t, y)``
+    t shape (m,), y shape (ny, m) -> dy/dt shape (ny, m).
+``jac(t, y)``
+    -> d fun / d y, shape (ny, ny, m); entry [i, j, k] = d f_i / d y_j at t[k].
+``bc(ya, yb)``
+    ya, yb shape (ny,) -> residual shape (ny,), zero at the solution.
+``bc_jac(ya, yb)``
+    -> (d bc / d ya, d bc / d yb), each shape (ny, ny).
+
+Time is in the unit of ``t`` (s for the gait problem); y carries whatever units the
+state and costate have, and every tolerance below is relative, ``|e| / (1 + |f|)``.
+
+A solver that fails to converge returns a result with ``success=False`` and a
+message; it raises only for misuse (:class:`~bip_opt.errors.BipOptError`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.integrate import solve_bvp as _scipy_solve_bvp
+from scipy.interpolate import PPoly
+from scipy.sparse.linalg import splu
+
+from .errors import BipOptError, DimensionError, check_shape
+
+__all__ = [
+    "BVPResult",
+    "NEWTON_STATUS",
+    "SCIPY_STATUS",
+    "solve_bvp_scipy",
+    "solve_bvp_newton",
+    "continuation",
+]
+
+#: Status codes of :func:`solve_bvp_scipy` (those of scipy.integrate.solve_bvp).
+SCIPY_STATUS = {
+    0: "converged: relative RMS residual <= tol on every interval and |bc| <= bc_tol",
+    1: "the maximum number of mesh nodes would be exceeded",
+    2: "singular Jacobian of the collocation system",
+    3: "boundary conditions not met within bc_tol after 10 refinement passes",
+}
+
+#: Status codes of :func:`solve_bvp_newton`.
+NEWTON_STATUS = {
+    0: "converged",
+    1: "mesh limit reached (max_nodes or max_refinements) before the defect met mesh_tol",
+    2: "singular Jacobian of the collocation system",
+    3: "max_iter Newton steps without convergence",
+    4: "line search failed: no sufficient decrease of the residual norm",
+    5: "non-finite residual (fun or bc returned inf/nan)",
+}
+
+
+@dataclass
+class BVPResult:
+    """Outcome of a boundary value solve, in the manner of scipy's OptimizeResult.
+
+    Attributes
+    ----------
+    success : bool
+        True only if the solver's convergence test passed (``status == 0``).
+    status : int
+        See :data:`NEWTON_STATUS` / :data:`SCIPY_STATUS`; -1 if the solver raised
+        a numerical exception inside :func:`continuation`.
+    message : str
+        Human-readable reason, with the figures that decided it.
+    t : ndarray, shape (m,)
+        Final mesh (unit of the input t).
+    y : ndarray, shape (ny, m)
+        Solution at the mesh nodes.
+    sol : callable
+        C1 piecewise-cubic interpolant; ``sol(tau)`` has shape (ny,) for a scalar
+        tau and (ny, k) for tau of shape (k,).
+    niter : int
+        Newton steps.  Own solver: steps taken over all mesh passes.  scipy: number
+        of collocation-Jacobian evaluations (full Newton steps); scipy's extra
+        simplified steps that reuse a Jacobian are not visible and not counted.
+    n_nodes : int
+        m.
+    max_residual : float
+        Maximum relative ODE residual of ``sol``, ``|sol'(t) - fun(t, sol(t))| /
+        (1 + |fun|)``.  Own solver: the maximum over components and intervals at
+        the interval midpoints.  scipy: max of solve_bvp's ``rms_residuals``
+        (RMS over each interval by 5-point Lobatto quadrature).  A failed own
+        solve (status >= 2) reports instead the max relative collocation residual
+        of its last iterate, since that iterate solves no discrete equations.
+    bc_residual : float
+        max |bc(y[:, 0], y[:, -1])|.
+    nfev, njev : int
+        Calls of ``fun`` and ``jac`` (each call is vectorized over many points).
+    seconds : float
+        Wall-clock time of the solve.
+    residual_history : list of float
+        Own solver: max-norm of the scaled collocation + bc residual (see
+        :func:`solve_bvp_newton`) before each Newton step and after the last one,
+        over all mesh passes.  Empty for scipy (not exposed).
+    n_refine : int
+        Mesh passes (solves on successively refined meshes).
+    solver : str
+        "newton" or "scipy".
+    """
+
+    success: bool
+    status: int
+    message: str
+    t: np.ndarray = field(repr=False)
+    y: np.ndarray = field(repr=False)
+    sol: Callable = field(repr=False)
+    niter: int = 0
+    n_nodes: int = 0
+    max_residual: float = np.nan
+    bc_residual: float = np.nan
+    nfev: int = 0
+    njev: int = 0
+    seconds: float = 0.0
+    residual_history: list = field(default_factory=list, repr=False)
+    n_refine: int = 0
+    solver: str = ""
+
+
+class _Counted:
+    """Callable wrapper that counts its calls."""
+
+    def __init__(self, f):
+        self.f = f
+        self.n = 0
+
+    def __call__(self, *args):
+        self.n += 1
+        return self.f(*args)
+
+
+class _Interpolant:
+    """sol(tau) -> shape (ny,) or (ny, k), from a PPoly along axis 1."""
+
+    def __init__(self, pp: PPoly):
+        self.pp = pp
+
+    def __call__(self, tau, nu: int = 0):
+        return self.pp(tau, nu)
+
+
+def _hermite(t, y, d_left, d_right) -> PPoly:
+    """C0 piecewise cubic Hermite through y with one-sided end slopes per interval.
+
+    d_left[:, k] is the slope at t[k]+ and d_right[:, k] the slope at t[k+1]- of
+    interval k (shape (ny, m-1) each); they differ only at fixed (switch) nodes.
+    """
+    h = np.diff(t)
+    slope = (y[:, 1:] - y[:, :-1]) / h
+    a = (d_left + d_right - 2.0 * slope) / h
+    c = np.empty((4, y.shape[0], t.size - 1))
+    c[0] = a / h
+    c[1] = (slope - d_left) / h - a
+    c[2] = d_left
+    c[3] = y[:, :-1]
+    return PPoly(np.moveaxis(c, 1, 0), t, extrapolate=True, axis=1)
+
+
+def _check_initial(t, y):
+    t = np.asarray(t, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if t.ndim != 1 or t.size < 2:
+        raise DimensionError("mesh t", ("m >= 2",), t.shape)
+    if y.ndim != 2 or y.shape[1] != t.size:
+        raise DimensionError("initial guess y", ("ny", t.size), y.shape)
+    if np.any(np.diff(t) <= 0):
+        raise BipOptError("mesh t must be strictly increasing")
+    if not np.all(np.isfinite(y)):
+        raise BipOptError("initial guess y contains inf or nan")
+    return t, y
+
+
+# --------------------------------------------------------------------------------------
+# scipy wrapper
+# --------------------------------------------------------------------------------------
+def solve_bvp_scipy(
+    fun: Callable,
+    jac: Callable,
+    bc: Callable,
+    bc_jac: Callable,
+    t: np.ndarray,
+    y: np.ndarray,
+    tol: float = 1e-6,
+    max_nodes: int = 10000,
+    verbose: int = 0,
+    *,
+    bc_tol: float | None = None,
+) -> BVPResult:
+    """Solve the BVP with :func:`scipy.integrate.solve_bvp` and analytic Jacobians.
+
+    Parameters
+    ----------
+    fun, jac, bc, bc_jac : callable
+        See the module docstring (vectorized ``fun``/``jac``).
+    t : ndarray, shape (m,)
+        Initial mesh, strictly increasing.  solve_bvp only inserts nodes, so every
+        initial node stays a node (but ``fun`` is evaluated once per node, so a
+        switch of the right-hand side at a node is not treated one-sidedly).
+    y : ndarray, shape (ny, m)
+        Initial guess at the nodes.
+    tol : float
+        solve_bvp's tolerance on the relative RMS residual of each interval.
+    max_nodes : int
+        Node limit; exceeding it gives status 1.
+    verbose : {0, 1, 2}
+        Passed to solve_bvp.
+    bc_tol : float, optional
+        Tolerance on |bc| (default ``tol``).
+
+    Returns
+    -------
+    BVPResult
+        ``max_residual`` is max(rms_residuals); ``niter`` counts Jacobian
+        evaluations of the collocation system (``bc_jac`` calls); ``n_refine`` is
+        solve_bvp's ``niter`` (mesh passes).
+    """
+    t, y = _check_initial(t, y)
+    bc_tol = tol if bc_tol is None else bc_tol
+    cf, cj, cbj = _Counted(fun), _Counted(jac), _Counted(bc_jac)
+    t0 = time.perf_counter()
+    r = _scipy_solve_bvp(
+        cf, bc, t, y, fun_jac=cj, bc_jac=cbj, tol=tol, max_nodes=max_nodes,
+        verbose=verbose, bc_tol=bc_tol,
+    )
+    seconds = time.perf_counter() - t0
+    max_res = float(np.max(r.rms_residuals))
+    bc_res = float(np.max(np.abs(bc(r.y[:, 0], r.y[:, -1]))))
+    status = int(r.status)
+    finite = bool(np.all(np.isfinite(r.y)))
+    figures = (
+        f"max relative RMS residual {max_res:.2e} (tol {tol:.1e}), "
+        f"max |bc| {bc_res:.2e} (bc_tol {bc_tol:.1e}), {r.x.size} nodes, "
+        f"{r.niter} mesh passes"
+    )
+    # Trust scipy's status, but never call a non-finite or out-of-tolerance
+    # result a success.
+    success = status == 0 and finite and max_res <= tol and bc_res <= bc_tol
+    if status == 0 and not success:
+        status = 3
+        message = "scipy reported success but the result fails the tolerance check: "
+    else:
+        message = SCIPY_STATUS.get(status, r.message) + ": "
+    if status == 1:
+        message = f"the maximum number of mesh nodes ({max_nodes}) would be exceeded: "
+    return BVPResult(
+        success=success,
+        status=status,
+        message=message + figures,
+        t=r.x,
+        y=r.y,
+        sol=_Interpolant(r.sol),
+        niter=cbj.n,
+        n_nodes=int(r.x.size),
+        max_residual=max_res,
+        bc_residual=bc_res,
+        nfev=cf.n,
+        njev=cj.n,
+        seconds=seconds,
+        n_refine=int(r.niter),
+        solver="scipy",
+    )
+
+
+# --------------------------------------------------------------------------------------
+# own trapezoidal collocation + damped Newton
+# --------------------------------------------------------------------------------------
+class _Trapezoid:
+    """Residual and sparse Jacobian of the trapezoidal collocation on one mesh.
+
+    Unknowns Y = y.ravel(order="F") (node after node).  Rows k*ny..(k+1)*ny-1 are
+    interval k,
+
+        R_k = (y_{k+1} - y_k) / h_k - (f_k^+ + f_{k+1}^-) / 2,
+
+    scaled by 1/h_k so that R has the unit of dy/dt on any mesh (the Newton step
+    does not depend on row scaling, the merit function and the stopping test do);
+    the last ny rows are bc(y_0, y_{m-1}).  f_k^+ / f_{k+1}^- are the right-hand
+    sides on the interval's own side of a fixed node, equal to f_k elsewhere.
+    """
+
+    def __init__(self, fun, jac, bc, bc_jac, t, ny, fixed_idx):
+        self.fun, self.jac, self.bc, self.bc_jac = fun, jac, bc, bc_jac
+        self.t = t
+        self.h = np.diff(t)
+        self.m = t.size
+        self.ny = ny
+        self.fixed_idx = np.asarray(fixed_idx, dtype=int)  # interior switch nodes
+        # left limits t_s^- so that a fun switching at t >= t_s sees the left phase
+        self.t_minus = np.nextafter(t[self.fixed_idx], -np.inf)
+        N, n = self.m - 1, ny
+        # COO pattern, built once per mesh: N left blocks, N right blocks, 2 bc blocks
+        i = np.arange(n)
+        rr = (np.arange(N)[:, None, None] * n + i[None, :, None]).repeat(n, axis=2)
+        cl = (np.arange(N)[:, None, None] * n + i[None, None, :]).repeat(n, axis=1)
+        rb = (N * n + i[:, None]).repeat(n, axis=1)
+        cb = np.broadcast_to(i[None, :], (n, n))
+        rows = np.concatenate([rr.ravel(), rr.ravel(), rb.ravel(), rb.ravel()])
+        cols = np.concatenate(
+            [cl.ravel(), (cl + n).ravel(), cb.ravel(), (cb + N * n).ravel()]
+        )
+        # CSC structure and the COO -> CSC permutation, once per mesh, so that each
+        # Newton step only permutes the block values (COO -> CSC conversion sorts,
+        # which cost as much as the factorization).  The pattern has no duplicates.
+        size = self.m * n
+        order = sp.csc_matrix(
+            (np.arange(1, rows.size + 1, dtype=float), (rows, cols)), shape=(size, size)
+        )
+        self.perm = order.data.astype(np.int64) - 1
+        self.indices, self.indptr = order.indices, order.indptr
+        self.size = size
+        self.eye = np.eye(n)
+
+    def rhs(self, y):
+        """(f_left, f_right), each shape (ny, m-1)."""
+        F = np.asarray(self.fun(self.t, y), dtype=float)
+        if F.shape != y.shape:
+            raise DimensionError("fun(t, y)", y.shape, F.shape)
+        fl, fr = F[:, :-1], F[:, 1:].copy()
+        if self.fixed_idx.size:
+            fr[:, self.fixed_idx - 1] = self.fun(self.t_minus, y[:, self.fixed_idx])
+        return fl, fr
+
+    def residual(self, y):
+        fl, fr = self.rhs(y)
+        col = (y[:, 1:] - y[:, :-1]) / self.h - 0.5 * (fl + fr)
+        b = np.asarray(self.bc(y[:, 0], y[:, -1]), dtype=float)
+        if b.shape != (self.ny,):
+            raise DimensionError("bc(ya, yb)", (self.ny,), b.shape)
+        R = np.concatenate([col.ravel(order="F"), b])
+        # relative collocation residual, |R| / (1 + |mean f|), for the stopping test
+        rel = np.abs(col) / (1.0 + 0.5 * np.abs(fl + fr))
+        return R, rel, b
+
+    def jacobian(self, y):
+        J = np.asarray(self.jac(self.t, y), dtype=float)
+        n = self.ny
+        if J.shape != (n, n, self.m):
+            raise DimensionError("jac(t, y)", (n, n, self.m), J.shape)
+        J = np.moveaxis(J, 2, 0)  # (m, ny, ny)
+        Jl, Jr = J[:-1], J[1:].copy()
+        if self.fixed_idx.size:
+            Jm = np.asarray(self.jac(self.t_minus, y[:, self.fixed_idx]), dtype=float)
+            Jr[self.fixed_idx - 1] = np.moveaxis(Jm, 2, 0)
+        ih = (1.0 / self.h)[:, None, None]
+        left = -ih * self.eye - 0.5 * Jl
+        right = ih * self.eye - 0.5 * Jr
+        Ba, Bb = self.bc_jac(y[:, 0], y[:, -1])
+        check_shape("bc_jac(ya, yb)[0]", np.asarray(Ba), (n, n))
+        check_shape("bc_jac(ya, yb)[1]", np.asarray(Bb), (n, n))
+        data = np.concatenate(
+            [left.ravel(), right.ravel(), np.ravel(Ba), np.ravel(Bb)]
+        )
+        return sp.csc_matrix(
+            (data[self.perm], self.indices, self.indptr), shape=(self.size, self.size)
+        )
+
+    def interpolant(self, y):
+        fl, fr = self.rhs(y)
+        return _hermite(self.t, y, fl, fr)
+
+    def defect(self, y, pp=None):
+        """Relative ODE residual of the cubic interpolant at interval midpoints.
+
+        Returns shape (m-1,): max over components of |s'(t_mid) - f(t_mid, s)| /
+        (1 + |f|).  For a converged trapezoidal solution s'(t_mid) equals the mean
+        of the end slopes, so this is |f_mean - f_mid| = h^2/8 |f''| + O(h^4): it
+        falls like the global error, O(h^2), and it is (3/2h) times the difference
+        between the Simpson and trapezoidal increments over the interval.
+        """
+        pp = self.interpolant(y) if pp is None else pp
+        tm = self.t[:-1] + 0.5 * self.h
+        ym = pp(tm)
+        dm = pp(tm, 1)
+        fm = np.asarray(self.fun(tm, ym), dtype=float)
+        return np.max(np.abs(dm - fm) / (1.0 + np.abs(fm)), axis=0)
+
+
+def _newton(sys: _Trapezoid, y, tol, bc_tol, max_iter, sigma, min_step, history, verbose):
+    """Damped Newton on one mesh.  Returns (y, status, niter, njev, rel, b)."""
+    ny, m = sys.ny, sys.m
+    Y = y.ravel(order="F").copy()
+    R, rel, b = sys.residual(y)
+    niter = njev = 0
+    while True:
+        rnorm = float(np.max(np.abs(R))) if np.all(np.isfinite(R)) else np.inf
+        history.append(rnorm)
+        if verbose >= 2:
+            print(f"  newton {niter:3d}  |R|_inf {rnorm:.3e}  max rel col {rel.max():.3e}"
+                  f"  |bc| {np.max(np.abs(b)):.3e}")
+        if not np.isfinite(rnorm):
+            return Y.reshape((ny, m), order="F"), 5, niter, njev, rel, b
+        if rel.max() <= tol and np.max(np.abs(b)) <= bc_tol:
+            return Y.reshape((ny, m), order="F"), 0, niter, njev, rel, b
+        if niter >= max_iter:
+            return Y.reshape((ny, m), order="F"), 3, niter, njev, rel, b
+        J = sys.jacobian(Y.reshape((ny, m), order="F"))
+        njev += 1
+        try:
+            lu = splu(J)
+        except RuntimeError:  # "Factor is exactly singular"
+            return Y.reshape((ny, m), order="F"), 2, niter, njev, rel, b
+        dY = lu.solve(-R)
+        if not np.all(np.isfinite(dY)):
+            return Y.reshape((ny, m), order="F"), 2, niter, njev, rel, b
+        # Armijo backtracking on the 2-norm of the residual: the Newton direction
+        # is a descent direction of |R|^2 with slope -2|R|^2.
+        r2 = np.linalg.norm(R)
+        alpha = 1.0
+        while True:
+            Yn = Y + alpha * dY
+            Rn, reln, bn = sys.residual(Yn.reshape((ny, m), order="F"))
+            if np.all(np.isfinite(Rn)) and np.linalg.norm(Rn) <= (1.0 - sigma * alpha) * r2:
+                break
+            alpha *= 0.5
+            if alpha < min_step:
+                return Y.reshape((ny, m), order="F"), 4, niter, njev, rel, b
+        Y, R, rel, b = Yn, Rn, reln, bn
+        niter += 1
+
+
+def _locate(t, nodes):
+    """Indices of ``nodes`` in mesh t (they must be there)."""
+    idx = np.searchsorted(t, nodes)
+    return idx
+
+
+def solve_bvp_newton(
+    fun: Callable,
+    jac: Callable,
+    bc: Callable,
+    bc_jac: Callable,
+    t: np.ndarray,
+    y: np.ndarray,
+    tol: float = 1e-8,
+    max_iter: int = 30,
+    *,
+    bc_tol: float | None = None,
+    fixed_nodes: Sequence[float] | None = None,
+    refine: bool = False,
+    mesh_tol: float = 1e-3,
+    max_nodes: int = 10000,
+    max_refinements: int = 10,
+    max_split: int = 4,
+    sigma: float = 1e-4,
+    min_step: float = 2.0**-12,
+    verbose: int = 0,
+) -> BVPResult:
+    """Trapezoidal collocation solved by sparse damped Newton, with optional refinement.
+
+    Discretization: ``(y_{k+1} - y_k)/h_k = (f_k + f_{k+1})/2`` on every interval
+    plus ``bc(y_0, y_{m-1}) = 0`` -- ``m * ny`` equations in ``m * ny`` unknowns,
+    2nd order (global error O(h^2)), A-stable and symmetric, which suits the
+    saddle-type (Hamiltonian) spectrum of the PMP system.  The Jacobian is block
+    bidiagonal (two ny x ny blocks per interval) with the ny bc rows coupling the
+    first and last nodes; it is assembled from ``jac`` and ``bc_jac`` and factorized
+    with :func:`scipy.sparse.linalg.splu` at every Newton step.
+
+    Parameters
+    ----------
+    fun, jac, bc, bc_jac : callable
+        See the module docstring.
+    t : ndarray, shape (m,)
+        Initial mesh, strictly increasing.
+    y : ndarray, shape (ny, m)
+        Initial guess at the nodes.
+    tol : float
+        Newton stopping test: every relative collocation residual
+        ``|R_k,i| / (1 + |mean f_k,i|)`` <= tol, with R_k the trapezoidal residual
+        divided by h_k (unit of dy/dt).  This is the accuracy of the solution of
+        the *discrete* equations, not of the ODE (see ``mesh_tol``).
+    max_iter : int
+        Newton steps per mesh pass.
+    bc_tol : float, optional
+        Stopping test on max |bc| (default ``tol``).
+    fixed_nodes : sequence of float, optional
+        Interior times that must be mesh nodes (phase switches); inserted into t if
+        absent (guess interpolated linearly) and never removed.  At such a node
+        ``fun``/``jac`` are called at ``t_s`` for the interval that starts there and
+        at ``nextafter(t_s, -inf)`` for the interval that ends there, so a right-hand
+        side that switches at ``t >= t_s`` is integrated one-sidedly on each phase
+        (y itself is continuous).
+    refine : bool
+        If True, after Newton converges on a mesh, the midpoint defect (see
+        ``max_residual``) of every interval is compared with ``mesh_tol``, the
+        intervals above it are split uniformly into ``ceil(sqrt(defect/mesh_tol))``
+        pieces (2..``max_split``; the defect is O(h^2)), and Newton restarts from the
+        interpolated solution; repeated until every defect <= mesh_tol (status 0) or
+        the next mesh would exceed ``max_nodes`` or ``max_refinements`` passes were
+        used (status 1, success False, the last converged solution returned).
+    mesh_tol : float
+        Tolerance on the relative midpoint defect when ``refine``.
+    max_nodes, max_refinements, max_split : int
+        Limits of the refinement.
+    sigma : float
+        Armijo constant: a step alpha is accepted if |R(Y + alpha dY)|_2 <=
+        (1 - sigma alpha) |R(Y)|_2; alpha is halved down to ``min_step``.
+    min_step : float
+        Smallest step before the line search gives up (status 4).
+    verbose : {0, 1, 2}
+        1: one line per mesh pass; 2: also one line per Newton step.
+
+    Returns
+    -------
+    BVPResult
+        ``max_residual`` is the maximum relative midpoint defect of the cubic
+        interpolant (the ODE residual), ``residual_history`` the max-norm of the
+        scaled residual R before every Newton step (and after the last).  Status
+        codes: :data:`NEWTON_STATUS`.
+    """
+    t, y = _check_initial(t, y)
+    bc_tol = tol if bc_tol is None else bc_tol
+    ny = y.shape[0]
+    fixed = np.unique(np.asarray([] if fixed_nodes is None else fixed_nodes, dtype=float))
+    if fixed.size:
+        if fixed[0] <= t[0] or fixed[-1] >= t[-1]:
+            raise BipOptError(
+                f"fixed_nodes must lie strictly inside ({t[0]}, {t[-1]}), got {fixed}"
+            )
+        scale = t[-1] - t[0]
+        k = np.searchsorted(t, fixed)
+        present = np.abs(t[np.minimum(k, t.size - 1)] - fixed) <= 1e-12 * scale
+        present |= np.abs(t[np.maximum(k - 1, 0)] - fixed) <= 1e-12 * scale
+        new = fixed[~present]
+        if new.size:
+            tn = np.sort(np.concatenate([t, new]))
+            y = np.vstack([np.interp(tn, t, yi) for yi in y])
+            t = tn
+        # snap the fixed times to the mesh values that represent them
+        fixed = t[np.argmin(np.abs(t[:, None] - fixed[None, :]), axis=0)]
+
+    cf, cj = _Counted(fun), _Counted(jac)
+    history: list[float] = []
+    niter_total = njev_total = 0
+    t_start = time.perf_counter()
+    n_pass = 0
+    mesh_note = ""
+    while True:
+        n_pass += 1
+        sys = _Trapezoid(cf, cj, bc, bc_jac, t, ny, _locate(t, fixed))
+        y, status, niter, _, rel, b = _newton(
+            sys, y, tol, bc_tol, max_iter, sigma, min_step, history, verbose
+        )
+        niter_total += niter
+        if status != 0:
+            break
+        pp = sys.interpolant(y)
+        defect = sys.defect(y, pp)
+        if verbose >= 1:
+            print(f"mesh pass {n_pass}: {t.size} nodes, {niter} Newton steps, "
+                  f"max defect {defect.max():.3e}")
+        if not refine or defect.max() <= mesh_tol:
+            break
+        split = np.where(
+            defect > mesh_tol,
+            np.clip(np.ceil(np.sqrt(defect / mesh_tol)), 2, max_split),
+            1,
+        ).astype(int)
+        m_new = int(split.sum()) + 1
+        if m_new > max_nodes or n_pass > max_refinements:
+            status = 1
+            limit = (f"max_nodes={max_nodes} (next mesh {m_new} nodes)"
+                     if m_new > max_nodes else f"max_refinements={max_refinements}")
+            mesh_note = f"mesh limit {limit} hit with max defect {defect.max():.2e} > mesh_tol {mesh_tol:.1e}; "
+            break
+        # uniform subdivision of each interval into split[k] pieces
+        frac = [np.arange(s) / s for s in split]
+        t = np.concatenate(
+            [t[k] + f * sys.h[k] for k, f in enumerate(frac)] + [t[-1:]]
+        )
+        y = pp(t)
+
+    # final figures on the final mesh
+    if status in (0, 1):
+        pp = sys.interpolant(y)
+        max_res = float(sys.defect(y, pp).max())
+        res_label = "max midpoint defect"
+    else:
+        # the iterate does not solve the discrete equations: report their residual
+        res_label = "max_residual = max rel collocation residual"
+        max_res = float(np.nanmax(rel)) if np.any(np.isfinite(rel)) else np.inf
+        fl, fr = sys.rhs(y)
+        # a failed iterate may make fun non-finite; fall back to linear then
+        finite = np.all(np.isfinite(fl)) and np.all(np.isfinite(fr))
+        pp = _hermite(t, y, fl, fr) if finite else _linear(t, y)
+    bc_res = float(np.max(np.abs(b))) if np.all(np.isfinite(b)) else np.inf
+    seconds = time.perf_counter() - t_start
+    figures = (
+        f"{niter_total} Newton steps, {n_pass} mesh pass(es), {t.size} nodes, "
+        f"last |R|_inf {history[-1]:.2e}, max rel collocation residual "
+        f"{np.max(rel):.2e} (tol {tol:.1e}), max |bc| {bc_res:.2e} (bc_tol {bc_tol:.1e}), "
+        f"{res_label} {max_res:.2e}"
+    )
+    if status == 0 and refine:
+        figures += f" (mesh_tol {mesh_tol:.1e})"
+    message = NEWTON_STATUS[status] + ": " + mesh_note + figures
+    if verbose >= 1:
+        print(message)
+    return BVPResult(
+        success=status == 0,
+        status=status,
+        message=message,
+        t=t,
+        y=y,
+        sol=_Interpolant(pp),
+        niter=niter_total,
+        n_nodes=int(t.size),
+        max_residual=max_res,
+        bc_residual=bc_res,
+        nfev=cf.n,
+        njev=cj.n,
+        seconds=seconds,
+        residual_history=history,
+        n_refine=n_pass,
+        solver="newton",
+    )
+
+
+def _linear(t, y) -> PPoly:
+    """Piecewise-linear interpolant (for failed solves whose fun values may be nan)."""
+    h = np.diff(t)
+    c = np.empty((2, y.shape[0], t.size - 1))
+    c[0] = (y[:, 1:] - y[:, :-1]) / h
+    c[1] = y[:, :-1]
+    return PPoly(np.moveaxis(c, 1, 0), t, extrapolate=True, axis=1)
+
+
+# --------------------------------------------------------------------------------------
+# continuation
+# --------------------------------------------------------------------------------------
+def continuation(
+    make_problem: Callable,
+    levels: Sequence,
+    t: np.ndarray,
+    y: np.ndarray,
+    solver: Callable = solve_bvp_newton,
+    callback: Callable | None = None,
+    solver_kwargs: dict | None = None,
+) -> list:
+    """Solve a sequence of problems, each warm-started from the previous solution.
+
+    Parameters
+    ----------
+    make_problem : callable
+        ``make_problem(level) -> (fun, jac, bc, bc_jac)``.
+    levels : sequence
+        Continuation levels in order (e.g. penalty factors r = 1, 10, 100, ...).
+    t : ndarray, shape (m,)
+        Initial mesh.
+    y : ndarray, shape (ny, m)
+        Initial guess for the first level.
+    solver : callable
+        ``solver(fun, jac, bc, bc_jac, t, y, **solver_kwargs) -> BVPResult``;
+        :func:`solve_bvp_newton` or :func:`solve_bvp_scipy`.
+    callback : callable, optional
+        ``callback(level, result)`` after every level (progress display).
+    solver_kwargs : dict, optional
+        Extra keyword arguments of ``solver``.
+
+    Returns
+    -------
+    list of (level, BVPResult)
+        One entry per level attempted.  The loop stops at the first level whose
+        result is not a success, and that failed result is the last entry; the
+        next level starts from the previous level's mesh ``result.t`` and nodes
+        ``result.y``.  A result is a success only if the solver said so and its y
+        is finite; a numerical exception of the solver (ArithmeticError,
+        LinAlgError) is turned into a failed result with status -1.
+    """
+    kw = {} if solver_kwargs is None else dict(solver_kwargs)
+    t, y = _check_initial(t, y)
+    out = []
+    for level in levels:
+        fun, jac, bc, bc_jac = make_problem(level)
+        t0 = time.perf_counter()
+        try:
+            res = solver(fun, jac, bc, bc_jac, t, y, **kw)
+        except (ArithmeticError, np.linalg.LinAlgError) as exc:
+            res = BVPResult(
+                success=False, status=-1,
+                message=f"solver raised {type(exc).__name__}: {exc}",
+                t=t, y=y, sol=_Interpolant(_linear(t, y)), n_nodes=int(t.size),
+                seconds=time.perf_counter() - t0,
+            )
+        if res.success and not np.all(np.isfinite(res.y)):
+            res.success = False
+            res.message = "non-finite solution reported as converged; " + res.message
+        out.append((level, res))
+        if callback is not None:
+            callback(level, res)
+        if not res.success:
+            break
+        t, y = res.t, res.y
+    return out

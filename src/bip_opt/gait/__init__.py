@@ -1,0 +1,1 @@
+"""Gait: configuration, transition states, phases and sequences."""

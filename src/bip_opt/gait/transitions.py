@@ -1,0 +1,220 @@
+"""Transition states of a step from gait parameters: eqs (15)-(24).
+
+Positions are in the frame of the step: origin at the tip B1 of the stance (later
+rear) foot.  A transition state holds all seven paper angles and their rates; the
+phase states x = (q, p) follow with the phase's mass matrix.
+
+* toe-off x^i (start of SSP): stance foot flat, rear-foot tip B6 at (-L, 0) at rest
+  (15), hip position and velocity, trunk angle and rate (23), rear-foot angle and rate
+  (24).
+* heel-touch x^t (end of SSP, start of DSP): front heel A6 at (L - l, 0) at rest (16),
+  the front foot at rest as a whole (impactless), its inclination phi_6^t (24).
+* end of DSP x^f: for a cyclic step, x^i with the legs swapped (21)-(22); the front
+  foot then lies flat with its tip at L (20 holds by construction; tested).
+
+Each posture is solved by Newton's method on Pinocchio frame positions (hip, foot
+points) from a two-link inverse-kinematics guess that fixes the knee branch of (25).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from ..errors import BipOptError, ConfigError
+from ..model import BipModel
+
+
+@dataclass(frozen=True)
+class TransitionState:
+    """A posture and its rates, all seven paper angles.
+
+    Attributes
+    ----------
+    name : str
+    theta : ndarray, shape (7,)
+        rad.
+    theta_dot : ndarray, shape (7,)
+        rad/s.
+    """
+
+    name: str
+    theta: np.ndarray
+    theta_dot: np.ndarray
+
+    def phase_q(self, kind: str) -> np.ndarray:
+        return self.theta.copy() if kind == "dsp" else self.theta[1:].copy()
+
+    def phase_qdot(self, kind: str) -> np.ndarray:
+        if kind == "ssp" and abs(self.theta_dot[0]) > 1e-12:
+            raise BipOptError(f"{self.name}: the stance foot moves (theta_1 rate {self.theta_dot[0]}), not a single-support state")
+        return self.theta_dot.copy() if kind == "dsp" else self.theta_dot[1:].copy()
+
+    def phase_x(self, dyn) -> np.ndarray:
+        """x = (q, p) of the phase of ``dyn`` (HamiltonianDynamics)."""
+        q, qdot = self.phase_q(dyn.kind), self.phase_qdot(dyn.kind)
+        d = dyn.create_data()
+        return np.concatenate([q, dyn.momentum(d, q, qdot)])
+
+
+def _e(a: float) -> np.ndarray:
+    return np.array([math.cos(a), math.sin(a)])
+
+
+def _two_link(base, target, l1, l2, sign, where: str, key: str):
+    d = np.asarray(target) - np.asarray(base)
+    D = float(np.linalg.norm(d))
+    if D > l1 + l2 - 1e-9:
+        raise ConfigError(
+            key, None,
+            f"{where}: unreachable posture, the hip is {D:.4f} m from the ankle but the leg "
+            f"reaches {l1 + l2:.3f} m (too far by {D - (l1 + l2):.4f} m)",
+        )
+    if D < abs(l1 - l2) + 1e-9:
+        raise ConfigError(key, None, f"{where}: the hip is only {D:.4f} m from the ankle")
+    psi = math.atan2(d[1], d[0])
+    a = math.acos((l1 * l1 + D * D - l2 * l2) / (2 * l1 * D))
+    a1 = psi + sign * a
+    knee = np.asarray(base) + l1 * _e(a1)
+    dd = np.asarray(target) - knee
+    return a1, math.atan2(dd[1], dd[0])
+
+
+class _Posture:
+    """Newton solve of hip, trunk, foot-angle and foot-point equations."""
+
+    def __init__(self, bip: BipModel):
+        self.bip = bip
+        self.m = bip.full
+        self.d = self.m.createData()
+        self.fid = {n: self.m.getFrameId(n) for n in ("hip", "A6", "B6")}
+
+    def points(self, theta, names):
+        ph = self.bip.dsp
+        phi = ph.phi_from_theta(theta)
+        pin.computeJointJacobians(self.m, self.d, phi)
+        pin.updateFramePlacements(self.m, self.d)
+        out = []
+        for n in names:
+            fid = self.fid[n]
+            t = self.d.oMf[fid].translation
+            J = pin.getFrameJacobian(self.m, self.d, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+            out.append((np.array([t[0], t[2]]), J[[0, 2]] @ ph.S_inv))
+        return out
+
+    def solve(self, theta0, hip, trunk, theta6, foot_name, foot_pos, where):
+        theta = np.array(theta0, dtype=float)
+        for _ in range(30):
+            (ph, Jh), (pf, Jf) = self.points(theta, ["hip", foot_name])
+            r = np.concatenate([ph - hip, [theta[6] - trunk, theta[5] - theta6], pf - foot_pos])
+            if np.abs(r).max() < 1e-13:
+                return theta
+            J = np.vstack([Jh, np.eye(7)[[6, 5]], Jf])[:, 1:]
+            theta[1:] -= np.linalg.solve(J, r)
+        raise BipOptError(f"{where}: posture equations did not converge (residual {np.abs(r).max():.2e})")
+
+    def rates(self, theta, hip_v, trunk_rate, foot_rate, foot_name, where):
+        (_, Jh), (_, Jf) = self.points(theta, ["hip", foot_name])
+        J = np.vstack([Jh, np.eye(7)[[6, 5]], Jf])[:, 1:]
+        rhs = np.concatenate([hip_v, [trunk_rate, foot_rate], [0.0, 0.0]])
+        if np.linalg.cond(J) > 1e10:
+            raise ConfigError(where, None, "singular posture (a leg is stretched): the rates are not determined")
+        return np.concatenate([[0.0], np.linalg.solve(J, rhs)])
+
+
+def _stance_leg_guess(bip, hip, where, key):
+    th1 = bip.theta1_flat
+    ankle = bip.foot.tip_to_ankle * _e(th1)
+    r2, r3 = bip_len(bip, "j3_knee_rear"), bip_len(bip, "j7_hip_rear")
+    # knee ahead of the ankle-hip line: phi_3 = theta_3 - theta_2 >= 0 (eq. 25)
+    return _two_link(ankle, hip, r2, r3, -1.0, where, key)
+
+
+def bip_len(bip: BipModel, joint: str) -> float:
+    """Distance from a joint to its parent joint (m), read from the URDF placements."""
+    m = bip.full
+    return float(np.linalg.norm(m.jointPlacements[m.getJointId(joint)].translation))
+
+
+def toe_off_state(bip: BipModel, cfg: dict) -> TransitionState:
+    """x^i of the cyclic step (start of the single support)."""
+    c = cfg["toe_off"]
+    L = cfg["gait"]["step_length_m"]
+    f = bip.foot
+    hip = np.array([c["hip_x_m"], c["hip_y_m"]])
+    lift = math.radians(c["rear_heel_lift_deg"])
+    if not 0.0 <= lift < math.pi / 2:
+        raise ConfigError("toe_off.rear_heel_lift_deg", c["rear_heel_lift_deg"], "must lie in [0, 90)")
+    delta6 = bip.theta1_flat - lift  # tip -> ankle direction of the rear foot (eq. 24)
+    theta6 = delta6 - f.gamma - math.pi
+    tip = np.array([-L, 0.0])
+    ankle = tip + f.tip_to_ankle * _e(delta6)
+    where = "toe_off"
+    a2, a3 = _stance_leg_guess(bip, hip, where + " (stance leg)", "toe_off.hip_y_m")
+    r4, r5 = bip_len(bip, "j5_knee_front"), bip_len(bip, "j6_ankle_front")
+    # swing knee ahead of the hip-ankle line: phi_5 = theta_5 - theta_4 <= 0 (eq. 25)
+    a4, a5 = _two_link(hip, ankle, r4, r5, +1.0, where + " (rear leg)", "toe_off.hip_y_m")
+    trunk = math.radians(c["trunk_angle_deg"])
+    theta0 = np.array([bip.theta1_flat, a2, a3, a4, a5, theta6, trunk])
+    ps = _Posture(bip)
+    theta = ps.solve(theta0, hip, trunk, theta6, "B6", tip, where)
+    rates = ps.rates(theta, np.array([c["hip_vx_m_s"], c["hip_vy_m_s"]]), c["trunk_rate_rad_s"],
+                     c["rear_foot_rate_rad_s"], "B6", where)
+    return TransitionState("toe_off", theta, rates)
+
+
+def heel_touch_state(bip: BipModel, cfg: dict) -> TransitionState:
+    """x^t of the cyclic step (end of the single support, start of the double support)."""
+    c = cfg["heel_touch"]
+    L = cfg["gait"]["step_length_m"]
+    f = bip.foot
+    hip = np.array([c["hip_x_m"], c["hip_y_m"]])
+    toe_up = math.radians(c["front_toe_up_deg"])
+    if not 0.0 <= toe_up < math.pi / 2:
+        raise ConfigError("heel_touch.front_toe_up_deg", c["front_toe_up_deg"], "must lie in [0, 90)")
+    theta6 = bip.theta6_flat + toe_up
+    heel = np.array([L - f.sole_length, 0.0])
+    ankle = heel - f.heel_to_ankle * _e(theta6)
+    where = "heel_touch"
+    a2, a3 = _stance_leg_guess(bip, hip, where + " (stance leg)", "heel_touch.hip_y_m")
+    r4, r5 = bip_len(bip, "j5_knee_front"), bip_len(bip, "j6_ankle_front")
+    a4, a5 = _two_link(hip, ankle, r4, r5, +1.0, where + " (front leg)", "heel_touch.hip_y_m")
+    trunk = math.radians(c["trunk_angle_deg"])
+    theta0 = np.array([bip.theta1_flat, a2, a3, a4, a5, theta6, trunk])
+    ps = _Posture(bip)
+    theta = ps.solve(theta0, hip, trunk, theta6, "A6", heel, where)
+    rates = ps.rates(theta, np.array([c["hip_vx_m_s"], c["hip_vy_m_s"]]), c["trunk_rate_rad_s"],
+                     c["front_foot_rate_rad_s"], "A6", where)
+    return TransitionState("heel_touch", theta, rates)
+
+
+def swap_legs(bip: BipModel, state: TransitionState, name: str = "end_dsp") -> TransitionState:
+    """The posture with the legs exchanged, eqs (21)-(22) (general form).
+
+    theta_1^f = theta_6^i + gamma + pi, theta_2^f = theta_5^i + pi, theta_3^f = theta_4^i + pi,
+    theta_4^f = theta_3^i - pi, theta_5^f = theta_2^i - pi, theta_6^f = theta_1^i - gamma - pi,
+    theta_7^f = theta_7^i; the rates are exchanged the same way.
+    """
+    g = bip.foot.gamma
+    th, w = state.theta, state.theta_dot
+    theta = np.array([
+        th[5] + g + math.pi, th[4] + math.pi, th[3] + math.pi,
+        th[2] - math.pi, th[1] - math.pi, th[0] - g - math.pi, th[6],
+    ])
+    rates = np.array([w[5], w[4], w[3], w[2], w[1], w[0], w[6]])
+    return TransitionState(name, theta, rates)
+
+
+def point_velocity(bip: BipModel, state: TransitionState, frame: str) -> np.ndarray:
+    """Velocity (m/s) of a named frame's origin in the sagittal plane."""
+    ph = bip.dsp
+    m = bip.full
+    d = m.createData()
+    phi = ph.phi_from_theta(state.theta)
+    pin.computeJointJacobians(m, d, phi)
+    pin.updateFramePlacements(m, d)
+    J = pin.getFrameJacobian(m, d, m.getFrameId(frame), pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+    return J[[0, 2]] @ ph.S_inv @ state.theta_dot
