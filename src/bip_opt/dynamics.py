@@ -36,8 +36,9 @@ from .errors import check_shape
 from .model import BipModel, PhaseModel
 
 
-def _sym(M: np.ndarray) -> np.ndarray:
-    return np.triu(M) + np.triu(M, 1).T
+def _sym(M) -> np.ndarray:
+    # pin >= 3 fills both triangles of crba's M and of ABA's M^-1 (checked in the tests)
+    return np.asarray(M)
 
 
 class DynamicsData:

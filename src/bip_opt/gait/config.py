@@ -68,6 +68,8 @@ def validate(cfg: dict) -> dict:
     g = cfg["gait"]
     for key in ("speed_m_s", "step_length_m", "friction_coefficient"):
         _positive(cfg, "gait", key)
+    if not g["min_normal_force_N"] >= 0.0:
+        raise ConfigError("gait.min_normal_force_N", g["min_normal_force_N"], "must be >= 0")
     if not 0.0 < g["dsp_fraction"] < 1.0:
         raise ConfigError("gait.dsp_fraction", g["dsp_fraction"], "must lie in (0, 1)")
     T = g["step_length_m"] / g["speed_m_s"]
