@@ -271,12 +271,38 @@ class PhaseBVP:
         self.nx = pieces[0][0].nx
         self.r_S = 0.0
         self.r_h = 0.0
+        # homotopy term 1/2 kappa |x - x_ref(s)|^2_W added to L (see set_tracking)
+        self.kappa = 0.0
+        self.x_ref = None
+        self.W = None
+
+    def set_tracking(self, x_ref, W):
+        """Reference states for the tracking homotopy.
+
+        Parameters
+        ----------
+        x_ref : list of callables
+            One per piece, s -> x_ref (nx, len(s)).
+        W : ndarray, shape (nx,)
+            Weights (1 / unit^2) of the state components.
+        """
+        self.x_ref = x_ref
+        self.W = np.asarray(W, float)
+
+    def piece_fun(self, k, s, Yk):
+        """dy/ds of piece k at normalized times s; Yk (ny1, m)."""
+        sp, T = self.pieces[k]
+        out = T * sp.rhs(Yk, self.r_S, self.r_h)
+        if self.kappa > 0.0:
+            nx = self.nx
+            out[nx:] += T * self.kappa * self.W[:, None] * (Yk[:nx] - self.x_ref[k](s))
+        return out
 
     def fun(self, s, Y):
         out = np.empty_like(Y)
-        for k, (sp, T) in enumerate(self.pieces):
+        for k in range(len(self.pieces)):
             sl = slice(k * self.ny1, (k + 1) * self.ny1)
-            out[sl] = T * sp.rhs(Y[sl], self.r_S, self.r_h)
+            out[sl] = self.piece_fun(k, s, Y[sl])
         return out
 
     def jac(self, s, Y, h0=1e-6):
@@ -284,14 +310,14 @@ class PhaseBVP:
         m = Y.shape[1]
         J = np.zeros((self.ny, self.ny, m))
         F0 = self.fun(s, Y)
-        for k, (sp, T) in enumerate(self.pieces):
+        for k in range(len(self.pieces)):
             sl = slice(k * self.ny1, (k + 1) * self.ny1)
             Yk = Y[sl]
             for i in range(self.ny1):
                 h = h0 * (1.0 + np.abs(Yk[i]))
                 Yp = Yk.copy()
                 Yp[i] += h
-                J[sl, k * self.ny1 + i] = (T * sp.rhs(Yp, self.r_S, self.r_h) - F0[sl]) / h
+                J[sl, k * self.ny1 + i] = (self.piece_fun(k, s, Yp) - F0[sl]) / h
         return J
 
     def bc(self, ya, yb):

@@ -1,0 +1,101 @@
+"""Loading a results directory for the viewers, with one-line errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import BipOptError
+from ..io import read_results
+
+#: Arrays the viewers read from each phase file.
+NEEDED = ("t", "theta", "theta_dot", "tau_paper", "joint_rates", "contact_rear", "contact_front")
+
+
+@dataclass
+class Results:
+    """A results directory in memory.
+
+    Attributes
+    ----------
+    directory : pathlib.Path
+    summary : dict
+        summary.json.
+    phases : list of dict
+        Phase files in sequence order (see :mod:`bip_opt.io`).
+    """
+
+    directory: Path
+    summary: dict
+    phases: list
+
+    @property
+    def t_start(self) -> float:
+        return float(min(p["t"][0] for p in self.phases))
+
+    @property
+    def t_end(self) -> float:
+        return float(max(p["t"][-1] for p in self.phases))
+
+    def clearance(self):
+        """(h, L) of the clearance bell curve in m, or None if the summary lacks them."""
+        cfg = self.summary.get("config") or {}
+        try:
+            h = float(cfg["clearance"]["height_m"])
+            L = float(cfg["gait"]["step_length_m"])
+        except (KeyError, TypeError, ValueError):
+            return None
+        return (h, L) if h > 0 and L > 0 else None
+
+
+def load(directory) -> Results:
+    """Read and check a results directory.
+
+    Raises
+    ------
+    BipOptError
+        Missing directory or files, unreadable files, missing or inconsistent arrays.
+    """
+    d = Path(directory)
+    try:
+        summary, phases = read_results(d)
+    except BipOptError:
+        raise
+    except (OSError, ValueError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
+        # np.load / json raise these for truncated or foreign files
+        raise BipOptError(f"cannot read results directory {d}: {exc}") from None
+    if not phases:
+        raise BipOptError(f"results directory {d} lists no phases in summary.json")
+    for p in phases:
+        missing = [k for k in NEEDED if k not in p]
+        if missing:
+            raise BipOptError(f"phase {p.get('name', '?')!r} in {d}: missing arrays {missing}")
+        n = p["t"].shape[0]
+        if n < 2:
+            raise BipOptError(f"phase {p['name']!r} in {d}: needs at least 2 time samples, has {n}")
+        if p["theta"].shape != (n, 7):
+            raise BipOptError(f"phase {p['name']!r} in {d}: theta has shape {p['theta'].shape}, expected ({n}, 7)")
+        if not np.all(np.isfinite(p["theta"])):
+            raise BipOptError(f"phase {p['name']!r} in {d}: theta has non-finite values")
+    return Results(d, summary, phases)
+
+
+def _current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_FILE_MODE = 0o666 & ~_current_umask()
+
+
+def publish(tmp, path) -> Path:
+    """Give a mkstemp file (mode 0600) the usual mode, then move it onto ``path``."""
+    os.chmod(tmp, _FILE_MODE)
+    os.replace(tmp, path)
+    return Path(path)

@@ -1,0 +1,365 @@
+"""The robot of a results directory animated in meshcat (0.3.x), live or as static HTML.
+
+The robot's boxes come from the URDF visuals (``BipModel.visual_model``), placed by
+Pinocchio forward kinematics of the seven-joint model rooted at the rear-foot tip B1;
+each phase's root is put at (origin_x, 0, 0) of the world (world x = paper X, world
+z = paper Y, world y = lateral).  Ground reactions are drawn as arrows: the resultant
+force on each foot, applied at its centre of pressure on the sole.
+
+Notes
+-----
+meshcat 0.3.2 has no ``Visualizer.close``; a server this module starts is stopped by
+terminating its own process (``vis.window.server_proc``).  ``static_html`` asks the
+server for the scene, so a server is needed for it too.  Pinocchio's camera helpers
+fail with meshcat 0.3.2; the camera is set through the scene tree instead.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+import os
+import subprocess
+import tempfile
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from ..errors import BipOptError
+from ..model import BipModel
+from ._data import Results, load, publish
+
+#: m of arrow per N of force: the robot's weight (~1050 N) is drawn 0.5 m long.
+FORCE_SCALE = 0.5 / 1000.0
+REAR_FORCE_COLOR = 0x2ca02c
+FRONT_FORCE_COLOR = 0xd62728
+GROUND_COLOR = 0xb0b0b0
+
+
+@dataclass
+class MeshcatAnimation:
+    """What :func:`build_animation` prepared.
+
+    Attributes
+    ----------
+    vis : meshcat.Visualizer
+        With the robot, ground, force arrows and camera set.
+    animation : meshcat.animation.Animation
+        One frame per 1/fps s of the sequence; play with ``vis.set_animation``.
+    fps : float
+        Frames per second.
+    n_frames : int
+    duration : float
+        s.
+    started_server : bool
+        Whether ``vis`` runs a server process that this module started (to stop it).
+    """
+
+    vis: object
+    animation: object
+    fps: float
+    n_frames: int
+    duration: float
+    started_server: bool
+
+    def play(self, repetitions: int = 1000):
+        """Start the animation in the viewer (loops ``repetitions`` times)."""
+        self.vis.set_animation(self.animation, play=True, repetitions=repetitions)
+
+    def stop_server(self):
+        """Terminate the server process this module started (meshcat 0.3.2 lacks close)."""
+        proc = getattr(self.vis.window, "server_proc", None) if self.started_server else None
+        if proc is not None and proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=5)
+            except Exception:  # still alive after 5 s: force it, it is ours
+                proc.kill()
+                proc.wait()
+
+
+def _rgb_int(rgba) -> int:
+    r, g, b = (int(round(255 * float(c))) for c in rgba[:3])
+    return (r << 16) | (g << 8) | b
+
+
+def _visual_objects(bip: BipModel):
+    """(name, parent joint id, placement in the joint frame (4, 4), size (3,) m, rgba)."""
+    out = []
+    for g in bip.visual_model.geometryObjects:
+        geom = g.geometry
+        # duck-typed: the Box class lives in hppfcl or coal depending on the pinocchio build
+        if type(geom).__name__ != "Box" or not hasattr(geom, "halfSide"):
+            raise BipOptError(f"visual {g.name!r}: only box visuals are supported, got {type(geom).__name__}")
+        out.append((g.name, int(g.parentJoint), g.placement.homogeneous.copy(),
+                    2.0 * np.asarray(geom.halfSide, dtype=float), np.asarray(g.meshColor, dtype=float)))
+    return out
+
+
+def _resample(res: Results, fps: float):
+    """Frame times (s) and, per frame, (phase, theta (7,) rad, contact_rear, contact_front).
+
+    Linear interpolation inside the phase that holds each frame time; a frame time on a
+    boundary goes to the later phase.
+    """
+    t0, t1 = res.t_start, res.t_end
+    n = max(2, int(math.floor((t1 - t0) * fps + 1e-9)) + 1)
+    times = t0 + np.arange(n) / fps
+    times[-1] = min(times[-1], t1)
+    ordered = sorted(res.phases, key=lambda p: float(p["t"][0]))
+    frames = []
+    for t in times:
+        ph = ordered[0]
+        for p in ordered:
+            if p["t"][0] - 1e-12 <= t:
+                ph = p
+        tt = ph["t"]
+
+        def interp(a, t=t, tt=tt):
+            return np.array([np.interp(t, tt, a[:, k]) for k in range(a.shape[1])])
+
+        frames.append((ph, interp(ph["theta"]), interp(ph["contact_rear"]), interp(ph["contact_front"])))
+    return times, frames
+
+
+def _arrow_transform(base_xz, force_xz) -> np.ndarray:
+    """Place a unit arrow along local +z at ``base`` pointing along ``force`` (world x-z).
+
+    The arrow's length is set by the z scale, so the rotation is about world y only:
+    local z -> (sin phi, 0, cos phi).
+    """
+    fx, fz = float(force_xz[0]), float(force_xz[1])
+    phi = math.atan2(fx, fz)
+    T = np.eye(4)
+    T[:3, :3] = pin.utils.rotate("y", phi)
+    T[0, 3], T[2, 3] = base_xz
+    return T
+
+
+def _arrow_length(force_xz) -> float:
+    """Arrow length (m) of a force (N); never 0, which three.js cannot invert."""
+    return max(float(np.hypot(*force_xz)) * FORCE_SCALE, 1e-4)
+
+
+def _cop(pa, pb, na, nb):
+    """Centre of pressure (m) on the sole A-B from the two normal forces (N)."""
+    s = na + nb
+    if abs(s) < 1e-6:
+        return 0.5 * (pa + pb)
+    w = np.clip(nb / s, 0.0, 1.0)
+    return (1.0 - w) * pa + w * pb
+
+
+def _set_camera(vis, center_xz, distance: float):
+    """Side view: camera on world -y looking at ``center``, world x to the right, z up.
+
+    The orbit controls of meshcat's viewer look at the world origin whatever the
+    transform of /Cameras/default, so the scene (/meshcat) is shifted to put ``center``
+    (m) at the origin instead.  The camera object sits under /Cameras/default/rotated, a
+    frame rotated +90 deg about x (three.js is y-up): position (0, 0, d) there is world
+    (0, -d, 0).
+    """
+    T = np.eye(4)
+    T[0, 3], T[2, 3] = -center_xz[0], -center_xz[1]
+    vis.set_transform(T)
+    vis["/Cameras/default"].set_transform(np.eye(4))
+    vis["/Cameras/default/rotated/<object>"].set_property("position", [0.0, 0.0, float(distance)])
+
+
+def build_animation(directory, fps: float = 50, vis=None) -> MeshcatAnimation:
+    """Load a results directory into meshcat: robot, ground, force arrows, animation.
+
+    Parameters
+    ----------
+    directory : path-like
+        Results directory (see :mod:`bip_opt.io`).
+    fps : float
+        Animation frame rate (frames/s); the samples are resampled to it.
+    vis : meshcat.Visualizer, optional
+        Draw into this one; by default a new server is started (stop it with
+        :meth:`MeshcatAnimation.stop_server`).
+
+    Returns
+    -------
+    MeshcatAnimation
+
+    Raises
+    ------
+    BipOptError
+        Bad results directory, or fps <= 0.
+    """
+    with warnings.catch_warnings():
+        # meshcat 0.3.2 imports zmq.eventloop.ioloop, deprecated since pyzmq 17
+        warnings.simplefilter("ignore", DeprecationWarning)
+        import meshcat
+        import meshcat.geometry as mg
+        from meshcat.animation import Animation
+
+    if not (fps > 0 and math.isfinite(fps)):
+        raise BipOptError(f"animation fps must be > 0, got {fps!r}")
+    res = load(directory)
+    bip = BipModel()
+    objects = _visual_objects(bip)
+    times, frames = _resample(res, fps)
+
+    # poses first, so that a failure leaves no server behind
+    model = bip.full
+    data = model.createData()
+    fid = {n: model.getFrameId(n) for n in ("A1", "B1", "A6", "B6")}
+    poses, arrows, xs = [], [], []
+    for ph, theta, rear, front in frames:
+        ox = float(ph.get("origin_x", 0.0))
+        pin.framesForwardKinematics(model, data, bip.dsp.phi_from_theta(theta))
+        shift = np.eye(4)
+        shift[0, 3] = ox
+        poses.append([shift @ data.oMi[j].homogeneous @ M for _, j, M, _, _ in objects])
+        pt = {n: data.oMf[i].translation[[0, 2]] + np.array([ox, 0.0]) for n, i in fid.items()}
+        xs.extend(p[0] for p in pt.values())
+        # contact_rear = (T, N_A, N_B) on L1, contact_front = (T_AB6, N_A6, N_B6) on L6
+        arrows.append((
+            (_cop(pt["A1"], pt["B1"], rear[1], rear[2]), np.array([rear[0], rear[1] + rear[2]])),
+            (_cop(pt["A6"], pt["B6"], front[1], front[2]), np.array([front[0], front[1] + front[2]])),
+        ))
+
+    started = vis is None
+    if started:
+        # meshcat prints its URL on start; view_results prints its own line instead
+        with contextlib.redirect_stdout(io.StringIO()):
+            vis = meshcat.Visualizer()
+    try:
+        robot = vis["bip"]
+        for name, _, _, size, rgba in objects:
+            robot[name].set_object(mg.Box(size.tolist()), mg.MeshLambertMaterial(
+                color=_rgb_int(rgba), opacity=float(rgba[3]), transparent=bool(rgba[3] < 1.0)))
+        x_min, x_max = min(xs) - 0.5, max(xs) + 0.5
+        ground = np.eye(4)
+        ground[0, 3], ground[2, 3] = 0.5 * (x_min + x_max), -0.005
+        vis["ground"].set_object(mg.Box([x_max - x_min, 1.0, 0.01]), mg.MeshLambertMaterial(color=GROUND_COLOR))
+        vis["ground"].set_transform(ground)
+        shaft = np.eye(4)
+        shaft[2, 3] = 0.5  # unit box from z = 0 to z = 1, scaled along z by the force
+        for name, color in (("rear", REAR_FORCE_COLOR), ("front", FRONT_FORCE_COLOR)):
+            vis["forces"][name]["shaft"].set_object(mg.Box([0.02, 0.02, 1.0]), mg.MeshLambertMaterial(color=color))
+            vis["forces"][name]["shaft"].set_transform(shaft)
+        vis["/Grid"].set_property("visible", False)  # the ground box replaces it
+        vis["/Axes"].set_property("visible", False)
+        # light, neutral background: the robot's blue and orange links stand out
+        vis["/Background"].set_property("top_color", [1.0, 1.0, 1.0])
+        vis["/Background"].set_property("bottom_color", [0.82, 0.82, 0.85])
+        # whole robot (~1.6 m tall) in the 75 deg vertical field of view, and the walk's width
+        _set_camera(vis, (0.5 * (min(xs) + max(xs)), 0.8), max(1.6, 1.0 * (max(xs) - min(xs))))
+
+        anim = Animation(default_framerate=fps)
+        for k, (pose, forces) in enumerate(zip(poses, arrows)):
+            with anim.at_frame(vis, k) as frame:
+                for (name, *_), T in zip(objects, pose):
+                    frame["bip"][name].set_transform(T)
+                for fname, (base, f) in zip(("rear", "front"), forces):
+                    frame["forces"][fname].set_transform(_arrow_transform(base, f))
+                    frame["forces"][fname].set_property("scale", "vector3", [1.0, 1.0, _arrow_length(f)])
+        # the first frame as the static state: shown before playing and after it ends
+        for (name, *_), T in zip(objects, poses[0]):
+            robot[name].set_transform(T)
+        for fname, (base, f) in zip(("rear", "front"), arrows[0]):
+            vis["forces"][fname].set_transform(_arrow_transform(base, f))
+            vis["forces"][fname].set_property("scale", [1.0, 1.0, _arrow_length(f)])
+    except BaseException:
+        if started:
+            MeshcatAnimation(vis, None, fps, 0, 0.0, True).stop_server()
+        raise
+    return MeshcatAnimation(vis, anim, float(fps), len(frames), float(times[-1] - times[0]), started)
+
+
+def _write_atomic(path: Path, text: str):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        publish(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _block_until_interrupted(proc):
+    """Wait for Ctrl-C (or SIGTERM, turned into the same) while the server lives.
+
+    Without the SIGTERM handler a ``kill`` would skip the cleanup and orphan the server,
+    which runs in its own session.
+    """
+    import signal
+    import threading
+
+    def on_term(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, on_term)
+    try:
+        while proc.poll() is None:
+            try:
+                proc.wait(timeout=1.0)
+            except subprocess.TimeoutExpired:
+                pass
+        raise BipOptError(f"the meshcat server exited unexpectedly with code {proc.returncode}")
+    except KeyboardInterrupt:
+        print("meshcat: stopped", flush=True)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def view_results(directory, static_html=None, open_browser: bool = False, fps: float = 50):
+    """Show the robot of a results directory in meshcat.
+
+    Parameters
+    ----------
+    directory : path-like
+        Results directory.
+    static_html : path-like, optional
+        Write one self-contained HTML file (meshcat's JavaScript bundle and the scene
+        with its animation, ~1 MB) and return without blocking.  Without it, serve the
+        scene, print the URL, play the animation and block until Ctrl-C.
+    open_browser : bool
+        Open the URL in a web browser (live mode only).
+    fps : float
+        Animation frame rate (frames/s).
+
+    Returns
+    -------
+    pathlib.Path or None
+        The HTML file written, or None in live mode.
+
+    Raises
+    ------
+    BipOptError
+        Bad results directory; HTML file not writable.
+    """
+    out = Path(static_html) if static_html is not None else None
+    if out is not None and out.is_dir():
+        raise BipOptError(f"static HTML path {out} is a directory, expected a file name")
+    # static_html() asks the server for the scene tree, so a server runs in both modes
+    anim = build_animation(directory, fps=fps)
+    try:
+        anim.play()
+        if out is not None:
+            try:
+                _write_atomic(out, anim.vis.static_html())
+            except OSError as exc:
+                raise BipOptError(f"cannot write {out}: {exc.strerror or exc}") from None
+            return out
+        print(f"meshcat: {anim.vis.url()}  ({anim.n_frames} frames, {anim.duration:.2f} s); Ctrl-C to stop",
+              flush=True)
+        if open_browser:
+            anim.vis.open()
+        _block_until_interrupted(anim.vis.window.server_proc)
+        return None
+    finally:
+        anim.stop_server()

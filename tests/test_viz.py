@@ -1,0 +1,194 @@
+"""Plots and meshcat viewer on a fake results directory (tests/fake_results.py)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import urllib.request
+
+import numpy as np
+import pytest
+
+from bip_opt.errors import BipOptError
+
+from fake_results import make_fake_results  # tests/ is on pytest's pythonpath
+from matplotlib import image as mpimg
+
+STANCE_RGB = np.array([0.2, 0.4, 0.8])  # URDF materials of L1-L3 and L4-L6
+SWING_RGB = np.array([0.9, 0.5, 0.1])
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    return make_fake_results(tmp_path_factory.mktemp("results"), n=30)
+
+
+@pytest.fixture(scope="module")
+def plotted(results):
+    from bip_opt.viz import plot_results
+
+    return plot_results(results)
+
+
+def _find_chromium():
+    for name in ("chromium", "chromium-browser"):
+        path = shutil.which(name)
+        if path:
+            return path
+    return "/usr/bin/chromium" if os.access("/usr/bin/chromium", os.X_OK) else None
+
+
+# --- plots -------------------------------------------------------------------------------
+def test_plot_files_written(results, plotted):
+    out = results / "plots"
+    names = {p.name for p in plotted}
+    expected = {f"{stem}.{ext}" for stem in ("torques", "contact_forces", "joint_velocities",
+                                             "stick_cyclic_ssp", "stick_cyclic_dsp", "stick_sequence")
+                for ext in ("png", "svg")} | {"stick.gif"}
+    assert names == expected
+    for p in plotted:
+        assert p.parent == out and p.stat().st_size > 1000, p
+    assert not list(out.glob(".*.tmp")), "temporary files left behind"
+    svg = (out / "torques.svg").read_text()
+    for label in ("T21", "T56", "N·m", "time (s)"):
+        assert label in svg
+
+
+def test_png_sizes_and_not_blank(results, plotted):
+    for p in (x for x in plotted if x.suffix == ".png"):
+        img = mpimg.imread(p)
+        h, w = img.shape[:2]
+        assert 300 <= h <= 2000 and 300 <= w <= 2500, (p.name, img.shape)
+    img = mpimg.imread(results / "plots" / "torques.png")[:, :, :3]
+    non_white = (img < 0.9).any(axis=2)
+    assert non_white.mean() > 0.02, "torque chart looks blank"
+    assert img.std() > 0.05
+    # the six curves use six distinct colours
+    colours = {tuple(c) for c in np.round(img.reshape(-1, 3) * 8).astype(int)}
+    assert len(colours) > 10
+
+
+def test_gif_is_small_animation(results, plotted):
+    from PIL import Image, ImageSequence
+
+    with Image.open(results / "plots" / "stick.gif") as gif:
+        frames = np.array([np.asarray(f.convert("RGB")) for f in ImageSequence.Iterator(gif)])
+    assert 10 <= frames.shape[0] <= 60
+    assert frames.shape[1] <= 400 and frames.shape[2] <= 400
+    assert np.abs(frames[0].astype(float) - frames[-1].astype(float)).mean() > 0.5, "frames do not move"
+
+
+def test_plot_missing_directory(tmp_path):
+    from bip_opt.viz import plot_results
+
+    missing = tmp_path / "nope"
+    with pytest.raises(BipOptError, match="nope"):
+        plot_results(missing)
+    assert not missing.exists()
+
+
+def test_plot_bad_directory(tmp_path):
+    from bip_opt.viz import plot_results
+
+    (tmp_path / "summary.json").write_text('{"sequence": ["x"]}')
+    with pytest.raises(BipOptError, match="x.npz"):
+        plot_results(tmp_path)
+    (tmp_path / "x.npz").write_bytes(b"not a zip")
+    with pytest.raises(BipOptError, match="cannot read"):
+        plot_results(tmp_path)
+
+
+def test_plot_bad_format(results):
+    from bip_opt.viz import plot_results
+
+    with pytest.raises(BipOptError, match="jpeg2"):
+        plot_results(results, out_dir=results / "other", formats=("jpeg2",))
+
+
+# --- meshcat -------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def html(results, tmp_path_factory):
+    from bip_opt.viz import view_results
+
+    out = tmp_path_factory.mktemp("html") / "a.html"
+    assert view_results(results, static_html=out) == out
+    return out
+
+
+def test_static_html_self_contained(html):
+    text = html.read_text()
+    assert html.stat().st_size > 500_000  # meshcat's main.min.js alone is ~850 kB
+    assert "MeshCat.Viewer" in text and "<script>" in text
+    assert not list(html.parent.glob(".*.tmp"))
+
+
+def test_static_html_leaves_no_server(results, tmp_path):
+    from bip_opt.viz.meshcat_view import build_animation
+
+    anim = build_animation(results, fps=25)
+    proc = anim.vis.window.server_proc
+    assert anim.n_frames == int(anim.duration * 25 + 1e-9) + 1
+    anim.stop_server()
+    assert proc.poll() is not None
+
+
+def test_screenshot_shows_robot(html, tmp_path):
+    chromium = _find_chromium()
+    if chromium is None:
+        pytest.skip("chromium not installed (apt-get install chromium) - cannot render the static HTML")
+    shot = tmp_path / "shot.png"
+    cmd = [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
+           "--disable-background-networking", "--disable-component-update", "--disable-sync",
+           "--no-first-run", f"--user-data-dir={tmp_path / 'profile'}", "--window-size=800,600",
+           f"--screenshot={shot}", "--virtual-time-budget=5000", html.resolve().as_uri()]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert shot.exists(), f"no screenshot; chromium said: {r.stderr[-2000:]}"
+    img = mpimg.imread(shot)[:, :, :3]
+    assert img.shape[:2] == (600, 800)
+    flat = img.reshape(-1, 3)
+    # robot's link colours (shading changes them somewhat: Lambert material, one light)
+    for rgb, what in ((STANCE_RGB, "stance leg (blue)"), (SWING_RGB, "swing leg (orange)")):
+        hue = flat / np.maximum(flat.max(axis=1, keepdims=True), 1e-6)
+        ref = rgb / rgb.max()
+        close = (np.abs(hue - ref).max(axis=1) < 0.12) & (flat.max(axis=1) > 0.3)
+        assert close.sum() > 200, f"{what} not visible in the screenshot ({close.sum()} pixels)"
+    assert len({tuple(c) for c in np.round(flat * 32).astype(int)}) > 50
+
+
+def test_live_viewer_stops_its_server_on_ctrl_c(results):
+    code = textwrap.dedent(f"""
+        from bip_opt.viz import view_results
+        view_results({str(results)!r})
+        print("returned", flush=True)
+    """)
+    p = subprocess.Popen([sys.executable, "-u", "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    try:
+        line = p.stdout.readline()
+        assert line.startswith("meshcat: http://"), line + p.stderr.read()
+        url = line.split()[1]
+        assert urllib.request.urlopen(url, timeout=5).status == 200
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=20)
+        assert p.returncode == 0, err
+        assert "returned" in out
+        with pytest.raises(OSError):
+            urllib.request.urlopen(url, timeout=2)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
+def test_view_missing_directory_starts_no_server(tmp_path):
+    from bip_opt.viz import view_results
+
+    with pytest.raises(BipOptError, match="nope"):
+        view_results(tmp_path / "nope", static_html=tmp_path / "a.html")
+    assert not (tmp_path / "a.html").exists()
+    with pytest.raises(BipOptError, match="is a directory"):
+        view_results(tmp_path, static_html=tmp_path)
