@@ -1,6 +1,7 @@
 """The ``bip-opt`` command line.
 
-Exit codes: 0 success, 1 a solver did not converge, 2 bad input.
+Exit codes: 0 success, 1 a solver did not converge, 2 bad input, 3 internal error
+(a bug: the traceback is printed).
 """
 
 from __future__ import annotations
@@ -8,12 +9,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
+from pathlib import Path
 
 import numpy as np
 
 from .errors import BipOptError
 
-EXIT_OK, EXIT_NOT_CONVERGED, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_OK, EXIT_NOT_CONVERGED, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
 
 
 def model_summary(urdf=None) -> dict:
@@ -78,6 +81,74 @@ def _cmd_model(args) -> int:
     return EXIT_OK
 
 
+def _progress(args):
+    if args.quiet:
+        return None
+    t0 = time.perf_counter()
+    return lambda msg: print(f"[{time.perf_counter() - t0:7.1f} s] {msg}", file=sys.stderr, flush=True)
+
+
+def _cmd_step(args) -> int:
+    from .gait.config import default_text, load_config
+
+    if args.print_config:
+        print(default_text(), end="")
+        return EXIT_OK
+    if args.which != "cyclic":
+        raise BipOptError(f"unknown step {args.which!r}; available: cyclic")
+    cfg = load_config(args.config)
+    from .gait.sequence import cyclic_step_specs, run
+    from .model import BipModel
+
+    bip = BipModel()
+    specs = cyclic_step_specs(bip, cfg)  # transition states checked before any solving
+    summary = run(specs, bip, cfg, args.out, progress=_progress(args))
+    return _finish(args, summary)
+
+
+def _finish(args, summary) -> int:
+    out = Path(args.out)
+    for ph in summary["phases"]:
+        status = "converged" if ph["converged"] else "NOT CONVERGED"
+        close = ph["max_closure_residual_m"]
+        extra = f", closure {1e3 * close:.3f} mm" if close is not None else ""
+        print(f"{ph['name']}: {status}, J = {ph['cost']:.1f}, E = {ph['energy_J']:.1f} J{extra}")
+    print(f"total energy {summary['total_energy_J']:.1f} J over {summary['total_duration_s']:.3f} s; "
+          f"results in {out}/")
+    if args.plot:
+        from .viz import plot_results
+
+        for p in plot_results(out):
+            print(p)
+    if args.html:
+        from .viz import view_results
+
+        print(view_results(out, static_html=args.html))
+    if not summary["success"]:
+        bad = [p for p in summary["phases"] if not p["converged"]]
+        print(f"bip-opt: solver did not converge: {bad[0]['name']}: {bad[0]['message']}", file=sys.stderr)
+        return EXIT_NOT_CONVERGED
+    return EXIT_OK
+
+
+def _cmd_plot(args) -> int:
+    from .viz import plot_results
+
+    formats = tuple(f.strip() for f in args.formats.split(",") if f.strip())
+    for p in plot_results(args.dir, out_dir=args.out, formats=formats, gif=not args.no_gif):
+        print(p)
+    return EXIT_OK
+
+
+def _cmd_view(args) -> int:
+    from .viz import view_results
+
+    out = view_results(args.dir, static_html=args.static_html, open_browser=args.open, fps=args.fps)
+    if args.static_html:
+        print(out)
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="bip-opt",
@@ -90,6 +161,30 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--urdf", default=None, help="URDF file (default: the shipped robots/bip_planar.urdf)")
     m.add_argument("--json", action="store_true", help="print the summary as JSON")
     m.set_defaults(func=_cmd_model)
+
+    st = sub.add_parser("step", help="solve a step (both phases) and write DIR/<phase>.npz, DIR/summary.json")
+    st.add_argument("which", nargs="?", default="cyclic", help="the step to solve (cyclic)")
+    st.add_argument("--config", default=None, help="gait configuration TOML (default: the shipped one)")
+    st.add_argument("--out", default="results/cyclic", help="results directory (default: results/cyclic)")
+    st.add_argument("--print-config", action="store_true", help="print the default configuration and exit")
+    st.add_argument("--plot", action="store_true", help="write the plots into DIR/plots after solving")
+    st.add_argument("--html", default=None, metavar="FILE", help="write a self-contained Meshcat HTML animation")
+    st.add_argument("--quiet", action="store_true", help="no progress display")
+    st.set_defaults(func=_cmd_step)
+
+    pl = sub.add_parser("plot", help="time charts, stick diagrams and a GIF of a results directory")
+    pl.add_argument("dir", help="results directory")
+    pl.add_argument("--out", default=None, help="output folder (default: DIR/plots)")
+    pl.add_argument("--formats", default="png,svg", help="comma-separated image formats (default: png,svg)")
+    pl.add_argument("--no-gif", action="store_true", help="skip the animated GIF")
+    pl.set_defaults(func=_cmd_plot)
+
+    vw = sub.add_parser("view", help="play a results directory in Meshcat (Ctrl-C stops the server)")
+    vw.add_argument("dir", help="results directory")
+    vw.add_argument("--static-html", default=None, metavar="FILE", help="write a self-contained HTML file instead")
+    vw.add_argument("--open", action="store_true", help="open the browser")
+    vw.add_argument("--fps", type=float, default=50.0, help="animation frame rate (default 50)")
+    vw.set_defaults(func=_cmd_view)
     return p
 
 
@@ -103,6 +198,14 @@ def main(argv=None) -> int:
             raise
         print(f"bip-opt: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("bip-opt: interrupted", file=sys.stderr)
+        return 130
+    except Exception:  # a bug, not a user error: show it, but keep exit code 1 for "not converged"
+        import traceback
+
+        traceback.print_exc()
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":  # pragma: no cover

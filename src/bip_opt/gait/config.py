@@ -93,6 +93,9 @@ def validate(cfg: dict) -> dict:
     levels = s["penalty_levels"]
     if not levels or any(not (v > 0) for v in levels) or any(b <= a for a, b in zip(levels, levels[1:])):
         raise ConfigError("solver.penalty_levels", levels, "must be a non-empty increasing list of values > 0")
+    cl = s["closure_levels"]
+    if any(b <= a for a, b in zip(cl, cl[1:])) or any(v <= levels[-1] for v in cl):
+        raise ConfigError("solver.closure_levels", cl, f"must be increasing and above the last penalty level {levels[-1]}")
     if s["paper_level"] not in levels:
         raise ConfigError("solver.paper_level", s["paper_level"], f"must be one of penalty_levels {levels}")
     if not (isinstance(s["nodes"], int) and 5 <= s["nodes"] <= s["max_nodes"]):

@@ -161,6 +161,9 @@ def solve_phase(bip: BipModel, cfg: dict, spec: PhaseSpec, progress=None) -> Pha
     plan += [("penalty", r_first, max(r_first, r_h_fixed), TRACK_KAPPAS_UP[-1])]
     plan += [("untrack", r_first, max(r_first, r_h_fixed), k) for k in TRACK_KAPPAS_DOWN]
     plan += [("level", r, max(r, r_h_fixed), 0.0) for r in levels[1:] if r > r_first]
+    if spec.kind == "dsp":
+        # beyond the paper's level only the closure factor grows (toward 0.01 mm)
+        plan += [("closure", levels[-1], r, 0.0) for r in solver["closure_levels"] if r > levels[-1]]
     stages = []
     ok_s, ok_Y, ok_r = s, Y, (0.0, 0.0)
     paper_ok = False
@@ -185,7 +188,7 @@ def solve_phase(bip: BipModel, cfg: dict, spec: PhaseSpec, progress=None) -> Pha
             message = f"stage {label} (r_S={r_S:g}, r_h={r_h:g}, kappa={kappa:g}) did not converge: {res.message}"
             break
         ok_s, ok_Y, ok_r = res.t, res.y, (r_S, r_h)
-        if kappa == 0.0 and label in ("untrack", "level") and r_S >= paper:
+        if kappa == 0.0 and label in ("untrack", "level", "closure") and r_S >= paper:
             paper_ok = True
     for (sp, _), (lo, hi) in zip(pieces, saved_rows):
         sp.E_lo[:], sp.E_hi[:] = lo, hi

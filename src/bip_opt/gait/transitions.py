@@ -64,17 +64,17 @@ def _e(a: float) -> np.ndarray:
     return np.array([math.cos(a), math.sin(a)])
 
 
-def _two_link(base, target, l1, l2, sign, where: str, key: str):
+def _two_link(base, target, l1, l2, sign, where: str, key: str, value=None):
     d = np.asarray(target) - np.asarray(base)
     D = float(np.linalg.norm(d))
     if D > l1 + l2 - 1e-9:
         raise ConfigError(
-            key, None,
+            key, value,
             f"{where}: unreachable posture, the hip is {D:.4f} m from the ankle but the leg "
             f"reaches {l1 + l2:.3f} m (too far by {D - (l1 + l2):.4f} m)",
         )
     if D < abs(l1 - l2) + 1e-9:
-        raise ConfigError(key, None, f"{where}: the hip is only {D:.4f} m from the ankle")
+        raise ConfigError(key, value, f"{where}: the hip is only {D:.4f} m from the ankle")
     psi = math.atan2(d[1], d[0])
     a = math.acos((l1 * l1 + D * D - l2 * l2) / (2 * l1 * D))
     a1 = psi + sign * a
@@ -130,7 +130,7 @@ def _stance_leg_guess(bip, hip, where, key):
     ankle = bip.foot.tip_to_ankle * _e(th1)
     r2, r3 = bip_len(bip, "j3_knee_rear"), bip_len(bip, "j7_hip_rear")
     # knee ahead of the ankle-hip line: phi_3 = theta_3 - theta_2 >= 0 (eq. 25)
-    return _two_link(ankle, hip, r2, r3, -1.0, where, key)
+    return _two_link(ankle, hip, r2, r3, -1.0, where, key, float(hip[1]))
 
 
 def bip_len(bip: BipModel, joint: str) -> float:
@@ -156,7 +156,7 @@ def toe_off_state(bip: BipModel, cfg: dict) -> TransitionState:
     a2, a3 = _stance_leg_guess(bip, hip, where + " (stance leg)", "toe_off.hip_y_m")
     r4, r5 = bip_len(bip, "j5_knee_front"), bip_len(bip, "j6_ankle_front")
     # swing knee ahead of the hip-ankle line: phi_5 = theta_5 - theta_4 <= 0 (eq. 25)
-    a4, a5 = _two_link(hip, ankle, r4, r5, +1.0, where + " (rear leg)", "toe_off.hip_y_m")
+    a4, a5 = _two_link(hip, ankle, r4, r5, +1.0, where + " (rear leg)", "toe_off.hip_y_m", c["hip_y_m"])
     trunk = math.radians(c["trunk_angle_deg"])
     theta0 = np.array([bip.theta1_flat, a2, a3, a4, a5, theta6, trunk])
     ps = _Posture(bip)
@@ -181,7 +181,7 @@ def heel_touch_state(bip: BipModel, cfg: dict) -> TransitionState:
     where = "heel_touch"
     a2, a3 = _stance_leg_guess(bip, hip, where + " (stance leg)", "heel_touch.hip_y_m")
     r4, r5 = bip_len(bip, "j5_knee_front"), bip_len(bip, "j6_ankle_front")
-    a4, a5 = _two_link(hip, ankle, r4, r5, +1.0, where + " (front leg)", "heel_touch.hip_y_m")
+    a4, a5 = _two_link(hip, ankle, r4, r5, +1.0, where + " (front leg)", "heel_touch.hip_y_m", c["hip_y_m"])
     trunk = math.radians(c["trunk_angle_deg"])
     theta0 = np.array([bip.theta1_flat, a2, a3, a4, a5, theta6, trunk])
     ps = _Posture(bip)

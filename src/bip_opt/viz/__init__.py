@@ -9,11 +9,11 @@
 from .plots import plot_results
 
 
-def view_results(directory, static_html=None, open_browser=False):
+def view_results(directory, static_html=None, open_browser=False, fps=50):
     """See :func:`bip_opt.viz.meshcat_view.view_results` (meshcat imported on demand)."""
     from .meshcat_view import view_results as _view
 
-    return _view(directory, static_html=static_html, open_browser=open_browser)
+    return _view(directory, static_html=static_html, open_browser=open_browser, fps=fps)
 
 
 __all__ = ["plot_results", "view_results"]

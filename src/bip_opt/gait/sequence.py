@@ -1,0 +1,65 @@
+"""Steps and sequences: build the phase specs from the configuration, solve them,
+write ``DIR/<phase>.npz`` and ``DIR/summary.json``."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..io import write_summary
+from ..model import BipModel
+from .phase import PhaseSpec, solve_phase
+from .report import analyse, write_phase_file
+from .transitions import heel_touch_state, swap_legs, toe_off_state
+
+
+def cyclic_step_specs(bip: BipModel, cfg: dict, t0: float = 0.0, origin_x: float = 0.0):
+    """The cyclic step as [cyclic_dsp, cyclic_ssp] (heel-touch -> toe-off -> heel-touch).
+
+    The double support runs in the frame of its rear foot; the single support that
+    follows runs in the frame of the new stance foot, L further on.
+    """
+    g = cfg["gait"]
+    L = g["step_length_m"]
+    T = L / g["speed_m_s"]
+    T_ds = g["dsp_fraction"] * T
+    x_i = toe_off_state(bip, cfg)
+    x_t = heel_touch_state(bip, cfg)
+    x_f = swap_legs(bip, x_i)
+    dsp = PhaseSpec("cyclic_dsp", "dsp", t0, T_ds, x_t, x_f, heel_x=L - bip.foot.sole_length,
+                    heel_rocker=g["heel_rocker_s"], origin_x=origin_x)
+    ssp = PhaseSpec("cyclic_ssp", "ssp", t0 + T_ds, T - T_ds, x_i, x_t, origin_x=origin_x + L)
+    return [dsp, ssp]
+
+
+def run(specs, bip: BipModel, cfg: dict, out_dir, progress=None) -> dict:
+    """Solve the phases in order, write each phase file and the summary; return it."""
+    say = progress or (lambda m: None)
+    out = Path(out_dir)
+    t_start = time.perf_counter()
+    entries = []
+    results = []
+    for spec in specs:
+        res = solve_phase(bip, cfg, spec, progress=say)
+        say(f"{spec.name}: analysing {res.t.size} nodes")
+        entry, arrays = analyse(bip, cfg, res)
+        write_phase_file(out / f"{spec.name}.npz", res, arrays)
+        entries.append(entry)
+        results.append(res)
+    energies = [e["energy_J"] for e in entries]
+    duration = float(sum(s.duration for s in specs))
+    summary = {
+        "paper": "Bessonnet, Chesse, Sardain, IJRR 23(10-11), 2004",
+        "success": all(e["converged"] for e in entries),
+        "sequence": [s.name for s in specs],
+        "phases": entries,
+        "total_energy_J": float(sum(energies)),
+        "total_duration_s": duration,
+        "mean_power_W": float(sum(energies) / duration),
+        "solve_seconds": time.perf_counter() - t_start,
+        "config": cfg,
+    }
+    write_summary(out / "summary.json", summary)
+    return summary
