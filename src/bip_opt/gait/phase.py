@@ -70,6 +70,24 @@ class Stage:
     max_residual: float
     seconds: float
     message: str
+    max_closure_residual_m: float | None = None
+
+
+def max_closure(pieces, Y) -> float | None:
+    """Largest closure residual (m; the foot angle as the tip's displacement) over the mesh."""
+    worst = None
+    ny1 = pieces[0][0].ny
+    for k, (sp, _) in enumerate(pieces):
+        if sp.closure is None:
+            continue
+        cd = sp.closure.create_data()
+        for j in range(Y.shape[1]):
+            C = sp.closure.calc(cd, Y[k * ny1:k * ny1 + sp.n, j])
+            c = np.abs(C[:2]).max()
+            if sp.closure.nh == 3:
+                c = max(c, abs(C[2]) * sp.bip.foot.sole_length)
+            worst = c if worst is None else max(worst, c)
+    return None if worst is None else float(worst)
 
 
 @dataclass
@@ -178,11 +196,13 @@ def solve_phase(bip: BipModel, cfg: dict, spec: PhaseSpec, progress=None) -> Pha
         prob.r_S, prob.r_h, prob.kappa = r_S, r_h, kappa
         res = solve_bvp_newton(prob.fun, prob.jac, prob.bc, prob.bc_jac, ok_s, ok_Y,
                                tol=solver["tol"], max_iter=25)
+        closure = max_closure(pieces, res.y) if res.success else None
         stages.append(Stage(label, r_S, r_h, kappa, res.success, res.niter, res.n_nodes,
-                            res.max_residual, res.seconds, res.message))
+                            res.max_residual, res.seconds, res.message, closure))
+        extra = f", closure {1e3 * closure:.3f} mm" if closure is not None else ""
         say(f"{spec.name}: {label:8s} r_S={r_S:<8g} r_h={r_h:<8g} kappa={kappa:<7g} "
             f"{'ok' if res.success else 'FAILED'} in {res.niter} Newton steps, "
-            f"residual {res.max_residual:.1e}, {res.seconds:.1f} s")
+            f"defect {res.max_residual:.1e}{extra}, {res.seconds:.1f} s")
         if not res.success:
             success = False
             message = f"stage {label} (r_S={r_S:g}, r_h={r_h:g}, kappa={kappa:g}) did not converge: {res.message}"
