@@ -139,56 +139,51 @@ def bip_len(bip: BipModel, joint: str) -> float:
     return float(np.linalg.norm(m.jointPlacements[m.getJointId(joint)].translation))
 
 
-def toe_off_state(bip: BipModel, cfg: dict) -> TransitionState:
-    """x^i of the cyclic step (start of the single support)."""
-    c = cfg["toe_off"]
-    L = cfg["gait"]["step_length_m"]
-    f = bip.foot
+def _single_support_state(bip: BipModel, section: str, c: dict, theta6: float, foot: str,
+                          foot_pos: np.ndarray, ankle: np.ndarray, foot_rate: float) -> TransitionState:
+    """Stance foot flat; hip, trunk, swing-foot angle and one swing-foot point given (eqs 23-24)."""
     hip = np.array([c["hip_x_m"], c["hip_y_m"]])
-    lift = math.radians(c["rear_heel_lift_deg"])
-    if not 0.0 <= lift < math.pi / 2:
-        raise ConfigError("toe_off.rear_heel_lift_deg", c["rear_heel_lift_deg"], "must lie in [0, 90)")
-    delta6 = bip.theta1_flat - lift  # tip -> ankle direction of the rear foot (eq. 24)
-    theta6 = delta6 - f.gamma - math.pi
-    tip = np.array([-L, 0.0])
-    ankle = tip + f.tip_to_ankle * _e(delta6)
-    where = "toe_off"
-    a2, a3 = _stance_leg_guess(bip, hip, where + " (stance leg)", "toe_off.hip_y_m")
+    key = f"{section}.hip_y_m"
+    a2, a3 = _stance_leg_guess(bip, hip, f"{section} (stance leg)", key)
     r4, r5 = bip_len(bip, "j5_knee_front"), bip_len(bip, "j6_ankle_front")
     # swing knee ahead of the hip-ankle line: phi_5 = theta_5 - theta_4 <= 0 (eq. 25)
-    a4, a5 = _two_link(hip, ankle, r4, r5, +1.0, where + " (rear leg)", "toe_off.hip_y_m", c["hip_y_m"])
+    a4, a5 = _two_link(hip, ankle, r4, r5, +1.0, f"{section} (swing leg)", key, c["hip_y_m"])
     trunk = math.radians(c["trunk_angle_deg"])
     theta0 = np.array([bip.theta1_flat, a2, a3, a4, a5, theta6, trunk])
     ps = _Posture(bip)
-    theta = ps.solve(theta0, hip, trunk, theta6, "B6", tip, where)
+    theta = ps.solve(theta0, hip, trunk, theta6, foot, foot_pos, section)
     rates = ps.rates(theta, np.array([c["hip_vx_m_s"], c["hip_vy_m_s"]]), c["trunk_rate_rad_s"],
-                     c["rear_foot_rate_rad_s"], "B6", where)
-    return TransitionState("toe_off", theta, rates)
+                     foot_rate, foot, section)
+    return TransitionState(section, theta, rates)
+
+
+def _angle_param(c: dict, section: str, key: str) -> float:
+    v = math.radians(c[key])
+    if not 0.0 <= v < math.pi / 2:
+        raise ConfigError(f"{section}.{key}", c[key], "must lie in [0, 90)")
+    return v
+
+
+def toe_off_state(bip: BipModel, cfg: dict) -> TransitionState:
+    """x^i of the cyclic step (start of the single support)."""
+    c = cfg["toe_off"]
+    f = bip.foot
+    lift = _angle_param(c, "toe_off", "rear_heel_lift_deg")
+    delta6 = bip.theta1_flat - lift  # tip -> ankle direction of the rear foot (eq. 24)
+    tip = np.array([-cfg["gait"]["step_length_m"], 0.0])
+    ankle = tip + f.tip_to_ankle * _e(delta6)
+    return _single_support_state(bip, "toe_off", c, delta6 - f.gamma - math.pi, "B6", tip, ankle,
+                                 c["rear_foot_rate_rad_s"])
 
 
 def heel_touch_state(bip: BipModel, cfg: dict) -> TransitionState:
     """x^t of the cyclic step (end of the single support, start of the double support)."""
     c = cfg["heel_touch"]
-    L = cfg["gait"]["step_length_m"]
     f = bip.foot
-    hip = np.array([c["hip_x_m"], c["hip_y_m"]])
-    toe_up = math.radians(c["front_toe_up_deg"])
-    if not 0.0 <= toe_up < math.pi / 2:
-        raise ConfigError("heel_touch.front_toe_up_deg", c["front_toe_up_deg"], "must lie in [0, 90)")
-    theta6 = bip.theta6_flat + toe_up
-    heel = np.array([L - f.sole_length, 0.0])
+    theta6 = bip.theta6_flat + _angle_param(c, "heel_touch", "front_toe_up_deg")
+    heel = np.array([cfg["gait"]["step_length_m"] - f.sole_length, 0.0])
     ankle = heel - f.heel_to_ankle * _e(theta6)
-    where = "heel_touch"
-    a2, a3 = _stance_leg_guess(bip, hip, where + " (stance leg)", "heel_touch.hip_y_m")
-    r4, r5 = bip_len(bip, "j5_knee_front"), bip_len(bip, "j6_ankle_front")
-    a4, a5 = _two_link(hip, ankle, r4, r5, +1.0, where + " (front leg)", "heel_touch.hip_y_m", c["hip_y_m"])
-    trunk = math.radians(c["trunk_angle_deg"])
-    theta0 = np.array([bip.theta1_flat, a2, a3, a4, a5, theta6, trunk])
-    ps = _Posture(bip)
-    theta = ps.solve(theta0, hip, trunk, theta6, "A6", heel, where)
-    rates = ps.rates(theta, np.array([c["hip_vx_m_s"], c["hip_vy_m_s"]]), c["trunk_rate_rad_s"],
-                     c["front_foot_rate_rad_s"], "A6", where)
-    return TransitionState("heel_touch", theta, rates)
+    return _single_support_state(bip, "heel_touch", c, theta6, "A6", heel, ankle, c["front_foot_rate_rad_s"])
 
 
 def swap_legs(bip: BipModel, state: TransitionState, name: str = "end_dsp") -> TransitionState:
