@@ -132,7 +132,7 @@ class _Evaluator:
         nu = sp.nu
         n_eq = sp.n
         self.qp = PointwiseQP(nu, sp.n_in + n_eq, sp.D, box_lower=sp.box_lo, box_upper=sp.box_hi,
-                              polish=False, max_iter=200)
+                              polish=False, max_iter=200, warm_start=False)  # deterministic residuals
         self.pin_phase = sp.dyn.phase.model.createData()
         self.pin_full = sp.bip.full.createData()
         self.cdata = sp.closure.create_data() if sp.closure is not None else None
