@@ -106,6 +106,24 @@ def _cmd_step(args) -> int:
     return _finish(args, summary)
 
 
+def _cmd_walk(args) -> int:
+    from .gait.config import default_text, load_config
+
+    if args.print_config:
+        print(default_text(), end="")
+        return EXIT_OK
+    cfg = load_config(args.config)
+    from .gait.sequence import run, walk_specs
+    from .model import BipModel
+
+    bip = BipModel()
+    specs = walk_specs(bip, cfg)  # postures and static balance checked before any solving
+    summary = run(specs, bip, cfg, args.out, progress=_progress(args))
+    if summary.get("steady_power_W") is not None:
+        print(f"steady walking power {summary['steady_power_W']:.0f} W (cyclic step)")
+    return _finish(args, summary)
+
+
 def _finish(args, summary) -> int:
     out = Path(args.out)
     for ph in summary["phases"]:
@@ -161,6 +179,15 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--urdf", default=None, help="URDF file (default: the shipped robots/bip_planar.urdf)")
     m.add_argument("--json", action="store_true", help="print the summary as JSON")
     m.set_defaults(func=_cmd_model)
+
+    wk = sub.add_parser("walk", help="solve the walking sequence: start, cyclic step, deceleration, stop")
+    wk.add_argument("--config", default=None, help="gait configuration TOML (default: the shipped one)")
+    wk.add_argument("--out", default="results/walk", help="results directory (default: results/walk)")
+    wk.add_argument("--print-config", action="store_true", help="print the default configuration and exit")
+    wk.add_argument("--plot", action="store_true", help="write the plots into DIR/plots after solving")
+    wk.add_argument("--html", default=None, metavar="FILE", help="write a self-contained Meshcat HTML animation")
+    wk.add_argument("--quiet", action="store_true", help="no progress display")
+    wk.set_defaults(func=_cmd_walk)
 
     st = sub.add_parser("step", help="solve a step (both phases) and write DIR/<phase>.npz, DIR/summary.json")
     st.add_argument("which", nargs="?", default="cyclic", help="the step to solve (cyclic)")

@@ -101,7 +101,9 @@ def validate(cfg: dict) -> dict:
     if not (isinstance(s["nodes"], int) and 5 <= s["nodes"] <= s["max_nodes"]):
         raise ConfigError("solver.nodes", s["nodes"], f"must be an integer in [5, max_nodes = {s['max_nodes']}]")
     _positive(cfg, "solver", "tol")
-    for section in ("toe_off", "heel_touch"):
+    for section in ("start", "stop"):
+        _positive(cfg, section, "duration_s")
+    for section in ("toe_off", "heel_touch", "decel_toe_off", "start", "stop"):
         for key, v in cfg[section].items():
             if not math.isfinite(v):
                 raise ConfigError(f"{section}.{key}", v, "must be finite")

@@ -25,16 +25,14 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.integrate import solve_ivp
 from scipy.interpolate import CubicSpline
 
 from ..bvp import solve_bvp_newton
-from ..constraints import contact_forces_from_lambda, energy
-from ..control import kkt_residual
+from ..constraints import BellCurve
 from ..model import BipModel
 from ..ocp import PhaseBVP, Subphase, clearance_curves
 from .. import warmstart as ws_mod
-from .transitions import TransitionState, point_velocity
+from .transitions import TransitionState
 
 TRACK_KAPPAS_UP = (1e-4, 1e-3, 1e-2, 0.1, 1.0)
 TRACK_KAPPAS_DOWN = (0.3, 0.1, 0.03, 0.01, 1e-3, 0.0)
@@ -56,6 +54,9 @@ class PhaseSpec:
     heel_x: float = 0.0
     heel_rocker: float = 0.0
     origin_x: float = 0.0
+    #: SSP: abscissae (a, b) of the clearance curve (27), from the swing foot's lift-off
+    #: point to its landing point, in the phase frame (m)
+    curve: tuple | None = None
 
 
 @dataclass
@@ -130,7 +131,9 @@ class PhaseResult:
 
 def make_pieces(bip: BipModel, cfg: dict, spec: PhaseSpec):
     if spec.kind == "ssp":
-        sp = Subphase(bip, "ssp", cfg, curves=clearance_curves(cfg, bip), name=spec.name)
+        h = cfg["clearance"]["height_m"]
+        curves = [BellCurve(spec.curve[0], spec.curve[1], h)] if (spec.curve and h > 0) else clearance_curves(cfg, bip)
+        sp = Subphase(bip, "ssp", cfg, curves=curves, name=spec.name)
         return [(sp, spec.duration)]
     heel = Subphase(bip, "dsp", cfg, nh=2, heel_x=spec.heel_x, name=spec.name + ":heel")
     flat = Subphase(bip, "dsp", cfg, nh=3, heel_x=spec.heel_x, name=spec.name + ":flat")
@@ -203,6 +206,10 @@ def solve_phase(bip: BipModel, cfg: dict, spec: PhaseSpec, progress=None) -> Pha
         say(f"{spec.name}: {label:8s} r_S={r_S:<8g} r_h={r_h:<8g} kappa={kappa:<7g} "
             f"{'ok' if res.success else 'FAILED'} in {res.niter} Newton steps, "
             f"defect {res.max_residual:.1e}{extra}, {res.seconds:.1f} s")
+        if not res.success and label == "free":
+            # the relaxed extremal is only a stepping stone: try the contact stage directly
+            say(f"{spec.name}: free stage failed; trying the contact stage from the warm start")
+            continue
         if not res.success:
             success = False
             message = f"stage {label} (r_S={r_S:g}, r_h={r_h:g}, kappa={kappa:g}) did not converge: {res.message}"

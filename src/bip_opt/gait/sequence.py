@@ -12,7 +12,7 @@ from ..io import write_summary
 from ..model import BipModel
 from .phase import PhaseSpec, solve_phase
 from .report import analyse, write_phase_file
-from .transitions import heel_touch_state, swap_legs, toe_off_state
+from .transitions import heel_touch_state, standing_state, swap_legs, toe_off_state
 
 
 def cyclic_step_specs(bip: BipModel, cfg: dict, t0: float = 0.0, origin_x: float = 0.0):
@@ -34,6 +34,32 @@ def cyclic_step_specs(bip: BipModel, cfg: dict, t0: float = 0.0, origin_x: float
     return [dsp, ssp]
 
 
+def walk_specs(bip: BipModel, cfg: dict):
+    """The walking sequence of Section 7: start_ssp, cyclic_dsp, cyclic_ssp, decel_dsp,
+    stop_ssp.  Each phase is its own two-point problem; the end state of one is the
+    start state of the next (the frames shift by L at each change of stance foot)."""
+    g = cfg["gait"]
+    L = g["step_length_m"]
+    ell = bip.foot.sole_length
+    T_ds = g["dsp_fraction"] * L / g["speed_m_s"]
+    stand0 = standing_state(bip, cfg, "start")
+    stand1 = standing_state(bip, cfg, "stop")
+    x_t = heel_touch_state(bip, cfg)
+    x_d = toe_off_state(bip, cfg, "decel_toe_off")
+    t0 = 0.0
+    start = PhaseSpec("start_ssp", "ssp", t0, cfg["start"]["duration_s"], stand0, x_t,
+                      origin_x=0.0, curve=(0.0, L - ell))
+    t0 += start.duration
+    dsp, ssp = cyclic_step_specs(bip, cfg, t0=t0, origin_x=0.0)
+    t0 = ssp.t0 + ssp.duration
+    decel = PhaseSpec("decel_dsp", "dsp", t0, T_ds, x_t, swap_legs(bip, x_d, "decel_end"),
+                      heel_x=L - ell, heel_rocker=g["heel_rocker_s"], origin_x=L)
+    t0 += T_ds
+    stop = PhaseSpec("stop_ssp", "ssp", t0, cfg["stop"]["duration_s"], x_d, stand1,
+                     origin_x=2 * L, curve=(-L, -ell))
+    return [start, dsp, ssp, decel, stop]
+
+
 def run(specs, bip: BipModel, cfg: dict, out_dir, progress=None) -> dict:
     """Solve the phases in order, write each phase file and the summary; return it."""
     say = progress or (lambda m: None)
@@ -50,8 +76,15 @@ def run(specs, bip: BipModel, cfg: dict, out_dir, progress=None) -> dict:
         results.append(res)
     energies = [e["energy_J"] for e in entries]
     duration = float(sum(s.duration for s in specs))
+    by_name = {e["name"]: e for e in entries}
+    cyclic = [by_name[n] for n in ("cyclic_dsp", "cyclic_ssp") if n in by_name]
+    steady = None
+    if len(cyclic) == 2:
+        T = sum(e["t1"] - e["t0"] for e in cyclic)
+        steady = sum(e["energy_J"] for e in cyclic) / T
     summary = {
         "paper": "Bessonnet, Chesse, Sardain, IJRR 23(10-11), 2004",
+        "steady_power_W": steady,
         "success": all(e["converged"] for e in entries),
         "sequence": [s.name for s in specs],
         "phases": entries,

@@ -164,16 +164,58 @@ def _angle_param(c: dict, section: str, key: str) -> float:
     return v
 
 
-def toe_off_state(bip: BipModel, cfg: dict) -> TransitionState:
-    """x^i of the cyclic step (start of the single support)."""
-    c = cfg["toe_off"]
+def toe_off_state(bip: BipModel, cfg: dict, section: str = "toe_off") -> TransitionState:
+    """x^i of the cyclic step (start of the single support); ``section`` names the table
+    of the configuration ("decel_toe_off" for the end of the decelerating DSP)."""
+    c = cfg[section]
     f = bip.foot
-    lift = _angle_param(c, "toe_off", "rear_heel_lift_deg")
+    lift = _angle_param(c, section, "rear_heel_lift_deg")
     delta6 = bip.theta1_flat - lift  # tip -> ankle direction of the rear foot (eq. 24)
     tip = np.array([-cfg["gait"]["step_length_m"], 0.0])
     ankle = tip + f.tip_to_ankle * _e(delta6)
-    return _single_support_state(bip, "toe_off", c, delta6 - f.gamma - math.pi, "B6", tip, ankle,
+    return _single_support_state(bip, section, c, delta6 - f.gamma - math.pi, "B6", tip, ankle,
                                  c["rear_foot_rate_rad_s"])
+
+
+def standing_state(bip: BipModel, cfg: dict, section: str) -> TransitionState:
+    """Standing still, feet together and flat (the swing foot on the stance foot's sole),
+    checked for static balance (``section``: "start" or "stop")."""
+    c = dict(cfg[section], hip_vx_m_s=0.0, hip_vy_m_s=0.0, trunk_rate_rad_s=0.0)
+    f = bip.foot
+    tip = np.zeros(2)
+    ankle = tip + f.tip_to_ankle * _e(bip.theta1_flat)
+    state = _single_support_state(bip, section, c, bip.theta6_flat, "B6", tip, ankle, 0.0)
+    check_static_balance(bip, state, cfg, section)
+    return state
+
+
+def static_reactions(bip: BipModel, state: TransitionState) -> np.ndarray:
+    """(T_AB1, N_A1, N_B1) in N of a posture held at rest on the flat stance foot."""
+    from ..dynamics import HamiltonianDynamics
+    from ..constraints import ReactionMap
+
+    dyn = HamiltonianDynamics(bip, "ssp")
+    d = dyn.create_data()
+    q = state.phase_q("ssp")
+    tau = np.linalg.solve(bip.ssp.B, dyn.gravity(d, q))
+    rm = ReactionMap(dyn)
+    r0, R = rm.calc(rm.create_data(), d, np.concatenate([q, np.zeros(6)]))
+    return r0 + R @ tau
+
+
+def check_static_balance(bip: BipModel, state: TransitionState, cfg: dict, section: str) -> None:
+    """Both sole-end forces at least the contact margin, else ConfigError on hip_x_m."""
+    r = static_reactions(bip, state)
+    nmin = cfg["gait"]["min_normal_force_N"]
+    if min(r[1], r[2]) < nmin:
+        ell = bip.foot.sole_length
+        x_cop = -ell * r[1] / (r[1] + r[2])
+        raise ConfigError(
+            f"{section}.hip_x_m", cfg[section]["hip_x_m"],
+            f"statically unbalanced standing posture: centre of pressure at X = {x_cop:.4f} m, "
+            f"heel force {r[1]:.1f} N, tip force {r[2]:.1f} N; both must be >= {nmin} N "
+            f"(sole from X = {-ell:.3f} to 0)",
+        )
 
 
 def heel_touch_state(bip: BipModel, cfg: dict) -> TransitionState:
