@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -91,6 +92,8 @@ def _progress(args):
 def _cmd_step(args) -> int:
     from .gait.config import default_text, load_config
 
+    _check_jobs(args)
+
     if args.print_config:
         print(default_text(), end="")
         return EXIT_OK
@@ -102,12 +105,19 @@ def _cmd_step(args) -> int:
 
     bip = BipModel()
     specs = cyclic_step_specs(bip, cfg)  # transition states checked before any solving
-    summary = run(specs, bip, cfg, args.out, progress=_progress(args))
+    summary = run(specs, bip, cfg, args.out, progress=_progress(args), workers=args.jobs)
     return _finish(args, summary)
+
+
+def _check_jobs(args):
+    if args.jobs < 1:
+        raise BipOptError(f"--jobs = {args.jobs}: must be >= 1")
 
 
 def _cmd_walk(args) -> int:
     from .gait.config import default_text, load_config
+
+    _check_jobs(args)
 
     if args.print_config:
         print(default_text(), end="")
@@ -118,7 +128,7 @@ def _cmd_walk(args) -> int:
 
     bip = BipModel()
     specs = walk_specs(bip, cfg)  # postures and static balance checked before any solving
-    summary = run(specs, bip, cfg, args.out, progress=_progress(args))
+    summary = run(specs, bip, cfg, args.out, progress=_progress(args), workers=args.jobs)
     if summary.get("steady_power_W") is not None:
         print(f"steady walking power {summary['steady_power_W']:.0f} W (cyclic step)")
     return _finish(args, summary)
@@ -187,6 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
     wk.add_argument("--plot", action="store_true", help="write the plots into DIR/plots after solving")
     wk.add_argument("--html", default=None, metavar="FILE", help="write a self-contained Meshcat HTML animation")
     wk.add_argument("--quiet", action="store_true", help="no progress display")
+    wk.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
+                    help="phases solved in parallel processes (default: min(2, cores))")
     wk.set_defaults(func=_cmd_walk)
 
     st = sub.add_parser("step", help="solve a step (both phases) and write DIR/<phase>.npz, DIR/summary.json")
@@ -197,6 +209,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--plot", action="store_true", help="write the plots into DIR/plots after solving")
     st.add_argument("--html", default=None, metavar="FILE", help="write a self-contained Meshcat HTML animation")
     st.add_argument("--quiet", action="store_true", help="no progress display")
+    st.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
+                    help="phases solved in parallel processes (default: min(2, cores))")
     st.set_defaults(func=_cmd_step)
 
     pl = sub.add_parser("plot", help="time charts, stick diagrams and a GIF of a results directory")

@@ -60,20 +60,55 @@ def walk_specs(bip: BipModel, cfg: dict):
     return [start, dsp, ssp, decel, stop]
 
 
-def run(specs, bip: BipModel, cfg: dict, out_dir, progress=None) -> dict:
-    """Solve the phases in order, write each phase file and the summary; return it."""
+def _solve_one(bip, cfg, spec, out, say):
+    res = solve_phase(bip, cfg, spec, progress=say)
+    say(f"{spec.name}: analysing {res.t.size} nodes")
+    entry, arrays = analyse(bip, cfg, res)
+    write_phase_file(out / f"{spec.name}.npz", res, arrays)
+    return entry
+
+
+_WORKER = {}
+
+
+def _worker_init(cfg, quiet):
+    _WORKER["bip"] = BipModel()
+    _WORKER["cfg"] = cfg
+    _WORKER["quiet"] = quiet
+
+
+def _worker_solve(spec, out):
+    import sys
+
+    t0 = time.perf_counter()
+
+    def say(msg):
+        if not _WORKER["quiet"]:
+            print(f"[{time.perf_counter() - t0:7.1f} s] {msg}", file=sys.stderr, flush=True)
+
+    return _solve_one(_WORKER["bip"], _WORKER["cfg"], spec, Path(out), say)
+
+
+def run(specs, bip: BipModel, cfg: dict, out_dir, progress=None, workers: int = 1) -> dict:
+    """Solve the phases, write each phase file and the summary; return the summary.
+
+    The phases are independent two-point problems (their end states are fixed by the
+    transition states), so ``workers > 1`` solves them in that many processes; the
+    results are the same as in sequence.
+    """
     say = progress or (lambda m: None)
     out = Path(out_dir)
     t_start = time.perf_counter()
-    entries = []
-    results = []
-    for spec in specs:
-        res = solve_phase(bip, cfg, spec, progress=say)
-        say(f"{spec.name}: analysing {res.t.size} nodes")
-        entry, arrays = analyse(bip, cfg, res)
-        write_phase_file(out / f"{spec.name}.npz", res, arrays)
-        entries.append(entry)
-        results.append(res)
+    if workers > 1 and len(specs) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"),
+                                 initializer=_worker_init, initargs=(cfg, progress is None)) as pool:
+            futures = [pool.submit(_worker_solve, spec, str(out)) for spec in specs]
+            entries = [f.result() for f in futures]
+    else:
+        entries = [_solve_one(bip, cfg, spec, out, say) for spec in specs]
     energies = [e["energy_J"] for e in entries]
     duration = float(sum(s.duration for s in specs))
     by_name = {e["name"]: e for e in entries}
@@ -84,14 +119,15 @@ def run(specs, bip: BipModel, cfg: dict, out_dir, progress=None) -> dict:
         steady = sum(e["energy_J"] for e in cyclic) / T
     summary = {
         "paper": "Bessonnet, Chesse, Sardain, IJRR 23(10-11), 2004",
-        "steady_power_W": steady,
         "success": all(e["converged"] for e in entries),
         "sequence": [s.name for s in specs],
         "phases": entries,
         "total_energy_J": float(sum(energies)),
         "total_duration_s": duration,
         "mean_power_W": float(sum(energies) / duration),
+        "steady_power_W": steady,
         "solve_seconds": time.perf_counter() - t_start,
+        "workers": workers,
         "config": cfg,
     }
     write_summary(out / "summary.json", summary)
