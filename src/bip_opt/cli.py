@@ -177,6 +177,18 @@ def _cmd_view(args) -> int:
     return EXIT_OK
 
 
+def _solve_options(p: argparse.ArgumentParser, default_out: str) -> None:
+    """Options shared by the solving commands (walk, step)."""
+    p.add_argument("--config", default=None, help="gait configuration TOML (default: the shipped one)")
+    p.add_argument("--out", default=default_out, help=f"results directory (default: {default_out})")
+    p.add_argument("--print-config", action="store_true", help="print the default configuration and exit")
+    p.add_argument("--plot", action="store_true", help="write the plots into DIR/plots after solving")
+    p.add_argument("--html", default=None, metavar="FILE", help="write a self-contained Meshcat HTML animation")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
+                   help="phases solved in parallel processes (default: min(2, cores))")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="bip-opt",
@@ -191,26 +203,12 @@ def build_parser() -> argparse.ArgumentParser:
     m.set_defaults(func=_cmd_model)
 
     wk = sub.add_parser("walk", help="solve the walking sequence: start, cyclic step, deceleration, stop")
-    wk.add_argument("--config", default=None, help="gait configuration TOML (default: the shipped one)")
-    wk.add_argument("--out", default="results/walk", help="results directory (default: results/walk)")
-    wk.add_argument("--print-config", action="store_true", help="print the default configuration and exit")
-    wk.add_argument("--plot", action="store_true", help="write the plots into DIR/plots after solving")
-    wk.add_argument("--html", default=None, metavar="FILE", help="write a self-contained Meshcat HTML animation")
-    wk.add_argument("--quiet", action="store_true", help="no progress display")
-    wk.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
-                    help="phases solved in parallel processes (default: min(2, cores))")
+    _solve_options(wk, "results/walk")
     wk.set_defaults(func=_cmd_walk)
 
     st = sub.add_parser("step", help="solve a step (both phases) and write DIR/<phase>.npz, DIR/summary.json")
     st.add_argument("which", nargs="?", default="cyclic", help="the step to solve (cyclic)")
-    st.add_argument("--config", default=None, help="gait configuration TOML (default: the shipped one)")
-    st.add_argument("--out", default="results/cyclic", help="results directory (default: results/cyclic)")
-    st.add_argument("--print-config", action="store_true", help="print the default configuration and exit")
-    st.add_argument("--plot", action="store_true", help="write the plots into DIR/plots after solving")
-    st.add_argument("--html", default=None, metavar="FILE", help="write a self-contained Meshcat HTML animation")
-    st.add_argument("--quiet", action="store_true", help="no progress display")
-    st.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
-                    help="phases solved in parallel processes (default: min(2, cores))")
+    _solve_options(st, "results/cyclic")
     st.set_defaults(func=_cmd_step)
 
     pl = sub.add_parser("plot", help="time charts, stick diagrams and a GIF of a results directory")

@@ -1,0 +1,113 @@
+"""The whole walking sequence from the shipped configuration, solved once for the module.
+
+Checks of the sequence issue: every phase converges (at the paper's level and the
+final level), continuity of q and qdot between phases to 1e-9, the contact checks of
+every phase, static balance at both ends, and the energy report.  The same run
+carries the cyclic step's checks (its two phases are those of `bip-opt step cyclic`,
+with the same configuration).  Same tolerances as the default run; the phases are
+solved in two processes (`run(..., workers=2)`), about 6 minutes on two cores.
+"""
+
+import numpy as np
+import pytest
+
+from bip_opt.gait.config import load_config
+from bip_opt.gait.sequence import run, walk_specs
+from bip_opt.gait.transitions import TransitionState, static_reactions, swap_legs
+from bip_opt.io import read_results
+
+NAMES = ["start_ssp", "cyclic_dsp", "cyclic_ssp", "decel_dsp", "stop_ssp"]
+
+
+@pytest.fixture(scope="module")
+def walk(tmp_path_factory, bip):
+    out = tmp_path_factory.mktemp("walk")
+    cfg = load_config()
+    summary = run(walk_specs(bip, cfg), bip, cfg, out, workers=2)
+    return cfg, summary, out
+
+
+def test_sequence_converges(walk):
+    cfg, summary, out = walk
+    assert summary["sequence"] == NAMES
+    assert summary["success"], [p["message"] for p in summary["phases"] if not p["converged"]]
+    for ph in summary["phases"]:
+        assert ph["converged"] and ph["paper_level_converged"]
+        assert ph["stages"][-1]["kappa"] == 0.0
+    E = sum(p["energy_J"] for p in summary["phases"])
+    assert summary["total_energy_J"] == pytest.approx(E, rel=1e-12)
+    cyc = [p for p in summary["phases"] if p["name"].startswith("cyclic")]
+    T = sum(p["t1"] - p["t0"] for p in cyc)
+    assert summary["steady_power_W"] == pytest.approx(sum(p["energy_J"] for p in cyc) / T, rel=1e-12)
+
+
+def test_continuity_between_phases(walk, bip):
+    """End state of each phase = start state of the next: same posture where the
+    stance foot is kept (SSP -> DSP), legs swapped where it changes (DSP -> SSP)."""
+    _, summary, _ = walk
+    phases = summary["phases"]
+    for a, b in zip(phases, phases[1:]):
+        xa, xb = np.array(a["x_end"]), np.array(b["x_start"])
+        if a["kind"] == "SSP":  # heel-touch: same frame, same seven angles and rates
+            np.testing.assert_allclose(xa, xb, atol=1e-9)
+        else:  # toe-off: the next frame's legs are this one's swapped
+            sw = swap_legs(bip, TransitionState("b", xb[:7], xb[7:]))
+            np.testing.assert_allclose(xa[:7], sw.theta, atol=1e-9)
+            np.testing.assert_allclose(xa[7:], sw.theta_dot, atol=1e-9)
+        assert a["t1"] == pytest.approx(b["t0"], abs=1e-12)
+
+
+def test_contact_checks_every_phase(walk):
+    cfg, summary, _ = walk
+    nmin = cfg["gait"]["min_normal_force_N"]
+    f = cfg["gait"]["friction_coefficient"]
+    for ph in summary["phases"]:
+        for v in ph["min_normal_force_N"].values():
+            assert v >= nmin - 1e-6
+        for r in ph["max_tangential_ratio"].values():
+            assert r <= f + 1e-9
+        assert ph["max_elastic_slack_N"] < 1e-9
+        assert max(ph["max_abs_torque_Nm"]) <= cfg["limits"]["torque_Nm"] + 1e-6
+        assert ph["max_joint_limit_violation_rad"] < np.radians(0.5)
+        assert ph["max_hamiltonian_kkt_residual"] < 1e-9
+        assert ph["cost"] <= ph["warm_start_cost"]
+        if ph["kind"] == "SSP":
+            assert ph["max_clearance_violation_m"] < 1e-3
+            assert ph["max_impact_velocity_m_s"] < 1e-9
+        else:
+            assert ph["max_closure_residual_m"] <= 0.3e-3
+
+
+def test_standing_ends_are_balanced(walk, bip):
+    _, summary, out = walk
+    for key in ("x_start", "x_end"):
+        ph = summary["phases"][0 if key == "x_start" else -1]
+        x = np.array(ph[key])
+        np.testing.assert_allclose(x[7:], 0.0, atol=1e-9)  # at rest
+        r = static_reactions(bip, TransitionState("s", x[:7], x[7:]))
+        assert min(r[1], r[2]) > 0.0
+    _, files = read_results(out)
+    assert [f["name"] for f in files] == NAMES
+
+
+def test_closure_falls_with_the_closure_factor(walk):
+    """Beyond the paper's level only r_h grows; the closure residual must fall at each level."""
+    _, summary, _ = walk
+    for ph in summary["phases"]:
+        if ph["kind"] != "DSP":
+            continue
+        closures = [st["max_closure_residual_m"] for st in ph["stages"] if st["label"] == "closure"]
+        assert len(closures) >= 2 and all(b < a for a, b in zip(closures, closures[1:]))
+
+
+def test_cyclic_phases_join_and_files_are_finite(walk, bip):
+    _, summary, out = walk
+    by = {p["name"]: p for p in summary["phases"]}
+    xi = np.array(by["cyclic_ssp"]["x_start"])
+    xf = np.array(by["cyclic_dsp"]["x_end"])
+    sw = swap_legs(bip, TransitionState("i", xi[:7], xi[7:]))
+    np.testing.assert_allclose(xf[:7], sw.theta, atol=1e-9)
+    _, phases = read_results(out)
+    for ph in phases:
+        for key in ("theta", "tau", "contact_rear", "contact_front", "w", "lam"):
+            assert np.all(np.isfinite(ph[key]))
