@@ -8,7 +8,6 @@ problem; do not use it to judge the physics.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np

@@ -561,7 +561,7 @@ def solve_bvp_newton(
 
     cf, cj = _Counted(fun), _Counted(jac)
     history: list[float] = []
-    niter_total = njev_total = 0
+    niter_total = 0
     t_start = time.perf_counter()
     n_pass = 0
     mesh_note = ""

@@ -20,7 +20,6 @@ from __future__ import annotations
 import math
 import sys
 from pathlib import Path
-from xml.sax.saxutils import quoteattr
 
 from .params import BipParams
 

@@ -20,7 +20,6 @@ with the last converged stage kept for inspection.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 

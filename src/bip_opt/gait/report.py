@@ -6,7 +6,6 @@ assumed.  docs/ocp.md explains each check.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 from scipy.integrate import solve_ivp
