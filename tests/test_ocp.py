@@ -72,11 +72,8 @@ def test_pointwise_maximality_kkt(bip, cfg, rng, kind, nh):
     for _ in range(10):
         x, w = node_point(bip, cfg, sp, rng)
         res, r0, R = sp.control(x, w)
-        g = np.concatenate([sp.ddata.df_du.T @ w, np.full(sp.nE, -RHO_L1)])
-        A, lo, hi = sp.rows(r0, R)
-        A_ext = np.zeros((sp.n_in, sp.nu + sp.nE))
-        A_ext[:, : sp.nu] = A
-        A_ext[np.arange(sp.nE), sp.nu + np.arange(sp.nE)] = sp.slack_sign
+        g, A_ext, lo, hi, _, _ = sp.qp_data(x, w)
+        assert g[sp.nu:].min() == -RHO_L1
         assert kkt_residual(sp.qp.D, g, A_ext, lo, hi, sp.qp.box_lower, sp.qp.box_upper, res) < 1e-7
         u = res.u[: sp.nu]
         # feasibility of the control set where the slack is zero

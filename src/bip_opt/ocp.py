@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .constraints import BellCurve, Closure, ReactionMap, StatePenalty
-from .control import PointwiseQP, QPFailure
+from .control import PointwiseQP, QPFailure, kkt_residual
 from .dynamics import HamiltonianDynamics
 from .model import BipModel
 
@@ -174,16 +174,30 @@ class Subphase:
             g[k] = rho @ (self.reactions(x + e, u) - self.reactions(x - e, u)) / (2 * h)
         return g
 
-    def control(self, x: np.ndarray, w: np.ndarray):
-        """u* and the QP result at (x, w); fills the dynamics data at u = 0."""
+    def qp_data(self, x: np.ndarray, w: np.ndarray):
+        """The pointwise QP at (x, w), elastic slacks included; fills the dynamics data at u = 0.
+
+        Returns
+        -------
+        g : ndarray, shape (nu + nE,)
+            Linear term (B*(x)^T w_p, then -RHO_L1 for the slacks).
+        A, lower, upper : ndarray, shapes (n_in, nu + nE), (n_in,), (n_in,)
+        r0, R : ndarray
+            The reaction map at x.
+        """
         dd = self.ddata
         self.dyn.calc_diff(dd, x, np.zeros(self.nu))
         r0, R = self.react.calc_from_dynamics(self.rdata, dd, x)
-        g = np.concatenate([dd.df_du.T @ w, np.full(self.nE, -RHO_L1)])  # B*(x)^T w_p
+        g = np.concatenate([dd.df_du.T @ w, np.full(self.nE, -RHO_L1)])
         A, lo, hi = self.rows(r0, R)
         A_ext = np.zeros((self.n_in, self.nu + self.nE))
         A_ext[:, : self.nu] = A
         A_ext[np.arange(self.nE), self.nu + np.arange(self.nE)] = self.slack_sign
+        return g, A_ext, lo, hi, r0, R
+
+    def control(self, x: np.ndarray, w: np.ndarray):
+        """u* (with the slacks) and the QP result at (x, w); fills the dynamics data at u = 0."""
+        g, A_ext, lo, hi, r0, R = self.qp_data(x, w)
         try:
             res = self.qp.solve(g, A_ext, lo, hi)
         except QPFailure:
@@ -191,6 +205,13 @@ class Subphase:
             self.qp_failures += 1
             res = self.qp.solve(g, A_ext, lo, hi)
         return res, r0, R
+
+    def kkt_residual(self, x: np.ndarray, w: np.ndarray) -> float:
+        """Scaled KKT residual of the pointwise QP's solution at (x, w) (control.kkt_residual)."""
+        res, _, _ = self.control(x, w)
+        g, A_ext, lo, hi, _, _ = self.qp_data(x, w)
+        q = self.qp
+        return kkt_residual(q.D, g, A_ext, lo, hi, q.box_lower, q.box_upper, res)
 
     def node(self, y: np.ndarray, r_S: float, r_h: float, out: bool = False):
         """ydot = (F(x, u*), wdot) at one node; with ``out`` also a NodeOutput."""

@@ -11,7 +11,6 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from ..constraints import contact_forces_from_lambda, energy
-from ..control import kkt_residual
 from ..io import write_phase
 from ..model import BipModel
 from .phase import PhaseResult
@@ -25,19 +24,6 @@ def _node_outputs(res: PhaseResult):
         sp, _ = res.pieces[res.piece_index[j]]
         outs.append(sp.node(res.y[j, :ny1], res.r_S, res.r_h, out=True)[1])
     return outs
-
-
-def _kkt(sp, y):
-    """KKT residual of the pointwise QP at one node (scaled, control.kkt_residual)."""
-    res, r0, R = sp.control(y[: sp.nx], y[sp.nx:])
-    dd = sp.ddata
-    g = np.concatenate([dd.df_du.T @ y[sp.nx:], np.full(sp.nE, -1e6)])
-    A, lo, hi = sp.rows(r0, R)
-    A_ext = np.zeros((sp.n_in, sp.nu + sp.nE))
-    A_ext[:, : sp.nu] = A
-    A_ext[np.arange(sp.nE), sp.nu + np.arange(sp.nE)] = sp.slack_sign
-    H = sp.qp.D
-    return kkt_residual(H, g, A_ext, lo, hi, sp.qp.box_lower, sp.qp.box_upper, res)
 
 
 def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
@@ -102,7 +88,8 @@ def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
             closure = max(closure, float(np.abs(C[:2]).max()))
             if sp.closure.nh == 3:
                 closure = max(closure, float(abs(C[2]) * ell))
-    kkt = max(_kkt(res.pieces[res.piece_index[j]][0], res.y[j, : res.pieces[0][0].ny]) for j in range(t.size))
+    ny1 = res.pieces[0][0].ny
+    kkt = max(res.pieces[res.piece_index[j]][0].kkt_residual(X[j], res.y[j, nx:ny1]) for j in range(t.size))
     # impact at heel-touch: velocity of the front foot's heel and tip at the end of SSP
     impact = None
     end_state = TransitionState("end", theta[-1], theta_dot[-1])
