@@ -208,9 +208,7 @@ class ReactionMap:
         qdot = ddata.qdot.copy()
         # pdot = d/dt (M qdot) = M qddot + Mdot qdot  ->  qddot = M^-1 (pdot - Mdot qdot)
         Minv = ddata.Minv
-        C = dyn.coriolis_matrix(ddata, x[:n], qdot)
-        Mdot_qdot = (C + C.T) @ qdot
-        a0 = Minv @ (ddata.f[n:] - Mdot_qdot)
+        a0 = Minv @ (ddata.f[n:] - ddata.Mdot_qdot)
         Au = Minv @ ddata.df_du[n:]
         full = self.bip.full
         dsp = self.bip.dsp

@@ -69,6 +69,7 @@ class DynamicsData:
         self.M = np.zeros((n, n))
         self.Minv = np.zeros((n, n))
         self.dqdot_dq = np.zeros((n, n))
+        self.Mdot_qdot = np.zeros(n)  # (C + C^T) qdot in paper coordinates (N m)
 
 
 class HamiltonianDynamics:
@@ -133,6 +134,7 @@ class HamiltonianDynamics:
         C = pin.computeCoriolisMatrix(ph.model, data.pin, phi, v_phi)
         G = pin.computeGeneralizedGravity(ph.model, data.pin, phi)
         pdot_phi = C.T @ v_phi - G + self._generalized_force_phi(data, q, u)
+        data.Mdot_qdot[:] = ph.S_inv.T @ ((C + C.T) @ v_phi)
         data.qdot[:] = ph.S @ v_phi
         data.f[:n] = data.qdot
         data.f[n:] = ph.S_inv.T @ pdot_phi

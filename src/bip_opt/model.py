@@ -230,7 +230,6 @@ class BipModel:
         q_lock[0] = self.theta1_flat
         reduced = pin.buildReducedModel(model, [1], q_lock)
         self.ssp = PhaseModel("ssp", reduced, np.arange(1, 7), theta_fixed=self.theta1_flat)
-        self.full_data = None  # models are shared; kernels create their own data
 
     def _read_foot(self) -> FootTriangle:
         m = self.full

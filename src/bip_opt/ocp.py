@@ -147,9 +147,6 @@ class Subphase:
         self.rdata = self.react.create_data()
         self.rdata_fd = self.react.create_data()
         self.pdata = self.pen.create_data()
-        self.nfev = 0
-        self.qp_failures = 0
-        self.nan_nodes = 0
 
     # --- pieces ------------------------------------------------------------------------
     def rows(self, r0: np.ndarray, R: np.ndarray):
@@ -202,7 +199,6 @@ class Subphase:
             res = self.qp.solve(g, A_ext, lo, hi)
         except QPFailure:
             # the solver restarted cold; one more try before giving up on this node
-            self.qp_failures += 1
             res = self.qp.solve(g, A_ext, lo, hi)
         return res, r0, R
 
@@ -233,7 +229,6 @@ class Subphase:
         rho = self.E.T @ res.z_rows[:nE]
         if np.any(rho != 0.0):
             wdot += self._mixed_term(x, u, rho)
-        self.nfev += 1
         ydot = np.concatenate([f, wdot])
         if not out:
             return ydot
@@ -252,7 +247,6 @@ class Subphase:
             try:
                 out[:, k] = self.node(Y[:, k], r_S, r_h)
             except QPFailure:
-                self.nan_nodes += 1
                 out[:, k] = np.nan
         return out
 

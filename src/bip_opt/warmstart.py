@@ -222,10 +222,10 @@ def ssp_warm_start(sp, xi: TransitionState, xt: TransitionState, T, r_S, K=5, n_
         return np.concatenate(res)
 
     sol = least_squares(residuals, np.zeros(6 * K), method="trf", x_scale=0.1, max_nfev=200)
-    return _finish(sp, [(path, sol.x, 0.0, T)], n_out, sol, t0)
+    return _finish(sp, path, sol.x, n_out, sol, t0)
 
 
-def dsp_paths(bip, xt: TransitionState, xf: TransitionState, T, eps, heel_x, K):
+def dsp_paths(bip, xt: TransitionState, xf: TransitionState, T, K):
     """Task-space path of a double support: (theta_1, theta_7, hip X, hip Y)."""
     P_t = bip.frame_positions(xt.theta, ["hip"])["hip"]
     P_f = bip.frame_positions(xf.theta, ["hip"])["hip"]
@@ -279,7 +279,7 @@ def dsp_warm_start(sp_heel, sp_flat, bip, xt, xf, T, eps, heel_x, r_S, K=5, n_ga
                    n_out=41) -> WarmStart:
     """Direct stage of a double support from x^t to x^f (duration T s, rocker eps s)."""
     t0 = time.perf_counter()
-    path = dsp_paths(bip, xt, xf, T, eps, heel_x, K)
+    path = dsp_paths(bip, xt, xf, T, K)
     kin = DSPKinematics(bip, xt, eps, heel_x)
     evs = (_Evaluator(sp_heel, r_S), _Evaluator(sp_flat, r_S))
     # quadrature on each piece so that the kink of theta_6'' at eps is a node boundary
@@ -340,8 +340,8 @@ def _cost(t, u, D):
     return 0.5 * float(np.trapezoid(np.einsum("ki,i,ki->k", u, D, u), t))
 
 
-def _finish(sp, segs, n_out, sol, t0):
-    path, c, _, T = segs[0]
+def _finish(sp, path, c, n_out, sol, t0):
+    T = path.T
     t = np.linspace(0.0, T, n_out)
     q, qd, qdd = (path.eval(c, t, k) for k in range(3))
     ev = _Evaluator(sp, 0.0)

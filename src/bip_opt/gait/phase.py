@@ -21,7 +21,7 @@ with the last converged stage kept for inspection.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.interpolate import CubicSpline
@@ -125,7 +125,6 @@ class PhaseResult:
     r_S: float
     r_h: float
     seconds: float
-    diagnostics: dict = field(default_factory=dict)
 
 
 def make_pieces(bip: BipModel, cfg: dict, spec: PhaseSpec):
@@ -159,7 +158,7 @@ def solve_phase(bip: BipModel, cfg: dict, spec: PhaseSpec, progress=None) -> Pha
     say(f"{spec.name}: direct warm start")
     warms = _warm_start(bip, cfg, spec, pieces, paper, n_nodes)
     warm_cost = sum(w.cost for w in warms)
-    warm_seconds = sum(w.seconds for w in warms[:1])
+    warm_seconds = warms[0].seconds  # the DSP pieces share one direct solve and its time
     say(f"{spec.name}: warm start J = {warm_cost:.1f} in {warm_seconds:.1f} s")
     x0 = spec.start.phase_x(pieces[0][0].dyn)
     x1 = spec.end.phase_x(pieces[-1][0].dyn)
