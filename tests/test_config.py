@@ -30,7 +30,8 @@ def test_defaults_load_and_print():
         ("[gait]\nspeed_m_s = -0.5\n", "gait.speed_m_s", "> 0"),
         ("[gait]\nfriction_coefficient = 0.0\n", "gait.friction_coefficient", "> 0"),
         ("[gait]\nheel_rocker_s = 0.5\n", "gait.heel_rocker_s", "T_DS"),
-        ("[solver]\npenalty_levels = [10.0, 1.0]\n", "solver.penalty_levels", "increasing"),
+        ("[solver]\nclosure_levels = [1.0e4, 1.0e3]\n", "solver.closure_levels", "increasing"),
+        ("[solver]\nclosure_levels = [100.0]\n", "solver.closure_levels", "above solver.paper_level"),
     ],
 )
 def test_bad_values_are_named(tmp_path, text, key, fragment):

@@ -171,14 +171,3 @@ def reaction_by_rnea(bip, dyn, x, u):
         return np.array([Fx, Fy])
     ell = bip.foot.sole_length
     return np.array([Fx, -Mz / ell, Fy + Mz / ell])
-
-
-@pytest.mark.parametrize("kind,nh", [("ssp", 0), ("dsp", 2), ("dsp", 3)])
-def test_reaction_value_matches_affine_map(bip, rng, kind, nh):
-    dyn = make_dynamics(bip, kind, nh=nh or 3)
-    rm = ReactionMap(dyn)
-    rd = rm.create_data()
-    x = random_state(rng, dyn)
-    u = rng.uniform(-100, 100, dyn.nu)
-    r0, R = rm.calc(rd, dyn.create_data(), x)
-    np.testing.assert_allclose(rm.value(rm.create_data(), x, u), r0 + R @ u, rtol=1e-10, atol=1e-8)

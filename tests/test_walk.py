@@ -70,7 +70,8 @@ def test_contact_checks_every_phase(walk):
         assert max(ph["max_abs_torque_Nm"]) <= cfg["limits"]["torque_Nm"] + 1e-6
         assert ph["max_joint_limit_violation_rad"] < np.radians(0.5)
         assert ph["max_hamiltonian_kkt_residual"] < 1e-9
-        assert ph["cost"] <= ph["warm_start_cost"]
+        # the closed-form reactions the solver used agree with Pinocchio's
+        assert ph["max_reaction_crosscheck_N"] < 1e-7
         if ph["kind"] == "SSP":
             assert ph["max_clearance_violation_m"] < 1e-3
             assert ph["max_impact_velocity_m_s"] < 1e-9

@@ -55,6 +55,9 @@ from .errors import BipOptError, DimensionError, check_shape
 
 __all__ = [
     "BVPResult",
+    "FunctionProblem",
+    "Trapezoid",
+    "solve_collocation",
     "NEWTON_STATUS",
     "SCIPY_STATUS",
     "solve_bvp_scipy",
@@ -295,8 +298,40 @@ def solve_bvp_scipy(
 # --------------------------------------------------------------------------------------
 # own trapezoidal collocation + damped Newton
 # --------------------------------------------------------------------------------------
-class _Trapezoid:
-    """Residual and sparse Jacobian of the trapezoidal collocation on one mesh.
+class FunctionProblem:
+    """A BVP given by the callables of the module docstring, in the problem protocol.
+
+    The problem protocol of :func:`solve_collocation`: ``ny``; ``rhs(t, y, jac)`` ->
+    (dy/dt shape (ny, m), d(dy/dt)/dy shape (ny, ny, m) or None when ``jac`` is
+    False); ``bc(ya, yb)`` and ``bc_jac(ya, yb)``.  A problem whose right-hand side
+    and Jacobian share work (the maximum-principle system) implements ``rhs``
+    directly.
+    """
+
+    def __init__(self, fun, jac, bc, bc_jac, ny):
+        self.fun, self.jac, self.bc, self.bc_jac = fun, jac, bc, bc_jac
+        self.ny = ny
+
+    def rhs(self, t, y, jac=False):
+        F = np.asarray(self.fun(t, y), dtype=float)
+        if F.shape != y.shape:
+            raise DimensionError("fun(t, y)", y.shape, F.shape)
+        if not jac:
+            return F, None
+        J = np.asarray(self.jac(t, y), dtype=float)
+        n, m = y.shape
+        if J.shape != (n, n, m):
+            raise DimensionError("jac(t, y)", (n, n, m), J.shape)
+        return F, J
+
+
+class Trapezoid:
+    """Trapezoidal collocation on one mesh: residual, sparse Jacobian, defect.
+
+    A collocation scheme is what :func:`solve_collocation` needs of a discretization:
+    ``residual(problem, y) -> (R, rel, b)``, ``linearize(problem, y) -> (R, rel, b, J)``
+    (J sparse), ``interpolant(problem, y)`` (a PPoly of the solution), ``defect``
+    (the relative ODE residual of that interpolant between the nodes) and ``order``.
 
     Unknowns Y = y.ravel(order="F") (node after node).  Rows k*ny..(k+1)*ny-1 are
     interval k,
@@ -307,10 +342,12 @@ class _Trapezoid:
     does not depend on row scaling, the merit function and the stopping test do);
     the last ny rows are bc(y_0, y_{m-1}).  f_k^+ / f_{k+1}^- are the right-hand
     sides on the interval's own side of a fixed node, equal to f_k elsewhere.
+    Second order (global error O(h^2)), A-stable and symmetric.
     """
 
-    def __init__(self, fun, jac, bc, bc_jac, t, ny, fixed_idx):
-        self.fun, self.jac, self.bc, self.bc_jac = fun, jac, bc, bc_jac
+    order = 2
+
+    def __init__(self, t, ny, fixed_idx=()):
         self.t = t
         self.h = np.diff(t)
         self.m = t.size
@@ -341,20 +378,23 @@ class _Trapezoid:
         self.size = size
         self.eye = np.eye(n)
 
-    def rhs(self, y):
-        """(f_left, f_right), each shape (ny, m-1)."""
-        F = np.asarray(self.fun(self.t, y), dtype=float)
-        if F.shape != y.shape:
-            raise DimensionError("fun(t, y)", y.shape, F.shape)
+    def rhs(self, problem, y, jac=False):
+        """(f_left, f_right[, J_left, J_right]) of the intervals, shapes (ny, m-1) [(m-1, ny, ny)]."""
+        F, J = problem.rhs(self.t, y, jac)
         fl, fr = F[:, :-1], F[:, 1:].copy()
+        if jac:
+            J = np.moveaxis(J, 2, 0)  # (m, ny, ny)
+            Jl, Jr = J[:-1], J[1:].copy()
         if self.fixed_idx.size:
-            fr[:, self.fixed_idx - 1] = self.fun(self.t_minus, y[:, self.fixed_idx])
-        return fl, fr
+            Fm, Jm = problem.rhs(self.t_minus, y[:, self.fixed_idx], jac)
+            fr[:, self.fixed_idx - 1] = Fm
+            if jac:
+                Jr[self.fixed_idx - 1] = np.moveaxis(Jm, 2, 0)
+        return (fl, fr, Jl, Jr) if jac else (fl, fr)
 
-    def residual(self, y):
-        fl, fr = self.rhs(y)
+    def _collocation(self, problem, y, fl, fr):
         col = (y[:, 1:] - y[:, :-1]) / self.h - 0.5 * (fl + fr)
-        b = np.asarray(self.bc(y[:, 0], y[:, -1]), dtype=float)
+        b = np.asarray(problem.bc(y[:, 0], y[:, -1]), dtype=float)
         if b.shape != (self.ny,):
             raise DimensionError("bc(ya, yb)", (self.ny,), b.shape)
         R = np.concatenate([col.ravel(order="F"), b])
@@ -362,34 +402,34 @@ class _Trapezoid:
         rel = np.abs(col) / (1.0 + 0.5 * np.abs(fl + fr))
         return R, rel, b
 
-    def jacobian(self, y):
-        J = np.asarray(self.jac(self.t, y), dtype=float)
+    def residual(self, problem, y):
+        fl, fr = self.rhs(problem, y)
+        return self._collocation(problem, y, fl, fr)
+
+    def linearize(self, problem, y):
+        """Residual and its sparse Jacobian (one evaluation of rhs with its Jacobian)."""
+        fl, fr, Jl, Jr = self.rhs(problem, y, jac=True)
+        R, rel, b = self._collocation(problem, y, fl, fr)
         n = self.ny
-        if J.shape != (n, n, self.m):
-            raise DimensionError("jac(t, y)", (n, n, self.m), J.shape)
-        J = np.moveaxis(J, 2, 0)  # (m, ny, ny)
-        Jl, Jr = J[:-1], J[1:].copy()
-        if self.fixed_idx.size:
-            Jm = np.asarray(self.jac(self.t_minus, y[:, self.fixed_idx]), dtype=float)
-            Jr[self.fixed_idx - 1] = np.moveaxis(Jm, 2, 0)
         ih = (1.0 / self.h)[:, None, None]
         left = -ih * self.eye - 0.5 * Jl
         right = ih * self.eye - 0.5 * Jr
-        Ba, Bb = self.bc_jac(y[:, 0], y[:, -1])
+        Ba, Bb = problem.bc_jac(y[:, 0], y[:, -1])
         check_shape("bc_jac(ya, yb)[0]", np.asarray(Ba), (n, n))
         check_shape("bc_jac(ya, yb)[1]", np.asarray(Bb), (n, n))
         data = np.concatenate(
             [left.ravel(), right.ravel(), np.ravel(Ba), np.ravel(Bb)]
         )
-        return sp.csc_matrix(
+        J = sp.csc_matrix(
             (data[self.perm], self.indices, self.indptr), shape=(self.size, self.size)
         )
+        return R, rel, b, J
 
-    def interpolant(self, y):
-        fl, fr = self.rhs(y)
+    def interpolant(self, problem, y):
+        fl, fr = self.rhs(problem, y)
         return _hermite(self.t, y, fl, fr)
 
-    def defect(self, y, pp=None):
+    def defect(self, problem, y, pp=None):
         """Relative ODE residual of the cubic interpolant at interval midpoints.
 
         Returns shape (m-1,): max over components of |s'(t_mid) - f(t_mid, s)| /
@@ -398,19 +438,19 @@ class _Trapezoid:
         falls like the global error, O(h^2), and it is (3/2h) times the difference
         between the Simpson and trapezoidal increments over the interval.
         """
-        pp = self.interpolant(y) if pp is None else pp
+        pp = self.interpolant(problem, y) if pp is None else pp
         tm = self.t[:-1] + 0.5 * self.h
         ym = pp(tm)
         dm = pp(tm, 1)
-        fm = np.asarray(self.fun(tm, ym), dtype=float)
+        fm, _ = problem.rhs(tm, ym)
         return np.max(np.abs(dm - fm) / (1.0 + np.abs(fm)), axis=0)
 
 
-def _newton(sys: _Trapezoid, y, tol, bc_tol, max_iter, sigma, min_step, history, verbose):
+def _newton(problem, sys, y, tol, bc_tol, max_iter, sigma, min_step, history, verbose):
     """Damped Newton on one mesh.  Returns (y, status, niter, njev, rel, b)."""
     ny, m = sys.ny, sys.m
     Y = y.ravel(order="F").copy()
-    R, rel, b = sys.residual(y)
+    R, rel, b = sys.residual(problem, y)
     niter = njev = 0
     while True:
         rnorm = float(np.max(np.abs(R))) if np.all(np.isfinite(R)) else np.inf
@@ -424,7 +464,7 @@ def _newton(sys: _Trapezoid, y, tol, bc_tol, max_iter, sigma, min_step, history,
             return Y.reshape((ny, m), order="F"), 0, niter, njev, rel, b
         if niter >= max_iter:
             return Y.reshape((ny, m), order="F"), 3, niter, njev, rel, b
-        J = sys.jacobian(Y.reshape((ny, m), order="F"))
+        _, _, _, J = sys.linearize(problem, Y.reshape((ny, m), order="F"))
         njev += 1
         try:
             lu = splu(J)
@@ -439,7 +479,7 @@ def _newton(sys: _Trapezoid, y, tol, bc_tol, max_iter, sigma, min_step, history,
         alpha = 1.0
         while True:
             Yn = Y + alpha * dY
-            Rn, reln, bn = sys.residual(Yn.reshape((ny, m), order="F"))
+            Rn, reln, bn = sys.residual(problem, Yn.reshape((ny, m), order="F"))
             if np.all(np.isfinite(Rn)) and np.linalg.norm(Rn) <= (1.0 - sigma * alpha) * r2:
                 break
             alpha *= 0.5
@@ -455,11 +495,8 @@ def _locate(t, nodes):
     return idx
 
 
-def solve_bvp_newton(
-    fun: Callable,
-    jac: Callable,
-    bc: Callable,
-    bc_jac: Callable,
+def solve_collocation(
+    problem,
     t: np.ndarray,
     y: np.ndarray,
     tol: float = 1e-8,
@@ -475,8 +512,10 @@ def solve_bvp_newton(
     sigma: float = 1e-4,
     min_step: float = 2.0**-12,
     verbose: int = 0,
+    scheme=None,
 ) -> BVPResult:
-    """Trapezoidal collocation solved by sparse damped Newton, with optional refinement.
+    """Collocation (a pluggable scheme, trapezoidal by default) solved by sparse damped
+    Newton, with optional refinement.
 
     Discretization: ``(y_{k+1} - y_k)/h_k = (f_k + f_{k+1})/2`` on every interval
     plus ``bc(y_0, y_{m-1}) = 0`` -- ``m * ny`` equations in ``m * ny`` unknowns,
@@ -488,8 +527,9 @@ def solve_bvp_newton(
 
     Parameters
     ----------
-    fun, jac, bc, bc_jac : callable
-        See the module docstring.
+    problem : object
+        The problem protocol of :class:`FunctionProblem` (``ny``, ``rhs``, ``bc``,
+        ``bc_jac``).
     t : ndarray, shape (m,)
         Initial mesh, strictly increasing.
     y : ndarray, shape (ny, m)
@@ -529,6 +569,9 @@ def solve_bvp_newton(
         Smallest step before the line search gives up (status 4).
     verbose : {0, 1, 2}
         1: one line per mesh pass; 2: also one line per Newton step.
+    scheme : class, optional
+        The collocation scheme, built as ``scheme(t, ny, fixed_idx)`` on every mesh
+        (default :class:`Trapezoid`).
 
     Returns
     -------
@@ -559,7 +602,8 @@ def solve_bvp_newton(
         # snap the fixed times to the mesh values that represent them
         fixed = t[np.argmin(np.abs(t[:, None] - fixed[None, :]), axis=0)]
 
-    cf, cj = _Counted(fun), _Counted(jac)
+    scheme = Trapezoid if scheme is None else scheme
+    counter = _CountedProblem(problem)
     history: list[float] = []
     niter_total = 0
     t_start = time.perf_counter()
@@ -567,15 +611,15 @@ def solve_bvp_newton(
     mesh_note = ""
     while True:
         n_pass += 1
-        sys = _Trapezoid(cf, cj, bc, bc_jac, t, ny, _locate(t, fixed))
+        sys = scheme(t, ny, _locate(t, fixed))
         y, status, niter, _, rel, b = _newton(
-            sys, y, tol, bc_tol, max_iter, sigma, min_step, history, verbose
+            counter, sys, y, tol, bc_tol, max_iter, sigma, min_step, history, verbose
         )
         niter_total += niter
         if status != 0:
             break
-        pp = sys.interpolant(y)
-        defect = sys.defect(y, pp)
+        pp = sys.interpolant(counter, y)
+        defect = sys.defect(counter, y, pp)
         if verbose >= 1:
             print(f"mesh pass {n_pass}: {t.size} nodes, {niter} Newton steps, "
                   f"max defect {defect.max():.3e}")
@@ -602,14 +646,14 @@ def solve_bvp_newton(
 
     # final figures on the final mesh
     if status in (0, 1):
-        pp = sys.interpolant(y)
-        max_res = float(sys.defect(y, pp).max())
+        pp = sys.interpolant(counter, y)
+        max_res = float(sys.defect(counter, y, pp).max())
         res_label = "max midpoint defect"
     else:
         # the iterate does not solve the discrete equations: report their residual
         res_label = "max_residual = max rel collocation residual"
         max_res = float(np.nanmax(rel)) if np.any(np.isfinite(rel)) else np.inf
-        fl, fr = sys.rhs(y)
+        fl, fr = sys.rhs(counter, y)
         # a failed iterate may make fun non-finite; fall back to linear then
         finite = np.all(np.isfinite(fl)) and np.all(np.isfinite(fr))
         pp = _hermite(t, y, fl, fr) if finite else _linear(t, y)
@@ -637,13 +681,46 @@ def solve_bvp_newton(
         n_nodes=int(t.size),
         max_residual=max_res,
         bc_residual=bc_res,
-        nfev=cf.n,
-        njev=cj.n,
+        nfev=counter.nfev,
+        njev=counter.njev,
         seconds=seconds,
         residual_history=history,
         n_refine=n_pass,
         solver="newton",
     )
+
+
+def solve_bvp_newton(
+    fun: Callable,
+    jac: Callable,
+    bc: Callable,
+    bc_jac: Callable,
+    t: np.ndarray,
+    y: np.ndarray,
+    tol: float = 1e-8,
+    max_iter: int = 30,
+    **options,
+) -> BVPResult:
+    """:func:`solve_collocation` of the BVP given by ``fun``, ``jac``, ``bc``, ``bc_jac``
+    (module docstring); every option of :func:`solve_collocation` applies."""
+    y = np.asarray(y, dtype=float)
+    return solve_collocation(FunctionProblem(fun, jac, bc, bc_jac, y.shape[0]), t, y, tol, max_iter,
+                             **options)
+
+
+class _CountedProblem:
+    """A problem wrapper counting right-hand-side and Jacobian evaluations."""
+
+    def __init__(self, problem):
+        self.problem = problem
+        self.ny = problem.ny
+        self.bc, self.bc_jac = problem.bc, problem.bc_jac
+        self.nfev = self.njev = 0
+
+    def rhs(self, t, y, jac=False):
+        self.nfev += 1
+        self.njev += int(jac)
+        return self.problem.rhs(t, y, jac)
 
 
 def _linear(t, y) -> PPoly:

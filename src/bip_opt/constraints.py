@@ -5,7 +5,9 @@
 * :func:`contact_forces_from_lambda` / :func:`lambda_from_contact_forces`: the mapping
   (29) (lambda_1, lambda_2, lambda_3) = (T_AB6, N_A6 + N_B6, l N_B6).
 * :class:`ReactionMap`: the ground reactions on the rear (stance) foot as affine
-  functions of u for a given state, r = r0 + R u.
+  functions of u for a given state, r = r0 + R u, with Pinocchio's algorithms (the
+  solver uses the closed forms of :mod:`bip_opt.pmp`; this is their independent
+  check in the report and the tests).
 * :func:`energy`: E = int sum_i |phidot_i tau_i| dt (Section 7.4).
 
 Sign conventions: forces are those the ground exerts on the robot; T along X0
@@ -118,10 +120,6 @@ def lambda_from_contact_forces(forces: np.ndarray, sole_length: float) -> np.nda
 class ReactionData:
     def __init__(self, rm: "ReactionMap"):
         self.pin = rm.bip.full.createData()
-        ph = rm.dyn.phase
-        self.pin0 = ph.model0.createData()
-        self.pin_phase = ph.model.createData()
-        self.closure = rm.dyn.closure.create_data() if rm.dyn.closure is not None else None
         self.r0 = np.zeros(rm.nr)
         self.R = np.zeros((rm.nr, rm.nu))
 
@@ -153,38 +151,6 @@ class ReactionMap:
 
     def create_data(self) -> ReactionData:
         return ReactionData(self)
-
-    def value(self, data: ReactionData, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """r(x, u) (N) directly: ABA for the accelerations, then the momentum balance.
-
-        Cheaper than :meth:`calc` (no Jacobians); used for its x-derivative.
-        """
-        dyn = self.dyn
-        ph = dyn.phase
-        n = dyn.nq
-        q, p = x[:n], x[n:]
-        phi = ph.S_inv @ (q - ph.offset)
-        v = pin.aba(ph.model0, data.pin0, phi, np.zeros(n), ph.S.T @ p)
-        tau = ph.B_phi @ u[:6]
-        if dyn.closure is not None:
-            cd = data.closure
-            dyn.closure.calc(cd, q)
-            tau = tau + ph.S.T @ (cd.Phi.T @ u[6:])
-        a = pin.aba(ph.model, data.pin_phase, phi, v, tau)
-        full = self.bip.full
-        if self.kind == "ssp":
-            phi_f = np.concatenate([[self.bip.theta1_flat], phi])
-            v_f = np.concatenate([[0.0], v])
-            a_f = np.concatenate([[0.0], a])
-        else:
-            phi_f, v_f, a_f = phi, v, a
-        pin.centerOfMass(full, data.pin, phi_f, v_f, a_f)
-        F = self.bip.total_mass * (data.pin.acom[0][[0, 2]] + np.array([0.0, self.bip.gravity]))
-        if self.kind == "dsp":
-            return F - u[6:8]
-        Mz = pin.rnea(full, data.pin, phi_f, v_f, a_f)[0]
-        ell = self.bip.foot.sole_length
-        return np.array([F[0], -Mz / ell, F[1] + Mz / ell])
 
     def calc(self, data: ReactionData, ddata, x: np.ndarray):
         """Fill ``data.r0`` (N) and ``data.R`` (N per unit of u); r(u) = r0 + R u.
@@ -276,163 +242,3 @@ def energy(t: np.ndarray, joint_rates: np.ndarray, tau: np.ndarray) -> float:
     check_shape("tau", tau, (n, 6))
     power = np.abs(joint_rates * tau).sum(axis=1)
     return float(np.trapezoid(power, t))
-
-
-# --- penalized state constraints (Sections 4.2 and 5.2) --------------------------------
-class BellCurve:
-    """Fourth-order clearance curve f(x) = h ((x - a)(b - x) / ((c - a)(b - c)))^2 on
-    [a, b], c = (a + b)/2, and 0 outside (eq. 27 and Figure 3).  m."""
-
-    def __init__(self, a: float, b: float, h: float):
-        if not b > a:
-            raise ValueError(f"clearance curve: b = {b} must exceed a = {a}")
-        self.a, self.b, self.h = float(a), float(b), float(h)
-        c = 0.5 * (a + b)
-        self._den = (c - a) * (b - c)
-
-    def __call__(self, x):
-        """(f, df/dx) at abscissae x (m), arrays of the shape of x."""
-        x = np.asarray(x, dtype=float)
-        inside = (x > self.a) & (x < self.b)
-        s = (x - self.a) * (self.b - x) / self._den
-        ds = (self.a + self.b - 2 * x) / self._den
-        f = np.where(inside, self.h * s * s, 0.0)
-        df = np.where(inside, 2 * self.h * s * ds, 0.0)
-        return f, df
-
-
-class StatePenalty:
-    """psi_S (eq. 36) of joint ranges (25) and foot clearance (27), and psi_h (eq. 37).
-
-    Violations are measured in the units of the configuration (degrees for angles,
-    mm for distances), so that psi is a sum of squares of readable numbers and a
-    penalty factor r means "one unit of violation held for one second costs r/2"
-    in the units of the control cost (N^2 m^2 s).  docs/ocp.md.
-
-    Parameters
-    ----------
-    bip : BipModel
-    kind : {"ssp", "dsp"}
-    joint_bounds : dict
-        Joint index (0..5 in URDF actuated order) -> (lower, upper) in rad, +-inf for none.
-    curves : list of BellCurve
-        Clearance curves for the front (swing) foot points (SSP only).
-    points : list of str
-        Frames kept above the curves (A6, B6, M6).
-    closure : Closure, optional
-        DSP closure, penalized as psi_h.
-    units : dict
-        "joint" (rad per unit), "clearance" (m per unit), "closure" (m per unit;
-        the foot angle is measured by the displacement of the tip, l * angle).
-    """
-
-    def __init__(self, bip, kind, joint_bounds, curves=(), points=(), closure=None, units=None):
-        self.bip = bip
-        self.kind = kind
-        self.phase = bip.phase(kind)
-        self.nq = self.phase.nq
-        units = units or {}
-        self.u_joint = units.get("joint", np.pi / 180)
-        self.u_clear = units.get("clearance", 1e-3)
-        self.u_close = units.get("closure", 1e-3)
-        # relative angle j (actuated order) = rows of S_inv of the DSP (theta_1..7)
-        S_inv = bip.dsp.S_inv[1:]  # (6, 7)
-        rows, lo, hi = [], [], []
-        for j, (l, h) in sorted(joint_bounds.items()):
-            rows.append(S_inv[j])
-            lo.append(l)
-            hi.append(h)
-        self.J_full = np.array(rows).reshape(-1, 7)
-        # d phi / dq of the phase (theta_1 is fixed in single support)
-        self.J_rows = self.J_full if kind == "dsp" else self.J_full[:, 1:]
-        self.j_lo, self.j_hi = np.array(lo), np.array(hi)
-        self.curves = list(curves)
-        self.points = list(points)
-        self.closure = closure
-        self.model = self.phase.model
-        self.fids = [self.phase.frame_id(p) for p in self.points]
-
-    def create_data(self):
-        return {"pin": self.model.createData(), "cl": None if self.closure is None else self.closure.create_data()}
-
-    def joint_violation(self, q):
-        """Signed excess over the joint ranges (rad), > 0 where violated; shape (nj, 2)."""
-        phi = self.J_full @ self.bip.theta7(self.kind, q)
-        return np.stack([self.j_lo - phi, phi - self.j_hi], axis=-1)
-
-    def clearance_violation(self, data, q):
-        """max over curves of f(X_P) - Y_P (m) for each point, and d/dq; shapes (np,), (np, nq)."""
-        if not self.points:
-            return np.zeros(0), np.zeros((0, self.nq))
-        ph = self.phase
-        phi = ph.S_inv @ (q - ph.offset)
-        d = data["pin"]
-        pin.computeJointJacobians(self.model, d, phi)
-        pin.updateFramePlacements(self.model, d)
-        vals, grads = [], []
-        for fid in self.fids:
-            t = d.oMf[fid].translation
-            J = pin.getFrameJacobian(self.model, d, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
-            J = J[[0, 2]] @ ph.S_inv
-            best, gbest = -np.inf, None
-            for c in self.curves:
-                f, df = c(t[0])
-                v = float(f) - t[2]
-                if v > best:
-                    best, gbest = v, float(df) * J[0] - J[1]
-            vals.append(best)
-            grads.append(gbest)
-        return np.array(vals), np.array(grads)
-
-    def calc(self, data, q, r_S, r_h, with_hessian=False):
-        """r_S psi_S + r_h psi_h, its gradient (nq,) and, optionally, its Hessian.
-
-        Returns
-        -------
-        value : float
-        grad : ndarray, shape (nq,)
-        hess : ndarray, shape (nq, nq) or None
-            Exact for the joint ranges and the closure; Gauss-Newton for clearance.
-        """
-        n = self.nq
-        val, grad = 0.0, np.zeros(n)
-        hess = np.zeros((n, n)) if with_hessian else None
-        if self.J_rows.size:
-            viol = self.joint_violation(q) / self.u_joint
-            act = viol > 0
-            for side, sgn in ((0, -1.0), (1, 1.0)):
-                a = act[:, side]
-                if a.any():
-                    v = viol[a, side]
-                    R = sgn * self.J_rows[a] / self.u_joint
-                    val += 0.5 * r_S * float(v @ v)
-                    grad += r_S * R.T @ v
-                    if with_hessian:
-                        hess += r_S * R.T @ R
-        if self.points:
-            v, G = self.clearance_violation(data, q)
-            a = v > 0
-            if a.any():
-                vv = v[a] / self.u_clear
-                GG = G[a] / self.u_clear
-                val += 0.5 * r_S * float(vv @ vv)
-                grad += r_S * GG.T @ vv
-                if with_hessian:
-                    hess += r_S * GG.T @ GG
-        if self.closure is not None and r_h > 0:
-            cd = data["cl"]
-            C = self.closure.calc(cd, q)
-            scale = self._closure_scale()
-            Cs = C / scale
-            Phis = cd.Phi / scale[:, None]
-            val += 0.5 * r_h * float(Cs @ Cs)
-            grad += r_h * Phis.T @ Cs
-            if with_hessian:
-                hess += r_h * (Phis.T @ Phis + self.closure.dPhiT_lambda_dq(cd, Cs / scale))
-        return val, grad, hess
-
-    def _closure_scale(self):
-        s = np.full(self.closure.nh, self.u_close)
-        if self.closure.nh == 3:
-            s[2] = self.u_close / self.bip.foot.sole_length
-        return s

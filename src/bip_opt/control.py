@@ -647,3 +647,207 @@ def kkt_residuals(H, g, A, lower, upper, box_lower, box_upper, sol, *, scaled: b
 def kkt_residual(H, g, A, lower, upper, box_lower, box_upper, sol, *, scaled: bool = True) -> float:
     """Max of the residuals of :func:`kkt_residuals` (same arguments, same scaling)."""
     return kkt_residuals(H, g, A, lower, upper, box_lower, box_upper, sol, scaled=scaled)["max"]
+
+
+# --------------------------------------------------------------------------------------
+# batched equality-constrained solves on a given active set (exact, complex-safe)
+# --------------------------------------------------------------------------------------
+def kkt_on_active_set(D, g, G, lower, upper, box_lower, box_upper, act_row, act_box):
+    """Solve the pointwise QPs of a batch of nodes on given active sets.
+
+    Problem at each node b (sign convention (S) of the module docstring)::
+
+        minimize 1/2 z^T diag(D) z - g_b^T z
+        s.t. box_lower <= z <= box_upper,  lower_b <= G_b z <= upper_b,
+
+    with the sides marked in ``act_row`` / ``act_box`` (-1 lower, +1 upper, 0 free)
+    held as equalities and every other side ignored.  This is one linear solve of
+    size nz + n_rows per node, written with numpy only, so it accepts complex data:
+    its complex-step derivative is the exact sensitivity of u* and of the
+    multipliers to the data, for the given active set (docs/ocp.md).
+
+    Parameters
+    ----------
+    D : ndarray, shape (nz,)
+        Positive diagonal Hessian.
+    g : ndarray, shape (B, nz)
+    G : ndarray, shape (B, nr, nz)
+    lower, upper : ndarray, shape (B, nr)
+    box_lower, box_upper : ndarray, shape (nz,)
+    act_row : ndarray of int, shape (B, nr)
+    act_box : ndarray of int, shape (B, nz)
+
+    Returns
+    -------
+    z, z_rows, z_box : ndarrays, shapes (B, nz), (B, nr), (B, nz)
+        Solution and ProxSuite-convention multipliers: D z - g + G^T z_rows + z_box = 0.
+    """
+    B, nr, nz = G.shape
+    N = nz + nr
+    fixed = act_box != 0
+    free = ~fixed
+    act = act_row != 0
+    dtype = np.result_type(g, G, lower, upper)
+    K = np.zeros((B, N, N), dtype=dtype)
+    rhs = np.zeros((B, N), dtype=dtype)
+    idx_z = np.arange(nz)
+    idx_r = nz + np.arange(nr)
+    # stationarity rows (free entries) or z_i = bound (fixed entries)
+    K[:, idx_z, idx_z] = np.where(free, D, 1.0)
+    K[:, :nz, nz:] = np.where(free[:, :, None] & act[:, None, :], np.swapaxes(G, 1, 2), 0.0)
+    bound_box = np.where(act_box > 0, box_upper, np.where(act_box < 0, box_lower, 0.0))
+    rhs[:, :nz] = np.where(free, g, bound_box)
+    # active rows G_r z = bound, inactive rows nu_r = 0
+    K[:, nz:, :nz] = np.where(act[:, :, None], G, 0.0)
+    K[:, idx_r, idx_r] = np.where(act, 0.0, 1.0)
+    rhs[:, nz:] = np.where(act_row > 0, upper, np.where(act_row < 0, lower, 0.0))
+    sol = np.linalg.solve(K, rhs[..., None])[..., 0]
+    z = sol[:, :nz]
+    z_rows = sol[:, nz:]
+    z_box = np.where(fixed, g - D * z - np.einsum("brz,br->bz", G, z_rows), 0.0)
+    return z, z_rows, z_box
+
+
+def active_set_violations(D, g, G, lower, upper, box_lower, box_upper, z, z_rows, z_box,
+                          act_row, act_box, tol: float = 1e-9):
+    """Which nodes' active-set solutions are the QP optimum (real data only).
+
+    A solution of :func:`kkt_on_active_set` is optimal when every side it ignored
+    is satisfied and every multiplier it produced has the sign of its side.  With
+    s_d = max(1, |g|) and s_p = max(1, |z|, |G z|) per node, the tolerance is
+    ``tol * s_p`` on the sides and ``tol * s_d`` on the multipliers.
+
+    Returns
+    -------
+    bad_row, bad_box : ndarray of int, shapes (B, nr), (B, nz)
+        The correction of a primal-dual active-set step: +1 / -1 where an ignored
+        upper / lower side is violated (make it active), 2 where an active side's
+        multiplier has the wrong sign (release it), 0 elsewhere.
+    """
+    Gz = np.einsum("brz,bz->br", G, z)
+    s_d = np.maximum(1.0, np.abs(g).max(axis=1))[:, None]
+    s_p = np.maximum(1.0, np.maximum(np.abs(z).max(axis=1), np.abs(Gz).max(axis=1, initial=0.0)))[:, None]
+    out = []
+    for val, lo, hi, mult, act in ((Gz, lower, upper, z_rows, act_row), (z, box_lower, box_upper, z_box, act_box)):
+        lo = np.broadcast_to(lo, val.shape)
+        hi = np.broadcast_to(hi, val.shape)
+        with np.errstate(invalid="ignore"):
+            up = (act == 0) & (val > hi + tol * s_p)
+            down = (act == 0) & (val < lo - tol * s_p)
+        # an equality row (lower = upper) is active on both sides: no sign to check
+        wrong = (((act > 0) & (mult < -tol * s_d)) | ((act < 0) & (mult > tol * s_d))) & (lo != hi)
+        out.append(np.where(up, 1, np.where(down, -1, np.where(wrong, 2, 0))).astype(np.int8))
+    return out[0], out[1]
+
+
+def solve_on_active_sets(D, g, G, lower, upper, box_lower, box_upper, act_row, act_box, steps: int = 6):
+    """Batched QP solutions by primal-dual active-set steps from the given sets.
+
+    Each step solves :func:`kkt_on_active_set` and, where the result is not optimal
+    (:func:`active_set_violations`), makes the violated sides active and releases the
+    sides whose multipliers have the wrong sign.  Strictly convex QPs (D > 0) have one
+    solution, which a converged node returns whatever sets it started from.
+
+    Returns
+    -------
+    z, z_rows, z_box : ndarray
+    act_row, act_box : ndarray of int8
+        The final sets.
+    ok : ndarray of bool, shape (B,)
+        Nodes whose solution was verified optimal within ``steps`` steps.
+    """
+    act_row = np.array(act_row, dtype=np.int8, copy=True)
+    act_box = np.array(act_box, dtype=np.int8, copy=True)
+    Bn = g.shape[0]
+    out = [np.zeros(g.shape), np.zeros(lower.shape), np.zeros(g.shape)]
+    ok = np.zeros(Bn, dtype=bool)
+    todo = np.arange(Bn)
+    for _ in range(steps):
+        sl = todo
+        with np.errstate(invalid="ignore", divide="ignore"):
+            try:
+                z, zr, zb = kkt_on_active_set(D, g[sl], G[sl], lower[sl], upper[sl], box_lower, box_upper,
+                                              act_row[sl], act_box[sl])
+            except np.linalg.LinAlgError:
+                break
+        bad_r, bad_b = active_set_violations(D, g[sl], G[sl], lower[sl], upper[sl], box_lower, box_upper,
+                                             z, zr, zb, act_row[sl], act_box[sl])
+        finite = np.all(np.isfinite(z), axis=1) & np.all(np.isfinite(zr), axis=1)
+        good = finite & ~np.any(bad_r, axis=1) & ~np.any(bad_b, axis=1)
+        for arr, val in zip(out, (z, zr, zb)):
+            arr[sl[good]] = val[good]
+        ok[sl[good]] = True
+        for act, bad in ((act_row, bad_r), (act_box, bad_b)):
+            act[sl] = np.where(bad == 2, 0, np.where(bad != 0, bad, act[sl])).astype(np.int8)
+        todo = sl[~good & finite]
+        if todo.size == 0:
+            break
+    return out[0], out[1], out[2], act_row, act_box, ok
+
+
+def solve_qp_batch(qp: PointwiseQP, D, g, G, lower, upper, box_lower, box_upper, act=None, steps: int = 6):
+    """Exact solutions of a batch of pointwise QPs (real data), sharing D and the box.
+
+    Tries the given active sets (a cache from an earlier evaluation, or none), corrects
+    them by primal-dual active-set steps (:func:`solve_on_active_sets`), and solves the
+    nodes that still fail with ProxSuite (``qp``), whose solution's active set is then
+    refined the same way.  Every returned solution satisfies the optimality conditions
+    on its active set (:func:`active_set_violations`); so the result does not depend on
+    the cache or on ProxSuite's warm start, only on the data.
+
+    Returns
+    -------
+    z, z_rows, z_box : ndarray
+    act_row, act_box : ndarray of int8
+    failed : ndarray of bool
+        Nodes where no verified solution was found (the QP is infeasible or ProxSuite
+        failed); their other outputs are meaningless.
+    """
+    B, nr, nz = G.shape
+    if act is None:
+        act_row = np.zeros((B, nr), dtype=np.int8)
+        act_box = np.zeros((B, nz), dtype=np.int8)
+    else:
+        act_row, act_box = act
+    z, zr, zb, act_row, act_box, ok = solve_on_active_sets(D, g, G, lower, upper, box_lower, box_upper,
+                                                           act_row, act_box, steps)
+    failed = np.zeros(B, dtype=bool)
+    for k in np.flatnonzero(~ok):
+        try:
+            res = qp.solve(g[k], G[k], lower[k], upper[k])
+        except QPFailure:
+            try:
+                res = qp.solve(g[k], G[k], lower[k], upper[k])
+            except QPFailure:
+                failed[k] = True
+                continue
+        ar, ab = active_set_of(g[k], res.z_rows, res.z_box, lower[k], upper[k], box_lower, box_upper)
+        one = solve_on_active_sets(D, g[k:k + 1], G[k:k + 1], lower[k:k + 1], upper[k:k + 1], box_lower,
+                                   box_upper, ar[None], ab[None], steps)
+        if one[-1][0]:
+            for arr, val in zip((z, zr, zb, act_row, act_box), one[:5]):
+                arr[k] = val[0]
+        else:
+            failed[k] = True
+    return z, zr, zb, act_row, act_box, failed
+
+
+def active_set_of(g, z_rows, z_box, lower, upper, box_lower, box_upper, tol: float = 1e-9):
+    """Active sides read off one node's (ProxSuite) solution.
+
+    A side is taken active when its multiplier has the side's sign and exceeds
+    ``tol * max(1, |g|)``; a side with a negligible multiplier is left free (a weakly
+    active side does not move the solution, and either choice is a valid
+    linearization at a kink).
+
+    Returns
+    -------
+    act_row, act_box : ndarray of int8, shapes (nr,), (nz,)
+    """
+    s_d = max(1.0, float(np.abs(g).max(initial=0.0)))
+    out = []
+    for mult, lo, hi in ((z_rows, lower, upper), (z_box, box_lower, box_upper)):
+        a = np.where((mult > tol * s_d) & np.isfinite(hi), 1,
+                     np.where((mult < -tol * s_d) & np.isfinite(lo), -1, 0))
+        out.append(a.astype(np.int8))
+    return out[0], out[1]

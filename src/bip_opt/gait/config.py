@@ -90,14 +90,12 @@ def validate(cfg: dict) -> dict:
     for key in ("D_tau", "D_lambda", "joint_unit_deg", "clearance_unit_mm", "closure_unit_mm"):
         _positive(cfg, "weights", key)
     s = cfg["solver"]
-    levels = s["penalty_levels"]
-    if not levels or any(not (v > 0) for v in levels) or any(b <= a for a, b in zip(levels, levels[1:])):
-        raise ConfigError("solver.penalty_levels", levels, "must be a non-empty increasing list of values > 0")
+    _positive(cfg, "solver", "paper_level")
     cl = s["closure_levels"]
-    if any(b <= a for a, b in zip(cl, cl[1:])) or any(v <= levels[-1] for v in cl):
-        raise ConfigError("solver.closure_levels", cl, f"must be increasing and above the last penalty level {levels[-1]}")
-    if s["paper_level"] not in levels:
-        raise ConfigError("solver.paper_level", s["paper_level"], f"must be one of penalty_levels {levels}")
+    if (any(not math.isfinite(v) for v in cl) or any(b <= a for a, b in zip(cl, cl[1:]))
+            or any(v <= s["paper_level"] for v in cl)):
+        raise ConfigError("solver.closure_levels", cl,
+                          f"must be finite, increasing and above solver.paper_level = {s['paper_level']}")
     if not (isinstance(s["nodes"], int) and 5 <= s["nodes"] <= s["max_nodes"]):
         raise ConfigError("solver.nodes", s["nodes"], f"must be an integer in [5, max_nodes = {s['max_nodes']}]")
     _positive(cfg, "solver", "tol")

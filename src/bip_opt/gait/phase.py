@@ -1,40 +1,45 @@
 """Solving one phase: direct warm start, then the indirect BVP by homotopy.
 
-The homotopy plan (docs/ocp.md) is a list of stages, each a sparse-Newton solve of
-the PMP boundary value problem warm-started from the previous stage on the same
-mesh:
+The direct stage (:mod:`bip_opt.warmstart`) solves the penalized problem at the
+paper's level over polynomial motions, on the mesh the indirect stage uses, and
+gives states and estimated costates.  The homotopy plan (docs/ocp.md) is then a list
+of immutable stages (:class:`bip_opt.pmp.StageParams`), each a sparse-Newton solve of
+the maximum-principle BVP warm-started from the previous stage on the same mesh:
 
-1. ``free``: the extremal with the reaction rows of the pointwise QP relaxed and no
-   state penalty, from the direct warm start's states and estimated costates;
-2. ``contact``: the same with the unilateral, non-sliding reaction rows enforced;
-3. ``track``: a tracking term 1/2 kappa |x - x_ws(t)|^2_W pulls the extremal towards
-   the direct solution (kappa increasing), which clears the foot curve and respects
-   the joint ranges;
-4. ``penalty``: the state penalties switched on at the first level, then kappa
-   lowered to zero, leaving the true penalized problem;
-5. ``level``: the penalty factors r_S = r_h raised through the configured levels.
+1. ``track``: the penalized problem (r_S = r_h = the paper's level) with a tracking
+   term 1/2 kappa |x - x_ws(t)|^2_W that holds the extremal near the direct solution,
+   kappa = 1;
+2. ``untrack``: kappa lowered to 0, leaving the true penalized problem;
+3. ``closure`` (double support): the closure factor r_h alone raised through the
+   configured levels.
 
-A stage that fails stops the plan; the phase is then reported as not converged,
-with the last converged stage kept for inspection.
+The continuation adapts its step: when a stage fails, a stage between it and the
+last converged one is inserted (from the warm start: ten times more tracking), up to
+MAX_INSERTED_STAGES times.  A stage that still fails stops the plan; the phase is
+then reported as not converged, with the last converged stage kept for inspection.
 """
 
 from __future__ import annotations
 
+import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from ..bvp import solve_bvp_newton
-from ..constraints import BellCurve
+from ..bvp import solve_collocation
 from ..model import BipModel
-from ..ocp import PhaseBVP, Subphase, clearance_curves
-from .. import warmstart as ws_mod
+from ..planar import PlanarChain
+from ..pmp import PhaseProblem, Piece, PieceSpec, StageParams, Tracking, phase_mesh
+from ..warmstart import warm_start
 from .transitions import TransitionState
 
-TRACK_KAPPAS_UP = (1e-4, 1e-3, 1e-2, 0.1, 1.0)
+TRACK_KAPPA_START = 1.0
+TRACK_KAPPA_MAX = 1e3
 TRACK_KAPPAS_DOWN = (0.3, 0.1, 0.03, 0.01, 1e-3, 0.0)
+NEWTON_MAX_ITER = 25
+MAX_INSERTED_STAGES = 8
 #: tracking weights: 1 / (0.01 rad)^2 on angles, 1 / (1 N m s)^2 on momenta
 TRACK_ANGLE_UNIT = 0.01
 TRACK_MOMENTUM_UNIT = 1.0
@@ -71,23 +76,24 @@ class Stage:
     seconds: float
     message: str
     max_closure_residual_m: float | None = None
+    residual_history: list = field(default_factory=list)
 
 
-def max_closure(pieces, Y) -> float | None:
+def max_closure(pieces, breaks, t, Y) -> float | None:
     """Largest closure residual (m; the foot angle as the tip's displacement) over the mesh."""
     worst = None
-    ny1 = pieces[0][0].ny
-    for k, (sp, _) in enumerate(pieces):
-        if sp.closure is None:
+    k_of = np.clip(np.searchsorted(breaks, t, side="right") - 1, 0, len(pieces) - 1)
+    for k, piece in enumerate(pieces):
+        if not piece.nh:
             continue
-        cd = sp.closure.create_data()
-        for j in range(Y.shape[1]):
-            C = sp.closure.calc(cd, Y[k * ny1:k * ny1 + sp.n, j])
-            c = np.abs(C[:2]).max()
-            if sp.closure.nh == 3:
-                c = max(c, abs(C[2]) * sp.bip.foot.sole_length)
-            worst = c if worst is None else max(worst, c)
-    return None if worst is None else float(worst)
+        sel = (t >= breaks[k] - 1e-12) & (t <= breaks[k + 1] + 1e-12)
+        C, _ = piece.closure(Y[: piece.n, sel].T)
+        c = np.abs(C[:, :2]).max(axis=1)
+        if piece.nh == 3:
+            c = np.maximum(c, np.abs(C[:, 2]) * piece.ell)
+        worst = float(c.max()) if worst is None else max(worst, float(c.max()))
+    del k_of
+    return worst
 
 
 @dataclass
@@ -102,13 +108,20 @@ class PhaseResult:
     message : str
     stages : list of Stage
     t : ndarray, shape (m,)
-        Mesh times (s, absolute).
+        Times (s, absolute in the sequence) of the nodes of each piece in turn (a
+        switch node appears once per piece, with that piece's one-sided values).
     y : ndarray, shape (m, 4 nq)
-        (x, w) at the mesh nodes of the last converged stage.
-    pieces : list of (Subphase, duration)
+        (x, w) at those nodes, from the last converged stage.
     piece_index : ndarray of int, shape (m,)
+    pieces : list of Piece
+    breaks : ndarray
+        Piece boundaries (s, phase time).
+    params : StageParams
+        The last converged stage.
     warm_cost : float
         J of the direct warm start.
+    warm_objective : float
+        The direct problem's objective (J + state penalties + control-set violations).
     """
 
     spec: PhaseSpec
@@ -118,123 +131,168 @@ class PhaseResult:
     stages: list
     t: np.ndarray
     y: np.ndarray
-    pieces: list
     piece_index: np.ndarray
+    pieces: list
+    breaks: np.ndarray
+    params: StageParams
     warm_cost: float
+    warm_objective: float
     warm_seconds: float
-    r_S: float
-    r_h: float
     seconds: float
 
+    @property
+    def r_S(self) -> float:
+        return self.params.r_S
 
-def make_pieces(bip: BipModel, cfg: dict, spec: PhaseSpec):
+    @property
+    def r_h(self) -> float:
+        return self.params.r_h
+
+
+def piece_spec(bip: BipModel, cfg: dict, kind: str, nh: int = 0, heel_x: float = 0.0, curve=None) -> PieceSpec:
+    """The numbers of one piece, read from the configuration."""
+    g, lim, w = cfg["gait"], cfg["limits"], cfg["weights"]
+    h = cfg["clearance"]["height_m"]
+    curves = ((float(curve[0]), float(curve[1]), h),) if (kind == "ssp" and curve is not None and h > 0) else ()
+    points = ("A6", "B6") + (("M6",) if cfg["clearance"]["mid_sole"] else ()) if curves else ()
+    return PieceSpec(
+        kind=kind, nh=nh, heel_x=heel_x, D_tau=w["D_tau"], D_lambda=w["D_lambda"],
+        friction=g["friction_coefficient"], n_min=g["min_normal_force_N"], torque_max=lim["torque_Nm"],
+        rear_knee_max=math.radians(lim["rear_knee_max_deg"]),
+        front_knee_min=math.radians(lim["front_knee_min_deg"]),
+        joint_unit=math.radians(w["joint_unit_deg"]), clearance_unit=1e-3 * w["clearance_unit_mm"],
+        closure_unit=1e-3 * w["closure_unit_mm"], curves=curves, points=points,
+    )
+
+
+def make_pieces(bip: BipModel, cfg: dict, spec: PhaseSpec, chain: PlanarChain | None = None):
+    """(pieces, breaks) of a phase: the single support, or heel rocker then foot flat."""
+    chain = chain or PlanarChain(bip)
     if spec.kind == "ssp":
-        h = cfg["clearance"]["height_m"]
-        curves = [BellCurve(spec.curve[0], spec.curve[1], h)] if (spec.curve and h > 0) else clearance_curves(cfg, bip)
-        sp = Subphase(bip, "ssp", cfg, curves=curves, name=spec.name)
-        return [(sp, spec.duration)]
-    heel = Subphase(bip, "dsp", cfg, nh=2, heel_x=spec.heel_x, name=spec.name + ":heel")
-    flat = Subphase(bip, "dsp", cfg, nh=3, heel_x=spec.heel_x, name=spec.name + ":flat")
-    return [(heel, spec.heel_rocker), (flat, spec.duration - spec.heel_rocker)]
+        L = cfg["gait"]["step_length_m"]
+        curve = spec.curve or (-L, L - bip.foot.sole_length)
+        return [Piece(bip, chain, piece_spec(bip, cfg, "ssp", curve=curve))], np.array([0.0, spec.duration])
+    pieces = [Piece(bip, chain, piece_spec(bip, cfg, "dsp", nh, spec.heel_x)) for nh in (2, 3)]
+    return pieces, np.array([0.0, spec.heel_rocker, spec.duration])
 
 
-def _warm_start(bip, cfg, spec, pieces, r, n_nodes):
-    if spec.kind == "ssp":
-        w = ws_mod.ssp_warm_start(pieces[0][0], spec.start, spec.end, spec.duration, r_S=r, n_out=n_nodes)
-        return [w]
-    return list(ws_mod.dsp_warm_start(pieces[0][0], pieces[1][0], bip, spec.start, spec.end,
-                                      spec.duration, spec.heel_rocker, spec.heel_x, r_S=r, n_out=n_nodes))
+def homotopy_plan(kind: str, solver: dict, tracking: Tracking) -> list:
+    """The stages of :func:`solve_phase` (module docstring), as immutable StageParams.
+
+    The penalized problem itself (r_S = r_h = ``solver["paper_level"]``) from the first
+    stage, with the tracking term at kappa = 1, then kappa down to 0, then (double
+    support) the closure factor alone up through ``solver["closure_levels"]``.
+    """
+    r = solver["paper_level"]
+    plan = [StageParams("track", r, r, TRACK_KAPPA_START, tracking=tracking)]
+    plan += [StageParams("untrack", r, r, k, tracking=tracking if k > 0 else None) for k in TRACK_KAPPAS_DOWN]
+    if kind == "dsp":
+        plan += [StageParams("closure", r, r_h) for r_h in solver["closure_levels"] if r_h > r]
+    return plan
 
 
-def solve_phase(bip: BipModel, cfg: dict, spec: PhaseSpec, progress=None) -> PhaseResult:
+def intermediate_stage(prev: StageParams | None, failed: StageParams) -> StageParams | None:
+    """A stage between the last converged one and one that failed (adaptive continuation).
+
+    From the warm start (``prev`` None) the tracking is made ten times stronger (up to
+    kappa = TRACK_KAPPA_MAX); between two stages the parameter that changed (kappa or
+    r_h) is interpolated geometrically (kappa -> 0 goes through kappa_prev / 10).
+    None when no smaller step exists.
+    """
+    if prev is None:
+        if failed.kappa <= 0 or failed.kappa * 10 > TRACK_KAPPA_MAX:
+            return None
+        return replace(failed, kappa=failed.kappa * 10)
+    if failed.kappa != prev.kappa:
+        k = prev.kappa / 10 if failed.kappa == 0 else math.sqrt(prev.kappa * failed.kappa)
+        if not (min(prev.kappa, failed.kappa) < k < max(prev.kappa, failed.kappa)) or abs(k - prev.kappa) < 1e-3 * prev.kappa:
+            return None
+        return replace(failed, kappa=k, tracking=failed.tracking or prev.tracking)
+    if failed.r_h != prev.r_h and prev.r_h > 0:
+        r = math.sqrt(prev.r_h * failed.r_h)
+        if abs(r / prev.r_h - 1) < 0.05:
+            return None
+        return replace(failed, r_h=r)
+    return None
+
+
+def solve_phase(bip: BipModel, cfg: dict, spec: PhaseSpec, progress=None, chain=None) -> PhaseResult:
     """Solve one phase by the homotopy plan of the module docstring."""
     t_start = time.perf_counter()
     say = progress or (lambda msg: None)
     solver = cfg["solver"]
-    levels = list(solver["penalty_levels"])
     paper = solver["paper_level"]
-    n_nodes = solver["nodes"]
-    pieces = make_pieces(bip, cfg, spec)
+    pieces, breaks = make_pieces(bip, cfg, spec, chain)
+    t, switch = phase_mesh(breaks, solver["nodes"])
     say(f"{spec.name}: direct warm start")
-    warms = _warm_start(bip, cfg, spec, pieces, paper, n_nodes)
-    warm_cost = sum(w.cost for w in warms)
-    warm_seconds = warms[0].seconds  # the DSP pieces share one direct solve and its time
-    say(f"{spec.name}: warm start J = {warm_cost:.1f} in {warm_seconds:.1f} s")
-    x0 = spec.start.phase_x(pieces[0][0].dyn)
-    x1 = spec.end.phase_x(pieces[-1][0].dyn)
-    prob = PhaseBVP(pieces, x0, x1)
-    s = np.linspace(0.0, 1.0, n_nodes)
-    Y = np.concatenate([np.concatenate([w.x, w.w], axis=1).T for w in warms], axis=0)
-    refs = []
-    for w, (_, T) in zip(warms, pieces):
-        spl = CubicSpline(w.t / T - w.t[0] / T, w.x)
-        refs.append(lambda ss, spl=spl: spl(ss).T)
-    nq = pieces[0][0].n
-    prob.set_tracking(refs, np.concatenate([np.full(nq, TRACK_ANGLE_UNIT**-2),
-                                            np.full(nq, TRACK_MOMENTUM_UNIT**-2)]))
-    saved_rows = [(sp.E_lo.copy(), sp.E_hi.copy()) for sp, _ in pieces]
-    r_first = levels[0]
-    r_h_fixed = paper if spec.kind == "dsp" else 0.0
-    plan = [("free", 0.0, r_h_fixed, 0.0), ("contact", 0.0, r_h_fixed, 0.0)]
-    plan += [("track", 0.0, r_h_fixed, k) for k in TRACK_KAPPAS_UP]
-    plan += [("penalty", r_first, max(r_first, r_h_fixed), TRACK_KAPPAS_UP[-1])]
-    plan += [("untrack", r_first, max(r_first, r_h_fixed), k) for k in TRACK_KAPPAS_DOWN]
-    plan += [("level", r, max(r, r_h_fixed), 0.0) for r in levels[1:] if r > r_first]
-    if spec.kind == "dsp":
-        # beyond the paper's level only the closure factor grows (toward 0.01 mm)
-        plan += [("closure", levels[-1], r, 0.0) for r in solver["closure_levels"] if r > levels[-1]]
+    ws = warm_start(bip, pieces, breaks, t, spec.start, spec.end, paper, heel_x=spec.heel_x)
+    say(f"{spec.name}: warm start J = {ws.cost:.1f} in {ws.seconds:.1f} s"
+        + (f" (largest control-set violation {ws.max_violation:.3g})" if ws.max_violation > 1e-6 else ""))
+    x0 = spec.start.phase_x(_dynamics(bip, spec.kind))
+    x1 = spec.end.phase_x(_dynamics(bip, spec.kind))
+    Y = np.concatenate([ws.x, ws.w], axis=1).T
+    nq = pieces[0].n
+    ref = CubicSpline(t, ws.x, axis=0)
+    tracking = Tracking(ref, np.concatenate([np.full(nq, TRACK_ANGLE_UNIT**-2),
+                                             np.full(nq, TRACK_MOMENTUM_UNIT**-2)]))
+    todo = homotopy_plan(spec.kind, solver, tracking)
+    problem = PhaseProblem(pieces, breaks, x0, x1, todo[0])
     stages = []
-    ok_s, ok_Y, ok_r = s, Y, (0.0, 0.0)
+    ok_t, ok_Y, ok_params = t, Y, None
     paper_ok = False
     message = "converged"
     success = True
-    for label, r_S, r_h, kappa in plan:
-        for (sp, _), (lo, hi) in zip(pieces, saved_rows):
-            if label == "free":
-                sp.E_lo[:], sp.E_hi[:] = -np.inf, np.inf
-            else:
-                sp.E_lo[:], sp.E_hi[:] = lo, hi
-        prob.r_S, prob.r_h, prob.kappa = r_S, r_h, kappa
-        res = solve_bvp_newton(prob.fun, prob.jac, prob.bc, prob.bc_jac, ok_s, ok_Y,
-                               tol=solver["tol"], max_iter=25)
-        closure = max_closure(pieces, res.y) if res.success else None
-        stages.append(Stage(label, r_S, r_h, kappa, res.success, res.niter, res.n_nodes,
-                            res.max_residual, res.seconds, res.message, closure))
+    fixed = t[switch] if switch.size else None
+    inserted = 0
+    while todo:
+        params = todo.pop(0)
+        res = solve_collocation(problem.with_params(params), ok_t, ok_Y, tol=solver["tol"],
+                                max_iter=NEWTON_MAX_ITER, fixed_nodes=fixed)
+        closure = max_closure(pieces, breaks, res.t, res.y) if res.success else None
+        stages.append(Stage(params.label, params.r_S, params.r_h, params.kappa, res.success, res.niter,
+                            res.n_nodes, res.max_residual, res.seconds, res.message, closure,
+                            [float(r) for r in res.residual_history]))
         extra = f", closure {1e3 * closure:.3f} mm" if closure is not None else ""
-        say(f"{spec.name}: {label:8s} r_S={r_S:<8g} r_h={r_h:<8g} kappa={kappa:<7g} "
-            f"{'ok' if res.success else 'FAILED'} in {res.niter} Newton steps, "
+        say(f"{spec.name}: {params.label:8s} r_S={params.r_S:<8g} r_h={params.r_h:<8g} "
+            f"kappa={params.kappa:<7g} {'ok' if res.success else 'FAILED'} in {res.niter} Newton steps, "
             f"defect {res.max_residual:.1e}{extra}, {res.seconds:.1f} s")
-        if not res.success and label == "free":
-            # the relaxed extremal is only a stepping stone: try the contact stage directly
-            say(f"{spec.name}: free stage failed; trying the contact stage from the warm start")
-            continue
         if not res.success:
+            between = intermediate_stage(ok_params, params) if inserted < MAX_INSERTED_STAGES else None
+            if between is not None:
+                inserted += 1
+                say(f"{spec.name}: smaller continuation step: kappa={between.kappa:g}, r_h={between.r_h:g}")
+                todo[:0] = [between, params]
+                continue
             success = False
-            message = f"stage {label} (r_S={r_S:g}, r_h={r_h:g}, kappa={kappa:g}) did not converge: {res.message}"
+            message = (f"stage {params.label} (r_S={params.r_S:g}, r_h={params.r_h:g}, "
+                       f"kappa={params.kappa:g}) did not converge: {res.message}")
             break
-        ok_s, ok_Y, ok_r = res.t, res.y, (r_S, r_h)
-        if kappa == 0.0 and label in ("untrack", "level", "closure") and r_S >= paper:
+        ok_t, ok_Y, ok_params = res.t, res.y, params
+        if params.kappa == 0.0 and params.r_S >= paper:
             paper_ok = True
-    for (sp, _), (lo, hi) in zip(pieces, saved_rows):
-        sp.E_lo[:], sp.E_hi[:] = lo, hi
-    prob.kappa = 0.0
     if success and not paper_ok:
         success = False
         message = "the plan ended below the paper's penalty level"
-    t_abs, Yn, idx = _unstack(spec, pieces, ok_s, ok_Y)
-    out = PhaseResult(spec, success, paper_ok, message, stages, t_abs, Yn, pieces, idx, warm_cost,
-                      warm_seconds, ok_r[0], ok_r[1], time.perf_counter() - t_start)
-    return out
+    if ok_params is None:  # nothing converged: report the warm start
+        ok_params = replace(todo[0] if todo else params, kappa=0.0, tracking=None)
+    t_abs, Yn, idx = _unstack(spec, breaks, ok_t, ok_Y)
+    return PhaseResult(spec, success, paper_ok, message, stages, t_abs, Yn, idx, pieces, breaks, ok_params,
+                       ws.cost, ws.objective, ws.seconds, time.perf_counter() - t_start)
 
 
-def _unstack(spec, pieces, s, Y):
-    """Absolute times and per-node (x, w) of the stacked pieces (the switch node once per piece)."""
-    ny1 = pieces[0][0].ny
+def _dynamics(bip, kind):
+    from ..constraints import Closure
+    from ..dynamics import HamiltonianDynamics
+
+    return HamiltonianDynamics(bip, kind, Closure(bip, 0.0, 3) if kind == "dsp" else None)
+
+
+def _unstack(spec, breaks, t, Y):
+    """Absolute times and per-node (x, w), each piece's nodes in turn (a switch node once per piece)."""
     ts, ys, idx = [], [], []
-    t0 = spec.t0
-    for k, (_, T) in enumerate(pieces):
-        ts.append(t0 + s * T)
-        ys.append(Y[k * ny1:(k + 1) * ny1].T)
-        idx.append(np.full(s.size, k))
-        t0 += T
+    for k in range(len(breaks) - 1):
+        sel = np.flatnonzero((t >= breaks[k] - 1e-12) & (t <= breaks[k + 1] + 1e-12))
+        ts.append(spec.t0 + t[sel])
+        ys.append(Y[:, sel].T)
+        idx.append(np.full(sel.size, k))
     return np.concatenate(ts), np.concatenate(ys), np.concatenate(idx)

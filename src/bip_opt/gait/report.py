@@ -6,63 +6,110 @@ assumed.  docs/ocp.md explains each check.
 
 from __future__ import annotations
 
+import math
 
 import numpy as np
 from scipy.integrate import solve_ivp
 
 from ..constraints import contact_forces_from_lambda, energy
+from ..control import QPResult, kkt_residual
 from ..io import write_phase
 from ..model import BipModel
 from .phase import PhaseResult
 from .transitions import point_velocity, TransitionState
 
 
-def _node_outputs(res: PhaseResult):
-    outs = []
-    ny1 = res.pieces[0][0].ny
-    for j in range(res.t.size):
-        sp, _ = res.pieces[res.piece_index[j]]
-        outs.append(sp.node(res.y[j, :ny1], res.r_S, res.r_h, out=True)[1])
-    return outs
+def node_outputs(res: PhaseResult):
+    """Per node of the result: NodeEval fields (u, reactions, penalty, multipliers) and
+    the scaled KKT residual of its pointwise QP, one piece at a time (a switch node is
+    evaluated one-sidedly, as the collocation scheme sees it)."""
+    out = {"u": np.zeros((res.t.size, 9)), "reactions": np.zeros((res.t.size, 3)),
+           "penalty": np.zeros(res.t.size), "slack": np.zeros(res.t.size), "kkt": np.zeros(res.t.size),
+           "hamiltonian": np.zeros(res.t.size)}
+    for k, piece in enumerate(res.pieces):
+        sel = np.flatnonzero(res.piece_index == k)
+        tt = res.t[sel] - res.spec.t0
+        if k + 1 < len(res.pieces):
+            tt[-1] = np.nextafter(tt[-1], -np.inf)
+        ev = piece.evaluate(tt, res.y[sel], res.params)
+        out["u"][sel, : piece.nu] = ev.u
+        out["reactions"][sel, : piece.nr] = ev.reactions
+        out["penalty"][sel] = ev.penalty
+        out["hamiltonian"][sel] = ev.hamiltonian
+        out["slack"][sel] = ev.slack.max(axis=1, initial=0.0)
+        g, G, lo, hi = piece.qp_problem(res.y[sel], res.params)
+        z = np.concatenate([ev.u, ev.slack], axis=1)
+        for j in range(sel.size):
+            sol = QPResult(z[j], ev.z_rows[j], ev.z_box[j], 0, None)
+            out["kkt"][sel[j]] = kkt_residual(piece.Dz, g[j], G[j], lo[j], hi[j], piece.z_lo, piece.z_hi, sol)
+    return out
+
+
+def _pinocchio_reactions(bip, res: PhaseResult, U, lam):
+    """Rear/stance reactions recomputed with Pinocchio (ABA, RNEA, centre of mass): an
+    independent check of the closed forms the solver uses."""
+    from ..constraints import Closure, ReactionMap
+    from ..dynamics import HamiltonianDynamics
+
+    kind = res.spec.kind
+    n = res.pieces[0].n
+    out = np.zeros((res.t.size, 3))
+    for k, piece in enumerate(res.pieces):
+        closure = Closure(bip, piece.spec.heel_x, piece.nh) if kind == "dsp" else None
+        dyn = HamiltonianDynamics(bip, kind, closure)
+        rm = ReactionMap(dyn)
+        dd, rd = dyn.create_data(), rm.create_data()
+        for j in np.flatnonzero(res.piece_index == k):
+            r0, R = rm.calc(rd, dd, res.y[j, : 2 * n])
+            u = np.concatenate([U[j], lam[j, : piece.nh]])
+            out[j, : rm.nr] = r0 + R @ u
+    return out
 
 
 def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
-    """(summary entry, phase arrays) of a phase result."""
+    """(summary entry, phase arrays) of a phase result.
+
+    The controls and multipliers come from the solver's pointwise QPs; every checked
+    quantity (reactions, closure, joint ranges, clearance, rates, heel-touch speed,
+    forward simulation) is recomputed here with Pinocchio's algorithms.
+    """
     spec = res.spec
     kind = spec.kind
-    n = res.pieces[0][0].n
+    n = res.pieces[0].n
     nx = 2 * n
     t = res.t
     X = res.y[:, :nx]
     W = res.y[:, nx:]
-    outs = _node_outputs(res)
-    U = np.array([o.u[:6] for o in outs])
-    lam = np.zeros((t.size, 3))
-    for j, o in enumerate(outs):
-        lam[j, : o.u.size - 6] = o.u[6:]
+    outs = node_outputs(res)
+    U = outs["u"][:, :6]
+    lam = outs["u"][:, 6:9]
     D_tau = cfg["weights"]["D_tau"]
     D_lam = cfg["weights"]["D_lambda"]
     dens = D_tau * (U * U).sum(1) + D_lam * (lam * lam).sum(1)
-    J = 0.5 * float(np.trapezoid(dens, t))
-    pen = np.array([o.penalty for o in outs])
-    J_aug = J + float(np.trapezoid(pen, t))
+    J = _integral(res, dens) / 2
+    J_state = J + _integral(res, _state_penalty(res, outs))
+    J_aug = J + _integral(res, outs["penalty"])
     theta = np.array([bip.theta7(kind, x[:n]) for x in X])
+    dyn = {k: _dyn(bip, kind, piece) for k, piece in enumerate(res.pieces)}
     qdot = np.zeros((t.size, n))
     for j in range(t.size):
-        sp, _ = res.pieces[res.piece_index[j]]
-        qdot[j] = sp.dyn.calc(sp.ddata, X[j], np.concatenate([U[j], lam[j, : sp.nu - 6]]))[:n]
+        d, data = dyn[res.piece_index[j]]
+        nh = res.pieces[res.piece_index[j]].nh
+        qdot[j] = d.calc(data, X[j], np.concatenate([U[j], lam[j, :nh]]))[:n]
     theta_dot = np.array([bip.theta7(kind, v) if kind == "dsp" else np.concatenate([[0.0], v]) for v in qdot])
     rel_rates = np.array([bip.dsp.phidot_from_thetadot(v)[1:] for v in theta_dot])
     E = energy(t, rel_rates, U)
     ell = bip.foot.sole_length
+    rear_pin = _pinocchio_reactions(bip, res, U, lam)
     rear = np.zeros((t.size, 3))
     front = np.zeros((t.size, 3))
-    for j, o in enumerate(outs):
-        if kind == "ssp":
-            rear[j] = o.reactions
-        else:
-            rear[j] = (o.reactions[0], 0.0, o.reactions[1])
-            front[j] = contact_forces_from_lambda(lam[j], ell)
+    if kind == "ssp":
+        rear[:] = rear_pin
+    else:
+        rear[:, 0], rear[:, 2] = rear_pin[:, 0], rear_pin[:, 1]
+        front[:] = contact_forces_from_lambda(lam, ell)
+    nr = res.pieces[0].nr
+    reaction_check = float(np.abs(outs["reactions"][:, :nr] - rear_pin[:, :nr]).max())
     # contact checks
     f = cfg["gait"]["friction_coefficient"]
     if kind == "ssp":
@@ -74,28 +121,29 @@ def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
                  "N_B6": float(front[in_flat, 2].min()) if in_flat.any() else None}
         ratio = {"rear": float((np.abs(rear[:, 0]) / rear[:, 2]).max()),
                  "front": float((np.abs(front[:, 0]) / (front[:, 1] + front[:, 2])).max())}
-    slack = max(o.slack for o in outs)
+    slack = float(outs["slack"].max())
     # state constraints
-    jv, cv, closure = 0.0, 0.0, 0.0
-    for j in range(t.size):
-        sp, _ = res.pieces[res.piece_index[j]]
-        q = X[j, :n]
-        jv = max(jv, float(sp.pen.joint_violation(q).max()))
-        if sp.pen.points:
-            cv = max(cv, float(sp.pen.clearance_violation(sp.pdata, q)[0].max()))
-        if sp.closure is not None:
-            C = sp.closure.calc(sp.closure.create_data(), q)
-            closure = max(closure, float(np.abs(C[:2]).max()))
-            if sp.closure.nh == 3:
-                closure = max(closure, float(abs(C[2]) * ell))
-    ny1 = res.pieces[0][0].ny
-    kkt = max(res.pieces[res.piece_index[j]][0].kkt_residual(X[j], res.y[j, nx:ny1]) for j in range(t.size))
+    jv = _joint_violation(bip, cfg, theta)
+    cv = _clearance_violation(bip, cfg, res, theta) if kind == "ssp" else None
+    closure = 0.0
+    if kind == "dsp":
+        from ..constraints import Closure
+
+        for k, piece in enumerate(res.pieces):
+            cl = Closure(bip, piece.spec.heel_x, piece.nh)
+            cd = cl.create_data()
+            for j in np.flatnonzero(res.piece_index == k):
+                C = cl.calc(cd, X[j, :n])
+                closure = max(closure, float(np.abs(C[:2]).max()))
+                if piece.nh == 3:
+                    closure = max(closure, float(abs(C[2]) * ell))
+    kkt = float(outs["kkt"].max())
     # impact at heel-touch: velocity of the front foot's heel and tip at the end of SSP
     impact = None
     end_state = TransitionState("end", theta[-1], theta_dot[-1])
     if kind == "ssp":
         impact = float(max(np.linalg.norm(point_velocity(bip, end_state, p)) for p in ("A6", "B6")))
-    drift = _forward_drift(res, U, lam)
+    drift = _forward_drift(res, U, lam, dyn)
     q_start = bip.dsp.phi_from_theta(theta[0])
     q_end = bip.dsp.phi_from_theta(theta[-1])
     entry = {
@@ -107,23 +155,26 @@ def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
         "paper_level_converged": bool(res.paper_level_converged),
         "message": res.message,
         "newton_iterations": int(sum(s.niter for s in res.stages)),
-        "mesh_nodes": int(t.size),
+        "mesh_nodes": int(np.unique(t).size),
         "max_bvp_residual": float(res.stages[-1].max_residual) if res.stages else None,
         "stages": [s.__dict__ for s in res.stages],
         "cost": J,
         "augmented_cost": J_aug,
+        "cost_with_state_penalties": J_state,
         "warm_start_cost": float(res.warm_cost),
+        "warm_start_objective": float(res.warm_objective),
         "energy_J": E,
         "max_closure_residual_m": closure if kind == "dsp" else None,
         "min_normal_force_N": min_N,
         "max_tangential_ratio": ratio,
         "friction_coefficient": f,
-        "max_elastic_slack_N": float(slack),
+        "max_elastic_slack_N": slack,
+        "max_reaction_crosscheck_N": reaction_check,
         "max_abs_torque_Nm": np.abs(U).max(0).tolist(),
         "max_joint_limit_violation_rad": max(jv, 0.0),
         "max_clearance_violation_m": max(cv, 0.0) if kind == "ssp" else None,
         "max_impact_velocity_m_s": impact,
-        "max_hamiltonian_kkt_residual": float(kkt),
+        "max_hamiltonian_kkt_residual": kkt,
         "forward_sim_drift": drift,
         "x_start": np.concatenate([theta[0], theta_dot[0]]).tolist(),
         "x_end": np.concatenate([theta[-1], theta_dot[-1]]).tolist(),
@@ -149,22 +200,82 @@ def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
     return entry, arrays
 
 
-def _forward_drift(res: PhaseResult, U, lam) -> dict:
+def _integral(res: PhaseResult, values) -> float:
+    """Trapezoidal integral over each piece's nodes (one-sided values at a switch)."""
+    return float(sum(np.trapezoid(values[res.piece_index == k], res.t[res.piece_index == k])
+                     for k in range(len(res.pieces))))
+
+
+def _state_penalty(res: PhaseResult, outs) -> np.ndarray:
+    """r_S psi_S at the nodes (the closure term left out)."""
+    from dataclasses import replace
+
+    vals = np.zeros(res.t.size)
+    params = replace(res.params, r_h=0.0)
+    for k, piece in enumerate(res.pieces):
+        sel = np.flatnonzero(res.piece_index == k)
+        kin = piece.kinematics(res.y[sel, : piece.n])
+        for factor, v, _ in piece.penalty_terms(kin, params.r_S, 0.0):
+            vals[sel] += 0.5 * factor * (v * v).sum(axis=1)
+    del outs
+    return vals
+
+
+def _dyn(bip, kind, piece):
+    from ..constraints import Closure
+    from ..dynamics import HamiltonianDynamics
+
+    d = HamiltonianDynamics(bip, kind, Closure(bip, piece.spec.heel_x, piece.nh) if kind == "dsp" else None)
+    return d, d.create_data()
+
+
+def _joint_violation(bip, cfg, theta) -> float:
+    """Largest excess over the joint ranges (25) (rad), from Pinocchio's joint angles."""
+    lim = cfg["limits"]
+    phi = np.array([bip.relative_angles(th) for th in theta])  # ankle, knee, hip, hip, knee, ankle
+    knee_r, knee_f, ankle_f = phi[:, 1], phi[:, 4], phi[:, 5]
+    over = [
+        -knee_r, knee_r - math.radians(lim["rear_knee_max_deg"]),
+        math.radians(lim["front_knee_min_deg"]) - knee_f, knee_f,
+        -bip.foot.gamma - ankle_f, ankle_f,
+    ]
+    return float(np.max(over))
+
+
+def _clearance_violation(bip, cfg, res: PhaseResult, theta) -> float:
+    """Largest depth (m) of a swing-foot point under the clearance curve, from Pinocchio frames."""
+    piece = res.pieces[0]
+    worst = -np.inf
+    names = piece.points or ()
+    for th in theta:
+        pos = bip.frame_positions(th, names)
+        for name in names:
+            X, Y = pos[name]
+            for a, b, h in piece.curves:
+                if a < X < b:
+                    s = (X - a) * (b - X) / (0.5 * (b - a)) ** 2
+                    worst = max(worst, h * s * s - Y)
+                else:
+                    worst = max(worst, -Y)
+    return float(worst) if np.isfinite(worst) else 0.0
+
+
+def _forward_drift(res: PhaseResult, U, lam, dyn) -> dict:
     """Integrate xdot = F(x, u(t)) with u linear between mesh nodes (RK45, rtol 1e-9)
     from the BVP's initial state; max deviation of the angles from the BVP solution."""
     out = {"integrator": "RK45 rtol=1e-9 atol=1e-9, u piecewise linear between mesh nodes"}
-    n = res.pieces[0][0].n
+    n = res.pieces[0].n
     worst = 0.0
-    for k, (sp, _) in enumerate(res.pieces):
+    for k, piece in enumerate(res.pieces):
         sel = res.piece_index == k
         t = res.t[sel]
-        u = np.concatenate([U[sel], lam[sel][:, : sp.nu - 6]], axis=1)
+        u = np.concatenate([U[sel], lam[sel][:, : piece.nh]], axis=1)
         x0 = res.y[sel][0, : 2 * n]
-        dd = sp.dyn.create_data()
+        d, dd = dyn[k]
 
-        def rhs(tt, x):
+        def rhs(tt, x, d=d, dd=dd, t=t, u=u):
             uu = np.array([np.interp(tt, t, u[:, i]) for i in range(u.shape[1])])
-            return sp.dyn.calc(dd, x, uu).copy()
+            return d.calc(dd, x, uu).copy()
 
         sol = solve_ivp(rhs, (t[0], t[-1]), x0, t_eval=t, rtol=1e-9, atol=1e-9)
         if not sol.success:

@@ -1,0 +1,717 @@
+"""The maximum-principle system of a phase piece, batched over mesh nodes, with its
+exact Jacobian (Sections 5-6; docs/ocp.md, docs/dynamics.md).
+
+A phase is made of smooth pieces: the single support, or the double support's heel
+rocker [t^t, t^t + eps] (closure C1, C2, contact (32)) and foot-flat part (C1..C3,
+contact (33)).  At a node with state x = (q, p) and costate w = (w_q, w_p):
+
+* the control maximizes H = w^T F(x, u) - L(x, u) over the admissible set: the
+  pointwise QP  min 1/2 u^T D u - (B*^T w_p)^T u  over the torque box (28), the
+  front-foot polytope (32)-(33) and the rear/stance-foot reactions
+  r(x, u) = r0(x) + R(x) u kept unilateral (N >= N_min) and non-sliding (|T| <= f N),
+  those rows elastic (exact L1 slack) so that the QP stays solvable at Newton trials;
+* xdot = F(x, u*), and the adjoint  wdot = -(dF/dx)^T w + dL/dx + (dr/dx)^T rho,
+  rho = E^T z the multipliers of the reaction rows (the mixed-constraint term).
+
+Everything is written once, in closed form (:mod:`bip_opt.planar`), for a batch of
+nodes at a time and with numpy operations only.  With the QP's active set held
+fixed, the node function is analytic in (x, w), so its complex-step derivative is
+the exact Jacobian (round-off only), second-order terms of H and the KKT
+sensitivity of u* and of the multipliers included.
+
+The node function is a pure function of (t, y) and the stage parameters: the QP is
+solved exactly (KKT solve on the optimal active set, verified); a cache of the last
+active set of each node only saves work, it cannot change a result.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .control import PointwiseQP, kkt_on_active_set, solve_qp_batch
+from .planar import PlanarChain, rot90
+
+INF = np.inf
+RHO_L1 = 1e6  # exact-penalty weight of the elastic reaction rows (per N)
+SLACK_QUADRATIC = 1e-6  # keeps the QP Hessian positive definite
+COMPLEX_STEP = 1e-30
+PDAS_STEPS = 6  # primal-dual active-set corrections before falling back to ProxSuite
+
+
+@dataclass(frozen=True)
+class Tracking:
+    """Homotopy term 1/2 kappa |x - x_ref(t)|^2_W added to L.
+
+    Attributes
+    ----------
+    x_ref : callable
+        t (s, shape (K,)) -> reference states, shape (K, nx).
+    W : ndarray, shape (nx,)
+        Weights (1 / unit^2).
+    """
+
+    x_ref: object
+    W: np.ndarray
+
+
+@dataclass(frozen=True)
+class StageParams:
+    """Parameters of one homotopy stage (immutable).
+
+    Attributes
+    ----------
+    label : str
+    r_S, r_h : float
+        Penalty factors of the state constraints and of the closure (eqs 38-39).
+    kappa : float
+        Weight of the tracking term (0: the true problem).
+    contact : bool
+        Whether the rear/stance-foot reaction rows are enforced.
+    contact_weight : float
+        Weight (per N) of the exact L1 penalty on their elastic slacks: above the
+        rows' multipliers the rows hold exactly; lower values let them give way
+        (a continuation from the free to the constrained problem).
+    tracking : Tracking, optional
+    """
+
+    label: str
+    r_S: float
+    r_h: float
+    kappa: float = 0.0
+    contact: bool = True
+    contact_weight: float = RHO_L1
+    tracking: Tracking | None = None
+
+
+@dataclass(frozen=True)
+class PieceSpec:
+    """The numbers one piece uses (SI units; angles in rad).
+
+    Attributes
+    ----------
+    kind : {"ssp", "dsp"}
+    nh : int
+        Closure size: 0 (single support), 2 (heel rocker), 3 (foot flat).
+    heel_x : float
+        Assigned abscissa of the front heel (m), double support.
+    D_tau, D_lambda : float
+        Weights of 1/2 int u^T D u.
+    friction, n_min : float
+        f and N_min (N) of the contact rows.
+    torque_max : float
+        N m.
+    rear_knee_max, front_knee_min : float
+        rad, eq. (25).
+    joint_unit, clearance_unit, closure_unit : float
+        Penalty units (rad, m, m).
+    curves : tuple of (a, b, h)
+        Clearance bell curves (m), single support.
+    points : tuple of str
+        Swing-foot points kept above the curves.
+    """
+
+    kind: str
+    nh: int = 0
+    heel_x: float = 0.0
+    D_tau: float = 1.0
+    D_lambda: float = 1.0
+    friction: float = 0.5
+    n_min: float = 5.0
+    torque_max: float = 250.0
+    rear_knee_max: float = math.radians(90.0)
+    front_knee_min: float = math.radians(-100.0)
+    joint_unit: float = math.radians(0.25)
+    clearance_unit: float = 1e-3
+    closure_unit: float = 1e-3
+    curves: tuple = ()
+    points: tuple = ()
+
+
+@dataclass
+class NodeEval:
+    """A batch of node evaluations.
+
+    Attributes
+    ----------
+    ydot : ndarray, shape (K, ny)
+        dy/dt (NaN rows where the pointwise QP could not be solved).
+    jac : ndarray, shape (K, ny, ny) or None
+        d ydot / dy (exact, for the active sets in ``act_row``/``act_box``).
+    u : ndarray, shape (K, nu)
+    slack : ndarray, shape (K, nE)
+        Elastic slack of the reaction rows (N); 0 at a true solution.
+    z_rows, z_box : ndarray
+        QP multipliers (ProxSuite convention, control.py).
+    reactions : ndarray, shape (K, nr)
+        Rear/stance reactions r(x, u*) (N).
+    penalty : ndarray, shape (K,)
+        r_S psi_S + r_h psi_h.
+    hamiltonian : ndarray, shape (K,)
+    act_row, act_box : ndarray of int8
+    failed : ndarray of bool, shape (K,)
+    """
+
+    ydot: np.ndarray
+    jac: np.ndarray | None
+    u: np.ndarray
+    slack: np.ndarray
+    z_rows: np.ndarray
+    z_box: np.ndarray
+    reactions: np.ndarray
+    penalty: np.ndarray
+    hamiltonian: np.ndarray
+    act_row: np.ndarray
+    act_box: np.ndarray
+    failed: np.ndarray = field(default=None)
+
+
+class Piece:
+    """One smooth piece of a phase: its model, control set and penalties (immutable).
+
+    Parameters
+    ----------
+    bip : BipModel
+    chain : PlanarChain
+    spec : PieceSpec
+    """
+
+    def __init__(self, bip, chain: PlanarChain, spec: PieceSpec):
+        self.bip = bip
+        self.chain = chain
+        self.spec = spec
+        self.kind = spec.kind
+        ph = bip.phase(spec.kind)
+        self.phase = ph
+        self.idx = ph.paper_index.copy()  # free paper angles
+        self.n = n = len(self.idx)
+        self.nx = 2 * n
+        self.ny = 4 * n
+        self.theta_fixed = np.zeros(7)
+        if spec.kind == "ssp":
+            if spec.nh:
+                raise ValueError("single support has no closure")
+            self.theta_fixed[0] = bip.theta1_flat
+        elif spec.nh not in (2, 3):
+            raise ValueError(f"double-support closure size must be 2 or 3, got {spec.nh}")
+        self.nh = spec.nh
+        self.nu = 6 + self.nh
+        self.B_act = np.array(ph.B)  # (n, 6), paper coordinates
+        ell = bip.foot.sole_length
+        self.ell = ell
+        self.theta6_flat = bip.theta6_flat
+        self.D = np.array([spec.D_tau] * 6 + [spec.D_lambda] * self.nh, dtype=float)
+        f, nmin = spec.friction, spec.n_min
+        box_lo = np.full(self.nu, -INF)
+        box_hi = np.full(self.nu, INF)
+        box_lo[:6], box_hi[:6] = -spec.torque_max, spec.torque_max
+        if spec.kind == "ssp":  # r = (T_AB1, N_A1, N_B1)
+            E = [[0, 1, 0], [0, 0, 1], [1, -f, -f], [-1, -f, -f]]
+            E_lo, E_hi = [nmin, nmin, -INF, -INF], [INF, INF, 0.0, 0.0]
+            self.reaction_names = ("T_AB1", "N_A1", "N_B1")
+        else:  # r = (T_B1, N_B1)
+            E = [[0, 1], [1, -f], [-1, -f]]
+            E_lo, E_hi = [nmin, -INF, -INF], [INF, 0.0, 0.0]
+            self.reaction_names = ("T_B1", "N_B1")
+        self.E = np.array(E, dtype=float)
+        self.E_lo, self.E_hi = np.array(E_lo), np.array(E_hi)
+        self.nE = nE = self.E.shape[0]
+        self.nr = self.E.shape[1]
+        A_c, lo_c, hi_c = [], [], []
+        if spec.kind == "dsp":  # front foot, eqs (32)-(33): u = (tau, lambda)
+            e = np.eye(self.nu)
+            A_c += [e[6] - f * e[7], -e[6] - f * e[7]]
+            lo_c += [-INF, -INF]
+            hi_c += [0.0, 0.0]
+            if self.nh == 2:
+                box_lo[7] = nmin  # N_A6 = lambda_2
+            else:
+                box_lo[8] = ell * nmin  # N_B6 = lambda_3 / l
+                A_c.append(e[7] - e[8] / ell)  # N_A6 = lambda_2 - lambda_3 / l
+                lo_c.append(nmin)
+                hi_c.append(INF)
+        self.A_c = np.array(A_c, dtype=float).reshape(-1, self.nu)
+        self.lo_c, self.hi_c = np.array(lo_c, dtype=float), np.array(hi_c, dtype=float)
+        self.box_lo, self.box_hi = box_lo, box_hi
+        # QP variables z = (u, s): slacks s >= 0 on the reaction rows, cost RHO_L1 s
+        self.nz = self.nu + nE
+        self.n_rows = nE + self.A_c.shape[0]
+        self.slack_sign = np.where(np.isfinite(self.E_lo), 1.0, -1.0)
+        self.Dz = np.concatenate([self.D, np.full(nE, SLACK_QUADRATIC)])
+        self.z_lo = np.concatenate([box_lo, np.zeros(nE)])
+        self.z_hi = np.concatenate([box_hi, np.full(nE, INF)])
+        # joint ranges (25): relative angle across joint j = row j + 1 of the DSP's S_inv
+        S_inv = bip.dsp.S_inv
+        rows = {1: (0.0, spec.rear_knee_max), 4: (spec.front_knee_min, 0.0), 5: (-bip.foot.gamma, 0.0)}
+        self.J_joint = np.array([S_inv[j + 1] for j in sorted(rows)])[:, self.idx]
+        self.J_joint_const = np.array([S_inv[j + 1] @ self.theta_fixed for j in sorted(rows)])
+        self.joint_lo = np.array([rows[j][0] for j in sorted(rows)])
+        self.joint_hi = np.array([rows[j][1] for j in sorted(rows)])
+        self.curves = tuple(spec.curves)
+        self.points = tuple(spec.points) if self.curves else ()
+        self._qp = PointwiseQP(self.nz, self.n_rows, self.Dz, box_lower=self.z_lo, box_upper=self.z_hi,
+                               polish=False)
+        self.closure_scale = np.full(self.nh, spec.closure_unit)
+        if self.nh == 3:
+            self.closure_scale[2] = spec.closure_unit / ell
+        for arr in (self.B_act, self.D, self.E, self.E_lo, self.E_hi, self.A_c, self.lo_c, self.hi_c,
+                    self.box_lo, self.box_hi, self.Dz, self.z_lo, self.z_hi, self.J_joint,
+                    self.joint_lo, self.joint_hi, self.theta_fixed, self.closure_scale):
+            arr.setflags(write=False)
+
+    # ------------------------------------------------------------------------------------
+    def full_angles(self, q):
+        """All seven paper angles (..., 7) from the piece's configuration (..., n)."""
+        th = np.broadcast_to(self.theta_fixed, q.shape[:-1] + (7,)).astype(q.dtype)
+        th[..., self.idx] = q
+        return th
+
+    def closure(self, q):
+        """C (..., nh) (m, m[, rad]) and Phi (..., nh, n) of the front foot."""
+        c, s = self.chain.trig(self.full_angles(q))
+        P = self.chain.point("A6", c, s)
+        JP = self.chain.point_jacobian("A6", c, s)[..., self.idx]
+        C = [P[..., 0] - self.spec.heel_x, P[..., 1]]
+        Phi = [JP[..., 0, :], JP[..., 1, :]]
+        if self.nh == 3:
+            C.append(q[..., 5] - self.theta6_flat)
+            e5 = np.zeros(self.n)
+            e5[5] = 1.0
+            Phi.append(np.broadcast_to(e5, JP[..., 0, :].shape).astype(JP.dtype))
+        return np.stack(C, axis=-1), np.stack(Phi, axis=-2)
+
+    # --- the node function ---------------------------------------------------------------
+    def kinematics(self, q):
+        """Configuration terms at K nodes (dict): trig, M7/N7/Mo7 (7 x 7), M/N/Mo (n x n),
+        dV/dq and the diagonal of its Hessian (phase coordinates), dV/dtheta (all 7)."""
+        ch, I = self.chain, self.idx
+        c, s = ch.trig(self.full_angles(q))
+        M7, N7, Mo7 = ch.mass_terms(c, s)
+        ix = np.ix_(I, I)
+        Vq7, Vqq7 = ch.potential_gradient(c, s)
+        kin = dict(q=q, c=c, s=s, M7=M7, N7=N7, Mo7=Mo7, M=M7[:, ix[0], ix[1]], N=N7[:, ix[0], ix[1]],
+                   Mo=Mo7[:, ix[0], ix[1]], V_q=Vq7[:, I], V_qq=Vqq7[:, I], Vq7=Vq7)
+        if self.nh:
+            C, Phi = self.closure(q)
+            kin["C"], kin["Phi"] = C, Phi
+            kin["A6_second"] = ch.point_second("A6", c, s)[..., I]  # (K, 2, n)
+        return kin
+
+    def generalized_force(self, kin, v, a):
+        """Q = M a - N (v o v) + dV/dq: the generalized force (N m) that produces the
+        accelerations a at rates v (planar Lagrange equations in absolute angles)."""
+        return (np.einsum("kij,kj->ki", kin["M"], a) - np.einsum("kij,kj->ki", kin["N"], v * v)
+                + kin["V_q"])
+
+    def reaction_terms(self, kin, v):
+        """Rear/stance reactions as r = r_const + dr_da a [- (lambda_1, lambda_2) in DSP].
+
+        Momentum balance of the whole robot: the ground force is m (a_G - g); in single
+        support the moment about B1 is d/dt(1^T M theta_dot) + 1^T dV/dtheta (the
+        angular momentum about B1 is 1^T M theta_dot in absolute angles), shared by the
+        sole ends, N_A1 = -Mz / l, N_B1 = F_y + Mz / l.
+
+        Returns
+        -------
+        r_const : ndarray, shape (K, nr)
+        dr_da : ndarray, shape (K, nr, n)
+        extra : dict
+            Rc, JRc (R_k com_k and z0 x R_k com_k, (K, 2, n)); m_row, n_row (SSP).
+        """
+        ch, I = self.chain, self.idx
+        Rc = _rotated(ch.com, kin["c"], kin["s"])[..., I]
+        JRc = rot90_rows(Rc)
+        m = ch.mass
+        v2 = v * v
+        F0 = -m * np.einsum("kij,kj->ki", Rc, v2) + np.array([0.0, m * ch.gravity])
+        dF_da = m * JRc
+        extra = dict(Rc=Rc, JRc=JRc)
+        if self.kind == "dsp":
+            return F0, dF_da, extra
+        m_row = kin["M7"].sum(axis=1)[:, I]
+        n_row = kin["N7"].sum(axis=1)[:, I]
+        Mz0 = -np.einsum("ki,ki->k", n_row, v2) + kin["Vq7"].sum(axis=1)
+        extra.update(m_row=m_row, n_row=n_row)
+        ell = self.ell
+        r_const = np.stack([F0[:, 0], -Mz0 / ell, F0[:, 1] + Mz0 / ell], axis=1)
+        dr_da = np.stack([dF_da[:, 0], -m_row / ell, dF_da[:, 1] + m_row / ell], axis=1)
+        return r_const, dr_da, extra
+
+    def _state(self, Y):
+        """Everything at the nodes that does not depend on u (dict of arrays)."""
+        n = self.n
+        q, p = Y[:, :n], Y[:, n:2 * n]
+        st = self.kinematics(q)
+        M, N, Mo = st["M"], st["N"], st["Mo"]
+        Minv = np.linalg.inv(M)
+        v = np.einsum("kij,kj->ki", Minv, p)
+        Nv = np.einsum("kij,kj->ki", N, v)
+        T_q = -v * Nv
+        Kmat = _diag(Nv) - N * v[:, None, :]  # column j = (dM/dq_j) v
+        v_q = -Minv @ Kmat
+        Mov = np.einsum("kij,kj->ki", Mo, v)
+        T_qq = -v[:, :, None] * v[:, None, :] * Mo + _diag(v * Mov) + np.swapaxes(Kmat, 1, 2) @ Minv @ Kmat
+        st.update(p=p, Minv=Minv, v=v, Nv=Nv, Kmat=Kmat, v_q=v_q, T_q=T_q, T_qq=T_qq)
+        st["pdot0"] = -T_q - st["V_q"]
+        Bstar = np.broadcast_to(self.B_act, (Y.shape[0], n, 6)).astype(M.dtype)
+        if self.nh:
+            Bstar = np.concatenate([Bstar, np.swapaxes(st["Phi"], 1, 2)], axis=2)
+        st["Bstar"] = Bstar
+        # Mdot v, and the accelerations qddot = a0 + Au u
+        st["cvel"] = v * Nv - np.einsum("kij,kj->ki", N, v * v)
+        st["a0"] = np.einsum("kij,kj->ki", Minv, st["pdot0"] - st["cvel"])
+        st["Au"] = Minv @ Bstar
+        r_const, dr_da, extra = self.reaction_terms(st, v)
+        st.update(extra)
+        st["dr_da"] = dr_da
+        st["r0"] = r_const + np.einsum("kri,ki->kr", dr_da, st["a0"])
+        R = dr_da @ st["Au"]
+        if self.kind == "dsp":
+            R = R.copy()
+            R[:, 0, 6] -= 1.0
+            R[:, 1, 7] -= 1.0
+        st["R"] = R
+        return st
+
+    def _qp_data(self, st, Y, params: StageParams):
+        """g (K, nz), G (K, nr, nz), lower/upper (K, nr) of the pointwise QPs."""
+        K = Y.shape[0]
+        n, nu, nE = self.n, self.nu, self.nE
+        w_p = Y[:, 3 * n:]
+        g = np.concatenate([np.einsum("kiu,ki->ku", st["Bstar"], w_p),
+                            np.full((K, nE), -params.contact_weight, dtype=w_p.dtype)], axis=1)
+        G = np.zeros((K, self.n_rows, self.nz), dtype=st["R"].dtype)
+        G[:, :nE, :nu] = np.einsum("er,kru->keu", self.E, st["R"])
+        G[:, np.arange(nE), nu + np.arange(nE)] = self.slack_sign
+        G[:, nE:, :nu] = self.A_c
+        shift = np.einsum("er,kr->ke", self.E, st["r0"])
+        if params.contact:
+            lo = np.concatenate([self.E_lo - shift, np.broadcast_to(self.lo_c, (K, len(self.lo_c)))], axis=1)
+            hi = np.concatenate([self.E_hi - shift, np.broadcast_to(self.hi_c, (K, len(self.hi_c)))], axis=1)
+        else:
+            lo = np.concatenate([np.full((K, nE), -INF), np.broadcast_to(self.lo_c, (K, len(self.lo_c)))], axis=1)
+            hi = np.concatenate([np.full((K, nE), INF), np.broadcast_to(self.hi_c, (K, len(self.hi_c)))], axis=1)
+        return g, G, lo, hi
+
+    def penalty_terms(self, kin, r_S, r_h):
+        """The penalized violations at K nodes: list of (factor, v, dv/dq), v (K, j) in
+        the penalty's units (0 where satisfied; branches on real parts, so complex-safe)
+        and dv/dq (K, j, n); the penalty is 1/2 sum factor |v|^2 (eqs 36-39)."""
+        q = kin["q"]
+        sp = self.spec
+        out = []
+        if r_S > 0.0 and self.J_joint.size:
+            phi = q @ self.J_joint.T + self.J_joint_const
+            for viol, sgn in ((self.joint_lo - phi, -1.0), (phi - self.joint_hi, 1.0)):
+                on = viol.real > 0
+                v = np.where(on, viol, 0.0) / sp.joint_unit
+                dv = np.where(on[..., None], sgn * self.J_joint / sp.joint_unit, 0.0)
+                out.append((r_S, v, dv))
+        if r_S > 0.0 and self.points:
+            cols, dcols = [], []
+            for name in self.points:
+                P = self.chain.point(name, kin["c"], kin["s"])
+                JP = self.chain.point_jacobian(name, kin["c"], kin["s"])[..., self.idx]
+                X = P[:, 0]
+                best = None
+                for a, b, h in self.curves:
+                    inside = (X.real > a) & (X.real < b)
+                    den = (0.5 * (b - a)) ** 2
+                    sb = (X - a) * (b - X) / den
+                    dsb = (a + b - 2 * X) / den
+                    f = np.where(inside, h * sb * sb, 0.0)
+                    df = np.where(inside, 2 * h * sb * dsb, 0.0)
+                    viol = f - P[:, 1]
+                    dviol = df[:, None] * JP[:, 0] - JP[:, 1]
+                    if best is None:
+                        best = (viol, dviol)
+                    else:
+                        take = viol.real > best[0].real
+                        best = (np.where(take, viol, best[0]), np.where(take[:, None], dviol, best[1]))
+                on = best[0].real > 0
+                cols.append(np.where(on, best[0], 0.0) / sp.clearance_unit)
+                dcols.append(np.where(on[:, None], best[1], 0.0) / sp.clearance_unit)
+            out.append((r_S, np.stack(cols, axis=1), np.stack(dcols, axis=1)))
+        if self.nh and r_h > 0.0:
+            out.append((r_h, kin["C"] / self.closure_scale, kin["Phi"] / self.closure_scale[:, None]))
+        return out
+
+    def _penalties(self, st, params: StageParams):
+        """Value (K,) and q-gradient (K, n) of r_S psi_S + r_h psi_h."""
+        q = st["q"]
+        val = np.zeros(q.shape[0], dtype=q.dtype)
+        grad = np.zeros_like(q)
+        for factor, v, dv in self.penalty_terms(st, params.r_S, params.r_h):
+            val = val + 0.5 * factor * (v * v).sum(axis=1)
+            grad = grad + factor * np.einsum("kj,kji->ki", v, dv)
+        return val, grad
+
+    def _finish(self, st, Y, t, z, z_rows, params: StageParams):
+        """ydot (K, ny) from the state, the QP solution z = (u, s) and its row multipliers."""
+        n, nu, nE = self.n, self.nu, self.nE
+        u = z[:, :nu]
+        w_q, w_p = Y[:, 2 * n:3 * n], Y[:, 3 * n:]
+        v, Minv, v_q = st["v"], st["Minv"], st["v_q"]
+        pdot = st["pdot0"] + np.einsum("kiu,ku->ki", st["Bstar"], u)
+        # dpdot/dq at fixed u (symmetric): -T_qq - V_qq + d(Phi^T lambda)/dq (diagonal)
+        diag = -st["V_qq"]
+        if self.nh:
+            diag = diag + np.einsum("kji,kj->ki", st["A6_second"], u[:, 6:8])
+        pdot_q = -st["T_qq"] + _diag(diag)
+        # -(dF/dx)^T w
+        wdot_q = -(np.einsum("kji,kj->ki", v_q, w_q) + np.einsum("kij,kj->ki", pdot_q, w_p))
+        wdot_p = -(np.einsum("kij,kj->ki", Minv, w_q) - np.einsum("kij,kj->ki", v_q, w_p))
+        # dL/dx: penalties and tracking
+        pen, pen_q = self._penalties(st, params)
+        wdot_q = wdot_q + pen_q
+        if params.kappa > 0.0:
+            tr = params.tracking
+            dx = Y[:, :2 * n] - tr.x_ref(t)
+            wdot_q = wdot_q + params.kappa * tr.W[:n] * dx[:, :n]
+            wdot_p = wdot_p + params.kappa * tr.W[n:] * dx[:, n:]
+        # mixed-constraint term (dr/dx)^T rho, rho = E^T z_E
+        rho = np.einsum("er,ke->kr", self.E, z_rows[:, :nE])
+        if params.contact or np.any(rho != 0):
+            rq, rp = self._reaction_vjp(st, u, pdot_q, rho)
+            wdot_q = wdot_q + rq
+            wdot_p = wdot_p + rp
+        ydot = np.concatenate([v, pdot, wdot_q, wdot_p], axis=1)
+        reactions = st["r0"] + np.einsum("kru,ku->kr", st["R"], u)
+        H = (np.einsum("ki,ki->k", w_q, v) + np.einsum("ki,ki->k", w_p, pdot)
+             - 0.5 * np.einsum("ku,u,ku->k", u, self.D, u) - pen)
+        return ydot, reactions, pen, H
+
+    def _reaction_vjp(self, st, u, pdot_q, rho):
+        """(dr/dq)^T rho and (dr/dp)^T rho at fixed u (the chain rule through qddot)."""
+        n = self.n
+        v, Minv, N, Mo, v_q = st["v"], st["Minv"], st["N"], st["Mo"], st["v_q"]
+        a = st["a0"] + np.einsum("kiu,ku->ki", st["Au"], u)
+        m = self.chain.mass
+        v2 = v * v
+        Rc, JRc = st["Rc"], st["JRc"]
+        # r = rho(q, v, a): partial derivatives, shape (K, nr, n)
+        dF_dq = m * (-Rc * a[:, None, :] - JRc * v2[:, None, :])
+        dF_dv = -2.0 * m * Rc * v[:, None, :]
+        if self.kind == "ssp":
+            a7 = self.full_rates(a)
+            v27 = self.full_rates(v2)
+            N7, Mo7 = st["N7"], st["Mo7"]
+            I = self.idx
+            dMz_dq = (np.einsum("kij,kj->ki", N7, a7)[:, I] - st["n_row"] * a
+                      + np.einsum("kij,kj->ki", Mo7, v27)[:, I] - Mo7.sum(axis=1)[:, I] * v2
+                      + st["V_qq"])
+            dMz_dv = -2.0 * st["n_row"] * v
+            ell = self.ell
+            dr_dq = np.stack([dF_dq[:, 0], -dMz_dq / ell, dF_dq[:, 1] + dMz_dq / ell], axis=1)
+            dr_dv = np.stack([dF_dv[:, 0], -dMz_dv / ell, dF_dv[:, 1] + dMz_dv / ell], axis=1)
+        else:
+            dr_dq, dr_dv = dF_dq, dF_dv
+        # a = Minv (pdot - cvel(q, v)); da/dx = Minv [pdot_x - cvel_q E_q - cvel_v v_x - K_a E_q]
+        Na = np.einsum("kij,kj->ki", N, a)
+        K_a = _diag(Na) - N * a[:, None, :]
+        Pv = _dN(Mo, v)
+        Pv2 = _dN(Mo, v2)
+        cvel_q = v[:, :, None] * Pv - Pv2
+        cvel_v = _diag(st["Nv"]) + v[:, :, None] * N - 2.0 * N * v[:, None, :]
+        # vector-Jacobian products with lam = Minv^T (dr/da)^T rho
+        lam = np.einsum("kji,kj->ki", Minv, np.einsum("kri,kr->ki", st["dr_da"], rho))
+        gv = np.einsum("kri,kr->ki", dr_dv, rho) - np.einsum("kji,kj->ki", cvel_v, lam)
+        gq = (np.einsum("kri,kr->ki", dr_dq, rho) + np.einsum("kji,kj->ki", pdot_q, lam)
+              - np.einsum("kji,kj->ki", cvel_q + K_a, lam) + np.einsum("kji,kj->ki", v_q, gv))
+        gp = -np.einsum("kij,kj->ki", v_q, lam) + np.einsum("kji,kj->ki", Minv, gv)
+        return gq, gp
+
+    def full_rates(self, v):
+        out = np.zeros(v.shape[:-1] + (7,), dtype=v.dtype)
+        out[..., self.idx] = v
+        return out
+
+    # --- public ----------------------------------------------------------------------------
+    def evaluate(self, t, Y, params: StageParams, act=None, jac: bool = False) -> NodeEval:
+        """Node function (and its Jacobian) at K nodes.
+
+        Parameters
+        ----------
+        t : ndarray, shape (K,)
+            Times (s, phase time; only the tracking term uses them).
+        Y : ndarray, shape (K, ny)
+            (q, p, w_q, w_p) per node.
+        params : StageParams
+        act : tuple of ndarray, optional
+            Active sets (act_row (K, n_rows), act_box (K, nz)) to try first (a cache;
+            the result is the verified QP optimum whatever is given).
+        jac : bool
+            Also the exact Jacobian d ydot / dy (complex step, active sets fixed).
+        """
+        Y = np.asarray(Y, dtype=float)
+        t = np.asarray(t, dtype=float)
+        K = Y.shape[0]
+        st = self._state(Y)
+        g, G, lo, hi = self._qp_data(st, Y, params)
+        z, z_rows, z_box, act_row, act_box, failed = self.solve_qps(g, G, lo, hi, act)
+        ydot, reactions, pen, H = self._finish(st, Y, t, z, z_rows, params)
+        ydot[failed] = np.nan
+        J = None
+        if jac:
+            J = self.jacobian(t, Y, params, act_row, act_box)
+            J[failed] = np.nan
+        return NodeEval(ydot, J, z[:, :self.nu], z[:, self.nu:], z_rows, z_box, reactions, pen, H,
+                        act_row, act_box, failed)
+
+    def qp_problem(self, Y, params: StageParams):
+        """The pointwise QPs at K nodes (real): (g, G, lower, upper), box (z_lo, z_hi),
+        Hessian Dz, in the form of :func:`bip_opt.control.kkt_residuals`."""
+        Y = np.asarray(Y, dtype=float)
+        g, G, lo, hi = self._qp_data(self._state(Y), Y, params)
+        return g, G, lo, hi
+
+    def jacobian(self, t, Y, params, act_row, act_box):
+        """d ydot / dy (K, ny, ny) by complex step with the active sets held fixed."""
+        K, ny = Y.shape
+        h = COMPLEX_STEP
+        Yc = (Y[:, None, :] + 1j * h * np.eye(ny)[None]).reshape(K * ny, ny)
+        tc = np.repeat(t, ny)
+        rep = lambda a: np.repeat(a, ny, axis=0)  # noqa: E731
+        st = self._state(Yc)
+        g, G, lo, hi = self._qp_data(st, Yc, params)
+        z, z_rows, _ = kkt_on_active_set(self.Dz, g, G, lo, hi, self.z_lo, self.z_hi,
+                                         rep(act_row), rep(act_box))
+        ydot, _, _, _ = self._finish(st, Yc, tc, z, z_rows, params)
+        return np.swapaxes(ydot.imag.reshape(K, ny, ny) / h, 1, 2)
+
+    def solve_qps(self, g, G, lo, hi, act=None):
+        """Exact solutions of the K pointwise QPs (real data): :func:`bip_opt.control.solve_qp_batch`.
+
+        Returns
+        -------
+        z, z_rows, z_box, act_row, act_box, failed
+        """
+        return solve_qp_batch(self._qp, self.Dz, g, G, lo, hi, self.z_lo, self.z_hi, act, PDAS_STEPS)
+
+
+def _diag(v):
+    """Batched diagonal matrices (..., n, n) from (..., n)."""
+    n = v.shape[-1]
+    out = np.zeros(v.shape + (n,), dtype=v.dtype)
+    i = np.arange(n)
+    out[..., i, i] = v
+    return out
+
+
+def _dN(Mo, z):
+    """Matrix whose column j is (dN/dtheta_j) z: -diag(Mo z) + Mo diag(z) (planar)."""
+    return -_diag(np.einsum("kij,kj->ki", Mo, z)) + Mo * z[:, None, :]
+
+
+def _rotated(D, c, s):
+    x = c * D[:, 0] - s * D[:, 1]
+    y = s * D[:, 0] + c * D[:, 1]
+    return np.stack([x, y], axis=-2)
+
+
+def rot90_rows(R):
+    """z0 x (.) applied to the 2-vectors stored along axis -2 (..., 2, n)."""
+    return np.stack([-R[..., 1, :], R[..., 0, :]], axis=-2)
+
+
+class PhaseProblem:
+    """The boundary value problem of a phase at one homotopy stage (problem protocol
+    of :func:`bip_opt.bvp.solve_collocation`).
+
+    The pieces follow one another in time: piece k covers [breaks[k], breaks[k+1]]
+    (phase time, s, from 0), and a switch time is a mesh node at which the
+    collocation scheme evaluates the left piece for the interval ending there and
+    the right piece for the interval starting there.  y = (x, w), ny = 4 nq; x is
+    fixed at both ends (49), w free.
+
+    Parameters
+    ----------
+    pieces : list of Piece
+    breaks : sequence of float, length len(pieces) + 1
+    x0, x1 : ndarray, shape (2 nq,)
+    params : StageParams
+    cache : dict, optional
+        Active sets of the last evaluation at each (piece, time); shared between the
+        stages of a phase to save QP solves (it never changes a result).
+    """
+
+    def __init__(self, pieces, breaks, x0, x1, params: StageParams, cache=None):
+        self.pieces = list(pieces)
+        self.breaks = np.asarray(breaks, dtype=float)
+        self.x0, self.x1 = np.asarray(x0, float), np.asarray(x1, float)
+        self.params = params
+        self.ny = self.pieces[0].ny
+        self.nx = self.pieces[0].nx
+        self.cache = {} if cache is None else cache
+
+    def with_params(self, params: StageParams) -> "PhaseProblem":
+        return PhaseProblem(self.pieces, self.breaks, self.x0, self.x1, params, self.cache)
+
+    def piece_of(self, t):
+        """Piece index of each time (a switch time belongs to the piece it starts)."""
+        return np.clip(np.searchsorted(self.breaks, t, side="right") - 1, 0, len(self.pieces) - 1)
+
+    def evaluate(self, t, y, jac=False):
+        """NodeEval per piece and the piece of each node; y shape (ny, m)."""
+        t = np.asarray(t, dtype=float)
+        k_of = self.piece_of(t)
+        out = []
+        for k, piece in enumerate(self.pieces):
+            sel = np.flatnonzero(k_of == k)
+            if sel.size == 0:
+                out.append((sel, None))
+                continue
+            keys = [(k, float(tt)) for tt in t[sel]]
+            act = None
+            if all(key in self.cache for key in keys):
+                act = (np.array([self.cache[key][0] for key in keys]),
+                       np.array([self.cache[key][1] for key in keys]))
+            ev = piece.evaluate(t[sel], y[:, sel].T, self.params, act=act, jac=jac)
+            for j, key in enumerate(keys):
+                self.cache[key] = (ev.act_row[j], ev.act_box[j])
+            out.append((sel, ev))
+        return out
+
+    def rhs(self, t, y, jac=False):
+        m = y.shape[1]
+        F = np.empty((self.ny, m))
+        J = np.empty((m, self.ny, self.ny)) if jac else None
+        for sel, ev in self.evaluate(t, y, jac):
+            if ev is None:
+                continue
+            F[:, sel] = ev.ydot.T
+            if jac:
+                J[sel] = ev.jac
+        return F, (np.moveaxis(J, 0, 2) if jac else None)
+
+    def bc(self, ya, yb):
+        nx = self.nx
+        return np.concatenate([ya[:nx] - self.x0, yb[:nx] - self.x1])
+
+    def bc_jac(self, ya, yb):
+        nx, ny = self.nx, self.ny
+        Ja = np.zeros((ny, ny))
+        Jb = np.zeros((ny, ny))
+        Ja[:nx, :nx] = np.eye(nx)
+        Jb[nx:, :nx] = np.eye(nx)
+        return Ja, Jb
+
+
+def phase_mesh(breaks, nodes_per_piece: int):
+    """Mesh of a phase: ``nodes_per_piece`` uniform nodes on each piece, switches shared.
+
+    Returns
+    -------
+    t : ndarray, shape (m,)
+    switch_idx : ndarray of int
+        Indices of the interior switch nodes.
+    """
+    parts, switch = [], []
+    for k in range(len(breaks) - 1):
+        tk = np.linspace(breaks[k], breaks[k + 1], nodes_per_piece)
+        parts.append(tk if k == 0 else tk[1:])
+        if k > 0:
+            switch.append(sum(len(p) for p in parts[:-1]) - 1)
+    return np.concatenate(parts), np.array(switch, dtype=int)

@@ -1,0 +1,256 @@
+"""The maximum-principle system of a piece (bip_opt.pmp).
+
+References:
+* the closed-form planar model against Pinocchio (CRBA, generalized gravity, frames);
+* xdot against Pinocchio's Hamiltonian dynamics, the reactions against Pinocchio's
+  momentum balance (ReactionMap);
+* the adjoint against a central difference of the Lagrangian H - mu^T c computed
+  with Pinocchio (independent of the closed forms);
+* the exact node Jacobian against central differences of the node function;
+* maximality of the pointwise QP (KKT), agreement with ProxSuite, elastic rows;
+* purity: no result depends on the order of evaluation or on the active-set cache.
+"""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from bip_opt.constraints import Closure, ReactionMap
+from bip_opt.control import PointwiseQP, QPResult, kkt_residual
+from bip_opt.dynamics import HamiltonianDynamics
+from bip_opt.gait.config import load_config
+from bip_opt.gait.phase import piece_spec
+from bip_opt.gait.transitions import heel_touch_state, toe_off_state
+from bip_opt.planar import PlanarChain
+from bip_opt.pmp import Piece, StageParams
+
+KINDS = [("ssp", 0), ("dsp", 2), ("dsp", 3)]
+HEEL_X = 0.5 - 0.29
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config()
+
+
+@pytest.fixture(scope="module")
+def chain(bip):
+    return PlanarChain(bip)
+
+
+def make_piece(bip, chain, cfg, kind, nh):
+    if kind == "ssp":
+        L = cfg["gait"]["step_length_m"]
+        return Piece(bip, chain, piece_spec(bip, cfg, "ssp", curve=(-L, L - bip.foot.sole_length)))
+    return Piece(bip, chain, piece_spec(bip, cfg, "dsp", nh, HEEL_X))
+
+
+def pinocchio_dynamics(bip, piece):
+    closure = Closure(bip, piece.spec.heel_x, piece.nh) if piece.kind == "dsp" else None
+    return HamiltonianDynamics(bip, piece.kind, closure)
+
+
+def node_points(bip, cfg, piece, rng, K):
+    """States near the gait (a transition state, perturbed) and costates at scale."""
+    st = heel_touch_state(bip, cfg) if piece.kind == "dsp" else toe_off_state(bip, cfg)
+    x0 = st.phase_x(pinocchio_dynamics(bip, piece))
+    n = piece.n
+    X = x0 + np.concatenate([rng.normal(scale=0.05, size=(K, n)), rng.normal(scale=1.0, size=(K, n))], axis=1)
+    W = np.concatenate([rng.normal(scale=300.0, size=(K, n)), rng.normal(scale=30.0, size=(K, n))], axis=1)
+    return np.concatenate([X, W], axis=1)
+
+
+def test_planar_model_matches_pinocchio(bip, chain, rng):
+    """M, dV/dtheta, the points and dM/dtheta_k (through N) against Pinocchio."""
+    full, data, ph = bip.full, bip.full.createData(), bip.dsp
+    for _ in range(20):
+        theta = rng.uniform(-np.pi, np.pi, 7)
+        phi = ph.phi_from_theta(theta)
+        M_pin = ph.S_inv.T @ pin.crba(full, data, phi) @ ph.S_inv
+        M_pin = np.triu(M_pin) + np.triu(M_pin, 1).T
+        c, s = chain.trig(theta)
+        M, N, Mo = chain.mass_terms(c, s)
+        np.testing.assert_allclose(M, M_pin, rtol=0, atol=1e-12 * np.abs(M_pin).max())
+        G_pin = ph.S_inv.T @ pin.computeGeneralizedGravity(full, data, phi)
+        np.testing.assert_allclose(chain.potential_gradient(c, s)[0], G_pin, rtol=0, atol=1e-10)
+        # dM_kl/dtheta_k = N_kl: central difference of the closed form M itself
+        k, h = rng.integers(7), 1e-6
+        e = np.zeros(7)
+        e[k] = h
+        dM = (chain.mass_terms(*chain.trig(theta + e))[0] - chain.mass_terms(*chain.trig(theta - e))[0]) / (2 * h)
+        np.testing.assert_allclose(dM[k, :], N[k, :], atol=1e-8)
+        pin.framesForwardKinematics(full, data, phi)
+        for name in chain.points:
+            t = data.oMf[full.getFrameId(name)].translation
+            np.testing.assert_allclose(chain.point(name, c, s), t[[0, 2]], atol=1e-13)
+
+
+@pytest.mark.parametrize("kind,nh", KINDS)
+def test_state_equation_and_reactions_match_pinocchio(bip, chain, cfg, rng, kind, nh):
+    piece = make_piece(bip, chain, cfg, kind, nh)
+    Y = node_points(bip, cfg, piece, rng, 12)
+    ev = piece.evaluate(np.zeros(len(Y)), Y, StageParams("t", 150.0, 150.0))
+    dyn = pinocchio_dynamics(bip, piece)
+    dd = dyn.create_data()
+    rm = ReactionMap(dyn)
+    rd = rm.create_data()
+    for j, y in enumerate(Y):
+        x = y[: piece.nx]
+        np.testing.assert_allclose(ev.ydot[j, : piece.nx], dyn.calc(dd, x, ev.u[j]), rtol=1e-11, atol=1e-9)
+        r0, R = rm.calc(rd, dd, x)
+        np.testing.assert_allclose(ev.reactions[j], r0 + R @ ev.u[j], rtol=1e-10, atol=1e-8)
+
+
+def _pinocchio_penalty(bip, piece, q, r_S, r_h):
+    """r_S psi_S + r_h psi_h from Pinocchio's frames (independent of pmp's closed forms)."""
+    sp = piece.spec
+    theta = bip.theta7(piece.kind, q)
+    rel = bip.relative_angles(theta)
+    val = 0.0
+    bounds = {1: (0.0, sp.rear_knee_max), 4: (sp.front_knee_min, 0.0), 5: (-bip.foot.gamma, 0.0)}
+    for j, (lo, hi) in bounds.items():
+        for v in (lo - rel[j], rel[j] - hi):
+            val += 0.5 * r_S * (max(v, 0.0) / sp.joint_unit) ** 2
+    pos = bip.frame_positions(theta, piece.points)
+    for name in piece.points:
+        X, Yp = pos[name]
+        best = -np.inf
+        for a, b, h in piece.curves:
+            f = h * ((X - a) * (b - X) / (0.5 * (b - a)) ** 2) ** 2 if a < X < b else 0.0
+            best = max(best, f - Yp)
+        val += 0.5 * r_S * (max(best, 0.0) / sp.clearance_unit) ** 2
+    if piece.nh:
+        cl = Closure(bip, sp.heel_x, piece.nh)
+        C = cl.calc(cl.create_data(), q)
+        val += 0.5 * r_h * float(np.sum((C / piece.closure_scale) ** 2))
+    return val
+
+
+@pytest.mark.parametrize("kind,nh", KINDS)
+def test_adjoint_is_minus_dL_dx(bip, chain, cfg, rng, kind, nh):
+    """wdot = -d/dx [w^T F(x, u) - L(x, u) - mu^T c(x, u)] at fixed (w, u, mu), the
+    Lagrangian built from Pinocchio's dynamics and reaction map; the mixed-constraint
+    term must be exercised (an active reaction row) at some of the nodes."""
+    piece = make_piece(bip, chain, cfg, kind, nh)
+    params = StageParams("t", 150.0, 150.0)
+    Y = node_points(bip, cfg, piece, rng, 10)
+    ev = piece.evaluate(np.zeros(len(Y)), Y, params)
+    dyn = pinocchio_dynamics(bip, piece)
+    dd = dyn.create_data()
+    rm = ReactionMap(dyn)
+    rd = rm.create_data()
+    nx, n = piece.nx, piece.n
+    mixed = 0
+    for j, y in enumerate(Y):
+        w, u, zE = y[nx:], ev.u[j], ev.z_rows[j, : piece.nE]
+        mixed += bool(np.any(zE != 0))
+
+        def lagrangian(x):
+            F = dyn.calc(dd, x, u)
+            r0, R = rm.calc(rd, dyn.create_data(), x)
+            pen = _pinocchio_penalty(bip, piece, x[:n], params.r_S, params.r_h)
+            return w @ F - 0.5 * u @ (piece.D * u) - pen - zE @ (piece.E @ (r0 + R @ u))
+
+        x = y[:nx]
+        g = np.zeros(nx)
+        for k in range(nx):
+            h = 1e-6 * (1 + abs(x[k]))
+            e = np.zeros(nx)
+            e[k] = h
+            g[k] = (lagrangian(x + e) - lagrangian(x - e)) / (2 * h)
+        # central differences of a function of size |w| |F| ~ 1e5: error ~1e-4 absolute
+        np.testing.assert_allclose(ev.ydot[j, nx:], -g, rtol=1e-6, atol=1e-6 * max(1.0, np.abs(g).max()))
+    assert mixed > 0, "no node with an active reaction row: the mixed term was not tested"
+
+
+@pytest.mark.parametrize("kind,nh", KINDS)
+def test_node_jacobian_matches_finite_differences(bip, chain, cfg, rng, kind, nh):
+    """The exact Jacobian (complex step, active sets fixed) against central differences
+    of the node function with the same active sets.  Central differences with
+    h = 1e-6 (1 + |y|) have error ~h^2 |f'''| + eps |f| / h, about 1e-9 relative here;
+    1e-6 leaves a margin (measured 1e-10)."""
+    piece = make_piece(bip, chain, cfg, kind, nh)
+    params = StageParams("t", 150.0, 1e4)
+    Y = node_points(bip, cfg, piece, rng, 16)
+    t = np.zeros(len(Y))
+    ev = piece.evaluate(t, Y, params, jac=True)
+    act = (ev.act_row, ev.act_box)
+    J_fd = np.zeros_like(ev.jac)
+    for k in range(piece.ny):
+        h = 1e-6 * (1 + np.abs(Y[:, k]))
+        Yp, Ym = Y.copy(), Y.copy()
+        Yp[:, k] += h
+        Ym[:, k] -= h
+        ep, em = piece.evaluate(t, Yp, params, act=act), piece.evaluate(t, Ym, params, act=act)
+        same = np.all(ep.act_row == ev.act_row, axis=1) & np.all(em.act_row == ev.act_row, axis=1)
+        assert same.all(), "a finite-difference step changed an active set"
+        J_fd[:, :, k] = (ep.ydot - em.ydot) / (2 * h[:, None])
+    scale = np.abs(ev.jac).max(axis=(1, 2))
+    err = np.abs(J_fd - ev.jac).max(axis=(1, 2)) / scale
+    assert err.max() < 1e-6, err
+
+
+@pytest.mark.parametrize("kind,nh", KINDS)
+def test_pointwise_maximality_and_proxsuite(bip, chain, cfg, rng, kind, nh):
+    """u* maximizes H over U(t, x): KKT residual <= 1e-9 at every node, and the same
+    solution as ProxSuite's solve of the same QP (which stops at ~1e-8)."""
+    piece = make_piece(bip, chain, cfg, kind, nh)
+    params = StageParams("t", 150.0, 150.0)
+    Y = node_points(bip, cfg, piece, rng, 40)
+    ev = piece.evaluate(np.zeros(len(Y)), Y, params)
+    g, G, lo, hi = piece.qp_problem(Y, params)
+    qp = PointwiseQP(piece.nz, piece.n_rows, piece.Dz, box_lower=piece.z_lo, box_upper=piece.z_hi)
+    for j in range(len(Y)):
+        z = np.concatenate([ev.u[j], ev.slack[j]])
+        sol = QPResult(z, ev.z_rows[j], ev.z_box[j], 0, None)
+        assert kkt_residual(piece.Dz, g[j], G[j], lo[j], hi[j], piece.z_lo, piece.z_hi, sol) < 1e-9
+        ref = qp.solve(g[j], G[j], lo[j], hi[j])
+        np.testing.assert_allclose(z[: piece.nu], ref.u[: piece.nu], rtol=1e-6, atol=1e-5)
+        assert np.all(np.abs(ev.u[j, :6]) <= piece.spec.torque_max + 1e-9)
+
+
+def test_elastic_rows_exact_when_feasible(bip, chain, cfg, rng):
+    """Where the reaction rows can be met, the elastic QP's slack is 0 and its u is the
+    hard-constrained one (ProxSuite on the rows without slacks)."""
+    piece = make_piece(bip, chain, cfg, "ssp", 0)
+    params = StageParams("t", 150.0, 150.0)
+    Y = node_points(bip, cfg, piece, rng, 10)
+    ev = piece.evaluate(np.zeros(len(Y)), Y, params)
+    g, G, lo, hi = piece.qp_problem(Y, params)
+    nu = piece.nu
+    hard = PointwiseQP(nu, piece.n_rows, piece.D, box_lower=piece.box_lo, box_upper=piece.box_hi)
+    checked = 0
+    for j in range(len(Y)):
+        if ev.slack[j].max() > 0:
+            continue
+        checked += 1
+        ref = hard.solve(g[j, :nu], G[j, :, :nu], lo[j], hi[j])
+        np.testing.assert_allclose(ev.u[j], ref.u, rtol=1e-6, atol=1e-5)
+    assert checked >= 5
+
+
+@pytest.mark.parametrize("kind,nh", KINDS)
+def test_node_function_is_pure(bip, chain, cfg, rng, kind, nh):
+    """The same nodes evaluated in another order, one at a time, or with a stale
+    active-set cache give the same results (the QP solution is verified optimal)."""
+    piece = make_piece(bip, chain, cfg, kind, nh)
+    params = StageParams("t", 150.0, 150.0)
+    Y = node_points(bip, cfg, piece, rng, 20)
+    t = np.zeros(len(Y))
+    ref = piece.evaluate(t, Y, params)
+    perm = rng.permutation(len(Y))
+    other = piece.evaluate(t, Y[perm], params)
+    np.testing.assert_allclose(other.ydot, ref.ydot[perm], rtol=1e-13, atol=1e-9)
+    stale = (np.roll(ref.act_row, 3, axis=0), np.roll(ref.act_box, 3, axis=0))
+    cached = piece.evaluate(t, Y, params, act=stale)
+    np.testing.assert_allclose(cached.ydot, ref.ydot, rtol=1e-13, atol=1e-9)
+    for j in (0, 7):
+        single = piece.evaluate(t[j:j + 1], Y[j:j + 1], params)
+        np.testing.assert_allclose(single.ydot[0], ref.ydot[j], rtol=1e-13, atol=1e-9)
+
+
+def test_piece_rejects_bad_closure_size(bip, chain, cfg):
+    with pytest.raises(ValueError, match="closure size"):
+        Piece(bip, chain, piece_spec(bip, cfg, "dsp", 4, HEEL_X))
+    with pytest.raises(ValueError, match="no closure"):
+        Piece(bip, chain, piece_spec(bip, cfg, "ssp", 3))
