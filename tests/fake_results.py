@@ -14,7 +14,7 @@ import numpy as np
 
 from bip_opt.gait.config import load_config
 from bip_opt.gait.transitions import heel_touch_state, swap_legs, toe_off_state
-from bip_opt.io import write_phase, write_summary
+from bip_opt.io import new_run_id, write_phase, write_summary
 from bip_opt.model import BipModel
 
 T_SSP = 0.5  # s, single support of the default gait (T = L / V = 0.667 s, k = 0.25)
@@ -63,7 +63,7 @@ def _phase_arrays(bip, kind, t, theta, rng_phase):
     )
 
 
-def make_fake_results(directory, n: int = 40) -> Path:
+def make_fake_results(directory, n: int = 40, not_converged=()) -> Path:
     """Write a fake cyclic-step results directory (see the module docstring: test data).
 
     Parameters
@@ -73,6 +73,8 @@ def make_fake_results(directory, n: int = 40) -> Path:
         ``cyclic_dsp.npz``.
     n : int
         Samples per phase.
+    not_converged : sequence of str
+        Phases that summary.json reports as not converged.
 
     Returns
     -------
@@ -103,15 +105,19 @@ def make_fake_results(directory, n: int = 40) -> Path:
 
     a_dsp = _phase_arrays(bip, "dsp", t_dsp, th_dsp, 0.3)
     a_ssp = _phase_arrays(bip, "ssp", t_ssp, th_ssp, 0.0)
-    write_phase(d / "cyclic_ssp.npz", name="cyclic_ssp", kind="ssp", origin_x=0.0, **a_ssp)
+    run_id = new_run_id()
+    write_phase(d / "cyclic_ssp.npz", name="cyclic_ssp", kind="ssp", origin_x=0.0, run_id=run_id, **a_ssp)
     write_phase(d / "cyclic_dsp.npz", name="cyclic_dsp", kind="dsp", origin_x=0.0,
-                switch_time=t0 + HEEL_ROCKER, **a_dsp)
+                switch_time=t0 + HEEL_ROCKER, run_id=run_id, **a_dsp)
     summary = {
+        "run_id": run_id,
+        "success": not not_converged,
         "sequence": ["cyclic_ssp", "cyclic_dsp"],
         "phases": [
-            {"name": "cyclic_ssp", "kind": "ssp", "t0": 0.0, "t1": T_SSP, "converged": True},
-            {"name": "cyclic_dsp", "kind": "dsp", "t0": t0, "t1": t0 + T_DSP, "converged": True,
-             "switch_time": t0 + HEEL_ROCKER},
+            {"name": "cyclic_ssp", "kind": "ssp", "t0": 0.0, "t1": T_SSP,
+             "converged": "cyclic_ssp" not in not_converged},
+            {"name": "cyclic_dsp", "kind": "dsp", "t0": t0, "t1": t0 + T_DSP,
+             "converged": "cyclic_dsp" not in not_converged, "switch_time": t0 + HEEL_ROCKER},
         ],
         "config": cfg,
         "fake": "test data from tests/fake_results.py, not a solution",

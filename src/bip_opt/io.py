@@ -1,7 +1,11 @@
 """Result files: ``DIR/<phase>.npz`` per phase and ``DIR/summary.json``.
 
-Writes are atomic (temporary file in the same folder, then ``os.replace``), so an
-interrupted run never leaves a half-written file behind.
+Every file is written atomically (temporary file in the same folder, then
+``os.replace``) with the mode the umask gives a new file (0644 under the usual 022).
+A whole results directory is written all-or-nothing by :class:`StagedDirectory`:
+into a hidden staging directory beside it, swapped in at the end, under a lock that
+refuses a second run into the same directory (docs/runs.md).  Every file of a run
+carries its run id (``summary.json`` and each phase file), which the readers check.
 
 Phase file arrays (N time samples)
 ----------------------------------
@@ -23,17 +27,28 @@ origin_x           ()           X of this phase's frame origin in the sequence (
 kind               ()           "ssp" or "dsp"
 name               ()           phase name
 switch_time        ()           heel-rocker end t^t + eps (s); NaN in SSP
+run_id             ()           the run that wrote the file, as in summary.json
 =================  ===========  =====================================================
 """
 
 from __future__ import annotations
 
+import contextlib
+import datetime
+import fcntl
 import json
 import os
+import shutil
+import signal
 import tempfile
+import threading
+import uuid
+import zipfile
 from pathlib import Path
 
 import numpy as np
+
+from .errors import BipOptError
 
 PHASE_ARRAYS = (
     "t", "theta", "theta_dot", "q", "qdot", "p", "w", "tau", "tau_paper", "joint_rates",
@@ -41,22 +56,49 @@ PHASE_ARRAYS = (
 )  # fmt: skip
 
 
-def _atomic_write(path: Path, write):
+def _current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _current_umask()
+#: Mode of every file and directory written: what ``open`` and ``mkdir`` give under the umask.
+FILE_MODE = 0o666 & ~_UMASK
+DIR_MODE = 0o777 & ~_UMASK
+
+
+def new_run_id() -> str:
+    """A run id: UTC start time and a random uuid4, e.g. ``20261212T101500Z-3f2a...``."""
+    now = datetime.datetime.now(datetime.timezone.utc)
+    return f"{now:%Y%m%dT%H%M%SZ}-{uuid.uuid4().hex}"
+
+
+def publish(tmp, path) -> Path:
+    """Give a mkstemp file (mode 0600) the usual mode, then move it onto ``path``."""
+    os.chmod(tmp, FILE_MODE)
+    os.replace(tmp, path)
+    return Path(path)
+
+
+def atomic_write(path, write) -> Path:
+    """Write ``path`` through ``write(binary file)`` atomically, with :data:`FILE_MODE`."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as fh:
             write(fh)
-        os.replace(tmp, path)
+        publish(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    return path
 
 
 def write_phase(path, *, name: str, kind: str, origin_x: float = 0.0, switch_time: float = np.nan,
-                **arrays) -> Path:
+                run_id: str | None = None, **arrays) -> Path:
     """Write one phase file atomically; every array of :data:`PHASE_ARRAYS` is required."""
     missing = [k for k in PHASE_ARRAYS if k not in arrays]
     if missing:
@@ -71,16 +113,39 @@ def write_phase(path, *, name: str, kind: str, origin_x: float = 0.0, switch_tim
             raise ValueError(f"phase {name!r}: array {k!r} has {v.shape[0]} rows, t has {N}")
     data.update(name=np.array(name), kind=np.array(kind), origin_x=np.array(float(origin_x)),
                 switch_time=np.array(float(switch_time)))
-    _atomic_write(Path(path), lambda fh: np.savez(fh, **data))
+    if run_id is not None:
+        data["run_id"] = np.array(run_id)
+    atomic_write(path, lambda fh: np.savez(fh, **data))
     return Path(path)
 
 
 def read_phase(path) -> dict:
-    """A phase file as a dict of arrays (``name`` and ``kind`` as str, scalars as float)."""
-    with np.load(path, allow_pickle=False) as z:
-        out = {k: z[k] for k in z.files}
-    for k in ("name", "kind"):
-        out[k] = str(out[k])
+    """A phase file as a dict of arrays (``name``, ``kind``, ``run_id`` as str, scalars as float).
+
+    Raises
+    ------
+    BipOptError
+        The file cannot be read or is not a phase file (the message names it).
+    """
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            if fh.read(4) != b"PK\x03\x04":
+                raise BipOptError(f"cannot read phase file {path}: not a .npz (zip) file")
+        with np.load(path, allow_pickle=False) as z:
+            out = {k: z[k] for k in z.files}
+    except BipOptError:
+        raise
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        # truncated or foreign files; allow_pickle=False refuses object arrays
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+        raise BipOptError(f"cannot read phase file {path}: {reason}") from None
+    missing = [k for k in ("name", "kind", "origin_x", "switch_time") if k not in out]
+    if missing:
+        raise BipOptError(f"cannot read phase file {path}: not a bip-opt phase file (no {', '.join(missing)})")
+    for k in ("name", "kind", "run_id"):
+        if k in out:
+            out[k] = str(out[k])
     for k in ("origin_x", "switch_time"):
         out[k] = float(out[k])
     return out
@@ -105,7 +170,7 @@ def write_summary(path, summary: dict) -> Path:
         return v
 
     text = json.dumps(clean(summary), indent=2) + "\n"
-    _atomic_write(Path(path), lambda fh: fh.write(text.encode()))
+    atomic_write(path, lambda fh: fh.write(text.encode()))
     return Path(path)
 
 
@@ -115,22 +180,284 @@ def read_results(directory) -> tuple[dict, list[dict]]:
     Raises
     ------
     BipOptError
-        Missing directory, summary.json or phase file.
+        Missing directory, summary.json or phase file; an unreadable file; a phase
+        file whose run id is not the summary's (a file of another run).
     """
-    from .errors import BipOptError
-
     d = Path(directory)
     if not d.is_dir():
         raise BipOptError(f"results directory not found: {d}")
     sp = d / "summary.json"
     if not sp.exists():
         raise BipOptError(f"not a results directory (no summary.json): {d}")
-    summary = json.loads(sp.read_text())
+    try:
+        summary = json.loads(sp.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+        raise BipOptError(f"cannot read {sp}: {reason}") from None
+    if not isinstance(summary, dict):
+        raise BipOptError(f"cannot read {sp}: not a JSON object")
     names = summary.get("sequence") or [p["name"] for p in summary.get("phases", [])]
+    run_id = summary.get("run_id")
     phases = []
     for n in names:
         f = d / f"{n}.npz"
         if not f.exists():
             raise BipOptError(f"phase file missing: {f}")
-        phases.append(read_phase(f))
+        ph = read_phase(f)
+        if ph.get("run_id") != run_id:
+            raise BipOptError(
+                f"phase file {f} belongs to another run (run id {ph.get('run_id')}) than {sp} "
+                f"(run id {run_id}): the directory mixes two runs"
+            )
+        phases.append(ph)
     return summary, phases
+
+
+# --- paths given by the user -----------------------------------------------------------
+def _reason(exc: OSError) -> str:
+    return exc.strerror or str(exc)
+
+
+def make_dirs(path, what: str) -> list[Path]:
+    """Create ``path`` and its missing parents; return the directories created, outermost first.
+
+    Raises
+    ------
+    BipOptError
+        "cannot write <what>: <reason>", one line (``what`` names the user's path): an
+        ancestor that is a file, no permission, ...
+    """
+    path = Path(os.path.abspath(path))
+    missing = []
+    p = path
+    while not p.exists() and p != p.parent:
+        missing.append(p)
+        p = p.parent
+    if not p.is_dir():
+        raise BipOptError(f"cannot write {what}: {p} is not a directory")
+    created = []
+    try:
+        for q in reversed(missing):
+            os.mkdir(q)
+            created.append(q)
+    except OSError as exc:
+        remove_dirs(created)
+        raise BipOptError(f"cannot write {what}: {_reason(exc)} ({exc.filename})") from None
+    return created
+
+
+def remove_dirs(created) -> None:
+    """Remove directories that :func:`make_dirs` created, if they are still empty."""
+    for q in reversed(list(created)):
+        with contextlib.suppress(OSError):
+            os.rmdir(q)
+
+
+def check_file_target(path, what: str) -> Path:
+    """Check, before any long work, that a file can be written at ``path``.
+
+    Creates the missing parent directories and tries a temporary file there.  Returns
+    the absolute path.
+
+    Raises
+    ------
+    BipOptError
+        One line naming ``what``, the path and the reason.
+    """
+    path = Path(os.path.abspath(path))
+    if path.is_dir():
+        raise BipOptError(f"cannot write {what} {path}: it is a directory, expected a file name")
+    make_dirs(path.parent, f"{what} {path}")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as exc:
+        raise BipOptError(f"cannot write {what} {path}: {_reason(exc)}") from None
+    return path
+
+
+@contextlib.contextmanager
+def signals_deferred():
+    """Hold SIGINT and SIGTERM back while a few renames or a clean-up run.
+
+    A signal that arrives meanwhile is raised again when the block ends, so Ctrl-C
+    still stops the program, but never between two renames of :class:`StagedDirectory`.
+    Outside the main thread (where handlers cannot be set) this does nothing.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    received = []
+    previous = {s: signal.signal(s, lambda signum, frame: received.append(signum))
+                for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        if received:
+            signal.raise_signal(received[0])
+
+
+# --- whole directories, all-or-nothing -------------------------------------------------
+def is_results_directory(path: Path) -> bool:
+    """Whether ``path`` holds a results directory (a summary.json): one that a run may replace."""
+    return (Path(path) / "summary.json").is_file()
+
+
+class StagedDirectory:
+    """Write a directory all-or-nothing: stage it beside the target, swap it in at the end.
+
+    Used as a context manager::
+
+        with StagedDirectory("results/walk") as stage:
+            write files into stage.path
+            stage.commit()        # the new directory replaces the old one
+
+    On entry, ``target``'s parent is created if needed, a lock file
+    ``.<name>.lock`` is taken beside it (a second writer refuses at once, naming the
+    pid and run id of the first; the lock is released by the kernel if the process
+    dies), and an empty staging directory ``.<name>.staging-<run id>`` is made beside
+    it.  :meth:`commit` renames the old directory to ``.<name>.old-<run id>``, the
+    staging directory to ``target``, and deletes the old one, with SIGINT/SIGTERM
+    held back meanwhile.  Leaving the block without a commit (an exception, Ctrl-C)
+    deletes the staging directory and the parents made on entry: ``target`` is as it
+    was.  Leftovers of a run that was killed (SIGKILL) are cleaned up by the next one.
+
+    Parameters
+    ----------
+    target : path-like
+        The directory to write.  A symbolic link is followed (the link stays).
+    what : str
+        What it is, in error messages ("results directory", "plot directory").
+    replaceable : callable(Path) -> bool
+        Whether an existing, non-empty ``target`` may be replaced as a whole; if not,
+        entering raises :class:`BipOptError` (a run never deletes a folder it did not
+        write).
+
+    Attributes
+    ----------
+    target, path : pathlib.Path
+        The final directory and the staging directory to write into.
+    run_id : str
+        See :func:`new_run_id`.
+    """
+
+    def __init__(self, target, what: str = "results directory", replaceable=is_results_directory):
+        self.target = Path(os.path.realpath(target))
+        self.what = what
+        self.replaceable = replaceable
+        self.run_id = new_run_id()
+        parent, name = self.target.parent, self.target.name
+        self.lock_path = parent / f".{name}.lock"
+        self.path = parent / f".{name}.staging-{self.run_id}"
+        self._old = parent / f".{name}.old-{self.run_id}"
+        self._lock_fd = None
+        self._created = []
+        self.committed = False
+
+    # -- entry ----------------------------------------------------------------------
+    def __enter__(self) -> "StagedDirectory":
+        t = self.target
+        if t == t.parent:
+            raise BipOptError(f"cannot write {self.what} {t}: a root directory cannot be replaced")
+        if t.exists() and not t.is_dir():
+            raise BipOptError(f"cannot write {self.what} {t}: it exists and is not a directory")
+        self._created = make_dirs(t.parent, f"{self.what} {t}")
+        try:
+            with signals_deferred():
+                self._lock()
+                self._clean_leftovers()
+                if t.is_dir() and any(t.iterdir()) and not self.replaceable(t):
+                    raise BipOptError(
+                        f"{self.what} {t} exists and was not written by bip-opt (no summary.json); "
+                        f"it would be replaced as a whole: choose a new or empty directory"
+                    )
+                os.mkdir(self.path)
+                os.chmod(self.path, DIR_MODE)
+        except BaseException as exc:
+            self._abandon()
+            if isinstance(exc, OSError):
+                raise BipOptError(f"cannot write {self.what} {t}: {_reason(exc)}") from None
+            raise
+        return self
+
+    def _lock(self):
+        while True:
+            fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, FILE_MODE)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                raise BipOptError(f"{self.what} {self.target} is being written by another run "
+                                  f"({self._holder()}); wait for it to end or choose another directory") from None
+            except BaseException:
+                os.close(fd)
+                raise
+            # the file may have been removed by its previous holder meanwhile: lock the one in place
+            try:
+                same = os.fstat(fd).st_ino == os.stat(self.lock_path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        self._lock_fd = fd
+        info = {"pid": os.getpid(), "run_id": self.run_id, "target": str(self.target)}
+        os.ftruncate(fd, 0)
+        os.write(fd, (json.dumps(info) + "\n").encode())
+
+    def _holder(self) -> str:
+        try:
+            info = json.loads(self.lock_path.read_text())
+            return f"pid {info['pid']}, run id {info['run_id']}, lock file {self.lock_path}"
+        except (OSError, ValueError, KeyError, TypeError):
+            return f"lock file {self.lock_path}"
+
+    def _clean_leftovers(self):
+        """Staging and old directories of runs that were killed (we hold the lock)."""
+        name = self.target.name
+        stale = [p for p in self.target.parent.iterdir()
+                 if p.name.startswith((f".{name}.staging-", f".{name}.old-")) and p.is_dir()]
+        olds = sorted(p for p in stale if p.name.startswith(f".{name}.old-"))
+        if olds and not self.target.exists():
+            # killed between the two renames of a commit: the old directory is the last complete one
+            os.rename(olds[-1], self.target)
+            stale.remove(olds[-1])
+        for p in stale:
+            shutil.rmtree(p, ignore_errors=True)
+
+    # -- exit -----------------------------------------------------------------------
+    def commit(self) -> Path:
+        """Swap the staging directory in; returns ``target``."""
+        with signals_deferred():
+            had_old = self.target.exists()
+            if had_old:
+                os.rename(self.target, self._old)
+            os.rename(self.path, self.target)
+            self.committed = True
+            if had_old:
+                shutil.rmtree(self._old, ignore_errors=True)
+        return self.target
+
+    def __exit__(self, exc_type, exc, tb):
+        with signals_deferred():
+            if self.committed:
+                self._release()
+            else:
+                self._abandon()
+        return False
+
+    def _abandon(self):
+        shutil.rmtree(self.path, ignore_errors=True)
+        self._release()
+        remove_dirs(self._created)
+
+    def _release(self):
+        if self._lock_fd is None:
+            return
+        with contextlib.suppress(OSError):
+            os.unlink(self.lock_path)
+        os.close(self._lock_fd)
+        self._lock_fd = None
