@@ -31,6 +31,15 @@ def test_defaults_load_and_print():
         ("[gait]\nfriction_coefficient = 0.0\n", "gait.friction_coefficient", "> 0"),
         ("[gait]\nheel_rocker_s = 0.5\n", "gait.heel_rocker_s", "T_DS"),
         ("[solver]\npenalty_levels = [10.0, 1.0]\n", "solver.penalty_levels", "increasing"),
+        # every number finite (TOML has nan and inf), list entries too, integers stay integers
+        ("[clearance]\nheight_m = nan\n", "clearance.height_m", "must be finite"),
+        ("[clearance]\nheight_m = inf\n", "clearance.height_m", "must be finite"),
+        ("[gait]\nmin_normal_force_N = inf\n", "gait.min_normal_force_N", "must be finite"),
+        ("[solver]\nclosure_levels = [nan]\n", "solver.closure_levels", "entry 0 is nan"),
+        ("[solver]\nclosure_levels = [1e3, inf]\n", "solver.closure_levels", "entry 1 is inf"),
+        ("[solver]\npenalty_levels = [1.0, nan, 150.0]\n", "solver.penalty_levels", "entry 1 is nan"),
+        ("[solver]\nnodes = 41.5\n", "solver.nodes", "must be of type int"),
+        ("[solver]\nmax_nodes = 3000.5\n", "solver.max_nodes", "must be of type int"),
     ],
 )
 def test_bad_values_are_named(tmp_path, text, key, fragment):
@@ -54,3 +63,68 @@ def test_missing_and_broken_files(tmp_path):
         load_config(tmp_path / "none.toml")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_config(write(tmp_path, "[gait\n"))
+
+
+def test_config_path_errors(tmp_path):
+    with pytest.raises(ConfigError, match="is a directory") as err:
+        load_config(tmp_path)
+    assert err.value.key == "--config"
+    bad = tmp_path / "latin1.toml"
+    bad.write_bytes("[gait]\n# vitesse réglée\n".encode("latin-1"))
+    with pytest.raises(ConfigError, match="not UTF-8"):
+        load_config(bad)
+
+
+@pytest.mark.parametrize("length", [2.0, 0.9])
+def test_a_step_too_long_is_blamed_on_the_step_length(tmp_path, bip, length):
+    """2 m: the ankles are further apart than both legs reach; 0.9 m: the swing leg cannot
+    reach from the hip of heel-touch.  Either way gait.step_length_m is the key, and the
+    hip keys of the posture are named too."""
+    cfg = load_config(write(tmp_path, f"[gait]\nstep_length_m = {length}\n"))
+    with pytest.raises(ConfigError) as err:
+        heel_touch_state(bip, cfg)
+    assert err.value.key == "gait.step_length_m" and err.value.value == length
+    if length < 1.0:
+        assert "heel_touch.hip_x_m" in str(err.value) and "swing leg" in str(err.value)
+
+
+@pytest.mark.parametrize("posture", ["toe_off", "heel_touch", "start"])
+def test_torque_bound_against_the_static_holding_torques(bip, posture):
+    """The bound passes just above the largest holding torque of the posture and fails just
+    below it, naming the posture, the joint and the torque."""
+    import numpy as np
+
+    from bip_opt.gait.transitions import check_holding_torques, standing_state, static_torques
+
+    build = {"toe_off": lambda c: toe_off_state(bip, c), "heel_touch": lambda c: heel_touch_state(bip, c),
+             "start": lambda c: standing_state(bip, c, "start")}[posture]
+    cfg = load_config()
+    state = build(cfg)
+    tau = np.abs(static_torques(bip, state))
+    check_holding_torques(bip, state, load_config(overrides={"limits": {"torque_Nm": tau.max() * 1.001}}), posture)
+    with pytest.raises(ConfigError) as err:
+        build(load_config(overrides={"limits": {"torque_Nm": tau.max() * 0.999}}))
+    assert err.value.key == "limits.torque_Nm"
+    msg = str(err.value)
+    assert f"{posture} posture" in msg and bip.ssp.joint_names[int(tau.argmax())] in msg
+    assert f"{tau.max():.1f} N·m" in msg
+
+
+def test_clearance_height_limit_bounds_every_posture(bip, rng):
+    """No posture with the stance foot flat lifts a point of the swing foot above the limit
+    (random joint angles), and a curve at the limit is refused by name."""
+    import numpy as np
+
+    from bip_opt.gait.transitions import check_clearance_height, clearance_height_limit
+
+    h_max = clearance_height_limit(bip)
+    highest = 0.0
+    for _ in range(2000):
+        theta = np.concatenate([[bip.theta1_flat], rng.uniform(-np.pi, 2 * np.pi, 6)])
+        pts = bip.frame_positions(theta, ["A6", "B6"])
+        highest = max(highest, pts["A6"][1], pts["B6"][1])
+    assert 0.5 * h_max < highest < h_max
+    check_clearance_height(bip, load_config(overrides={"clearance": {"height_m": 0.99 * h_max}}))
+    with pytest.raises(ConfigError) as err:
+        toe_off_state(bip, load_config(overrides={"clearance": {"height_m": h_max}}))
+    assert err.value.key == "clearance.height_m" and f"{h_max:.3f} m" in str(err.value)

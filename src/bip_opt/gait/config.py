@@ -42,7 +42,9 @@ def _merge(base: dict, over: dict, prefix: str = "") -> dict:
             continue
         if isinstance(ref, bool):
             ok = isinstance(val, bool)
-        elif isinstance(ref, (int, float)):
+        elif isinstance(ref, int):
+            ok = isinstance(val, int) and not isinstance(val, bool)
+        elif isinstance(ref, float):
             ok = isinstance(val, (int, float)) and not isinstance(val, bool)
             val = float(val) if ok and isinstance(ref, float) else val
         elif isinstance(ref, list):
@@ -63,8 +65,20 @@ def _positive(cfg, section, key):
         raise ConfigError(f"{section}.{key}", v, "must be > 0")
 
 
+def _check_finite(cfg: dict) -> None:
+    """Every number of the configuration, list entries included, is finite (TOML has nan, inf)."""
+    for section, table in cfg.items():
+        for key, v in table.items():
+            values = v if isinstance(v, list) else [v]
+            for i, x in enumerate(values):
+                if isinstance(x, float) and not math.isfinite(x):
+                    where = f"entry {i} is {x}: " if isinstance(v, list) else ""
+                    raise ConfigError(f"{section}.{key}", v, f"{where}must be finite")
+
+
 def validate(cfg: dict) -> dict:
     """Range checks; returns ``cfg``. Raises :class:`ConfigError`."""
+    _check_finite(cfg)
     g = cfg["gait"]
     for key in ("speed_m_s", "step_length_m", "friction_coefficient"):
         _positive(cfg, "gait", key)
@@ -103,11 +117,24 @@ def validate(cfg: dict) -> dict:
     _positive(cfg, "solver", "tol")
     for section in ("start", "stop"):
         _positive(cfg, section, "duration_s")
-    for section in ("toe_off", "heel_touch", "decel_toe_off", "start", "stop"):
-        for key, v in cfg[section].items():
-            if not math.isfinite(v):
-                raise ConfigError(f"{section}.{key}", v, "must be finite")
     return cfg
+
+
+def _read_toml(path: Path) -> dict:
+    if not path.exists():
+        raise ConfigError("--config", str(path), "file not found")
+    if path.is_dir():
+        raise ConfigError("--config", str(path), "is a directory, expected a TOML file")
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except OSError as exc:
+        raise ConfigError("--config", str(path), f"cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError("--config", str(path), f"not UTF-8 text (byte {exc.start}), TOML must be") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("--config", str(path), f"not valid TOML: {exc}") from None
 
 
 def load_config(path=None, overrides: dict | None = None) -> dict:
@@ -116,19 +143,13 @@ def load_config(path=None, overrides: dict | None = None) -> dict:
     Raises
     ------
     ConfigError
-        Unknown key, wrong type, or a value out of range (the message names the key,
-        the value and the limit).
+        Unknown key, wrong type, a value that is not finite or out of range (the
+        message names the key, the value and the limit); a path that is missing, a
+        directory, unreadable, not UTF-8 or not TOML (key ``--config``).
     """
     cfg = defaults()
     if path is not None:
-        path = Path(path)
-        if not path.exists():
-            raise ConfigError("--config", str(path), "file not found")
-        try:
-            user = tomllib.loads(path.read_text())
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError("--config", str(path), f"not valid TOML: {exc}") from None
-        cfg = _merge(cfg, user)
+        cfg = _merge(cfg, _read_toml(Path(path)))
     if overrides:
         cfg = _merge(cfg, overrides)
     return validate(cfg)

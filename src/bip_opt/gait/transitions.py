@@ -64,14 +64,14 @@ def _e(a: float) -> np.ndarray:
     return np.array([math.cos(a), math.sin(a)])
 
 
-def _two_link(base, target, l1, l2, sign, where: str, key: str, value=None):
+def _two_link(base, target, l1, l2, sign, where: str, key: str, value=None, hint: str = ""):
     d = np.asarray(target) - np.asarray(base)
     D = float(np.linalg.norm(d))
     if D > l1 + l2 - 1e-9:
         raise ConfigError(
             key, value,
             f"{where}: unreachable posture, the hip is {D:.4f} m from the ankle but the leg "
-            f"reaches {l1 + l2:.3f} m (too far by {D - (l1 + l2):.4f} m)",
+            f"reaches {l1 + l2:.3f} m (too far by {D - (l1 + l2):.4f} m){hint}",
         )
     if D < abs(l1 - l2) + 1e-9:
         raise ConfigError(key, value, f"{where}: the hip is only {D:.4f} m from the ankle")
@@ -139,22 +139,51 @@ def bip_len(bip: BipModel, joint: str) -> float:
     return float(np.linalg.norm(m.jointPlacements[m.getJointId(joint)].translation))
 
 
-def _single_support_state(bip: BipModel, section: str, c: dict, theta6: float, foot: str,
+def _single_support_state(bip: BipModel, cfg: dict, section: str, c: dict, theta6: float, foot: str,
                           foot_pos: np.ndarray, ankle: np.ndarray, foot_rate: float) -> TransitionState:
-    """Stance foot flat; hip, trunk, swing-foot angle and one swing-foot point given (eqs 23-24)."""
+    """Stance foot flat; hip, trunk, swing-foot angle and one swing-foot point given (eqs 23-24).
+
+    Checked here, before any solving: both legs reach (:func:`_swing_leg_guess`), and
+    the torques that hold the posture against gravity are within ``limits.torque_Nm``
+    (:func:`check_holding_torques`).
+    """
     hip = np.array([c["hip_x_m"], c["hip_y_m"]])
     key = f"{section}.hip_y_m"
     a2, a3 = _stance_leg_guess(bip, hip, f"{section} (stance leg)", key)
-    r4, r5 = bip_len(bip, "j5_knee_front"), bip_len(bip, "j6_ankle_front")
-    # swing knee ahead of the hip-ankle line: phi_5 = theta_5 - theta_4 <= 0 (eq. 25)
-    a4, a5 = _two_link(hip, ankle, r4, r5, +1.0, f"{section} (swing leg)", key, c["hip_y_m"])
+    a4, a5 = _swing_leg_guess(bip, cfg, section, hip, ankle)
     trunk = math.radians(c["trunk_angle_deg"])
     theta0 = np.array([bip.theta1_flat, a2, a3, a4, a5, theta6, trunk])
     ps = _Posture(bip)
     theta = ps.solve(theta0, hip, trunk, theta6, foot, foot_pos, section)
     rates = ps.rates(theta, np.array([c["hip_vx_m_s"], c["hip_vy_m_s"]]), c["trunk_rate_rad_s"],
                      foot_rate, foot, section)
-    return TransitionState(section, theta, rates)
+    state = TransitionState(section, theta, rates)
+    check_holding_torques(bip, state, cfg, section)
+    return state
+
+
+def _swing_leg_guess(bip: BipModel, cfg: dict, section: str, hip: np.ndarray, ankle: np.ndarray):
+    """Swing-leg angles reaching ``ankle`` from ``hip``, knee ahead of the hip-ankle line
+    (phi_5 = theta_5 - theta_4 <= 0, eq. 25).
+
+    The swing ankle is where the step length puts it, the hip where the section puts
+    it (and the stance leg reaches it): an ankle out of reach is reported against
+    ``gait.step_length_m``, with the hip's keys named in the message.
+    """
+    r4, r5 = bip_len(bip, "j5_knee_front"), bip_len(bip, "j6_ankle_front")
+    stance_ankle = bip.foot.tip_to_ankle * _e(bip.theta1_flat)
+    apart = float(np.linalg.norm(ankle - stance_ankle))
+    reach = bip_len(bip, "j3_knee_rear") + bip_len(bip, "j7_hip_rear") + r4 + r5
+    L = cfg["gait"]["step_length_m"]
+    if apart > reach - 1e-9:
+        raise ConfigError(
+            "gait.step_length_m", L,
+            f"{section}: the ankles are {apart:.4f} m apart but the legs reach {reach:.3f} m together: "
+            f"no hip position can stand on both feet (shorten the step)",
+        )
+    hint = (f"; shorten the step or move the hip ({section}.hip_x_m, {section}.hip_y_m) = "
+            f"({hip[0]:.3f}, {hip[1]:.3f}) m")
+    return _two_link(hip, ankle, r4, r5, +1.0, f"{section} (swing leg)", "gait.step_length_m", L, hint)
 
 
 def _angle_param(c: dict, section: str, key: str) -> float:
@@ -173,7 +202,8 @@ def toe_off_state(bip: BipModel, cfg: dict, section: str = "toe_off") -> Transit
     delta6 = bip.theta1_flat - lift  # tip -> ankle direction of the rear foot (eq. 24)
     tip = np.array([-cfg["gait"]["step_length_m"], 0.0])
     ankle = tip + f.tip_to_ankle * _e(delta6)
-    return _single_support_state(bip, section, c, delta6 - f.gamma - math.pi, "B6", tip, ankle,
+    check_clearance_height(bip, cfg)  # the swing that starts here must clear the curve (27)
+    return _single_support_state(bip, cfg, section, c, delta6 - f.gamma - math.pi, "B6", tip, ankle,
                                  c["rear_foot_rate_rad_s"])
 
 
@@ -184,9 +214,18 @@ def standing_state(bip: BipModel, cfg: dict, section: str) -> TransitionState:
     f = bip.foot
     tip = np.zeros(2)
     ankle = tip + f.tip_to_ankle * _e(bip.theta1_flat)
-    state = _single_support_state(bip, section, c, bip.theta6_flat, "B6", tip, ankle, 0.0)
+    state = _single_support_state(bip, cfg, section, c, bip.theta6_flat, "B6", tip, ankle, 0.0)
     check_static_balance(bip, state, cfg, section)
     return state
+
+
+def static_torques(bip: BipModel, state: TransitionState) -> np.ndarray:
+    """URDF joint torques (N m, chain order j2 j3 j7 j4 j5 j6) that hold a posture at rest,
+    gravity only: the stance foot flat on the ground, the other foot off it (single support)."""
+    from ..dynamics import HamiltonianDynamics
+
+    dyn = HamiltonianDynamics(bip, "ssp")
+    return np.linalg.solve(bip.ssp.B, dyn.gravity(dyn.create_data(), state.phase_q("ssp")))
 
 
 def static_reactions(bip: BipModel, state: TransitionState) -> np.ndarray:
@@ -197,10 +236,58 @@ def static_reactions(bip: BipModel, state: TransitionState) -> np.ndarray:
     dyn = HamiltonianDynamics(bip, "ssp")
     d = dyn.create_data()
     q = state.phase_q("ssp")
-    tau = np.linalg.solve(bip.ssp.B, dyn.gravity(d, q))
     rm = ReactionMap(dyn)
     r0, R = rm.calc(rm.create_data(), d, np.concatenate([q, np.zeros(6)]))
-    return r0 + R @ tau
+    return r0 + R @ static_torques(bip, state)
+
+
+def check_holding_torques(bip: BipModel, state: TransitionState, cfg: dict, section: str) -> None:
+    """The torques that hold the posture against gravity within ``limits.torque_Nm``, else ConfigError.
+
+    For a standing posture this is exact: standing still takes these torques.  At
+    toe-off and heel-touch the robot moves and its torques differ from these by the
+    inertial terms; a bound below the static torque means the joint cannot carry its
+    share of the weight in that posture, which the settings are taken to require
+    (docs/runs.md).
+    """
+    from ..model import PAPER_TORQUE_NAMES
+
+    limit = cfg["limits"]["torque_Nm"]
+    tau = static_torques(bip, state)
+    j = int(np.argmax(np.abs(tau)))
+    if abs(tau[j]) > limit:
+        joint = bip.ssp.joint_names[j]
+        raise ConfigError(
+            "limits.torque_Nm", limit,
+            f"the {section} posture needs {abs(tau[j]):.1f} N·m at joint {joint} ({PAPER_TORQUE_NAMES[j]}) "
+            f"to hold it against gravity (stance foot flat, at rest), more than the bound",
+        )
+
+
+def clearance_height_limit(bip: BipModel) -> float:
+    """Height (m) above the ground that no point of the swing foot can exceed in single support.
+
+    The stance ankle is ``ankle_height`` above the flat stance foot, the hip at most
+    the stance leg's length (r2 + r3) from it, the swing ankle at most the swing leg's
+    (r4 + r5) from the hip, and every sole point at most max(|O A|, |O B|) from its
+    ankle.  A clearance curve higher than their sum cannot be cleared by any posture:
+    a necessary condition only, which catches the clearly impossible heights.
+    """
+    f = bip.foot
+    legs = sum(bip_len(bip, j) for j in ("j3_knee_rear", "j7_hip_rear", "j5_knee_front", "j6_ankle_front"))
+    return f.ankle_height + legs + max(f.tip_to_ankle, f.heel_to_ankle)
+
+
+def check_clearance_height(bip: BipModel, cfg: dict) -> None:
+    """``clearance.height_m`` below :func:`clearance_height_limit`, else ConfigError."""
+    h = cfg["clearance"]["height_m"]
+    h_max = clearance_height_limit(bip)
+    if h >= h_max:
+        raise ConfigError(
+            "clearance.height_m", h,
+            f"must be below {h_max:.3f} m, the highest the swing foot can be lifted (stance ankle height "
+            f"+ both legs' length + the foot, with the stance foot flat)",
+        )
 
 
 def check_static_balance(bip: BipModel, state: TransitionState, cfg: dict, section: str) -> None:
@@ -225,7 +312,7 @@ def heel_touch_state(bip: BipModel, cfg: dict) -> TransitionState:
     theta6 = bip.theta6_flat + _angle_param(c, "heel_touch", "front_toe_up_deg")
     heel = np.array([cfg["gait"]["step_length_m"] - f.sole_length, 0.0])
     ankle = heel - f.heel_to_ankle * _e(theta6)
-    return _single_support_state(bip, "heel_touch", c, theta6, "A6", heel, ankle, c["front_foot_rate_rad_s"])
+    return _single_support_state(bip, cfg, "heel_touch", c, theta6, "A6", heel, ankle, c["front_foot_rate_rad_s"])
 
 
 def swap_legs(bip: BipModel, state: TransitionState, name: str = "end_dsp") -> TransitionState:
