@@ -192,3 +192,38 @@ def test_view_missing_directory_starts_no_server(tmp_path):
     assert not (tmp_path / "a.html").exists()
     with pytest.raises(BipOptError, match="is a directory"):
         view_results(tmp_path, static_html=tmp_path)
+
+
+# --- a run with a phase that did not converge says so -------------------------------------
+@pytest.fixture(scope="module")
+def failed(tmp_path_factory):
+    return make_fake_results(tmp_path_factory.mktemp("failed"), n=20, not_converged=["cyclic_ssp"])
+
+
+def test_plots_of_a_non_converged_phase_say_so(failed):
+    from bip_opt.viz import plot_results
+
+    out = failed / "plots"
+    plot_results(failed, formats=("svg",), gif=False)
+    mark = "NOT CONVERGED"
+    assert mark in (out / "stick_cyclic_ssp.svg").read_text()
+    assert mark not in (out / "stick_cyclic_dsp.svg").read_text()
+    for name in ("torques", "contact_forces", "joint_velocities", "stick_sequence"):
+        assert f"{mark}: cyclic_ssp" in (out / f"{name}.svg").read_text(), name
+
+
+def test_plots_of_a_converged_run_are_not_marked(results, plotted):
+    for p in (x for x in plotted if x.suffix == ".svg"):
+        assert "NOT CONVERGED" not in p.read_text(), p.name
+
+
+def test_meshcat_page_of_a_non_converged_run_says_so(failed, html, tmp_path):
+    import json
+
+    from bip_opt.viz import view_results
+
+    page = view_results(failed, static_html=tmp_path / "failed.html").read_text()
+    assert 'id="bip-opt-not-converged"' in page and "NOT CONVERGED: cyclic_ssp" in page
+    run_id = json.loads((failed / "summary.json").read_text())["run_id"]
+    assert f'<meta name="bip-opt-run-id" content="{run_id}">' in page
+    assert "NOT CONVERGED" not in html.read_text()  # the converged run's page

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -52,6 +51,20 @@ class Results:
             return None
         return (h, L) if h > 0 and L > 0 else None
 
+    @property
+    def not_converged(self) -> list[str]:
+        """Names of the phases that summary.json reports as not converged, in sequence order."""
+        return [p.get("name", "?") for p in self.summary.get("phases", []) if p.get("converged") is False]
+
+    def flag(self, names) -> str:
+        """Title suffix of a figure that shows the phases ``names``: "" if they all converged,
+        " — NOT CONVERGED" for one phase, " — NOT CONVERGED: a, b" for several."""
+        names = list(names)
+        bad = [n for n in self.not_converged if n in names]
+        if not bad:
+            return ""
+        return " — NOT CONVERGED" if len(names) == 1 else f" — NOT CONVERGED: {', '.join(bad)}"
+
 
 def load(directory) -> Results:
     """Read and check a results directory.
@@ -84,18 +97,3 @@ def load(directory) -> Results:
             raise BipOptError(f"phase {p['name']!r} in {d}: theta has non-finite values")
     return Results(d, summary, phases)
 
-
-def _current_umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-_FILE_MODE = 0o666 & ~_current_umask()
-
-
-def publish(tmp, path) -> Path:
-    """Give a mkstemp file (mode 0600) the usual mode, then move it onto ``path``."""
-    os.chmod(tmp, _FILE_MODE)
-    os.replace(tmp, path)
-    return Path(path)

@@ -19,9 +19,7 @@ from __future__ import annotations
 import contextlib
 import io
 import math
-import os
 import subprocess
-import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,8 +28,9 @@ import numpy as np
 import pinocchio as pin
 
 from ..errors import BipOptError
+from ..io import atomic_write, check_file_target
 from ..model import BipModel
-from ._data import Results, load, publish
+from ._data import Results, load
 
 #: m of arrow per N of force: the robot's weight (~1050 N) is drawn 0.5 m long.
 FORCE_SCALE = 0.5 / 1000.0
@@ -57,6 +56,8 @@ class MeshcatAnimation:
         s.
     started_server : bool
         Whether ``vis`` runs a server process that this module started (to stop it).
+    results : Results, optional
+        The results directory shown.
     """
 
     vis: object
@@ -65,6 +66,7 @@ class MeshcatAnimation:
     n_frames: int
     duration: float
     started_server: bool
+    results: Results | None = None
 
     def play(self, repetitions: int = 1000):
         """Start the animation in the viewer (loops ``repetitions`` times)."""
@@ -271,20 +273,7 @@ def build_animation(directory, fps: float = 50, vis=None) -> MeshcatAnimation:
         if started:
             MeshcatAnimation(vis, None, fps, 0, 0.0, True).stop_server()
         raise
-    return MeshcatAnimation(vis, anim, float(fps), len(frames), float(times[-1] - times[0]), started)
-
-
-def _write_atomic(path: Path, text: str):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        publish(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    return MeshcatAnimation(vis, anim, float(fps), len(frames), float(times[-1] - times[0]), started, res)
 
 
 def _block_until_interrupted(proc):
@@ -340,26 +329,53 @@ def view_results(directory, static_html=None, open_browser: bool = False, fps: f
     Raises
     ------
     BipOptError
-        Bad results directory; HTML file not writable.
+        Bad results directory; HTML file not writable (checked before the server starts).
+
+    Notes
+    -----
+    A run with a phase that did not converge is said so: a red banner on the static
+    page (and in its title), a line on stdout in live mode.  The static page carries
+    the run id of summary.json in ``<meta name="bip-opt-run-id">``.
     """
-    out = Path(static_html) if static_html is not None else None
-    if out is not None and out.is_dir():
-        raise BipOptError(f"static HTML path {out} is a directory, expected a file name")
+    # the HTML path is checked before the server starts
+    out = check_file_target(static_html, "static HTML file") if static_html is not None else None
     # static_html() asks the server for the scene tree, so a server runs in both modes
     anim = build_animation(directory, fps=fps)
     try:
         anim.play()
         if out is not None:
             try:
-                _write_atomic(out, anim.vis.static_html())
+                page = _mark_page(anim.vis.static_html(), anim.results).encode("utf-8")
+                atomic_write(out, lambda fh: fh.write(page))
             except OSError as exc:
                 raise BipOptError(f"cannot write {out}: {exc.strerror or exc}") from None
-            return out
+            return Path(static_html)
         print(f"meshcat: {anim.vis.url()}  ({anim.n_frames} frames, {anim.duration:.2f} s); Ctrl-C to stop",
               flush=True)
+        if anim.results.not_converged:
+            print(f"meshcat: NOT CONVERGED: {', '.join(anim.results.not_converged)} (see summary.json)", flush=True)
         if open_browser:
             anim.vis.open()
         _block_until_interrupted(anim.vis.window.server_proc)
         return None
     finally:
         anim.stop_server()
+
+
+def _mark_page(page: str, res: Results) -> str:
+    """The static page with the run id in a <meta> tag and, for a run with a phase that did
+    not converge, a red banner saying so over the scene and in the window title."""
+    import html
+
+    run_id = html.escape(str(res.summary.get("run_id")))
+    head = f'<meta name="bip-opt-run-id" content="{run_id}">'
+    page = page.replace("<head>", "<head> " + head, 1)
+    bad = res.not_converged
+    if not bad:
+        return page
+    text = html.escape(f"NOT CONVERGED: {', '.join(bad)} (see summary.json); this motion is not a solution")
+    banner = ('<div id="bip-opt-not-converged" style="position:fixed;top:0;left:0;right:0;z-index:1000;'
+              'padding:6px 12px;background:#c00000;color:#fff;font:bold 16px sans-serif;text-align:center">'
+              f'{text}</div>')
+    page = page.replace("<title>MeshCat</title>", f"<title>MeshCat — {text}</title>", 1)
+    return page.replace("<body>", "<body> " + banner, 1)

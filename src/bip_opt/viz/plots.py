@@ -15,8 +15,9 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from ..errors import BipOptError
+from ..io import StagedDirectory, publish
 from ..model import PAPER_TORQUE_NAMES, BipModel
-from ._data import Results, load, publish
+from ._data import Results, load
 
 JOINT_RATE_NAMES = ("V(L2/L1)", "V(L3/L2)", "V(L7/L3)", "V(L4/L7)", "V(L5/L4)", "V(L6/L5)")
 FORMATS = ("png", "svg", "pdf", "eps", "ps")
@@ -65,8 +66,15 @@ def _mark_phases(ax, res: Results, label: bool = True):
             switch_drawn = True
         if label:
             mid = 0.5 * (p["t"][0] + p["t"][-1])
-            ax.text(mid, 1.01, f"{p['name']} ({p['kind'].upper()})", transform=ax.get_xaxis_transform(),
-                    ha="center", va="bottom", fontsize=7, color="0.3")
+            bad = p["name"] in res.not_converged
+            ax.text(mid, 1.01, f"{p['name']} ({p['kind'].upper()})" + (" NOT CONVERGED" if bad else ""),
+                    transform=ax.get_xaxis_transform(), ha="center", va="bottom", fontsize=7,
+                    color="red" if bad else "0.3")
+
+
+def _flag_style(flag) -> dict:
+    """Title keywords: red for a figure that shows a phase that did not converge."""
+    return {"color": "red"} if flag else {}
 
 
 def _time_chart(ax, res: Results, series, ylabel: str, title: str | None = None):
@@ -84,7 +92,8 @@ def _time_chart(ax, res: Results, series, ylabel: str, title: str | None = None)
     ax.grid(True, lw=0.3, alpha=0.6)
     ax.legend(fontsize=7, ncol=4, loc="best", framealpha=0.8)
     if title:
-        ax.set_title(title, pad=14)
+        flag = res.flag(p["name"] for p in res.phases)
+        ax.set_title(title + flag, pad=14, **_flag_style(flag))
 
 
 def _torques(res: Results) -> Figure:
@@ -207,7 +216,8 @@ def _stick_axes(ax, res: Results, bip: BipModel, phases, n_postures: int, title:
     ax.set_aspect("equal")
     ax.set_xlabel("X (m)")
     ax.set_ylabel("Y (m)")
-    ax.set_title(title)
+    flag = res.flag(p["name"] for p in phases)
+    ax.set_title(title + flag, **_flag_style(flag))
     if ax.get_legend_handles_labels()[1]:
         ax.legend(fontsize=7, loc="upper left")
 
@@ -250,7 +260,9 @@ def _gif(res: Results, bip: BipModel, path: Path, max_frames: int = GIF_MAX_FRAM
         ax.set_aspect("equal")
         ax.axis("off")
         p, _ = samples[k]
-        ax.set_title(f"{p['name']}  t = {times[k]:.3f} s", fontsize=8)
+        bad = p["name"] in res.not_converged
+        ax.set_title(f"{p['name']}{' NOT CONVERGED' if bad else ''}  t = {times[k]:.3f} s", fontsize=8,
+                     **_flag_style(bad))
         canvas.draw()
         frames.append(np.asarray(canvas.buffer_rgba())[:, :, :3].copy())
     dt = (times[pick[-1]] - times[pick[0]]) / max(len(pick) - 1, 1)
@@ -293,7 +305,16 @@ def plot_results(directory, out_dir=None, formats=("png", "svg"), gif: bool = Tr
     Raises
     ------
     BipOptError
-        Missing or malformed results directory, unknown format.
+        Missing or malformed results directory, unknown format, an output directory
+        that cannot be written or holds other files, or one being written by another run.
+
+    Notes
+    -----
+    The output directory is written all-or-nothing (:class:`bip_opt.io.StagedDirectory`):
+    the previous plots stay until the new ones are all drawn.  An existing output
+    directory is replaced only if it holds nothing but plot files.  A phase that
+    summary.json reports as not converged is marked in the title of every figure
+    that shows it ("— NOT CONVERGED", in red).
     """
     formats = tuple(f.lower().lstrip(".") for f in ([formats] if isinstance(formats, str) else formats))
     bad = [f for f in formats if f not in FORMATS]
@@ -301,10 +322,14 @@ def plot_results(directory, out_dir=None, formats=("png", "svg"), gif: bool = Tr
         raise BipOptError(f"plot formats {list(bad) or '[]'} not supported; choose among {', '.join(FORMATS)}")
     res = load(directory)
     out = Path(out_dir) if out_dir is not None else res.directory / "plots"
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise BipOptError(f"cannot create plot directory {out}: {exc.strerror}") from None
+    # the plot directory is replaced as a whole, or not at all (Ctrl-C, an error)
+    with StagedDirectory(out, what="plot directory", replaceable=_is_plot_directory) as stage:
+        names = [p.name for p in _draw_all(res, stage.path, formats, gif)]
+        stage.commit()
+    return [out / n for n in names]
+
+
+def _draw_all(res: Results, out: Path, formats, gif: bool) -> list[Path]:
     bip = BipModel()
     written: list[Path] = []
     written += _save_all(_torques(res), out, "torques", formats)
@@ -319,3 +344,14 @@ def plot_results(directory, out_dir=None, formats=("png", "svg"), gif: bool = Tr
     if gif:
         written.append(_gif(res, bip, out / "stick.gif"))
     return written
+
+
+def _is_plot_directory(path: Path) -> bool:
+    """Whether every entry of ``path`` is a file that :func:`plot_results` writes (so that
+    replacing the directory loses nothing else)."""
+    for p in path.iterdir():
+        stem, _, ext = p.name.rpartition(".")
+        ours = stem in ("torques", "contact_forces", "joint_velocities", "stick") or stem.startswith("stick_")
+        if not (p.is_file() and ours and ext in FORMATS + ("gif",)):
+            return False
+    return True
