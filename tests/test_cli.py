@@ -73,3 +73,28 @@ def test_plot_and_view_errors_and_success(tmp_path):
     out = run("view", str(d), "--static-html", str(tmp_path / "a.html"))
     assert out.returncode == 0, out.stderr
     assert (tmp_path / "a.html").stat().st_size > 100_000
+
+
+def test_print_config_checks_and_prints_the_config_file(tmp_path):
+    import tomllib
+
+    from bip_opt.gait.config import load_config
+
+    out = run("walk", "--print-config", "--config", str(tmp_path / "nonexistent.toml"))
+    assert out.returncode == 2 and "nonexistent.toml" in out.stderr and "file not found" in out.stderr
+    cfg = tmp_path / "mine.toml"
+    cfg.write_text("[gait]\nspeed_m_s = 0.6\n[solver]\nclosure_levels = [1e3]\n")
+    out = run("walk", "--print-config", "--config", str(cfg))
+    assert out.returncode == 0, out.stderr
+    assert tomllib.loads(out.stdout) == load_config(cfg)
+
+
+@pytest.mark.parametrize("what", ["directory", "non-UTF-8 file"])
+def test_bad_config_path_exit_2(tmp_path, what):
+    path = tmp_path
+    if what != "directory":
+        path = tmp_path / "latin1.toml"
+        path.write_bytes(b"[gait]\nspeed_m_s = 0.6 # \xe9\n")
+    out = run("step", "--config", str(path), "--out", str(tmp_path / "res"))
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1 and str(path) in out.stderr

@@ -1,7 +1,9 @@
 """The ``bip-opt`` command line.
 
-Exit codes: 0 success, 1 a solver did not converge, 2 bad input, 3 internal error
-(a bug: the traceback is printed).
+Exit codes: 0 success, 1 a solver did not converge, 2 bad input (a bad value or path:
+one line on stderr names it), 3 internal error (a bug: the traceback is printed), 130
+interrupted (Ctrl-C or SIGTERM, for every command; workers stopped, the results
+directory left as it was).  docs/runs.md describes what a run writes and when.
 """
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -17,7 +20,7 @@ import numpy as np
 
 from .errors import BipOptError
 
-EXIT_OK, EXIT_NOT_CONVERGED, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
+EXIT_OK, EXIT_NOT_CONVERGED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
 
 def model_summary(urdf=None) -> dict:
@@ -89,52 +92,92 @@ def _progress(args):
     return lambda msg: print(f"[{time.perf_counter() - t0:7.1f} s] {msg}", file=sys.stderr, flush=True)
 
 
-def _cmd_step(args) -> int:
-    from .gait.config import default_text, load_config
-
-    _check_jobs(args)
-
-    if args.print_config:
-        print(default_text(), end="")
-        return EXIT_OK
-    if args.which != "cyclic":
-        raise BipOptError(f"unknown step {args.which!r}; available: cyclic")
-    cfg = load_config(args.config)
-    from .gait.sequence import cyclic_step_specs, run
-    from .model import BipModel
-
-    bip = BipModel()
-    specs = cyclic_step_specs(bip, cfg)  # transition states checked before any solving
-    summary = run(specs, bip, cfg, args.out, progress=_progress(args), workers=args.jobs)
-    return _finish(args, summary)
-
-
 def _check_jobs(args):
     if args.jobs < 1:
         raise BipOptError(f"--jobs = {args.jobs}: must be >= 1")
 
 
-def _cmd_walk(args) -> int:
+def _print_config(args) -> int:
+    """The shipped defaults with their comments, or the effective configuration of --config."""
     from .gait.config import default_text, load_config
 
-    _check_jobs(args)
-
-    if args.print_config:
+    if args.config is None:
         print(default_text(), end="")
         return EXIT_OK
+    cfg = load_config(args.config)  # a bad path or value is an error here too
+    print(f"# effective configuration: the defaults overridden by {args.config}")
+    for section, table in cfg.items():
+        print(f"\n[{section}]")
+        for key, value in table.items():
+            print(f"{key} = {_toml_value(value)}")
+    return EXIT_OK
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, str):
+        return json.dumps(v)
+    return repr(v)
+
+
+def _solve(args, build_specs) -> int:
+    """walk and step: configuration and feasibility checks, then the paths, then the solve."""
+    from .gait.config import load_config
+
+    _check_jobs(args)
+    if args.print_config:
+        return _print_config(args)
     cfg = load_config(args.config)
-    from .gait.sequence import run, walk_specs
+    from .gait.sequence import run
+    from .io import check_file_target
     from .model import BipModel
 
     bip = BipModel()
-    specs = walk_specs(bip, cfg)  # postures and static balance checked before any solving
-    summary = run(specs, bip, cfg, args.out, progress=_progress(args), workers=args.jobs)
+    specs = build_specs(bip, cfg)  # postures, balance, torques, reach: checked before any solving
+    out = Path(os.path.realpath(args.out))
+    html = Path(os.path.realpath(args.html)) if args.html else None
+    if html is not None and not html.is_relative_to(out):
+        check_file_target(html, "--html")  # one inside --out is written into its staging directory
+    printed = []
+
+    def before_commit(stage: Path, summary):
+        # plots and a page inside --out belong to the all-or-nothing results directory
+        if args.plot:
+            from .viz import plot_results
+
+            printed.extend(Path(args.out) / p.relative_to(stage) for p in plot_results(stage))
+        if html is not None:
+            from .viz import view_results
+
+            inside = html.is_relative_to(out)
+            view_results(stage, static_html=stage / html.relative_to(out) if inside else html)
+            printed.append(args.html)
+
+    summary = run(specs, bip, cfg, args.out, progress=_progress(args), workers=args.jobs,
+                  before_commit=before_commit)
     if summary.get("steady_power_W") is not None:
         print(f"steady walking power {summary['steady_power_W']:.0f} W (cyclic step)")
-    return _finish(args, summary)
+    return _finish(args, summary, printed)
 
 
-def _finish(args, summary) -> int:
+def _cmd_step(args) -> int:
+    if args.which != "cyclic":
+        raise BipOptError(f"unknown step {args.which!r}; available: cyclic")
+    from .gait.sequence import cyclic_step_specs
+
+    return _solve(args, cyclic_step_specs)
+
+
+def _cmd_walk(args) -> int:
+    from .gait.sequence import walk_specs
+
+    return _solve(args, walk_specs)
+
+
+def _finish(args, summary, printed) -> int:
     out = Path(args.out)
     for ph in summary["phases"]:
         status = "converged" if ph["converged"] else "NOT CONVERGED"
@@ -142,16 +185,9 @@ def _finish(args, summary) -> int:
         extra = f", closure {1e3 * close:.3f} mm" if close is not None else ""
         print(f"{ph['name']}: {status}, J = {ph['cost']:.1f}, E = {ph['energy_J']:.1f} J{extra}")
     print(f"total energy {summary['total_energy_J']:.1f} J over {summary['total_duration_s']:.3f} s; "
-          f"results in {out}/")
-    if args.plot:
-        from .viz import plot_results
-
-        for p in plot_results(out):
-            print(p)
-    if args.html:
-        from .viz import view_results
-
-        print(view_results(out, static_html=args.html))
+          f"results in {out}/ (run {summary['run_id']})")
+    for p in printed:
+        print(p)
     if not summary["success"]:
         bad = [p for p in summary["phases"] if not p["converged"]]
         print(f"bip-opt: solver did not converge: {bad[0]['name']}: {bad[0]['message']}", file=sys.stderr)
@@ -174,7 +210,8 @@ def _cmd_view(args) -> int:
     out = view_results(args.dir, static_html=args.static_html, open_browser=args.open, fps=args.fps)
     if args.static_html:
         print(out)
-    return EXIT_OK
+        return EXIT_OK
+    return EXIT_INTERRUPTED  # the live viewer runs until Ctrl-C or SIGTERM
 
 
 def _solve_options(p: argparse.ArgumentParser, default_out: str) -> None:
@@ -218,7 +255,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--no-gif", action="store_true", help="skip the animated GIF")
     pl.set_defaults(func=_cmd_plot)
 
-    vw = sub.add_parser("view", help="play a results directory in Meshcat (Ctrl-C stops the server)")
+    vw = sub.add_parser("view", help="play a results directory in Meshcat (Ctrl-C stops the server, exit 130)")
     vw.add_argument("dir", help="results directory")
     vw.add_argument("--static-html", default=None, metavar="FILE", help="write a self-contained HTML file instead")
     vw.add_argument("--open", action="store_true", help="open the browser")
@@ -227,9 +264,14 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _on_sigterm(signum, frame):
+    raise KeyboardInterrupt  # the same clean stop as Ctrl-C
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return args.func(args)
     except BipOptError as exc:
@@ -239,12 +281,24 @@ def main(argv=None) -> int:
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("bip-opt: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+    except OSError as exc:
+        if exc.filename is None or args.debug:  # not about a path: a bug
+            return _internal_error()
+        # a user path that cannot be read or written, met where no check named it
+        print(f"bip-opt: error: {exc.filename}: {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     except Exception:  # a bug, not a user error: show it, but keep exit code 1 for "not converged"
-        import traceback
+        return _internal_error()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
-        traceback.print_exc()
-        return EXIT_INTERNAL
+
+def _internal_error() -> int:
+    import traceback
+
+    traceback.print_exc()
+    return EXIT_INTERNAL
 
 
 if __name__ == "__main__":  # pragma: no cover

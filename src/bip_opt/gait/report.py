@@ -13,7 +13,7 @@ from scipy.integrate import solve_ivp
 from ..constraints import contact_forces_from_lambda, energy
 from ..io import write_phase
 from ..model import BipModel
-from .phase import PhaseResult
+from .phase import PhaseResult, PhaseSpec
 from .transitions import point_velocity, TransitionState
 
 
@@ -175,7 +175,8 @@ def _forward_drift(res: PhaseResult, U, lam) -> dict:
     return out
 
 
-def write_phase_file(path, res: PhaseResult, arrays: dict) -> None:
-    spec = res.spec
+def write_phase_file(path, spec: PhaseSpec, arrays: dict, run_id: str | None = None) -> None:
+    """The phase file of ``spec`` with the arrays of :func:`analyse`, tagged with ``run_id``."""
     switch = spec.t0 + spec.heel_rocker if spec.kind == "dsp" else np.nan
-    write_phase(path, name=spec.name, kind=spec.kind, origin_x=spec.origin_x, switch_time=switch, **arrays)
+    write_phase(path, name=spec.name, kind=spec.kind, origin_x=spec.origin_x, switch_time=switch,
+                run_id=run_id, **arrays)

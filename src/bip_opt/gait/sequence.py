@@ -4,10 +4,9 @@ write ``DIR/<phase>.npz`` and ``DIR/summary.json``."""
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
-
-from ..io import write_summary
+from ..errors import BipOptError
+from ..io import StagedDirectory, write_summary
 from ..model import BipModel
 from .phase import PhaseSpec, solve_phase
 from .report import analyse, write_phase_file
@@ -59,55 +58,147 @@ def walk_specs(bip: BipModel, cfg: dict):
     return [start, dsp, ssp, decel, stop]
 
 
-def _solve_one(bip, cfg, spec, out, say):
+def _solve_one(bip, cfg, spec, say):
+    """(summary entry, phase arrays) of one phase."""
     res = solve_phase(bip, cfg, spec, progress=say)
     say(f"{spec.name}: analysing {res.t.size} nodes")
-    entry, arrays = analyse(bip, cfg, res)
-    write_phase_file(out / f"{spec.name}.npz", res, arrays)
-    return entry
+    return analyse(bip, cfg, res)
 
 
-_WORKER = {}
+def _worker(conn, parent_pid, bip, cfg, spec, quiet):
+    """Body of a worker process (forked): solve one phase, send the outcome through ``conn``.
 
-
-def _worker_init(cfg, quiet):
-    _WORKER["bip"] = BipModel()
-    _WORKER["cfg"] = cfg
-    _WORKER["quiet"] = quiet
-
-
-def _worker_solve(spec, out):
+    The worker ignores SIGINT (the parent decides: a Ctrl-C in the terminal reaches the
+    whole process group) and dies on SIGTERM, which the parent sends to stop it; it
+    is also sent SIGTERM if the parent dies (Linux).
+    """
+    import signal
     import sys
+    import traceback
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    _die_with_parent(parent_pid)
     t0 = time.perf_counter()
 
     def say(msg):
-        if not _WORKER["quiet"]:
+        if not quiet:
             print(f"[{time.perf_counter() - t0:7.1f} s] {msg}", file=sys.stderr, flush=True)
 
-    return _solve_one(_WORKER["bip"], _WORKER["cfg"], spec, Path(out), say)
+    try:
+        conn.send(("ok", _solve_one(bip, cfg, spec, say)))
+    except BaseException as exc:  # sent to the parent, which stops the run
+        conn.send(("error", isinstance(exc, BipOptError), type(exc).__name__, str(exc), traceback.format_exc()))
+    finally:
+        conn.close()
 
 
-def run(specs, bip: BipModel, cfg: dict, out_dir, progress=None, workers: int = 1) -> dict:
+def _die_with_parent(parent_pid: int):
+    """Ask Linux to send this process SIGTERM when its parent dies (prctl PR_SET_PDEATHSIG)."""
+    import ctypes
+    import os
+    import signal
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the parent's clean-up still stops us
+        return
+    if os.getppid() != parent_pid:  # the parent died before the prctl
+        os._exit(1)
+
+
+def _solve_parallel(bip, cfg, specs, workers: int, quiet: bool):
+    """Solve the phases in at most ``workers`` forked processes; results in ``specs`` order.
+
+    A phase that does not converge is a result like any other.  An exception in a
+    worker, Ctrl-C or SIGTERM stops everything at once: the queued phases are dropped
+    and the running workers terminated before the exception goes on.
+    """
+    import multiprocessing as mp
+    import os
+    from multiprocessing.connection import wait
+
+    from ..io import signals_deferred
+
+    ctx = mp.get_context("fork")
+    queue = list(enumerate(specs))
+    running = {}  # connection -> (process, index)
+    results = [None] * len(specs)
+    try:
+        while queue or running:
+            while queue and len(running) < workers:
+                i, spec = queue.pop(0)
+                recv, send = ctx.Pipe(duplex=False)
+                proc = ctx.Process(target=_worker, args=(send, os.getpid(), bip, cfg, spec, quiet), daemon=True,
+                                   name=f"bip-opt {spec.name}")
+                proc.start()
+                send.close()
+                running[recv] = (proc, i)
+            for conn in wait(list(running)):
+                proc, i = running.pop(conn)
+                try:
+                    msg = conn.recv()
+                except EOFError:
+                    proc.join()
+                    msg = ("error", False, "died", f"exit code {proc.exitcode}", "")
+                conn.close()
+                proc.join()
+                if msg[0] == "error":
+                    _, user_error, kind, text, tb = msg
+                    if user_error:
+                        raise BipOptError(f"{specs[i].name}: {text}")
+                    raise RuntimeError(f"phase {specs[i].name} failed in its worker process: {kind}: {text}\n{tb}")
+                results[i] = msg[1]
+    finally:
+        with signals_deferred():
+            for proc, _ in running.values():
+                proc.terminate()
+            for conn, (proc, _) in running.items():
+                proc.join()
+                conn.close()
+    return results
+
+
+def run(specs, bip: BipModel, cfg: dict, out_dir, progress=None, workers: int = 1, before_commit=None) -> dict:
     """Solve the phases, write each phase file and the summary; return the summary.
 
     The phases are independent two-point problems (their end states are fixed by the
     transition states), so ``workers > 1`` solves them in that many processes; the
     results are the same as in sequence.
+
+    ``out_dir`` is written all-or-nothing (:class:`bip_opt.io.StagedDirectory`): it is
+    checked and locked before any solving, the files go to a staging directory beside
+    it, and the previous results are replaced only once everything is written.  An
+    exception, Ctrl-C or SIGTERM (workers included) leaves ``out_dir`` as it was.
+    A phase that does not converge is written and reported like the others
+    (``summary["success"]`` is False).
+
+    Parameters
+    ----------
+    before_commit : callable(staging_dir, summary), optional
+        Called after the result files are written into the staging directory and
+        before it replaces ``out_dir``: whatever it writes there (plots) is part of
+        the same all-or-nothing directory.
     """
     say = progress or (lambda m: None)
-    out = Path(out_dir)
     t_start = time.perf_counter()
-    if workers > 1 and len(specs) > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
+    with StagedDirectory(out_dir) as stage:
+        if workers > 1 and len(specs) > 1:
+            results = _solve_parallel(bip, cfg, specs, workers, quiet=progress is None)
+        else:
+            results = [_solve_one(bip, cfg, spec, say) for spec in specs]
+        entries = [entry for entry, _ in results]
+        for spec, (_, arrays) in zip(specs, results):
+            write_phase_file(stage.path / f"{spec.name}.npz", spec, arrays, run_id=stage.run_id)
+        summary = _summary(specs, entries, time.perf_counter() - t_start, workers, cfg, stage.run_id)
+        write_summary(stage.path / "summary.json", summary)
+        if before_commit is not None:
+            before_commit(stage.path, summary)
+        stage.commit()
+    return summary
 
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"),
-                                 initializer=_worker_init, initargs=(cfg, progress is None)) as pool:
-            futures = [pool.submit(_worker_solve, spec, str(out)) for spec in specs]
-            entries = [f.result() for f in futures]
-    else:
-        entries = [_solve_one(bip, cfg, spec, out, say) for spec in specs]
+
+def _summary(specs, entries, seconds, workers, cfg, run_id) -> dict:
     energies = [e["energy_J"] for e in entries]
     duration = float(sum(s.duration for s in specs))
     by_name = {e["name"]: e for e in entries}
@@ -116,8 +207,9 @@ def run(specs, bip: BipModel, cfg: dict, out_dir, progress=None, workers: int = 
     if len(cyclic) == 2:
         T = sum(e["t1"] - e["t0"] for e in cyclic)
         steady = sum(e["energy_J"] for e in cyclic) / T
-    summary = {
+    return {
         "paper": "Bessonnet, Chesse, Sardain, IJRR 23(10-11), 2004",
+        "run_id": run_id,
         "success": all(e["converged"] for e in entries),
         "sequence": [s.name for s in specs],
         "phases": entries,
@@ -125,9 +217,7 @@ def run(specs, bip: BipModel, cfg: dict, out_dir, progress=None, workers: int = 
         "total_duration_s": duration,
         "mean_power_W": float(sum(energies) / duration),
         "steady_power_W": steady,
-        "solve_seconds": time.perf_counter() - t_start,
+        "solve_seconds": seconds,
         "workers": workers,
         "config": cfg,
     }
-    write_summary(out / "summary.json", summary)
-    return summary
