@@ -290,7 +290,8 @@ def test_nan_clearance_is_refused_by_the_command(tmp_path):
 
 
 # --- the files written ----------------------------------------------------------------------
-@pytest.mark.parametrize("umask,file_mode,dir_mode", [(0o022, 0o644, 0o755), (0o077, 0o600, 0o700)])
+@pytest.mark.parametrize("umask,file_mode,dir_mode", [(0o022, 0o644, 0o755), (0o077, 0o600, 0o700)],
+                         ids=["umask 022", "umask 077"])
 def test_result_files_have_the_mode_of_the_umask(tmp_path, umask, file_mode, dir_mode):
     """summary.json, the phase files and the plots: the mode a new file gets (0644 under the
     usual umask), not the 0600 of their temporary files; the directory likewise."""
