@@ -27,6 +27,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.interpolate import CubicSpline
+from threadpoolctl import threadpool_limits
 
 from ..bvp import solve_collocation
 from ..model import BipModel
@@ -217,7 +218,17 @@ def intermediate_stage(prev: StageParams | None, failed: StageParams) -> StagePa
 
 
 def solve_phase(bip: BipModel, cfg: dict, spec: PhaseSpec, progress=None, chain=None) -> PhaseResult:
-    """Solve one phase by the homotopy plan of the module docstring."""
+    """Solve one phase by the homotopy plan of the module docstring.
+
+    The solve runs with one BLAS thread (threadpoolctl): its linear algebra is many
+    small matrices, which extra threads only slow down, and ``--jobs N`` processes
+    must not oversubscribe the cores (docs/results.md measures both).
+    """
+    with threadpool_limits(limits=1):
+        return _solve_phase(bip, cfg, spec, progress, chain)
+
+
+def _solve_phase(bip, cfg, spec, progress, chain) -> PhaseResult:
     t_start = time.perf_counter()
     say = progress or (lambda msg: None)
     solver = cfg["solver"]
