@@ -49,7 +49,7 @@ def main():
     rng = np.random.default_rng(0)
     out = {"runs": a.runs, "reps_per_run": a.reps, "unit": "microseconds per node", "nodes_per_batch": NODES,
            "blas_threads": 1, "kernels": {}}
-    L = cfg["gait"]["step_length_m"]
+    L = cfg.gait.step_length_m
     for kind, nh in (("ssp", 0), ("dsp", 3)):
         if kind == "ssp":
             piece = Piece(bip, chain, piece_spec(bip, cfg, "ssp", curve=(-L, L - bip.foot.sole_length)))

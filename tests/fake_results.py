@@ -119,7 +119,7 @@ def make_fake_results(directory, n: int = 40, not_converged=()) -> Path:
             {"name": "cyclic_dsp", "kind": "dsp", "t0": t0, "t1": t0 + T_DSP,
              "converged": "cyclic_dsp" not in not_converged, "switch_time": t0 + HEEL_ROCKER},
         ],
-        "config": cfg,
+        "config": cfg.to_dict(),
         "fake": "test data from tests/fake_results.py, not a solution",
     }
     write_summary(d / "summary.json", summary)

@@ -86,7 +86,12 @@ def test_print_config_checks_and_prints_the_config_file(tmp_path):
     cfg.write_text("[gait]\nspeed_m_s = 0.6\n[solver]\nclosure_levels = [1e3]\n")
     out = run("walk", "--print-config", "--config", str(cfg))
     assert out.returncode == 0, out.stderr
-    assert tomllib.loads(out.stdout) == load_config(cfg)
+    printed_dict = tomllib.loads(out.stdout)
+    assert printed_dict["gait"] == load_config(cfg).to_dict()["gait"]
+    assert printed_dict["toe_off"]["hip_vx_m_s"] == "auto"  # follows the gait, as in the defaults
+    printed = tmp_path / "printed.toml"
+    printed.write_text(out.stdout)
+    assert load_config(printed) == load_config(cfg)  # the printout loads back to the same configuration
 
 
 @pytest.mark.parametrize("what", ["directory", "non-UTF-8 file"])

@@ -15,7 +15,7 @@ def write(tmp_path, text):
 
 def test_defaults_load_and_print():
     cfg = load_config()
-    assert cfg["gait"]["speed_m_s"] == 0.75 and cfg["gait"]["step_length_m"] == 0.5
+    assert cfg.gait.speed_m_s == 0.75 and cfg.gait.step_length_m == 0.5
     assert "speed_m_s" in default_text()
 
 
@@ -78,15 +78,15 @@ def test_config_path_errors(tmp_path):
 
 @pytest.mark.parametrize("length", [2.0, 0.9])
 def test_a_step_too_long_is_blamed_on_the_step_length(tmp_path, bip, length):
-    """2 m: the ankles are further apart than both legs reach; 0.9 m: the swing leg cannot
-    reach from the hip of heel-touch.  Either way gait.step_length_m is the key, and the
-    hip keys of the posture are named too."""
+    """2 m: the ankles are further apart than both legs reach; 0.9 m: the hip of heel-touch,
+    which follows the step ("auto"), is out of the stance leg's reach.  Either way
+    gait.step_length_m is the key, and the hip key of the posture is named too."""
     cfg = load_config(write(tmp_path, f"[gait]\nstep_length_m = {length}\n"))
     with pytest.raises(ConfigError) as err:
         heel_touch_state(bip, cfg)
     assert err.value.key == "gait.step_length_m" and err.value.value == length
     if length < 1.0:
-        assert "heel_touch.hip_x_m" in str(err.value) and "swing leg" in str(err.value)
+        assert "heel_touch" in str(err.value) and "hip_x_m" in str(err.value)
 
 
 @pytest.mark.parametrize("posture", ["toe_off", "heel_touch", "start"])
@@ -129,3 +129,41 @@ def test_clearance_height_limit_bounds_every_posture(bip, rng):
     with pytest.raises(ConfigError) as err:
         toe_off_state(bip, load_config(overrides={"clearance": {"height_m": h_max}}))
     assert err.value.key == "clearance.height_m" and f"{h_max:.3f} m" in str(err.value)
+
+
+def test_auto_transitions_follow_the_gait(tmp_path):
+    """ "auto" hip positions and speeds: the defaults' numbers at the defaults, and they
+    follow V and L; a number overrides; "auto" elsewhere is an error naming the key."""
+    cfg = load_config()
+    assert cfg.toe_off.hip_x_m == pytest.approx(-0.36, abs=1e-15)
+    assert cfg.heel_touch.hip_x_m == pytest.approx(0.015, abs=1e-15)
+    assert cfg.toe_off.hip_vx_m_s == cfg.heel_touch.hip_vx_m_s == 0.75
+    assert {"toe_off.hip_x_m", "heel_touch.hip_x_m", "toe_off.hip_vx_m_s", "heel_touch.hip_vx_m_s"} <= cfg.auto
+    fast = load_config(overrides={"gait": {"speed_m_s": 0.85, "step_length_m": 0.45}})
+    assert fast.toe_off.hip_vx_m_s == fast.heel_touch.hip_vx_m_s == 0.85
+    half = 0.5 * 0.75 * 0.45  # (1 - k) L / 2
+    assert fast.toe_off.hip_x_m == pytest.approx(-0.1725 - half)
+    assert fast.heel_touch.hip_x_m == pytest.approx(-0.1725 + half)
+    fixed = load_config(overrides={"gait": {"speed_m_s": 0.85}, "toe_off": {"hip_vx_m_s": 0.7}})
+    assert fixed.toe_off.hip_vx_m_s == 0.7 and "toe_off.hip_vx_m_s" not in fixed.auto
+    with pytest.raises(ConfigError) as err:
+        load_config(overrides={"gait": {"speed_m_s": "auto"}})
+    assert err.value.key == "gait.speed_m_s"
+    with pytest.raises(ConfigError) as err:
+        load_config(overrides={"toe_off": {"hip_x_m": "fast"}})
+    assert err.value.key == "toe_off.hip_x_m" and "auto" in str(err.value)
+
+
+def test_config_is_frozen_and_matches_the_toml_schema():
+    import dataclasses
+    import tomllib
+
+    from bip_opt.gait.config import default_text
+
+    cfg = load_config()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.gait.speed_m_s = 1.0
+    schema = tomllib.loads(default_text())
+    assert set(cfg.to_dict()) == set(schema)
+    for table, keys in schema.items():
+        assert set(cfg.to_dict()[table]) == set(keys), table

@@ -40,7 +40,7 @@ def chain(bip):
 
 def make_piece(bip, chain, cfg, kind, nh):
     if kind == "ssp":
-        L = cfg["gait"]["step_length_m"]
+        L = cfg.gait.step_length_m
         return Piece(bip, chain, piece_spec(bip, cfg, "ssp", curve=(-L, L - bip.foot.sole_length)))
     return Piece(bip, chain, piece_spec(bip, cfg, "dsp", nh, HEEL_X))
 

@@ -59,15 +59,15 @@ def test_continuity_between_phases(walk, bip):
 
 def test_contact_checks_every_phase(walk):
     cfg, summary, _ = walk
-    nmin = cfg["gait"]["min_normal_force_N"]
-    f = cfg["gait"]["friction_coefficient"]
+    nmin = cfg.gait.min_normal_force_N
+    f = cfg.gait.friction_coefficient
     for ph in summary["phases"]:
         for v in ph["min_normal_force_N"].values():
             assert v >= nmin - 1e-6
         for r in ph["max_tangential_ratio"].values():
             assert r <= f + 1e-9
         assert ph["max_elastic_slack_N"] < 1e-9
-        assert max(ph["max_abs_torque_Nm"]) <= cfg["limits"]["torque_Nm"] + 1e-6
+        assert max(ph["max_abs_torque_Nm"]) <= cfg.limits.torque_Nm + 1e-6
         assert ph["max_joint_limit_violation_rad"] < np.radians(0.5)
         assert ph["max_hamiltonian_kkt_residual"] < 1e-9
         # the closed-form reactions the solver used agree with Pinocchio's

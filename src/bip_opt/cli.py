@@ -99,28 +99,14 @@ def _check_jobs(args):
 
 def _print_config(args) -> int:
     """The shipped defaults with their comments, or the effective configuration of --config."""
-    from .gait.config import default_text, load_config
+    from .gait.config import default_text, load_config, to_toml
 
     if args.config is None:
         print(default_text(), end="")
         return EXIT_OK
     cfg = load_config(args.config)  # a bad path or value is an error here too
-    print(f"# effective configuration: the defaults overridden by {args.config}")
-    for section, table in cfg.items():
-        print(f"\n[{section}]")
-        for key, value in table.items():
-            print(f"{key} = {_toml_value(value)}")
+    print(to_toml(cfg, f"effective configuration: the defaults overridden by {args.config}"), end="")
     return EXIT_OK
-
-
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, str):
-        return json.dumps(v)
-    return repr(v)
 
 
 def _solve(args, build_specs) -> int:

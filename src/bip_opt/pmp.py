@@ -211,10 +211,14 @@ class Piece:
             E = [[0, 1, 0], [0, 0, 1], [1, -f, -f], [-1, -f, -f]]
             E_lo, E_hi = [nmin, nmin, -INF, -INF], [INF, INF, 0.0, 0.0]
             self.reaction_names = ("T_AB1", "N_A1", "N_B1")
+            row_names = ["N_A1 >= N_min (stance heel)", "N_B1 >= N_min (stance tip)",
+                         "T_AB1 <= f N (stance friction)", "-T_AB1 <= f N (stance friction)"]
         else:  # r = (T_B1, N_B1)
             E = [[0, 1], [1, -f], [-1, -f]]
             E_lo, E_hi = [nmin, -INF, -INF], [INF, 0.0, 0.0]
             self.reaction_names = ("T_B1", "N_B1")
+            row_names = ["N_B1 >= N_min (rear tip)", "T_B1 <= f N_B1 (rear friction)",
+                         "-T_B1 <= f N_B1 (rear friction)"]
         self.E = np.array(E, dtype=float)
         self.E_lo, self.E_hi = np.array(E_lo), np.array(E_hi)
         self.nE = nE = self.E.shape[0]
@@ -225,6 +229,7 @@ class Piece:
             A_c += [e[6] - f * e[7], -e[6] - f * e[7]]
             lo_c += [-INF, -INF]
             hi_c += [0.0, 0.0]
+            row_names += ["T_AB6 <= f lambda_2 (front friction)", "-T_AB6 <= f lambda_2 (front friction)"]
             if self.nh == 2:
                 box_lo[7] = nmin  # N_A6 = lambda_2
             else:
@@ -232,6 +237,13 @@ class Piece:
                 A_c.append(e[7] - e[8] / ell)  # N_A6 = lambda_2 - lambda_3 / l
                 lo_c.append(nmin)
                 hi_c.append(INF)
+                row_names.append("N_A6 >= N_min (front heel)")
+        from .model import PAPER_TORQUE_NAMES
+
+        self.row_names = tuple(row_names)
+        self.box_names = tuple(f"|{n}| <= torque_Nm" for n in PAPER_TORQUE_NAMES) + (
+            () if self.nh == 0 else ("lambda_1", "N_A6 >= N_min (front heel)") if self.nh == 2
+            else ("lambda_1", "lambda_2", "N_B6 >= N_min (front tip)"))
         self.A_c = np.array(A_c, dtype=float).reshape(-1, self.nu)
         self.lo_c, self.hi_c = np.array(lo_c, dtype=float), np.array(hi_c, dtype=float)
         self.box_lo, self.box_hi = box_lo, box_hi
@@ -559,6 +571,35 @@ class Piece:
             J[failed] = np.nan
         return NodeEval(ydot, J, z[:, :self.nu], z[:, self.nu:], z_rows, z_box, reactions, pen, H,
                         act_row, act_box, failed)
+
+    def binding(self, t, Y, params: StageParams) -> dict:
+        """Which constraints of the control set bind at K nodes (for failure messages).
+
+        Returns
+        -------
+        dict
+            name -> {"nodes": number of nodes where the side is active, "slack": the
+            largest elastic slack a reaction row needed (N; > 0: the row cannot be met
+            there), "t": the time of that slack or of the first active node}.
+        """
+        ev = self.evaluate(t, Y, params)
+        out = {}
+        ok = ~ev.failed
+        for names, act in ((self.row_names, ev.act_row), (self.box_names, ev.act_box[:, : self.nu])):
+            for i, name in enumerate(names):
+                on = (act[:, i] != 0) & ok
+                if on.any():
+                    out[name] = {"nodes": int(on.sum()), "slack": 0.0, "t": float(t[np.argmax(on)])}
+        for i in range(self.nE):
+            s = np.where(ok, ev.slack[:, i], 0.0)
+            if s.max() > 1e-6:
+                j = int(np.argmax(s))
+                entry = out.setdefault(self.row_names[i], {"nodes": 0, "slack": 0.0, "t": float(t[j])})
+                entry["slack"], entry["t"] = float(s[j]), float(t[j])
+        if ev.failed.any():
+            out["pointwise QP unsolvable"] = {"nodes": int(ev.failed.sum()), "slack": 0.0,
+                                              "t": float(t[np.argmax(ev.failed)])}
+        return out
 
     def qp_problem(self, Y, params: StageParams):
         """The pointwise QPs at K nodes (real): (g, G, lower, upper), box (z_lo, z_hi),

@@ -189,7 +189,10 @@ class WarmStart:
     nfev : int
     seconds : float
     max_violation : float
-        Largest violation of the control set (N or N m) at the nodes.
+        Largest violation of the control set (N or N m) at the evaluation points.
+    violations : list of (str, float, float)
+        (constraint, largest violation, its time in s) of every violated side, largest
+        first.
     """
 
     t: np.ndarray
@@ -203,6 +206,7 @@ class WarmStart:
     nfev: int
     seconds: float
     max_violation: float = 0.0
+    violations: list = None
 
 
 class _Points:
@@ -252,21 +256,25 @@ class _Distribution:
     def __init__(self, piece):
         self.piece = piece
         nu = piece.nu
-        rows, bound, e_idx = [], [], []
+        rows, bound, e_idx, names = [], [], [], []
         e = np.eye(nu)
         for i in range(piece.E.shape[0]):  # E r = E r_const - E[:, :2] (lambda_1, lambda_2)
             a = -piece.E[i, 0] * e[6] - piece.E[i, 1] * e[7]
             for b, sg in ((piece.E_hi[i], 1.0), (piece.E_lo[i], -1.0)):
                 if np.isfinite(b):
                     rows.append(sg * a), bound.append(sg * b), e_idx.append(sg * (i + 1))
+                    names.append(piece.row_names[i])
         for i in range(piece.A_c.shape[0]):
             for b, sg in ((piece.hi_c[i], 1.0), (piece.lo_c[i], -1.0)):
                 if np.isfinite(b):
                     rows.append(sg * piece.A_c[i]), bound.append(sg * b), e_idx.append(0)
+                    names.append(piece.row_names[piece.nE + i])
         for j in range(nu):
             for b, sg in ((piece.box_hi[j], 1.0), (piece.box_lo[j], -1.0)):
                 if np.isfinite(b):
                     rows.append(sg * e[j]), bound.append(sg * b), e_idx.append(0)
+                    names.append(piece.box_names[j])
+        self.names = tuple(names)
         self.A = np.array(rows)  # sides: A u <= b (+ the reaction part, point-dependent)
         self.b = np.array(bound)
         self.e_idx = np.array(e_idx, dtype=int)  # +-(i+1): side of reaction row i; 0 otherwise
@@ -378,15 +386,32 @@ class _Direct:
         return u, r - u[:, 6:8], viol
 
     @staticmethod
-    def violations(piece, u, r):
+    def _sides(piece):
+        """(values of, lower, upper, names) of the single support's control set."""
+        return (((lambda u, r: r @ piece.E.T), piece.E_lo, piece.E_hi, piece.row_names[: piece.nE]),
+                ((lambda u, r: u), piece.box_lo, piece.box_hi, piece.box_names))
+
+    @classmethod
+    def violations(cls, piece, u, r):
         """Violations (N, *) of the control set's finite sides (0 where satisfied)."""
         parts = []
-        for val, lo, hi in ((r @ piece.E.T, piece.E_lo, piece.E_hi), (u, piece.box_lo, piece.box_hi)):
+        for val_of, lo, hi, _ in cls._sides(piece):
+            val = val_of(u, r)
             fl, fh = np.isfinite(lo), np.isfinite(hi)
             below = lo[fl] - val[:, fl]
             above = val[:, fh] - hi[fh]
             parts += [np.where(below.real > 0, below, 0.0), np.where(above.real > 0, above, 0.0)]
         return np.concatenate(parts, axis=1)
+
+    def violation_names(self, g):
+        """Names of the columns of the violations of group g."""
+        if self.dist[g] is not None:
+            return self.dist[g].names
+        names = []
+        for _, lo, hi, nm in self._sides(self.points.groups[g].piece):
+            names += [nm[i] for i in np.flatnonzero(np.isfinite(lo))]
+            names += [nm[i] for i in np.flatnonzero(np.isfinite(hi))]
+        return tuple(names)
 
     def group(self, V, g):
         """Motion, controls and residual blocks of group g for variable vectors V (B, n_vars)."""
@@ -486,11 +511,16 @@ def _sample(bip, prob: _Direct, sol, t, t0) -> WarmStart:
     count = np.zeros(m)
     U = np.zeros((m, 9))
     cost, vmax = 0.0, 0.0
+    worst = {}
     for g, grp in enumerate(prob.points.groups):
         piece, sel = grp.piece, grp.nodes
         q, v, a, u, r, viol, _ = prob.group(sol.x[None], g)
         cost += 0.5 * float(np.sum(grp.weights * np.einsum("ku,u,ku->k", u, piece.D, u)))
         vmax = max(vmax, float(viol.max(initial=0.0)))
+        for name, col in zip(prob.violation_names(g), viol.T):
+            j = int(np.argmax(col))
+            if col[j] > 1e-6 and col[j] > worst.get(name, (0.0, 0.0))[0]:
+                worst[name] = (float(col[j]), float(grp.t[j]))
         q, v, u = q[0::2], v[0::2], u[0::2]  # the mesh nodes
         kin = piece.kinematics(q)
         p = np.einsum("kij,kj->ki", kin["M"], v)
@@ -506,5 +536,6 @@ def _sample(bip, prob: _Direct, sol, t, t0) -> WarmStart:
         w_sum[sel] += np.concatenate([wq, wp], axis=1)
         count[sel] += 1
     w = w_sum / count[:, None]
+    violations = sorted(((n, v, tt) for n, (v, tt) in worst.items()), key=lambda e: -e[1])
     return WarmStart(t, x, w, U, cost, float(sol.cost), bool(sol.success), str(sol.message), int(sol.nfev),
-                     time.perf_counter() - t0, vmax)
+                     time.perf_counter() - t0, vmax, violations)

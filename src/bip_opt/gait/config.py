@@ -1,16 +1,29 @@
-"""Gait configuration: one TOML file, validated before any solving.
+"""Gait configuration: one TOML file, parsed once into frozen dataclasses before any solving.
 
 The shipped ``bip_opt/data/default_gait.toml`` is both the defaults and the schema: a
 user file overrides any subset of its keys; a key it does not have, or a value of
 another type, is an error naming the key.  Ranges are checked here too; postures that
 cannot be reached are checked where they are built (:mod:`bip_opt.gait.transitions`).
+
+A transition value written ``"auto"`` follows the gait (docs/gait.md): the hip's speed
+at toe-off and heel-touch is ``gait.speed_m_s``; its single-support travel
+(1 - k) L is centred on ``gait.hip_travel_centre_m``; the decelerated toe-off hip lies
+where the mean of the two speeds carries it over the double support.  They are
+resolved here, so every consumer sees numbers.
+
+:func:`load_config` returns a :class:`GaitConfig`: one frozen dataclass per table,
+attribute access (``cfg.gait.speed_m_s``), ``cfg.to_dict()`` for JSON and
+:func:`to_toml` for a file that loads back to the same configuration.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
+import json
 import math
 import tomllib
+from dataclasses import dataclass
 from importlib.resources import files
 from pathlib import Path
 
@@ -35,6 +48,11 @@ def _merge(base: dict, over: dict, prefix: str = "") -> dict:
         if key not in base:
             raise ConfigError(name, val, f"unknown key; known keys here: {', '.join(sorted(base))}")
         ref = base[key]
+        if ref == AUTO:
+            if not (val == AUTO or (isinstance(val, (int, float)) and not isinstance(val, bool))):
+                raise ConfigError(name, val, f'must be a number or "{AUTO}" (follow the gait)')
+            out[key] = float(val) if val != AUTO else val
+            continue
         if isinstance(ref, dict):
             if not isinstance(val, dict):
                 raise ConfigError(name, val, "must be a table")
@@ -63,6 +81,38 @@ def _positive(cfg, section, key):
     v = cfg[section][key]
     if not (v > 0 and math.isfinite(v)):
         raise ConfigError(f"{section}.{key}", v, "must be > 0")
+
+
+AUTO = "auto"
+
+
+def _resolve_auto(cfg: dict) -> dict:
+    """Replace the ``"auto"`` transition values by the numbers they stand for (module docstring)."""
+    g = cfg["gait"]
+    V, L, k = g["speed_m_s"], g["step_length_m"], g["dsp_fraction"]
+    half_travel = 0.5 * (1.0 - k) * L
+    rule = {
+        ("toe_off", "hip_x_m"): lambda: g["hip_travel_centre_m"] - half_travel,
+        ("heel_touch", "hip_x_m"): lambda: g["hip_travel_centre_m"] + half_travel,
+        ("toe_off", "hip_vx_m_s"): lambda: V,
+        ("heel_touch", "hip_vx_m_s"): lambda: V,
+    }
+    out = copy.deepcopy(cfg)
+    auto = set()
+    for (section, key), f in rule.items():
+        if out[section][key] == AUTO:
+            out[section][key] = float(f())
+            auto.add(f"{section}.{key}")
+    d = out["decel_toe_off"]
+    if d["hip_x_m"] == AUTO:  # travel over the decelerating DSP at the mean speed, next stance frame
+        T_ds = k * L / V
+        d["hip_x_m"] = float(out["heel_touch"]["hip_x_m"] + 0.5 * (V + d["hip_vx_m_s"]) * T_ds - L)
+        auto.add("decel_toe_off.hip_x_m")
+    for section, table in out.items():
+        for key, v in table.items():
+            if v == AUTO:
+                raise ConfigError(f"{section}.{key}", v, '"auto" is not defined for this key')
+    return out, frozenset(auto)
 
 
 def _check_finite(cfg: dict) -> None:
@@ -150,4 +200,168 @@ def load_config(path=None, overrides: dict | None = None) -> dict:
         cfg = _merge(cfg, _read_toml(Path(path)))
     if overrides:
         cfg = _merge(cfg, overrides)
-    return validate(cfg)
+    resolved, auto = _resolve_auto(cfg)
+    return GaitConfig.from_dict(validate(resolved), auto)
+
+
+# --------------------------------------------------------------------------------------
+# the typed configuration
+# --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Gait:
+    speed_m_s: float
+    step_length_m: float
+    dsp_fraction: float
+    heel_rocker_s: float
+    friction_coefficient: float
+    min_normal_force_N: float
+    hip_travel_centre_m: float
+
+    @property
+    def period_s(self) -> float:
+        """T = L / V (s)."""
+        return self.step_length_m / self.speed_m_s
+
+    @property
+    def dsp_duration_s(self) -> float:
+        """T_DS = k T (s)."""
+        return self.dsp_fraction * self.period_s
+
+
+@dataclass(frozen=True)
+class _HipAndTrunk:
+    """Hip position and velocity, trunk angle and rate of a transition (eq. 23)."""
+
+    hip_x_m: float
+    hip_y_m: float
+    hip_vx_m_s: float
+    hip_vy_m_s: float
+    trunk_angle_deg: float
+    trunk_rate_rad_s: float
+
+
+@dataclass(frozen=True)
+class ToeOff(_HipAndTrunk):
+    rear_heel_lift_deg: float
+    rear_foot_rate_rad_s: float
+
+
+@dataclass(frozen=True)
+class HeelTouch(_HipAndTrunk):
+    front_toe_up_deg: float
+    front_foot_rate_rad_s: float
+
+
+@dataclass(frozen=True)
+class Standing:
+    hip_x_m: float
+    hip_y_m: float
+    trunk_angle_deg: float
+    duration_s: float
+
+
+@dataclass(frozen=True)
+class Limits:
+    torque_Nm: float
+    rear_knee_max_deg: float
+    front_knee_min_deg: float
+
+
+@dataclass(frozen=True)
+class Clearance:
+    height_m: float
+    mid_sole: bool
+
+
+@dataclass(frozen=True)
+class Weights:
+    D_tau: float
+    D_lambda: float
+    joint_unit_deg: float
+    clearance_unit_mm: float
+    closure_unit_mm: float
+
+
+@dataclass(frozen=True)
+class Solver:
+    paper_level: float
+    closure_levels: tuple
+    nodes: int
+    tol: float
+    max_nodes: int
+
+
+@dataclass(frozen=True)
+class GaitConfig:
+    """The whole configuration, one frozen dataclass per TOML table (units in the names)."""
+
+    gait: Gait
+    toe_off: ToeOff
+    heel_touch: HeelTouch
+    start: Standing
+    decel_toe_off: ToeOff
+    stop: Standing
+    limits: Limits
+    clearance: Clearance
+    weights: Weights
+    solver: Solver
+    #: "table.key" of the values given as "auto" (resolved to numbers, docs/gait.md)
+    auto: frozenset = frozenset()
+
+    @classmethod
+    def from_dict(cls, d: dict, auto=frozenset()) -> "GaitConfig":
+        """From the validated nested dict (every table and key present)."""
+        tables = {"auto": frozenset(auto)}
+        for f in dataclasses.fields(cls):
+            if f.name == "auto":
+                continue
+            sub = _TABLES[f.name]
+            values = dict(d[f.name])
+            for key, v in values.items():
+                if isinstance(v, list):
+                    values[key] = tuple(v)
+            tables[f.name] = sub(**values)
+        return cls(**tables)
+
+    def to_dict(self) -> dict:
+        """Nested plain dict (lists for tuples), e.g. for summary.json."""
+        out = {}
+        for f in dataclasses.fields(self):
+            if f.name == "auto":
+                continue
+            table = dataclasses.asdict(getattr(self, f.name))
+            out[f.name] = {k: list(v) if isinstance(v, tuple) else v for k, v in table.items()}
+        return out
+
+    def table(self, name: str):
+        """A table by its TOML name (``cfg.table("toe_off")``)."""
+        return getattr(self, name)
+
+
+_TABLES = {"gait": Gait, "toe_off": ToeOff, "heel_touch": HeelTouch, "start": Standing,
+           "decel_toe_off": ToeOff, "stop": Standing, "limits": Limits, "clearance": Clearance,
+           "weights": Weights, "solver": Solver}
+
+
+def to_toml(cfg: GaitConfig, header: str = "") -> str:
+    """TOML text of a configuration; :func:`load_config` of it gives ``cfg`` back (an
+    "auto" value is written "auto", with the number it stands for in a comment)."""
+    lines = [f"# {line}" for line in header.splitlines()] if header else []
+    for section, table in cfg.to_dict().items():
+        lines.append(f"\n[{section}]")
+        for key, value in table.items():
+            if f"{section}.{key}" in cfg.auto:
+                lines.append(f'{key} = "{AUTO}"  # {value!r}')
+            else:
+                lines.append(f"{key} = {_toml_value(value)}")
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, str):
+        return json.dumps(v)
+    return repr(v)

@@ -152,17 +152,17 @@ class PhaseResult:
 
 def piece_spec(bip: BipModel, cfg: dict, kind: str, nh: int = 0, heel_x: float = 0.0, curve=None) -> PieceSpec:
     """The numbers of one piece, read from the configuration."""
-    g, lim, w = cfg["gait"], cfg["limits"], cfg["weights"]
-    h = cfg["clearance"]["height_m"]
+    g, lim, w = cfg.gait, cfg.limits, cfg.weights
+    h = cfg.clearance.height_m
     curves = ((float(curve[0]), float(curve[1]), h),) if (kind == "ssp" and curve is not None and h > 0) else ()
-    points = ("A6", "B6") + (("M6",) if cfg["clearance"]["mid_sole"] else ()) if curves else ()
+    points = ("A6", "B6") + (("M6",) if cfg.clearance.mid_sole else ()) if curves else ()
     return PieceSpec(
-        kind=kind, nh=nh, heel_x=heel_x, D_tau=w["D_tau"], D_lambda=w["D_lambda"],
-        friction=g["friction_coefficient"], n_min=g["min_normal_force_N"], torque_max=lim["torque_Nm"],
-        rear_knee_max=math.radians(lim["rear_knee_max_deg"]),
-        front_knee_min=math.radians(lim["front_knee_min_deg"]),
-        joint_unit=math.radians(w["joint_unit_deg"]), clearance_unit=1e-3 * w["clearance_unit_mm"],
-        closure_unit=1e-3 * w["closure_unit_mm"], curves=curves, points=points,
+        kind=kind, nh=nh, heel_x=heel_x, D_tau=w.D_tau, D_lambda=w.D_lambda,
+        friction=g.friction_coefficient, n_min=g.min_normal_force_N, torque_max=lim.torque_Nm,
+        rear_knee_max=math.radians(lim.rear_knee_max_deg),
+        front_knee_min=math.radians(lim.front_knee_min_deg),
+        joint_unit=math.radians(w.joint_unit_deg), clearance_unit=1e-3 * w.clearance_unit_mm,
+        closure_unit=1e-3 * w.closure_unit_mm, curves=curves, points=points,
     )
 
 
@@ -170,7 +170,7 @@ def make_pieces(bip: BipModel, cfg: dict, spec: PhaseSpec, chain: PlanarChain | 
     """(pieces, breaks) of a phase: the single support, or heel rocker then foot flat."""
     chain = chain or PlanarChain(bip)
     if spec.kind == "ssp":
-        L = cfg["gait"]["step_length_m"]
+        L = cfg.gait.step_length_m
         curve = spec.curve or (-L, L - bip.foot.sole_length)
         return [Piece(bip, chain, piece_spec(bip, cfg, "ssp", curve=curve))], np.array([0.0, spec.duration])
     pieces = [Piece(bip, chain, piece_spec(bip, cfg, "dsp", nh, spec.heel_x)) for nh in (2, 3)]
@@ -180,15 +180,15 @@ def make_pieces(bip: BipModel, cfg: dict, spec: PhaseSpec, chain: PlanarChain | 
 def homotopy_plan(kind: str, solver: dict, tracking: Tracking) -> list:
     """The stages of :func:`solve_phase` (module docstring), as immutable StageParams.
 
-    The penalized problem itself (r_S = r_h = ``solver["paper_level"]``) from the first
+    The penalized problem itself (r_S = r_h = ``solver.paper_level``) from the first
     stage, with the tracking term at kappa = 1, then kappa down to 0, then (double
-    support) the closure factor alone up through ``solver["closure_levels"]``.
+    support) the closure factor alone up through ``solver.closure_levels``.
     """
-    r = solver["paper_level"]
+    r = solver.paper_level
     plan = [StageParams("track", r, r, TRACK_KAPPA_START, tracking=tracking)]
     plan += [StageParams("untrack", r, r, k, tracking=tracking if k > 0 else None) for k in TRACK_KAPPAS_DOWN]
     if kind == "dsp":
-        plan += [StageParams("closure", r, r_h) for r_h in solver["closure_levels"] if r_h > r]
+        plan += [StageParams("closure", r, r_h) for r_h in solver.closure_levels if r_h > r]
     return plan
 
 
@@ -231,10 +231,10 @@ def solve_phase(bip: BipModel, cfg: dict, spec: PhaseSpec, progress=None, chain=
 def _solve_phase(bip, cfg, spec, progress, chain) -> PhaseResult:
     t_start = time.perf_counter()
     say = progress or (lambda msg: None)
-    solver = cfg["solver"]
-    paper = solver["paper_level"]
+    solver = cfg.solver
+    paper = solver.paper_level
     pieces, breaks = make_pieces(bip, cfg, spec, chain)
-    t, switch = phase_mesh(breaks, solver["nodes"])
+    t, switch = phase_mesh(breaks, solver.nodes)
     say(f"{spec.name}: direct warm start")
     ws = warm_start(bip, pieces, breaks, t, spec.start, spec.end, paper, heel_x=spec.heel_x)
     say(f"{spec.name}: warm start J = {ws.cost:.1f} in {ws.seconds:.1f} s"
@@ -257,7 +257,7 @@ def _solve_phase(bip, cfg, spec, progress, chain) -> PhaseResult:
     inserted = 0
     while todo:
         params = todo.pop(0)
-        res = solve_collocation(problem.with_params(params), ok_t, ok_Y, tol=solver["tol"],
+        res = solve_collocation(problem.with_params(params), ok_t, ok_Y, tol=solver.tol,
                                 max_iter=NEWTON_MAX_ITER, fixed_nodes=fixed)
         closure = max_closure(pieces, breaks, res.t, res.y) if res.success else None
         stages.append(Stage(params.label, params.r_S, params.r_h, params.kappa, res.success, res.niter,
@@ -276,7 +276,8 @@ def _solve_phase(bip, cfg, spec, progress, chain) -> PhaseResult:
                 continue
             success = False
             message = (f"stage {params.label} (r_S={params.r_S:g}, r_h={params.r_h:g}, "
-                       f"kappa={params.kappa:g}) did not converge: {res.message}")
+                       f"kappa={params.kappa:g}) did not converge: {res.message}"
+                       + _binding_note(problem.with_params(params), res, ws))
             break
         ok_t, ok_Y, ok_params = res.t, res.y, params
         if params.kappa == 0.0 and params.r_S >= paper:
@@ -289,6 +290,30 @@ def _solve_phase(bip, cfg, spec, progress, chain) -> PhaseResult:
     t_abs, Yn, idx = _unstack(spec, breaks, ok_t, ok_Y)
     return PhaseResult(spec, success, paper_ok, message, stages, t_abs, Yn, idx, pieces, breaks, ok_params,
                        ws.cost, ws.objective, ws.seconds, time.perf_counter() - t_start)
+
+
+def _binding_note(problem: PhaseProblem, res, ws) -> str:
+    """What binds at the failed iterate, and what the direct stage could not meet."""
+    parts = []
+    if np.all(np.isfinite(res.y)):
+        found = {}
+        for k, piece in enumerate(problem.pieces):
+            sel = np.flatnonzero(problem.piece_of(res.t) == k)
+            for name, b in piece.binding(res.t[sel], res.y[:, sel].T, problem.params).items():
+                e = found.setdefault(name, dict(b))
+                e["nodes"] = max(e["nodes"], b["nodes"]) if e is not b else e["nodes"]
+                e["slack"] = max(e["slack"], b["slack"])
+        def rank(item):
+            return (-item[1]["slack"], -item[1]["nodes"])
+        items = sorted(found.items(), key=rank)[:4]
+        if items:
+            parts.append("binding at the last iterate: " + "; ".join(
+                f"{n} ({'needs ' + format(b['slack'], '.3g') + ' N of slack, ' if b['slack'] > 0 else ''}"
+                f"active at {b['nodes']} nodes, from t = {b['t']:.3f} s)" for n, b in items))
+    if ws.violations:
+        parts.append("the direct stage could not meet " + "; ".join(
+            f"{n} (by {v:.3g} at t = {tt:.3f} s)" for n, v, tt in ws.violations[:3]))
+    return (". " + ". ".join(parts)) if parts else ""
 
 
 def _dynamics(bip, kind):

@@ -83,8 +83,8 @@ def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
     outs = node_outputs(res)
     U = outs["u"][:, :6]
     lam = outs["u"][:, 6:9]
-    D_tau = cfg["weights"]["D_tau"]
-    D_lam = cfg["weights"]["D_lambda"]
+    D_tau = cfg.weights.D_tau
+    D_lam = cfg.weights.D_lambda
     dens = D_tau * (U * U).sum(1) + D_lam * (lam * lam).sum(1)
     J = _integral(res, dens) / 2
     J_state = J + _integral(res, _state_penalty(res, outs))
@@ -111,7 +111,7 @@ def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
     nr = res.pieces[0].nr
     reaction_check = float(np.abs(outs["reactions"][:, :nr] - rear_pin[:, :nr]).max())
     # contact checks
-    f = cfg["gait"]["friction_coefficient"]
+    f = cfg.gait.friction_coefficient
     if kind == "ssp":
         min_N = {"N_A1": float(rear[:, 1].min()), "N_B1": float(rear[:, 2].min())}
         ratio = {"stance": float((np.abs(rear[:, 0]) / (rear[:, 1] + rear[:, 2])).max())}
@@ -184,9 +184,9 @@ def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
         "v_end": bip.dsp.phidot_from_thetadot(theta_dot[-1]).tolist(),
         "weights": {
             "D_tau": D_tau, "D_lambda": D_lam,
-            "D_S": {"joint_unit_deg": cfg["weights"]["joint_unit_deg"],
-                    "clearance_unit_mm": cfg["weights"]["clearance_unit_mm"]},
-            "D_h": {"closure_unit_mm": cfg["weights"]["closure_unit_mm"]},
+            "D_S": {"joint_unit_deg": cfg.weights.joint_unit_deg,
+                    "clearance_unit_mm": cfg.weights.clearance_unit_mm},
+            "D_h": {"closure_unit_mm": cfg.weights.closure_unit_mm},
             "r_S": res.r_S, "r_h": res.r_h,
         },
         "solve_seconds": float(res.seconds),
@@ -231,12 +231,12 @@ def _dyn(bip, kind, piece):
 
 def _joint_violation(bip, cfg, theta) -> float:
     """Largest excess over the joint ranges (25) (rad), from Pinocchio's joint angles."""
-    lim = cfg["limits"]
+    lim = cfg.limits
     phi = np.array([bip.relative_angles(th) for th in theta])  # ankle, knee, hip, hip, knee, ankle
     knee_r, knee_f, ankle_f = phi[:, 1], phi[:, 4], phi[:, 5]
     over = [
-        -knee_r, knee_r - math.radians(lim["rear_knee_max_deg"]),
-        math.radians(lim["front_knee_min_deg"]) - knee_f, knee_f,
+        -knee_r, knee_r - math.radians(lim.rear_knee_max_deg),
+        math.radians(lim.front_knee_min_deg) - knee_f, knee_f,
         -bip.foot.gamma - ankle_f, ankle_f,
     ]
     return float(np.max(over))

@@ -19,15 +19,15 @@ def cyclic_step_specs(bip: BipModel, cfg: dict, t0: float = 0.0, origin_x: float
     The double support runs in the frame of its rear foot; the single support that
     follows runs in the frame of the new stance foot, L further on.
     """
-    g = cfg["gait"]
-    L = g["step_length_m"]
-    T = L / g["speed_m_s"]
-    T_ds = g["dsp_fraction"] * T
+    g = cfg.gait
+    L = g.step_length_m
+    T = L / g.speed_m_s
+    T_ds = g.dsp_fraction * T
     x_i = toe_off_state(bip, cfg)
     x_t = heel_touch_state(bip, cfg)
     x_f = swap_legs(bip, x_i)
     dsp = PhaseSpec("cyclic_dsp", "dsp", t0, T_ds, x_t, x_f, heel_x=L - bip.foot.sole_length,
-                    heel_rocker=g["heel_rocker_s"], origin_x=origin_x)
+                    heel_rocker=g.heel_rocker_s, origin_x=origin_x)
     ssp = PhaseSpec("cyclic_ssp", "ssp", t0 + T_ds, T - T_ds, x_i, x_t, origin_x=origin_x + L)
     return [dsp, ssp]
 
@@ -36,24 +36,24 @@ def walk_specs(bip: BipModel, cfg: dict):
     """The walking sequence of Section 7: start_ssp, cyclic_dsp, cyclic_ssp, decel_dsp,
     stop_ssp.  Each phase is its own two-point problem; the end state of one is the
     start state of the next (the frames shift by L at each change of stance foot)."""
-    g = cfg["gait"]
-    L = g["step_length_m"]
+    g = cfg.gait
+    L = g.step_length_m
     ell = bip.foot.sole_length
-    T_ds = g["dsp_fraction"] * L / g["speed_m_s"]
+    T_ds = g.dsp_fraction * L / g.speed_m_s
     stand0 = standing_state(bip, cfg, "start")
     stand1 = standing_state(bip, cfg, "stop")
     x_t = heel_touch_state(bip, cfg)
     x_d = toe_off_state(bip, cfg, "decel_toe_off")
     t0 = 0.0
-    start = PhaseSpec("start_ssp", "ssp", t0, cfg["start"]["duration_s"], stand0, x_t,
+    start = PhaseSpec("start_ssp", "ssp", t0, cfg.start.duration_s, stand0, x_t,
                       origin_x=0.0, curve=(0.0, L - ell))
     t0 += start.duration
     dsp, ssp = cyclic_step_specs(bip, cfg, t0=t0, origin_x=0.0)
     t0 = ssp.t0 + ssp.duration
     decel = PhaseSpec("decel_dsp", "dsp", t0, T_ds, x_t, swap_legs(bip, x_d, "decel_end"),
-                      heel_x=L - ell, heel_rocker=g["heel_rocker_s"], origin_x=L)
+                      heel_x=L - ell, heel_rocker=g.heel_rocker_s, origin_x=L)
     t0 += T_ds
-    stop = PhaseSpec("stop_ssp", "ssp", t0, cfg["stop"]["duration_s"], x_d, stand1,
+    stop = PhaseSpec("stop_ssp", "ssp", t0, cfg.stop.duration_s, x_d, stand1,
                      origin_x=2 * L, curve=(-L, -ell))
     return [start, dsp, ssp, decel, stop]
 
@@ -219,5 +219,5 @@ def _summary(specs, entries, seconds, workers, cfg, run_id) -> dict:
         "steady_power_W": steady,
         "solve_seconds": seconds,
         "workers": workers,
-        "config": cfg,
+        "config": cfg.to_dict(),
     }

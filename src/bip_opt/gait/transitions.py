@@ -19,7 +19,7 @@ points) from a two-link inverse-kinematics guess that fixes the knee branch of (
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import pinocchio as pin
@@ -125,12 +125,12 @@ class _Posture:
         return np.concatenate([[0.0], np.linalg.solve(J, rhs)])
 
 
-def _stance_leg_guess(bip, hip, where, key):
+def _stance_leg_guess(bip, hip, where, key, value=None):
     th1 = bip.theta1_flat
     ankle = bip.foot.tip_to_ankle * _e(th1)
     r2, r3 = bip_len(bip, "j3_knee_rear"), bip_len(bip, "j7_hip_rear")
     # knee ahead of the ankle-hip line: phi_3 = theta_3 - theta_2 >= 0 (eq. 25)
-    return _two_link(ankle, hip, r2, r3, -1.0, where, key, float(hip[1]))
+    return _two_link(ankle, hip, r2, r3, -1.0, where, key, float(hip[1]) if value is None else value)
 
 
 def bip_len(bip: BipModel, joint: str) -> float:
@@ -148,8 +148,17 @@ def _single_support_state(bip: BipModel, cfg: dict, section: str, c: dict, theta
     (:func:`check_holding_torques`).
     """
     hip = np.array([c["hip_x_m"], c["hip_y_m"]])
-    key = f"{section}.hip_y_m"
-    a2, a3 = _stance_leg_guess(bip, hip, f"{section} (stance leg)", key)
+    _check_feet_apart(bip, cfg, section, ankle)
+    # a hip out of the stance leg's reach: too high (hip_y_m), else too far ahead or behind
+    # (hip_x_m, or the step length when hip_x_m = "auto" follows it)
+    stance_ankle = bip.foot.tip_to_ankle * _e(bip.theta1_flat)
+    leg = bip_len(bip, "j3_knee_rear") + bip_len(bip, "j7_hip_rear")
+    if hip[1] - stance_ankle[1] >= leg or f"{section}.hip_x_m" not in cfg.auto:
+        key, where, value = f"{section}.hip_y_m", f"{section} (stance leg)", None
+    else:
+        key, where = "gait.step_length_m", f'{section} (stance leg; hip_x_m = "auto" follows the step)'
+        value = cfg.gait.step_length_m
+    a2, a3 = _stance_leg_guess(bip, hip, where, key, value)
     a4, a5 = _swing_leg_guess(bip, cfg, section, hip, ankle)
     trunk = math.radians(c["trunk_angle_deg"])
     theta0 = np.array([bip.theta1_flat, a2, a3, a4, a5, theta6, trunk])
@@ -171,19 +180,23 @@ def _swing_leg_guess(bip: BipModel, cfg: dict, section: str, hip: np.ndarray, an
     ``gait.step_length_m``, with the hip's keys named in the message.
     """
     r4, r5 = bip_len(bip, "j5_knee_front"), bip_len(bip, "j6_ankle_front")
-    stance_ankle = bip.foot.tip_to_ankle * _e(bip.theta1_flat)
-    apart = float(np.linalg.norm(ankle - stance_ankle))
-    reach = bip_len(bip, "j3_knee_rear") + bip_len(bip, "j7_hip_rear") + r4 + r5
-    L = cfg["gait"]["step_length_m"]
-    if apart > reach - 1e-9:
-        raise ConfigError(
-            "gait.step_length_m", L,
-            f"{section}: the ankles are {apart:.4f} m apart but the legs reach {reach:.3f} m together: "
-            f"no hip position can stand on both feet (shorten the step)",
-        )
+    L = cfg.gait.step_length_m
     hint = (f"; shorten the step or move the hip ({section}.hip_x_m, {section}.hip_y_m) = "
             f"({hip[0]:.3f}, {hip[1]:.3f}) m")
     return _two_link(hip, ankle, r4, r5, +1.0, f"{section} (swing leg)", "gait.step_length_m", L, hint)
+
+
+def _check_feet_apart(bip: BipModel, cfg, section: str, ankle: np.ndarray) -> None:
+    """Both ankles within the two legs' reach of one hip, else ConfigError on the step length."""
+    stance_ankle = bip.foot.tip_to_ankle * _e(bip.theta1_flat)
+    apart = float(np.linalg.norm(ankle - stance_ankle))
+    reach = sum(bip_len(bip, j) for j in ("j3_knee_rear", "j7_hip_rear", "j5_knee_front", "j6_ankle_front"))
+    if apart > reach - 1e-9:
+        raise ConfigError(
+            "gait.step_length_m", cfg.gait.step_length_m,
+            f"{section}: the ankles are {apart:.4f} m apart but the legs reach {reach:.3f} m together: "
+            f"no hip position can stand on both feet (shorten the step)",
+        )
 
 
 def _angle_param(c: dict, section: str, key: str) -> float:
@@ -196,11 +209,11 @@ def _angle_param(c: dict, section: str, key: str) -> float:
 def toe_off_state(bip: BipModel, cfg: dict, section: str = "toe_off") -> TransitionState:
     """x^i of the cyclic step (start of the single support); ``section`` names the table
     of the configuration ("decel_toe_off" for the end of the decelerating DSP)."""
-    c = cfg[section]
+    c = asdict(cfg.table(section))
     f = bip.foot
     lift = _angle_param(c, section, "rear_heel_lift_deg")
     delta6 = bip.theta1_flat - lift  # tip -> ankle direction of the rear foot (eq. 24)
-    tip = np.array([-cfg["gait"]["step_length_m"], 0.0])
+    tip = np.array([-cfg.gait.step_length_m, 0.0])
     ankle = tip + f.tip_to_ankle * _e(delta6)
     check_clearance_height(bip, cfg)  # the swing that starts here must clear the curve (27)
     return _single_support_state(bip, cfg, section, c, delta6 - f.gamma - math.pi, "B6", tip, ankle,
@@ -210,7 +223,7 @@ def toe_off_state(bip: BipModel, cfg: dict, section: str = "toe_off") -> Transit
 def standing_state(bip: BipModel, cfg: dict, section: str) -> TransitionState:
     """Standing still, feet together and flat (the swing foot on the stance foot's sole),
     checked for static balance (``section``: "start" or "stop")."""
-    c = dict(cfg[section], hip_vx_m_s=0.0, hip_vy_m_s=0.0, trunk_rate_rad_s=0.0)
+    c = dict(asdict(cfg.table(section)), hip_vx_m_s=0.0, hip_vy_m_s=0.0, trunk_rate_rad_s=0.0)
     f = bip.foot
     tip = np.zeros(2)
     ankle = tip + f.tip_to_ankle * _e(bip.theta1_flat)
@@ -252,7 +265,7 @@ def check_holding_torques(bip: BipModel, state: TransitionState, cfg: dict, sect
     """
     from ..model import PAPER_TORQUE_NAMES
 
-    limit = cfg["limits"]["torque_Nm"]
+    limit = cfg.limits.torque_Nm
     tau = static_torques(bip, state)
     j = int(np.argmax(np.abs(tau)))
     if abs(tau[j]) > limit:
@@ -280,7 +293,7 @@ def clearance_height_limit(bip: BipModel) -> float:
 
 def check_clearance_height(bip: BipModel, cfg: dict) -> None:
     """``clearance.height_m`` below :func:`clearance_height_limit`, else ConfigError."""
-    h = cfg["clearance"]["height_m"]
+    h = cfg.clearance.height_m
     h_max = clearance_height_limit(bip)
     if h >= h_max:
         raise ConfigError(
@@ -293,12 +306,12 @@ def check_clearance_height(bip: BipModel, cfg: dict) -> None:
 def check_static_balance(bip: BipModel, state: TransitionState, cfg: dict, section: str) -> None:
     """Both sole-end forces at least the contact margin, else ConfigError on hip_x_m."""
     r = static_reactions(bip, state)
-    nmin = cfg["gait"]["min_normal_force_N"]
+    nmin = cfg.gait.min_normal_force_N
     if min(r[1], r[2]) < nmin:
         ell = bip.foot.sole_length
         x_cop = -ell * r[1] / (r[1] + r[2])
         raise ConfigError(
-            f"{section}.hip_x_m", cfg[section]["hip_x_m"],
+            f"{section}.hip_x_m", cfg.table(section).hip_x_m,
             f"statically unbalanced standing posture: centre of pressure at X = {x_cop:.4f} m, "
             f"heel force {r[1]:.1f} N, tip force {r[2]:.1f} N; both must be >= {nmin} N "
             f"(sole from X = {-ell:.3f} to 0)",
@@ -307,10 +320,10 @@ def check_static_balance(bip: BipModel, state: TransitionState, cfg: dict, secti
 
 def heel_touch_state(bip: BipModel, cfg: dict) -> TransitionState:
     """x^t of the cyclic step (end of the single support, start of the double support)."""
-    c = cfg["heel_touch"]
+    c = asdict(cfg.heel_touch)
     f = bip.foot
     theta6 = bip.theta6_flat + _angle_param(c, "heel_touch", "front_toe_up_deg")
-    heel = np.array([cfg["gait"]["step_length_m"] - f.sole_length, 0.0])
+    heel = np.array([cfg.gait.step_length_m - f.sole_length, 0.0])
     ankle = heel - f.heel_to_ankle * _e(theta6)
     return _single_support_state(bip, cfg, "heel_touch", c, theta6, "A6", heel, ankle, c["front_foot_rate_rad_s"])
 
