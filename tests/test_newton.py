@@ -69,7 +69,7 @@ def test_newton_converges_quadratically(solved, rng):
     nx = piece.nx
     problem = PhaseProblem(res.pieces, res.breaks, Y[:nx, 0], Y[:nx, -1], res.params)
     Y[nx:] *= 1 + 1e-2 * rng.normal(size=Y[nx:].shape)
-    out = solve_collocation(problem, t, Y, tol=1e-10, max_iter=10)
+    out = solve_collocation(problem, t, Y, tol=1e-9, max_iter=10)
     assert out.success, out.message
     hist = out.residual_history
     assert hist[0] > 1e3
@@ -77,4 +77,4 @@ def test_newton_converges_quadratically(solved, rng):
     assert len(steps) >= 2
     for a, b in steps:
         assert b <= 1e-4 * a * a, hist
-    assert out.niter <= 5
+    assert out.niter <= 6

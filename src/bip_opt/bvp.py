@@ -149,6 +149,7 @@ class BVPResult:
     residual_history: list = field(default_factory=list, repr=False)
     n_refine: int = 0
     solver: str = ""
+    linear_solve_seconds: float = 0.0
 
 
 class _Counted:
@@ -446,8 +447,11 @@ class Trapezoid:
         return np.max(np.abs(dm - fm) / (1.0 + np.abs(fm)), axis=0)
 
 
-def _newton(problem, sys, y, tol, bc_tol, max_iter, sigma, min_step, history, verbose):
-    """Damped Newton on one mesh.  Returns (y, status, niter, njev, rel, b)."""
+def _newton(problem, sys, y, tol, bc_tol, max_iter, sigma, min_step, history, verbose, timing=None):
+    """Damped Newton on one mesh.  Returns (y, status, niter, njev, rel, b); adds the
+    seconds of the sparse factorizations and solves to ``timing["linear_solve"]``."""
+    timing = {} if timing is None else timing
+    timing.setdefault("linear_solve", 0.0)
     ny, m = sys.ny, sys.m
     Y = y.ravel(order="F").copy()
     R, rel, b = sys.residual(problem, y)
@@ -466,11 +470,13 @@ def _newton(problem, sys, y, tol, bc_tol, max_iter, sigma, min_step, history, ve
             return Y.reshape((ny, m), order="F"), 3, niter, njev, rel, b
         _, _, _, J = sys.linearize(problem, Y.reshape((ny, m), order="F"))
         njev += 1
+        t_lu = time.perf_counter()
         try:
             lu = splu(J)
         except RuntimeError:  # "Factor is exactly singular"
             return Y.reshape((ny, m), order="F"), 2, niter, njev, rel, b
         dY = lu.solve(-R)
+        timing["linear_solve"] += time.perf_counter() - t_lu
         if not np.all(np.isfinite(dY)):
             return Y.reshape((ny, m), order="F"), 2, niter, njev, rel, b
         # Armijo backtracking on the 2-norm of the residual: the Newton direction
@@ -606,6 +612,7 @@ def solve_collocation(
     counter = _CountedProblem(problem)
     history: list[float] = []
     niter_total = 0
+    timing = {"linear_solve": 0.0}
     t_start = time.perf_counter()
     n_pass = 0
     mesh_note = ""
@@ -613,7 +620,7 @@ def solve_collocation(
         n_pass += 1
         sys = scheme(t, ny, _locate(t, fixed))
         y, status, niter, _, rel, b = _newton(
-            counter, sys, y, tol, bc_tol, max_iter, sigma, min_step, history, verbose
+            counter, sys, y, tol, bc_tol, max_iter, sigma, min_step, history, verbose, timing
         )
         niter_total += niter
         if status != 0:
@@ -687,6 +694,7 @@ def solve_collocation(
         residual_history=history,
         n_refine=n_pass,
         solver="newton",
+        linear_solve_seconds=timing["linear_solve"],
     )
 
 

@@ -27,6 +27,7 @@ active set of each node only saves work, it cannot change a result.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -166,6 +167,8 @@ class NodeEval:
     act_row: np.ndarray
     act_box: np.ndarray
     failed: np.ndarray = field(default=None)
+    qp_seconds: float = 0.0
+    jac_seconds: float = 0.0
 
 
 class Piece:
@@ -562,15 +565,20 @@ class Piece:
         K = Y.shape[0]
         st = self._state(Y)
         g, G, lo, hi = self._qp_data(st, Y, params)
+        t0 = time.perf_counter()
         z, z_rows, z_box, act_row, act_box, failed = self.solve_qps(g, G, lo, hi, act)
+        t_qp = time.perf_counter() - t0
         ydot, reactions, pen, H = self._finish(st, Y, t, z, z_rows, params)
         ydot[failed] = np.nan
         J = None
+        t_jac = 0.0
         if jac:
+            t0 = time.perf_counter()
             J = self.jacobian(t, Y, params, act_row, act_box)
             J[failed] = np.nan
+            t_jac = time.perf_counter() - t0
         return NodeEval(ydot, J, z[:, :self.nu], z[:, self.nu:], z_rows, z_box, reactions, pen, H,
-                        act_row, act_box, failed)
+                        act_row, act_box, failed, t_qp, t_jac)
 
     def binding(self, t, Y, params: StageParams) -> dict:
         """Which constraints of the control set bind at K nodes (for failure messages).
@@ -609,18 +617,34 @@ class Piece:
         return g, G, lo, hi
 
     def jacobian(self, t, Y, params, act_row, act_box):
-        """d ydot / dy (K, ny, ny) by complex step with the active sets held fixed."""
+        """d ydot / dy (K, ny, ny) with the active sets held fixed.
+
+        Complex step in the directions of x and w_p; the node function is linear in
+        w_q, which enters only wdot = -(dF/dx)^T w, so those columns are written
+        directly: d wdot_q / d w_q = -(dqdot/dq)^T, d wdot_p / d w_q = -M^-1.
+        """
         K, ny = Y.shape
+        n = self.n
+        dirs = np.r_[0:2 * n, 3 * n:4 * n]  # x and w_p
+        nd = dirs.size
         h = COMPLEX_STEP
-        Yc = (Y[:, None, :] + 1j * h * np.eye(ny)[None]).reshape(K * ny, ny)
-        tc = np.repeat(t, ny)
-        rep = lambda a: np.repeat(a, ny, axis=0)  # noqa: E731
+        E = np.zeros((nd, ny))
+        E[np.arange(nd), dirs] = 1.0
+        Yc = (Y[:, None, :] + 1j * h * E[None]).reshape(K * nd, ny)
+        tc = np.repeat(t, nd)
+        rep = lambda a: np.repeat(a, nd, axis=0)  # noqa: E731
         st = self._state(Yc)
         g, G, lo, hi = self._qp_data(st, Yc, params)
         z, z_rows, _ = kkt_on_active_set(self.Dz, g, G, lo, hi, self.z_lo, self.z_hi,
                                          rep(act_row), rep(act_box))
         ydot, _, _, _ = self._finish(st, Yc, tc, z, z_rows, params)
-        return np.swapaxes(ydot.imag.reshape(K, ny, ny) / h, 1, 2)
+        J = np.zeros((K, ny, ny))
+        J[:, :, dirs] = np.swapaxes(ydot.imag.reshape(K, nd, ny) / h, 1, 2)
+        # the w_q columns, from the real state (one node of each batch of directions)
+        st0 = {key: st[key][::nd].real for key in ("v_q", "Minv")}
+        J[:, 2 * n:3 * n, 2 * n:3 * n] = -np.swapaxes(st0["v_q"], 1, 2)
+        J[:, 3 * n:, 2 * n:3 * n] = -st0["Minv"]
+        return J
 
     def solve_qps(self, g, G, lo, hi, act=None):
         """Exact solutions of the K pointwise QPs (real data): :func:`bip_opt.control.solve_qp_batch`.
@@ -686,6 +710,9 @@ class PhaseProblem:
         self.ny = self.pieces[0].ny
         self.nx = self.pieces[0].nx
         self.cache = {} if cache is None else cache
+        #: work counters of this problem: node evaluations (with and without the
+        #: Jacobian), seconds in right-hand sides, in pointwise QPs and in Jacobians
+        self.stats = dict(nodes=0, jacobian_nodes=0, rhs_seconds=0.0, qp_seconds=0.0, jacobian_seconds=0.0)
 
     def with_params(self, params: StageParams) -> "PhaseProblem":
         return PhaseProblem(self.pieces, self.breaks, self.x0, self.x1, params, self.cache)
@@ -716,15 +743,22 @@ class PhaseProblem:
         return out
 
     def rhs(self, t, y, jac=False):
+        t0 = time.perf_counter()
         m = y.shape[1]
         F = np.empty((self.ny, m))
         J = np.empty((m, self.ny, self.ny)) if jac else None
+        st = self.stats
         for sel, ev in self.evaluate(t, y, jac):
             if ev is None:
                 continue
             F[:, sel] = ev.ydot.T
+            st["qp_seconds"] += ev.qp_seconds
+            st["jacobian_seconds"] += ev.jac_seconds
             if jac:
                 J[sel] = ev.jac
+        st["nodes"] += m
+        st["jacobian_nodes"] += m if jac else 0
+        st["rhs_seconds"] += time.perf_counter() - t0
         return F, (np.moveaxis(J, 0, 2) if jac else None)
 
     def bc(self, ya, yb):

@@ -78,6 +78,9 @@ class Stage:
     message: str
     max_closure_residual_m: float | None = None
     residual_history: list = field(default_factory=list)
+    #: node evaluations (all, with the Jacobian), seconds in right-hand sides (QPs and
+    #: Jacobians included), QPs, Jacobians, sparse LU factorizations and solves
+    work: dict = field(default_factory=dict)
 
 
 def max_closure(pieces, breaks, t, Y) -> float | None:
@@ -217,14 +220,28 @@ def intermediate_stage(prev: StageParams | None, failed: StageParams) -> StagePa
     return None
 
 
-def solve_phase(bip: BipModel, cfg: dict, spec: PhaseSpec, progress=None, chain=None) -> PhaseResult:
+def solve_phase(bip: BipModel, cfg, spec: PhaseSpec, progress=None, chain=None,
+                blas_threads: int | None = 1) -> PhaseResult:
     """Solve one phase by the homotopy plan of the module docstring.
 
-    The solve runs with one BLAS thread (threadpoolctl): its linear algebra is many
-    small matrices, which extra threads only slow down, and ``--jobs N`` processes
-    must not oversubscribe the cores (docs/results.md measures both).
+    Parameters
+    ----------
+    bip : BipModel
+    cfg : GaitConfig
+    spec : PhaseSpec
+    progress : callable, optional
+        Called with one line of text per event.
+    chain : PlanarChain, optional
+        Built from ``bip`` when absent.
+    blas_threads : int or None
+        BLAS threads during the solve (threadpoolctl); None leaves them as they are.
+        The default 1: the solver's linear algebra is many small matrices, which extra
+        threads only slow down, and ``--jobs N`` processes must not oversubscribe the
+        cores (docs/results.md measures both).
     """
-    with threadpool_limits(limits=1):
+    if blas_threads is None:
+        return _solve_phase(bip, cfg, spec, progress, chain)
+    with threadpool_limits(limits=blas_threads):
         return _solve_phase(bip, cfg, spec, progress, chain)
 
 
@@ -257,12 +274,14 @@ def _solve_phase(bip, cfg, spec, progress, chain) -> PhaseResult:
     inserted = 0
     while todo:
         params = todo.pop(0)
-        res = solve_collocation(problem.with_params(params), ok_t, ok_Y, tol=solver.tol,
+        stage_problem = problem.with_params(params)
+        res = solve_collocation(stage_problem, ok_t, ok_Y, tol=solver.tol,
                                 max_iter=NEWTON_MAX_ITER, fixed_nodes=fixed)
+        work = dict(stage_problem.stats, linear_solve_seconds=res.linear_solve_seconds)
         closure = max_closure(pieces, breaks, res.t, res.y) if res.success else None
         stages.append(Stage(params.label, params.r_S, params.r_h, params.kappa, res.success, res.niter,
                             res.n_nodes, res.max_residual, res.seconds, res.message, closure,
-                            [float(r) for r in res.residual_history]))
+                            [float(r) for r in res.residual_history], work))
         extra = f", closure {1e3 * closure:.3f} mm" if closure is not None else ""
         say(f"{spec.name}: {params.label:8s} r_S={params.r_S:<8g} r_h={params.r_h:<8g} "
             f"kappa={params.kappa:<7g} {'ok' if res.success else 'FAILED'} in {res.niter} Newton steps, "

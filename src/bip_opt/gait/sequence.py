@@ -58,14 +58,14 @@ def walk_specs(bip: BipModel, cfg: dict):
     return [start, dsp, ssp, decel, stop]
 
 
-def _solve_one(bip, cfg, spec, say):
+def _solve_one(bip, cfg, spec, say, blas_threads=1):
     """(summary entry, phase arrays) of one phase."""
-    res = solve_phase(bip, cfg, spec, progress=say)
+    res = solve_phase(bip, cfg, spec, progress=say, blas_threads=blas_threads)
     say(f"{spec.name}: analysing {res.t.size} nodes")
     return analyse(bip, cfg, res)
 
 
-def _worker(conn, parent_pid, bip, cfg, spec, quiet):
+def _worker(conn, parent_pid, bip, cfg, spec, quiet, blas_threads):
     """Body of a worker process (forked): solve one phase, send the outcome through ``conn``.
 
     The worker ignores SIGINT (the parent decides: a Ctrl-C in the terminal reaches the
@@ -86,7 +86,7 @@ def _worker(conn, parent_pid, bip, cfg, spec, quiet):
             print(f"[{time.perf_counter() - t0:7.1f} s] {msg}", file=sys.stderr, flush=True)
 
     try:
-        conn.send(("ok", _solve_one(bip, cfg, spec, say)))
+        conn.send(("ok", _solve_one(bip, cfg, spec, say, blas_threads)))
     except BaseException as exc:  # sent to the parent, which stops the run
         conn.send(("error", isinstance(exc, BipOptError), type(exc).__name__, str(exc), traceback.format_exc()))
     finally:
@@ -107,7 +107,7 @@ def _die_with_parent(parent_pid: int):
         os._exit(1)
 
 
-def _solve_parallel(bip, cfg, specs, workers: int, quiet: bool):
+def _solve_parallel(bip, cfg, specs, workers: int, quiet: bool, blas_threads=1):
     """Solve the phases in at most ``workers`` forked processes; results in ``specs`` order.
 
     A phase that does not converge is a result like any other.  An exception in a
@@ -129,7 +129,7 @@ def _solve_parallel(bip, cfg, specs, workers: int, quiet: bool):
             while queue and len(running) < workers:
                 i, spec = queue.pop(0)
                 recv, send = ctx.Pipe(duplex=False)
-                proc = ctx.Process(target=_worker, args=(send, os.getpid(), bip, cfg, spec, quiet), daemon=True,
+                proc = ctx.Process(target=_worker, args=(send, os.getpid(), bip, cfg, spec, quiet, blas_threads), daemon=True,
                                    name=f"bip-opt {spec.name}")
                 proc.start()
                 send.close()
@@ -159,7 +159,8 @@ def _solve_parallel(bip, cfg, specs, workers: int, quiet: bool):
     return results
 
 
-def run(specs, bip: BipModel, cfg: dict, out_dir, progress=None, workers: int = 1, before_commit=None) -> dict:
+def run(specs, bip: BipModel, cfg, out_dir, progress=None, workers: int = 1, before_commit=None,
+        blas_threads: int | None = 1) -> dict:
     """Solve the phases, write each phase file and the summary; return the summary.
 
     The phases are independent two-point problems (their end states are fixed by the
@@ -179,14 +180,16 @@ def run(specs, bip: BipModel, cfg: dict, out_dir, progress=None, workers: int = 
         Called after the result files are written into the staging directory and
         before it replaces ``out_dir``: whatever it writes there (plots) is part of
         the same all-or-nothing directory.
+    blas_threads : int or None
+        BLAS threads of each solving process (:func:`bip_opt.gait.phase.solve_phase`).
     """
     say = progress or (lambda m: None)
     t_start = time.perf_counter()
     with StagedDirectory(out_dir) as stage:
         if workers > 1 and len(specs) > 1:
-            results = _solve_parallel(bip, cfg, specs, workers, quiet=progress is None)
+            results = _solve_parallel(bip, cfg, specs, workers, quiet=progress is None, blas_threads=blas_threads)
         else:
-            results = [_solve_one(bip, cfg, spec, say) for spec in specs]
+            results = [_solve_one(bip, cfg, spec, say, blas_threads) for spec in specs]
         entries = [entry for entry, _ in results]
         for spec, (_, arrays) in zip(specs, results):
             write_phase_file(stage.path / f"{spec.name}.npz", spec, arrays, run_id=stage.run_id)
