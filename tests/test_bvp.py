@@ -30,6 +30,7 @@ from scipy.optimize import brentq
 
 from bip_opt.bvp import (
     BVPResult,
+    HermiteSimpson,
     continuation,
     solve_bvp_newton,
     solve_bvp_scipy,
@@ -188,6 +189,29 @@ def test_newton_lq_second_order(name):
     # the relative h^2 constants of these smooth problems are 0.04 .. 0.8, so at
     # h = T/80 = 0.025 the relative error is below 1e-3 (observed 3e-5 .. 5e-4)
     assert np.all(errs[-1] < 1e-3), errs[-1]
+
+
+@pytest.mark.parametrize("name", list(LQ_CASES))
+def test_hermite_simpson_lq_fourth_order(name):
+    """Lobatto IIIA (Hermite-Simpson): nodal error C h^4 (halving h divides it by ~16),
+    interpolant defect between the nodes C h^3 (by ~8), against the expm reference."""
+    case = LQ_CASES[name]
+    fun, jac, bc, bc_jac = make_lq(*case())
+    ny = 2 * case()[0].shape[0]
+    errs, defects = [], []
+    for m in (11, 21, 41, 81):
+        t = np.linspace(0.0, T_LQ, m)
+        res = solve_bvp_newton(fun, jac, bc, bc_jac, t, np.zeros((ny, m)), tol=1e-12, scheme=HermiteSimpson)
+        assert res.success and res.niter == 1, res.message
+        errs.append(lq_errors(res, case))
+        defects.append(res.max_residual)
+    errs = np.array(errs)
+    order = np.log2(errs[:-1] / errs[1:])
+    assert np.all((order > 3.85) & (order < 4.15)), order
+    d_order = np.log2(np.array(defects[:-1]) / np.array(defects[1:]))
+    assert np.all((d_order > 2.8) & (d_order < 3.2)), d_order
+    # at h = T/80 the relative error is ~1e-8 (observed 1.5e-9 .. 2.7e-8)
+    assert np.all(errs[-1] < 1e-7), errs[-1]
 
 
 @pytest.mark.parametrize("name", list(LQ_CASES))

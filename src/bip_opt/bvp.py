@@ -57,6 +57,7 @@ __all__ = [
     "BVPResult",
     "FunctionProblem",
     "Trapezoid",
+    "HermiteSimpson",
     "solve_collocation",
     "NEWTON_STATUS",
     "SCIPY_STATUS",
@@ -343,10 +344,12 @@ class Trapezoid:
     does not depend on row scaling, the merit function and the stopping test do);
     the last ny rows are bc(y_0, y_{m-1}).  f_k^+ / f_{k+1}^- are the right-hand
     sides on the interval's own side of a fixed node, equal to f_k elsewhere.
-    Second order (global error O(h^2)), A-stable and symmetric.
+    Second order (global error O(h^2)), A-stable and symmetric; the defect of its
+    interpolant between the nodes falls like h^2 too (``defect_order``).
     """
 
     order = 2
+    defect_order = 2
 
     def __init__(self, t, ny, fixed_idx=()):
         self.t = t
@@ -430,21 +433,104 @@ class Trapezoid:
         fl, fr = self.rhs(problem, y)
         return _hermite(self.t, y, fl, fr)
 
-    def defect(self, problem, y, pp=None):
-        """Relative ODE residual of the cubic interpolant at interval midpoints.
+    def defect(self, problem, y, pp=None, groups=None):
+        """Relative ODE residual of the solution's interpolant between the nodes.
 
-        Returns shape (m-1,): max over components of |s'(t_mid) - f(t_mid, s)| /
-        (1 + |f|).  For a converged trapezoidal solution s'(t_mid) equals the mean
-        of the end slopes, so this is |f_mean - f_mid| = h^2/8 |f''| + O(h^4): it
-        falls like the global error, O(h^2), and it is (3/2h) times the difference
-        between the Simpson and trapezoidal increments over the interval.
+        The max over the DEFECT_POINTS of each interval (its midpoint and the two
+        interior Lobatto points where scipy's ``solve_bvp`` measures it) of
+        |s'(tau) - f(tau, s)| / (1 + |f|), per component, then the max over the
+        components of each group (default: one group of all components).
+
+        Returns
+        -------
+        ndarray, shape (m-1,), or (len(groups), m-1) when ``groups`` is given.
         """
         pp = self.interpolant(problem, y) if pp is None else pp
-        tm = self.t[:-1] + 0.5 * self.h
-        ym = pp(tm)
-        dm = pp(tm, 1)
-        fm, _ = problem.rhs(tm, ym)
-        return np.max(np.abs(dm - fm) / (1.0 + np.abs(fm)), axis=0)
+        one = groups is None
+        groups = [np.arange(self.ny)] if one else groups
+        d = _interval_defect(problem, self.t, self.h, pp, groups)
+        return d[0] if one else d
+
+
+# interior points of an interval (fractions) where a scheme's defect is measured: the two
+# interior Lobatto points of scipy's solve_bvp (0.5 -+ sqrt(21)/14) and the midpoint
+DEFECT_POINTS = np.array([0.5 - np.sqrt(21.0) / 14.0, 0.5, 0.5 + np.sqrt(21.0) / 14.0])
+
+
+def _interval_defect(problem, t, h, pp, groups):
+    """Relative ODE residual |s'(tau) - f(tau, s)| / (1 + |f|) of the interpolant at the
+    DEFECT_POINTS of every interval: its max per interval for each component group.
+
+    Returns
+    -------
+    ndarray, shape (len(groups), m-1)
+    """
+    tau = (t[:-1, None] + DEFECT_POINTS[None, :] * h[:, None]).ravel()
+    ym = pp(tau)
+    dm = pp(tau, 1)
+    fm, _ = problem.rhs(tau, ym)
+    r = np.abs(dm - fm) / (1.0 + np.abs(fm))  # (ny, (m-1) * 3)
+    r = r.reshape(r.shape[0], h.size, DEFECT_POINTS.size).max(axis=2)
+    return np.array([r[g].max(axis=0) for g in groups])
+
+
+class HermiteSimpson(Trapezoid):
+    """Three-stage Lobatto IIIA collocation (Hermite–Simpson), fourth order, as in scipy's
+    ``solve_bvp``: with y_mid = (y_k + y_k+1)/2 - h (f_k+1 - f_k)/8 and f_mid = f(t_mid, y_mid),
+
+        R_k = (y_{k+1} - y_k) / h_k - (f_k^+ + 4 f_mid + f_{k+1}^-) / 6.
+
+    The solution's interpolant is the C1 cubic Hermite through (y_k, f_k), which satisfies
+    the ODE at both ends and at the midpoint of every interval; its residual between
+    those points is O(h^3) (``defect_order``; the nodal error is O(h^4), tests/test_bvp.py).
+    Same unknowns, bc rows and sparsity as :class:`Trapezoid`; the Jacobian blocks carry
+    the midpoint's chain rule.  A-stable, not L-stable.
+    """
+
+    order = 4
+    defect_order = 3
+
+    def _midpoints(self, problem, y, fl, fr, jac=False):
+        h = self.h
+        tm = self.t[:-1] + 0.5 * h
+        ym = 0.5 * (y[:, :-1] + y[:, 1:]) - 0.125 * h * (fr - fl)
+        Fm, Jm = problem.rhs(tm, ym, jac)
+        return ym, Fm, (np.moveaxis(Jm, 2, 0) if jac else None)
+
+    def residual(self, problem, y):
+        fl, fr = self.rhs(problem, y)
+        _, fm, _ = self._midpoints(problem, y, fl, fr)
+        return self._collocation(problem, y, fl, fr, fm)
+
+    def _collocation(self, problem, y, fl, fr, fm=None):
+        if fm is None:  # the trapezoid's form is not this scheme's residual
+            raise BipOptError("HermiteSimpson._collocation needs the midpoint slopes")
+        mean = (fl + 4.0 * fm + fr) / 6.0
+        col = (y[:, 1:] - y[:, :-1]) / self.h - mean
+        b = np.asarray(problem.bc(y[:, 0], y[:, -1]), dtype=float)
+        if b.shape != (self.ny,):
+            raise DimensionError("bc(ya, yb)", (self.ny,), b.shape)
+        R = np.concatenate([col.ravel(order="F"), b])
+        rel = np.abs(col) / (1.0 + np.abs(mean))
+        return R, rel, b
+
+    def linearize(self, problem, y):
+        fl, fr, Jl, Jr = self.rhs(problem, y, jac=True)
+        _, fm, Jm = self._midpoints(problem, y, fl, fr, jac=True)
+        R, rel, b = self._collocation(problem, y, fl, fr, fm)
+        n = self.ny
+        h = self.h[:, None, None]
+        # d y_mid / d y_k = I/2 + h J_k / 8, d y_mid / d y_k+1 = I/2 - h J_k+1 / 8
+        dmid_l = 0.5 * self.eye + 0.125 * h * Jl
+        dmid_r = 0.5 * self.eye - 0.125 * h * Jr
+        left = -self.eye / h - (Jl + 4.0 * Jm @ dmid_l) / 6.0
+        right = self.eye / h - (Jr + 4.0 * Jm @ dmid_r) / 6.0
+        Ba, Bb = problem.bc_jac(y[:, 0], y[:, -1])
+        check_shape("bc_jac(ya, yb)[0]", np.asarray(Ba), (n, n))
+        check_shape("bc_jac(ya, yb)[1]", np.asarray(Bb), (n, n))
+        data = np.concatenate([left.ravel(), right.ravel(), np.ravel(Ba), np.ravel(Bb)])
+        J = sp.csc_matrix((data[self.perm], self.indices, self.indptr), shape=(self.size, self.size))
+        return R, rel, b, J
 
 
 def _newton(problem, sys, y, tol, bc_tol, max_iter, sigma, min_step, history, verbose, timing=None):
@@ -634,7 +720,7 @@ def solve_collocation(
             break
         split = np.where(
             defect > mesh_tol,
-            np.clip(np.ceil(np.sqrt(defect / mesh_tol)), 2, max_split),
+            np.clip(np.ceil((defect / mesh_tol) ** (1.0 / sys.defect_order)), 2, max_split),
             1,
         ).astype(int)
         m_new = int(split.sum()) + 1
