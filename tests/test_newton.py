@@ -78,3 +78,17 @@ def test_newton_converges_quadratically(solved, rng):
     for a, b in steps:
         assert b <= 1e-4 * a * a, hist
     assert out.niter <= 6
+
+
+def test_continuation_from_a_neighbouring_gait(solved, bip):
+    """A phase of a nearby gait (0.8 m/s) started from the solution of the default one
+    converges in one stage, to the solution the full plan finds from scratch."""
+    _, _, res = solved
+    cfg = load_config(overrides={"gait": {"speed_m_s": 0.8}})
+    spec = cyclic_step_specs(bip, cfg)[1]
+    near = solve_phase(bip, cfg, spec, initial=res)
+    assert near.success and near.message.startswith("converged (from a neighbouring gait)")
+    assert [s.label for s in near.stages] == ["neighbour"]
+    scratch = solve_phase(bip, cfg, spec)
+    assert scratch.success
+    np.testing.assert_allclose(near.y, scratch.y, rtol=1e-6, atol=1e-6 * np.abs(scratch.y).max())

@@ -151,6 +151,8 @@ class BVPResult:
     n_refine: int = 0
     solver: str = ""
     linear_solve_seconds: float = 0.0
+    #: own solver: the max defect of each component group (problem.defect_groups), or None
+    defect_by_group: list | None = None
 
 
 class _Counted:
@@ -605,6 +607,7 @@ def solve_collocation(
     min_step: float = 2.0**-12,
     verbose: int = 0,
     scheme=None,
+    progress: Callable | None = None,
 ) -> BVPResult:
     """Collocation (a pluggable scheme, trapezoidal by default) solved by sparse damped
     Newton, with optional refinement.
@@ -664,6 +667,16 @@ def solve_collocation(
     scheme : class, optional
         The collocation scheme, built as ``scheme(t, ny, fixed_idx)`` on every mesh
         (default :class:`Trapezoid`).
+    progress : callable, optional
+        ``progress(mesh_pass, nodes, newton_steps, defect_by_group)`` after every
+        converged mesh pass.
+
+    Notes
+    -----
+    The defect is measured per group of components when the problem has
+    ``defect_groups`` (a list of index arrays, e.g. states and costates), and an
+    interval is split at an interior switch when the problem has
+    ``switch_times(t, y, pp, intervals)`` returning a time (or NaN) per interval.
 
     Returns
     -------
@@ -695,6 +708,7 @@ def solve_collocation(
         fixed = t[np.argmin(np.abs(t[:, None] - fixed[None, :]), axis=0)]
 
     scheme = Trapezoid if scheme is None else scheme
+    groups = getattr(problem, "defect_groups", None) or [np.arange(ny)]
     counter = _CountedProblem(problem)
     history: list[float] = []
     niter_total = 0
@@ -712,36 +726,50 @@ def solve_collocation(
         if status != 0:
             break
         pp = sys.interpolant(counter, y)
-        defect = sys.defect(counter, y, pp)
+        grouped = sys.defect(counter, y, pp, groups)
+        defect = grouped.max(axis=0)
         if verbose >= 1:
             print(f"mesh pass {n_pass}: {t.size} nodes, {niter} Newton steps, "
                   f"max defect {defect.max():.3e}")
+        if progress is not None:
+            progress(n_pass, t.size, niter, grouped.max(axis=1))
         if not refine or defect.max() <= mesh_tol:
             break
-        split = np.where(
-            defect > mesh_tol,
-            np.clip(np.ceil((defect / mesh_tol) ** (1.0 / sys.defect_order)), 2, max_split),
-            1,
-        ).astype(int)
-        m_new = int(split.sum()) + 1
+        bad = np.flatnonzero(defect > mesh_tol)
+        split = np.ones(defect.size, dtype=int)
+        split[bad] = np.clip(np.ceil((defect[bad] / mesh_tol) ** (1.0 / sys.defect_order)), 2, max_split)
+        # an interval whose defect comes from a switch inside it (an active set or a
+        # penalty changing) is split at the switch instead: each side is then smooth
+        at = np.full(defect.size, np.nan)
+        if hasattr(problem, "switch_times"):
+            at[bad] = problem.switch_times(t, y, pp, bad)
+            inside = (at > t[:-1] + 1e-3 * sys.h) & (at < t[1:] - 1e-3 * sys.h)
+            at[~inside] = np.nan
+        m_new = int(split[np.isnan(at)].sum() + 2 * np.isfinite(at).sum()) + 1
         if m_new > max_nodes or n_pass > max_refinements:
             status = 1
             limit = (f"max_nodes={max_nodes} (next mesh {m_new} nodes)"
                      if m_new > max_nodes else f"max_refinements={max_refinements}")
             mesh_note = f"mesh limit {limit} hit with max defect {defect.max():.2e} > mesh_tol {mesh_tol:.1e}; "
             break
-        # uniform subdivision of each interval into split[k] pieces
-        frac = [np.arange(s) / s for s in split]
-        t = np.concatenate(
-            [t[k] + f * sys.h[k] for k, f in enumerate(frac)] + [t[-1:]]
-        )
+        # uniform subdivision of each interval into split[k] pieces, or at its switch
+        parts = []
+        for k in range(defect.size):
+            if np.isfinite(at[k]):
+                parts.append(np.array([t[k], at[k]]))
+            else:
+                parts.append(t[k] + np.arange(split[k]) / split[k] * sys.h[k])
+        t = np.concatenate(parts + [t[-1:]])
         y = pp(t)
 
     # final figures on the final mesh
+    defect_by_group = None
     if status in (0, 1):
         pp = sys.interpolant(counter, y)
-        max_res = float(sys.defect(counter, y, pp).max())
-        res_label = "max midpoint defect"
+        grouped = sys.defect(counter, y, pp, groups)
+        defect_by_group = [float(g.max()) for g in grouped]
+        max_res = float(max(defect_by_group))
+        res_label = "max defect"
     else:
         # the iterate does not solve the discrete equations: report their residual
         res_label = "max_residual = max rel collocation residual"
@@ -781,6 +809,7 @@ def solve_collocation(
         n_refine=n_pass,
         solver="newton",
         linear_solve_seconds=timing["linear_solve"],
+        defect_by_group=defect_by_group,
     )
 
 

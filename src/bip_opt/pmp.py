@@ -609,6 +609,16 @@ class Piece:
                                               "t": float(t[np.argmax(ev.failed)])}
         return out
 
+    def activity(self, t, Y, params: StageParams) -> np.ndarray:
+        """Which sides of the control set and which penalties are active at K nodes:
+        int8 (K, n_rows + nz + n_penalty_columns); the node function is smooth (C2)
+        wherever this does not change."""
+        Y = np.asarray(Y, dtype=float)
+        ev = self.evaluate(t, Y, params)
+        kin = self.kinematics(Y[:, : self.n])
+        pen = [(v != 0).astype(np.int8) for _, v, _ in self.penalty_terms(kin, params.r_S, params.r_h)]
+        return np.concatenate([ev.act_row, ev.act_box] + pen, axis=1)
+
     def qp_problem(self, Y, params: StageParams):
         """The pointwise QPs at K nodes (real): (g, G, lower, upper), box (z_lo, z_hi),
         Hessian Dz, in the form of :func:`bip_opt.control.kkt_residuals`."""
@@ -716,6 +726,49 @@ class PhaseProblem:
 
     def with_params(self, params: StageParams) -> "PhaseProblem":
         return PhaseProblem(self.pieces, self.breaks, self.x0, self.x1, params, self.cache)
+
+    @property
+    def defect_groups(self):
+        """States and costates: the collocation defect is measured and reported for each."""
+        return [np.arange(self.nx), np.arange(self.nx, self.ny)]
+
+    def switch_times(self, t, y, pp, intervals, bisections: int = 40):
+        """Where inside each interval the active set or a penalty first changes (NaN: none
+        seen at its ends and midpoint), by bisection on the interpolant ``pp``.
+
+        An interval is split there by the mesh refinement, so that the node function,
+        which is only continuous where the activity changes, is smooth on each side.
+        """
+        intervals = np.asarray(intervals, dtype=int)
+        out = np.full(intervals.size, np.nan)
+        if intervals.size == 0:
+            return out
+        a, b = t[intervals], t[intervals + 1]
+        h = b - a
+        k_of = self.piece_of(a + 0.5 * h)
+        for k, piece in enumerate(self.pieces):
+            sel = np.flatnonzero(k_of == k)
+            if sel.size == 0:
+                continue
+
+            def act(tau):
+                return piece.activity(tau, pp(tau).T, self.params)
+
+            lo, hi = a[sel] + 1e-9 * h[sel], b[sel] - 1e-9 * h[sel]
+            s_lo, s_hi, s_mid = act(lo), act(hi), act(0.5 * (lo + hi))
+            end_differs = np.any(s_lo != s_hi, axis=1)
+            mid_differs = np.any(s_mid != s_lo, axis=1)
+            hi = np.where(~end_differs & mid_differs, 0.5 * (lo + hi), hi)
+            cand = end_differs | mid_differs
+            if not cand.any():
+                continue
+            lo, hi, s0 = lo[cand], hi[cand], s_lo[cand]
+            for _ in range(bisections):
+                mid = 0.5 * (lo + hi)
+                same = np.all(act(mid) == s0, axis=1)
+                lo, hi = np.where(same, mid, lo), np.where(same, hi, mid)
+            out[sel[cand]] = 0.5 * (lo + hi)
+        return out
 
     def piece_of(self, t):
         """Piece index of each time (a switch time belongs to the piece it starts)."""

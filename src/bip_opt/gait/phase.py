@@ -221,7 +221,7 @@ def intermediate_stage(prev: StageParams | None, failed: StageParams) -> StagePa
 
 
 def solve_phase(bip: BipModel, cfg, spec: PhaseSpec, progress=None, chain=None,
-                blas_threads: int | None = 1) -> PhaseResult:
+                blas_threads: int | None = 1, initial: PhaseResult | None = None) -> PhaseResult:
     """Solve one phase by the homotopy plan of the module docstring.
 
     Parameters
@@ -238,76 +238,130 @@ def solve_phase(bip: BipModel, cfg, spec: PhaseSpec, progress=None, chain=None,
         The default 1: the solver's linear algebra is many small matrices, which extra
         threads only slow down, and ``--jobs N`` processes must not oversubscribe the
         cores (docs/results.md measures both).
+    initial : PhaseResult, optional
+        A solved phase of the same kind from a neighbouring gait (continuation across
+        gait parameters): its solution, mapped onto this phase in normalized time,
+        starts the final stage directly (no direct stage, no homotopy).  If that does
+        not converge, the phase is solved from the direct stage as usual.
     """
     if blas_threads is None:
-        return _solve_phase(bip, cfg, spec, progress, chain)
+        return _solve_phase(bip, cfg, spec, progress, chain, initial)
     with threadpool_limits(limits=blas_threads):
-        return _solve_phase(bip, cfg, spec, progress, chain)
+        return _solve_phase(bip, cfg, spec, progress, chain, initial)
 
 
-def _solve_phase(bip, cfg, spec, progress, chain) -> PhaseResult:
+@dataclass
+class _PlanOutcome:
+    stages: list
+    success: bool
+    paper_ok: bool
+    message: str
+    t: np.ndarray
+    Y: np.ndarray
+    params: StageParams | None
+    failed: tuple | None  # (problem, BVPResult) of the stage that ended the plan
+
+
+def _run_plan(problem: PhaseProblem, todo: list, t, Y, solver, name: str, say, adapt: bool = True) -> _PlanOutcome:
+    """Solve the stages of ``todo`` in turn from (t, Y), inserting smaller steps on failure."""
+    todo = list(todo)
+    out = _PlanOutcome([], True, False, "converged", t, Y, None, None)
+    fixed = problem.breaks[1:-1] if len(problem.breaks) > 2 else None
+    inserted = 0
+    while todo:
+        params = todo.pop(0)
+        stage_problem = problem.with_params(params)
+        res = solve_collocation(stage_problem, out.t, out.Y, tol=solver.tol, max_iter=NEWTON_MAX_ITER,
+                                fixed_nodes=fixed)
+        work = dict(stage_problem.stats, linear_solve_seconds=res.linear_solve_seconds)
+        closure = max_closure(problem.pieces, problem.breaks, res.t, res.y) if res.success else None
+        out.stages.append(Stage(params.label, params.r_S, params.r_h, params.kappa, res.success, res.niter,
+                                res.n_nodes, res.max_residual, res.seconds, res.message, closure,
+                                [float(r) for r in res.residual_history], work))
+        extra = f", closure {1e3 * closure:.3f} mm" if closure is not None else ""
+        say(f"{name}: {params.label:8s} r_S={params.r_S:<8g} r_h={params.r_h:<8g} "
+            f"kappa={params.kappa:<7g} {'ok' if res.success else 'FAILED'} in {res.niter} Newton steps, "
+            f"defect {res.max_residual:.1e}{extra}, {res.seconds:.1f} s")
+        if not res.success:
+            between = intermediate_stage(out.params, params) if adapt and inserted < MAX_INSERTED_STAGES else None
+            if between is not None:
+                inserted += 1
+                say(f"{name}: smaller continuation step: kappa={between.kappa:g}, r_h={between.r_h:g}")
+                todo[:0] = [between, params]
+                continue
+            out.success = False
+            out.message = (f"stage {params.label} (r_S={params.r_S:g}, r_h={params.r_h:g}, "
+                           f"kappa={params.kappa:g}) did not converge: {res.message}")
+            out.failed = (stage_problem, res)
+            return out
+        out.t, out.Y, out.params = res.t, res.y, params
+        if params.kappa == 0.0 and params.r_S >= solver.paper_level:
+            out.paper_ok = True
+    return out
+
+
+def neighbour_guess(initial: PhaseResult, breaks) -> tuple:
+    """(t, Y) on this phase's pieces from a solved phase of another gait: each piece's
+    nodes mapped in normalized time, values copied (Newton restores the end states)."""
+    t_old = initial.t - initial.spec.t0
+    parts_t, parts_y = [], []
+    for k in range(len(breaks) - 1):
+        sel = np.flatnonzero(initial.piece_index == k)
+        a, b = initial.breaks[k], initial.breaks[k + 1]
+        s = (t_old[sel] - a) / (b - a)
+        tk = breaks[k] + s * (breaks[k + 1] - breaks[k])
+        yk = initial.y[sel]
+        if k > 0:  # the switch node is shared
+            tk, yk = tk[1:], yk[1:]
+        parts_t.append(tk)
+        parts_y.append(yk)
+    return np.concatenate(parts_t), np.concatenate(parts_y).T
+
+
+def _solve_phase(bip, cfg, spec, progress, chain, initial=None) -> PhaseResult:
     t_start = time.perf_counter()
     say = progress or (lambda msg: None)
     solver = cfg.solver
     paper = solver.paper_level
     pieces, breaks = make_pieces(bip, cfg, spec, chain)
+    x0 = spec.start.phase_x(_dynamics(bip, spec.kind))
+    x1 = spec.end.phase_x(_dynamics(bip, spec.kind))
+    nq = pieces[0].n
+    if initial is not None:
+        if initial.spec.kind != spec.kind:
+            raise ValueError(f"initial guess of a {initial.spec.kind} phase for a {spec.kind} phase")
+        final = homotopy_plan(spec.kind, solver, None)[-1]
+        t0, Y0 = neighbour_guess(initial, breaks)
+        problem = PhaseProblem(pieces, breaks, x0, x1, final)
+        say(f"{spec.name}: from the solution of a neighbouring gait")
+        out = _run_plan(problem, [replace(final, label="neighbour")], t0, Y0, solver, spec.name, say, adapt=False)
+        if out.success:
+            t_abs, Yn, idx = _unstack(spec, breaks, out.t, out.Y)
+            return PhaseResult(spec, True, out.paper_ok, "converged (from a neighbouring gait)", out.stages,
+                               t_abs, Yn, idx, pieces, breaks, out.params, np.nan, np.nan, 0.0,
+                               time.perf_counter() - t_start)
+        say(f"{spec.name}: the neighbour's solution did not converge; solving from the direct stage")
     t, switch = phase_mesh(breaks, solver.nodes)
     say(f"{spec.name}: direct warm start")
     ws = warm_start(bip, pieces, breaks, t, spec.start, spec.end, paper, heel_x=spec.heel_x)
     say(f"{spec.name}: warm start J = {ws.cost:.1f} in {ws.seconds:.1f} s"
         + (f" (largest control-set violation {ws.max_violation:.3g})" if ws.max_violation > 1e-6 else ""))
-    x0 = spec.start.phase_x(_dynamics(bip, spec.kind))
-    x1 = spec.end.phase_x(_dynamics(bip, spec.kind))
     Y = np.concatenate([ws.x, ws.w], axis=1).T
-    nq = pieces[0].n
     ref = CubicSpline(t, ws.x, axis=0)
     tracking = Tracking(ref, np.concatenate([np.full(nq, TRACK_ANGLE_UNIT**-2),
                                              np.full(nq, TRACK_MOMENTUM_UNIT**-2)]))
     todo = homotopy_plan(spec.kind, solver, tracking)
     problem = PhaseProblem(pieces, breaks, x0, x1, todo[0])
-    stages = []
-    ok_t, ok_Y, ok_params = t, Y, None
-    paper_ok = False
-    message = "converged"
-    success = True
-    fixed = t[switch] if switch.size else None
-    inserted = 0
-    while todo:
-        params = todo.pop(0)
-        stage_problem = problem.with_params(params)
-        res = solve_collocation(stage_problem, ok_t, ok_Y, tol=solver.tol,
-                                max_iter=NEWTON_MAX_ITER, fixed_nodes=fixed)
-        work = dict(stage_problem.stats, linear_solve_seconds=res.linear_solve_seconds)
-        closure = max_closure(pieces, breaks, res.t, res.y) if res.success else None
-        stages.append(Stage(params.label, params.r_S, params.r_h, params.kappa, res.success, res.niter,
-                            res.n_nodes, res.max_residual, res.seconds, res.message, closure,
-                            [float(r) for r in res.residual_history], work))
-        extra = f", closure {1e3 * closure:.3f} mm" if closure is not None else ""
-        say(f"{spec.name}: {params.label:8s} r_S={params.r_S:<8g} r_h={params.r_h:<8g} "
-            f"kappa={params.kappa:<7g} {'ok' if res.success else 'FAILED'} in {res.niter} Newton steps, "
-            f"defect {res.max_residual:.1e}{extra}, {res.seconds:.1f} s")
-        if not res.success:
-            between = intermediate_stage(ok_params, params) if inserted < MAX_INSERTED_STAGES else None
-            if between is not None:
-                inserted += 1
-                say(f"{spec.name}: smaller continuation step: kappa={between.kappa:g}, r_h={between.r_h:g}")
-                todo[:0] = [between, params]
-                continue
-            success = False
-            message = (f"stage {params.label} (r_S={params.r_S:g}, r_h={params.r_h:g}, "
-                       f"kappa={params.kappa:g}) did not converge: {res.message}"
-                       + _binding_note(problem.with_params(params), res, ws))
-            break
-        ok_t, ok_Y, ok_params = res.t, res.y, params
-        if params.kappa == 0.0 and params.r_S >= paper:
-            paper_ok = True
-    if success and not paper_ok:
+    out = _run_plan(problem, todo, t, Y, solver, spec.name, say)
+    success, message = out.success, out.message
+    if not success:
+        message += _binding_note(*out.failed, ws)
+    elif not out.paper_ok:
         success = False
         message = "the plan ended below the paper's penalty level"
-    if ok_params is None:  # nothing converged: report the warm start
-        ok_params = replace(todo[0] if todo else params, kappa=0.0, tracking=None)
-    t_abs, Yn, idx = _unstack(spec, breaks, ok_t, ok_Y)
-    return PhaseResult(spec, success, paper_ok, message, stages, t_abs, Yn, idx, pieces, breaks, ok_params,
+    params = out.params if out.params is not None else replace(todo[-1], kappa=0.0, tracking=None)
+    t_abs, Yn, idx = _unstack(spec, breaks, out.t, out.Y)
+    return PhaseResult(spec, success, out.paper_ok, message, out.stages, t_abs, Yn, idx, pieces, breaks, params,
                        ws.cost, ws.objective, ws.seconds, time.perf_counter() - t_start)
 
 
