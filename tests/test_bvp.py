@@ -474,3 +474,69 @@ def test_continuation_never_reports_a_raising_solver_as_success():
     out = continuation(bratu, [1.0, 2.0], np.linspace(0, 1, 5), np.zeros((2, 5)),
                        solver=solver)
     assert len(out) == 1 and not out[0][1].success and out[0][1].status == -1
+
+
+# --------------------------------------------------------------------------------------
+# junctions: interior conditions with a costate jump
+# --------------------------------------------------------------------------------------
+class _ThroughAPoint:
+    """min 1/2 int u^2, x1'' = u, both ends fixed, and x1(t_s) = c: the minimum-energy
+    curve is the clamped cubic spline through the three points (a reference independent
+    of the collocation).  PMP: y = (x1, x2, w1, w2), x1' = x2, x2' = w2, w1' = 0,
+    w2' = -w1; at t_s the costate w1 jumps by the free multiplier pi of x1(t_s) = c."""
+
+    ny = 4
+    junction_times = (0.7,)
+    junction_params = (1,)
+
+    def __init__(self, x0, xT, c):
+        self.x0, self.xT, self.c = np.asarray(x0), np.asarray(xT), c
+
+    def rhs(self, t, y, jac=False):
+        F = np.vstack([y[1], y[3], np.zeros_like(y[0]), -y[2]])
+        if not jac:
+            return F, None
+        J = np.zeros((4, 4, y.shape[1]))
+        J[0, 1] = J[1, 3] = 1.0
+        J[3, 2] = -1.0
+        return F, J
+
+    def bc(self, ya, yb):
+        return np.concatenate([ya[:2] - self.x0, yb[:2] - self.xT])
+
+    def bc_jac(self, ya, yb):
+        Ba, Bb = np.zeros((4, 4)), np.zeros((4, 4))
+        Ba[0, 0] = Ba[1, 1] = Bb[2, 0] = Bb[3, 1] = 1.0
+        return Ba, Bb
+
+    def junction(self, i, yl, yr, p, jac=False):
+        jump = np.array([0.0, 0.0, p[0], 0.0])
+        res = np.concatenate([yr - yl - jump, [yl[0] - self.c]])
+        if not jac:
+            return res
+        d_yl = np.vstack([-np.eye(4), [1.0, 0.0, 0.0, 0.0]])
+        d_yr = np.vstack([np.eye(4), np.zeros((1, 4))])
+        d_p = np.zeros((5, 1))
+        d_p[2, 0] = -1.0
+        return res, d_yl, d_yr, d_p
+
+
+@pytest.mark.parametrize("scheme,bound", [(HermiteSimpson, 1e-11), (None, 3e-3)])
+def test_junction_interior_condition_matches_clamped_spline(scheme, bound):
+    from scipy.interpolate import CubicSpline
+
+    from bip_opt.bvp import FunctionProblem  # noqa: F401  (the protocol this problem follows)
+    from bip_opt.bvp import solve_collocation
+
+    prob = _ThroughAPoint([0.0, 1.0], [0.2, -0.5], c=1.1)
+    t = np.linspace(0.0, 2.0, 21)
+    res = solve_collocation(prob, t, np.zeros((4, 21)), tol=1e-10, scheme=scheme)
+    assert res.success, res.message
+    assert np.sum(res.t == 0.7) == 1 and np.sum(res.t == np.nextafter(0.7, -np.inf)) == 1
+    ref = CubicSpline([0.0, 0.7, 2.0], [0.0, 1.1, 0.2], bc_type=((1, 1.0), (1, -0.5)))
+    err = np.abs(res.y[0] - ref(res.t)).max()
+    assert err < bound, err  # Hermite-Simpson reproduces a cubic exactly; the trapezoid to O(h^2)
+    # the costate w1 jumps at t_s by the multiplier; u = w2 is continuous with a kink there
+    k = int(np.flatnonzero(res.t == 0.7)[0])
+    assert abs(res.y[2, k] - res.y[2, k - 1] - res.p[0]) < 1e-10 and abs(res.p[0]) > 0.1
+    assert abs(res.y[3, k] - res.y[3, k - 1]) < 1e-10

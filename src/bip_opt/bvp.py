@@ -153,6 +153,8 @@ class BVPResult:
     linear_solve_seconds: float = 0.0
     #: own solver: the max defect of each component group (problem.defect_groups), or None
     defect_by_group: list | None = None
+    #: own solver: the parameters of the problem's junctions (interior conditions)
+    p: np.ndarray | None = None
 
 
 class _Counted:
@@ -177,13 +179,16 @@ class _Interpolant:
         return self.pp(tau, nu)
 
 
-def _hermite(t, y, d_left, d_right) -> PPoly:
+def _hermite(t, y, d_left, d_right, junction=None) -> PPoly:
     """C0 piecewise cubic Hermite through y with one-sided end slopes per interval.
 
     d_left[:, k] is the slope at t[k]+ and d_right[:, k] the slope at t[k+1]- of
     interval k (shape (ny, m-1) each); they differ only at fixed (switch) nodes.
+    Junction intervals (a mask, zero length) hold their left value.
     """
     h = np.diff(t)
+    junction = np.zeros(h.size, dtype=bool) if junction is None else junction
+    h = np.where(junction, 1.0, h)
     slope = (y[:, 1:] - y[:, :-1]) / h
     a = (d_left + d_right - 2.0 * slope) / h
     c = np.empty((4, y.shape[0], t.size - 1))
@@ -191,6 +196,7 @@ def _hermite(t, y, d_left, d_right) -> PPoly:
     c[1] = (slope - d_left) / h - a
     c[2] = d_left
     c[3] = y[:, :-1]
+    c[:3, :, junction] = 0.0
     return PPoly(np.moveaxis(c, 1, 0), t, extrapolate=True, axis=1)
 
 
@@ -333,27 +339,38 @@ class Trapezoid:
     """Trapezoidal collocation on one mesh: residual, sparse Jacobian, defect.
 
     A collocation scheme is what :func:`solve_collocation` needs of a discretization:
-    ``residual(problem, y) -> (R, rel, b)``, ``linearize(problem, y) -> (R, rel, b, J)``
-    (J sparse), ``interpolant(problem, y)`` (a PPoly of the solution), ``defect``
-    (the relative ODE residual of that interpolant between the nodes) and ``order``.
+    ``residual(problem, y, p) -> (R, rel, b)``, ``linearize(problem, y, p) -> (R, rel,
+    b, J)`` (J sparse), ``interpolant(problem, y)`` (a PPoly of the solution),
+    ``defect`` (the relative ODE residual of that interpolant between the nodes),
+    ``order`` and ``defect_order``.
 
-    Unknowns Y = y.ravel(order="F") (node after node).  Rows k*ny..(k+1)*ny-1 are
-    interval k,
+    Unknowns Z = (y.ravel(order="F"), p): node after node, then the parameters of the
+    junctions.  Rows k*ny..(k+1)*ny-1 are interval k,
 
-        R_k = (y_{k+1} - y_k) / h_k - (f_k^+ + f_{k+1}^-) / 2,
+        R_k = (y_{k+1} - y_k) / h_k - mean slope of interval k,
 
     scaled by 1/h_k so that R has the unit of dy/dt on any mesh (the Newton step
     does not depend on row scaling, the merit function and the stopping test do);
-    the last ny rows are bc(y_0, y_{m-1}).  f_k^+ / f_{k+1}^- are the right-hand
-    sides on the interval's own side of a fixed node, equal to f_k elsewhere.
-    Second order (global error O(h^2)), A-stable and symmetric; the defect of its
-    interpolant between the nodes falls like h^2 too (``defect_order``).
+    then the ny rows of bc(y_0, y_{m-1}); then the extra rows of the junctions.
+
+    Junctions (interior conditions): a zero-length interval k whose two nodes are the
+    left and right copies of a switch time t_s (t_s^- and t_s); its rows are the first
+    ny components of ``problem.junction(i, y_k, y_k+1, p_i)`` (e.g. continuity, or a
+    costate jump), and the junction's remaining n_p_i components (e.g. an interior
+    state condition N(x(t_s)) = 0) are extra rows, its parameters p_i extra unknowns.
+
+    Fixed nodes (``fixed_idx``): a switch shared by both sides, with the right-hand
+    side of the interval that ends there evaluated at t_s^- (one-sided).
+
+    The trapezoidal rule: mean slope (f_k^+ + f_{k+1}^-)/2.  Second order (global
+    error O(h^2)), A-stable and symmetric; the defect of its interpolant between the
+    nodes falls like h^2 too (``defect_order``).
     """
 
     order = 2
     defect_order = 2
 
-    def __init__(self, t, ny, fixed_idx=()):
+    def __init__(self, t, ny, fixed_idx=(), junctions=(), n_params=()):
         self.t = t
         self.h = np.diff(t)
         self.m = t.size
@@ -361,29 +378,48 @@ class Trapezoid:
         self.fixed_idx = np.asarray(fixed_idx, dtype=int)  # interior switch nodes
         # left limits t_s^- so that a fun switching at t >= t_s sees the left phase
         self.t_minus = np.nextafter(t[self.fixed_idx], -np.inf)
-        N, n = self.m - 1, ny
-        # COO pattern, built once per mesh: N left blocks, N right blocks, 2 bc blocks
-        i = np.arange(n)
-        rr = (np.arange(N)[:, None, None] * n + i[None, :, None]).repeat(n, axis=2)
-        cl = (np.arange(N)[:, None, None] * n + i[None, None, :]).repeat(n, axis=1)
-        rb = (N * n + i[:, None]).repeat(n, axis=1)
-        cb = np.broadcast_to(i[None, :], (n, n))
-        rows = np.concatenate([rr.ravel(), rr.ravel(), rb.ravel(), rb.ravel()])
-        cols = np.concatenate(
-            [cl.ravel(), (cl + n).ravel(), cb.ravel(), (cb + N * n).ravel()]
-        )
+        self.junctions = np.asarray(junctions, dtype=int)
+        self.n_params = np.asarray(n_params if len(n_params) else [0] * self.junctions.size, dtype=int)
+        self.p_offsets = np.concatenate([[0], np.cumsum(self.n_params)]).astype(int)
+        self.np = int(self.p_offsets[-1])
+        self.regular = np.ones(self.m - 1, dtype=bool)
+        self.regular[self.junctions] = False
+        self._pattern()
+        self.eye = np.eye(ny)
+
+    def _pattern(self):
+        """COO pattern of the Jacobian and its CSC permutation, built once per mesh."""
+        N, n, m = self.m - 1, self.ny, self.m
+        blocks = []  # (row offset, col offset, rows, cols)
+        for k in range(N):
+            blocks += [(k * n, k * n, n, n), (k * n, (k + 1) * n, n, n)]
+        blocks += [(N * n, 0, n, n), (N * n, (m - 1) * n, n, n)]
+        for i, k in enumerate(self.junctions):
+            npi, off = self.n_params[i], m * n + self.p_offsets[i]
+            if npi:
+                blocks += [(k * n, off, n, npi), (off, k * n, npi, n), (off, (k + 1) * n, npi, n),
+                           (off, off, npi, npi)]
+        rows = np.concatenate([(r0 + np.arange(nr))[:, None].repeat(nc, 1).ravel() for r0, c0, nr, nc in blocks])
+        cols = np.concatenate([(c0 + np.arange(nc))[None, :].repeat(nr, 0).ravel() for r0, c0, nr, nc in blocks])
         # CSC structure and the COO -> CSC permutation, once per mesh, so that each
         # Newton step only permutes the block values (COO -> CSC conversion sorts,
         # which cost as much as the factorization).  The pattern has no duplicates.
-        size = self.m * n
-        order = sp.csc_matrix(
-            (np.arange(1, rows.size + 1, dtype=float), (rows, cols)), shape=(size, size)
-        )
+        size = m * n + self.np
+        order = sp.csc_matrix((np.arange(1, rows.size + 1, dtype=float), (rows, cols)), shape=(size, size))
         self.perm = order.data.astype(np.int64) - 1
         self.indices, self.indptr = order.indices, order.indptr
         self.size = size
-        self.eye = np.eye(n)
 
+    # --- unknowns ------------------------------------------------------------------------
+    def split(self, Z):
+        """(y (ny, m), p) from the unknown vector."""
+        n_y = self.m * self.ny
+        return Z[:n_y].reshape((self.ny, self.m), order="F"), Z[n_y:]
+
+    def join(self, y, p):
+        return np.concatenate([y.ravel(order="F"), np.asarray(p, dtype=float).ravel()])
+
+    # --- right-hand sides --------------------------------------------------------------------
     def rhs(self, problem, y, jac=False):
         """(f_left, f_right[, J_left, J_right]) of the intervals, shapes (ny, m-1) [(m-1, ny, ny)]."""
         F, J = problem.rhs(self.t, y, jac)
@@ -398,42 +434,69 @@ class Trapezoid:
                 Jr[self.fixed_idx - 1] = np.moveaxis(Jm, 2, 0)
         return (fl, fr, Jl, Jr) if jac else (fl, fr)
 
-    def _collocation(self, problem, y, fl, fr):
-        col = (y[:, 1:] - y[:, :-1]) / self.h - 0.5 * (fl + fr)
+    def slopes(self, problem, y, jac=False):
+        """Mean slope of every interval (ny, m-1) and, with ``jac``, its derivatives with
+        respect to the interval's left and right nodes, (m-1, ny, ny) each."""
+        if not jac:
+            fl, fr = self.rhs(problem, y)
+            return 0.5 * (fl + fr), None, None
+        fl, fr, Jl, Jr = self.rhs(problem, y, jac=True)
+        return 0.5 * (fl + fr), 0.5 * Jl, 0.5 * Jr
+
+    # --- residual and Jacobian ---------------------------------------------------------------
+    def _rows(self, problem, y, p, mean, jac=False):
+        h = np.where(self.regular, self.h, 1.0)
+        col = (y[:, 1:] - y[:, :-1]) / h - mean
+        rel = np.abs(col) / (1.0 + np.abs(mean))
+        col[:, ~self.regular] = 0.0
+        rel[:, ~self.regular] = 0.0
         b = np.asarray(problem.bc(y[:, 0], y[:, -1]), dtype=float)
         if b.shape != (self.ny,):
             raise DimensionError("bc(ya, yb)", (self.ny,), b.shape)
-        R = np.concatenate([col.ravel(order="F"), b])
-        # relative collocation residual, |R| / (1 + |mean f|), for the stopping test
-        rel = np.abs(col) / (1.0 + 0.5 * np.abs(fl + fr))
+        extra, jblocks = [], []
+        for i, k in enumerate(self.junctions):
+            pi = p[self.p_offsets[i]:self.p_offsets[i + 1]]
+            out = problem.junction(i, y[:, k], y[:, k + 1], pi, jac)
+            res = out[0] if jac else out
+            col[:, k] = res[: self.ny]
+            extra.append(res[self.ny:])
+            jblocks.append(out[1:] if jac else None)
+        R = np.concatenate([col.ravel(order="F"), b] + extra)
+        b_all = np.concatenate([b] + extra) if extra else b
+        return R, rel, b_all, jblocks
+
+    def residual(self, problem, y, p=()):
+        mean, _, _ = self.slopes(problem, y)
+        R, rel, b, _ = self._rows(problem, y, np.asarray(p, dtype=float), mean)
         return R, rel, b
 
-    def residual(self, problem, y):
-        fl, fr = self.rhs(problem, y)
-        return self._collocation(problem, y, fl, fr)
-
-    def linearize(self, problem, y):
+    def linearize(self, problem, y, p=()):
         """Residual and its sparse Jacobian (one evaluation of rhs with its Jacobian)."""
-        fl, fr, Jl, Jr = self.rhs(problem, y, jac=True)
-        R, rel, b = self._collocation(problem, y, fl, fr)
+        p = np.asarray(p, dtype=float)
+        mean, dl, dr = self.slopes(problem, y, jac=True)
+        R, rel, b, jblocks = self._rows(problem, y, p, mean, jac=True)
         n = self.ny
-        ih = (1.0 / self.h)[:, None, None]
-        left = -ih * self.eye - 0.5 * Jl
-        right = ih * self.eye - 0.5 * Jr
+        h = np.where(self.regular, self.h, 1.0)[:, None, None]
+        left = -self.eye / h - dl
+        right = self.eye / h - dr
+        extra = []
+        for i, k in enumerate(self.junctions):
+            d_yl, d_yr, d_p = jblocks[i]
+            left[k], right[k] = d_yl[:n], d_yr[:n]
+            if self.n_params[i]:
+                extra += [d_p[:n].ravel(), d_yl[n:].ravel(), d_yr[n:].ravel(), d_p[n:].ravel()]
         Ba, Bb = problem.bc_jac(y[:, 0], y[:, -1])
         check_shape("bc_jac(ya, yb)[0]", np.asarray(Ba), (n, n))
         check_shape("bc_jac(ya, yb)[1]", np.asarray(Bb), (n, n))
-        data = np.concatenate(
-            [left.ravel(), right.ravel(), np.ravel(Ba), np.ravel(Bb)]
-        )
-        J = sp.csc_matrix(
-            (data[self.perm], self.indices, self.indptr), shape=(self.size, self.size)
-        )
+        lr = np.stack([left, right], axis=1).ravel()
+        data = np.concatenate([lr, np.ravel(Ba), np.ravel(Bb)] + extra)
+        J = sp.csc_matrix((data[self.perm], self.indices, self.indptr), shape=(self.size, self.size))
         return R, rel, b, J
 
+    # --- interpolant and defect ----------------------------------------------------------------
     def interpolant(self, problem, y):
         fl, fr = self.rhs(problem, y)
-        return _hermite(self.t, y, fl, fr)
+        return _hermite(self.t, y, fl, fr, ~self.regular)
 
     def defect(self, problem, y, pp=None, groups=None):
         """Relative ODE residual of the solution's interpolant between the nodes.
@@ -441,7 +504,8 @@ class Trapezoid:
         The max over the DEFECT_POINTS of each interval (its midpoint and the two
         interior Lobatto points where scipy's ``solve_bvp`` measures it) of
         |s'(tau) - f(tau, s)| / (1 + |f|), per component, then the max over the
-        components of each group (default: one group of all components).
+        components of each group (default: one group of all components).  Junction
+        intervals have none (0).
 
         Returns
         -------
@@ -450,30 +514,10 @@ class Trapezoid:
         pp = self.interpolant(problem, y) if pp is None else pp
         one = groups is None
         groups = [np.arange(self.ny)] if one else groups
-        d = _interval_defect(problem, self.t, self.h, pp, groups)
+        d = np.zeros((len(groups), self.m - 1))
+        reg = np.flatnonzero(self.regular)
+        d[:, reg] = _interval_defect(problem, self.t[reg], self.h[reg], pp, groups)
         return d[0] if one else d
-
-
-# interior points of an interval (fractions) where a scheme's defect is measured: the two
-# interior Lobatto points of scipy's solve_bvp (0.5 -+ sqrt(21)/14) and the midpoint
-DEFECT_POINTS = np.array([0.5 - np.sqrt(21.0) / 14.0, 0.5, 0.5 + np.sqrt(21.0) / 14.0])
-
-
-def _interval_defect(problem, t, h, pp, groups):
-    """Relative ODE residual |s'(tau) - f(tau, s)| / (1 + |f|) of the interpolant at the
-    DEFECT_POINTS of every interval: its max per interval for each component group.
-
-    Returns
-    -------
-    ndarray, shape (len(groups), m-1)
-    """
-    tau = (t[:-1, None] + DEFECT_POINTS[None, :] * h[:, None]).ravel()
-    ym = pp(tau)
-    dm = pp(tau, 1)
-    fm, _ = problem.rhs(tau, ym)
-    r = np.abs(dm - fm) / (1.0 + np.abs(fm))  # (ny, (m-1) * 3)
-    r = r.reshape(r.shape[0], h.size, DEFECT_POINTS.size).max(axis=2)
-    return np.array([r[g].max(axis=0) for g in groups])
 
 
 class HermiteSimpson(Trapezoid):
@@ -485,65 +529,72 @@ class HermiteSimpson(Trapezoid):
     The solution's interpolant is the C1 cubic Hermite through (y_k, f_k), which satisfies
     the ODE at both ends and at the midpoint of every interval; its residual between
     those points is O(h^3) (``defect_order``; the nodal error is O(h^4), tests/test_bvp.py).
-    Same unknowns, bc rows and sparsity as :class:`Trapezoid`; the Jacobian blocks carry
-    the midpoint's chain rule.  A-stable, not L-stable.
+    Same unknowns, rows and sparsity as :class:`Trapezoid`; the Jacobian blocks carry the
+    midpoint's chain rule.  A-stable, not L-stable.
     """
 
     order = 4
     defect_order = 3
 
-    def _midpoints(self, problem, y, fl, fr, jac=False):
-        h = self.h
-        tm = self.t[:-1] + 0.5 * h
-        ym = 0.5 * (y[:, :-1] + y[:, 1:]) - 0.125 * h * (fr - fl)
+    def slopes(self, problem, y, jac=False):
+        out = self.rhs(problem, y, jac)
+        fl, fr = out[0], out[1]
+        reg = np.flatnonzero(self.regular)
+        h = self.h[reg]
+        tm = self.t[reg] + 0.5 * h
+        ym = 0.5 * (y[:, reg] + y[:, reg + 1]) - 0.125 * h * (fr[:, reg] - fl[:, reg])
         Fm, Jm = problem.rhs(tm, ym, jac)
-        return ym, Fm, (np.moveaxis(Jm, 2, 0) if jac else None)
-
-    def residual(self, problem, y):
-        fl, fr = self.rhs(problem, y)
-        _, fm, _ = self._midpoints(problem, y, fl, fr)
-        return self._collocation(problem, y, fl, fr, fm)
-
-    def _collocation(self, problem, y, fl, fr, fm=None):
-        if fm is None:  # the trapezoid's form is not this scheme's residual
-            raise BipOptError("HermiteSimpson._collocation needs the midpoint slopes")
+        fm = 0.5 * (fl + fr)  # junction intervals: unused
+        fm[:, reg] = Fm
         mean = (fl + 4.0 * fm + fr) / 6.0
-        col = (y[:, 1:] - y[:, :-1]) / self.h - mean
-        b = np.asarray(problem.bc(y[:, 0], y[:, -1]), dtype=float)
-        if b.shape != (self.ny,):
-            raise DimensionError("bc(ya, yb)", (self.ny,), b.shape)
-        R = np.concatenate([col.ravel(order="F"), b])
-        rel = np.abs(col) / (1.0 + np.abs(mean))
-        return R, rel, b
-
-    def linearize(self, problem, y):
-        fl, fr, Jl, Jr = self.rhs(problem, y, jac=True)
-        _, fm, Jm = self._midpoints(problem, y, fl, fr, jac=True)
-        R, rel, b = self._collocation(problem, y, fl, fr, fm)
-        n = self.ny
-        h = self.h[:, None, None]
+        if not jac:
+            return mean, None, None
+        Jl, Jr = out[2], out[3]
+        Jm = np.moveaxis(Jm, 2, 0)
+        hh = h[:, None, None]
         # d y_mid / d y_k = I/2 + h J_k / 8, d y_mid / d y_k+1 = I/2 - h J_k+1 / 8
-        dmid_l = 0.5 * self.eye + 0.125 * h * Jl
-        dmid_r = 0.5 * self.eye - 0.125 * h * Jr
-        left = -self.eye / h - (Jl + 4.0 * Jm @ dmid_l) / 6.0
-        right = self.eye / h - (Jr + 4.0 * Jm @ dmid_r) / 6.0
-        Ba, Bb = problem.bc_jac(y[:, 0], y[:, -1])
-        check_shape("bc_jac(ya, yb)[0]", np.asarray(Ba), (n, n))
-        check_shape("bc_jac(ya, yb)[1]", np.asarray(Bb), (n, n))
-        data = np.concatenate([left.ravel(), right.ravel(), np.ravel(Ba), np.ravel(Bb)])
-        J = sp.csc_matrix((data[self.perm], self.indices, self.indptr), shape=(self.size, self.size))
-        return R, rel, b, J
+        dl, dr = Jl / 6.0, Jr / 6.0
+        dl[reg] += 4.0 * Jm @ (0.5 * self.eye + 0.125 * hh * Jl[reg]) / 6.0
+        dr[reg] += 4.0 * Jm @ (0.5 * self.eye - 0.125 * hh * Jr[reg]) / 6.0
+        return mean, dl, dr
 
 
-def _newton(problem, sys, y, tol, bc_tol, max_iter, sigma, min_step, history, verbose, timing=None):
-    """Damped Newton on one mesh.  Returns (y, status, niter, njev, rel, b); adds the
+# interior points of an interval (fractions) where a scheme's defect is measured: the two
+# interior Lobatto points of scipy's solve_bvp (0.5 -+ sqrt(21)/14) and the midpoint
+DEFECT_POINTS = np.array([0.5 - np.sqrt(21.0) / 14.0, 0.5, 0.5 + np.sqrt(21.0) / 14.0])
+
+
+def _interval_defect(problem, t_left, h, pp, groups):
+    """Relative ODE residual |s'(tau) - f(tau, s)| / (1 + |f|) of the interpolant at the
+    DEFECT_POINTS of the intervals [t_left, t_left + h]: its max per interval for each
+    component group.
+
+    Returns
+    -------
+    ndarray, shape (len(groups), len(h))
+    """
+    tau = (t_left[:, None] + DEFECT_POINTS[None, :] * h[:, None]).ravel()
+    ym = pp(tau)
+    dm = pp(tau, 1)
+    fm, _ = problem.rhs(tau, ym)
+    r = np.abs(dm - fm) / (1.0 + np.abs(fm))  # (ny, (m-1) * 3)
+    r = r.reshape(r.shape[0], h.size, DEFECT_POINTS.size).max(axis=2)
+    return np.array([r[g].max(axis=0) for g in groups])
+
+
+def _newton(problem, sys, y, p, tol, bc_tol, max_iter, sigma, min_step, history, verbose, timing=None):
+    """Damped Newton on one mesh.  Returns (y, p, status, niter, njev, rel, b); adds the
     seconds of the sparse factorizations and solves to ``timing["linear_solve"]``."""
     timing = {} if timing is None else timing
     timing.setdefault("linear_solve", 0.0)
-    ny, m = sys.ny, sys.m
-    Y = y.ravel(order="F").copy()
-    R, rel, b = sys.residual(problem, y)
+    Z = sys.join(y, p)
+    R, rel, b = sys.residual(problem, y, p)
     niter = njev = 0
+
+    def out(status):
+        yy, pp = sys.split(Z)
+        return yy, pp, status, niter, njev, rel, b
+
     while True:
         rnorm = float(np.max(np.abs(R))) if np.all(np.isfinite(R)) else np.inf
         history.append(rnorm)
@@ -551,35 +602,35 @@ def _newton(problem, sys, y, tol, bc_tol, max_iter, sigma, min_step, history, ve
             print(f"  newton {niter:3d}  |R|_inf {rnorm:.3e}  max rel col {rel.max():.3e}"
                   f"  |bc| {np.max(np.abs(b)):.3e}")
         if not np.isfinite(rnorm):
-            return Y.reshape((ny, m), order="F"), 5, niter, njev, rel, b
+            return out(5)
         if rel.max() <= tol and np.max(np.abs(b)) <= bc_tol:
-            return Y.reshape((ny, m), order="F"), 0, niter, njev, rel, b
+            return out(0)
         if niter >= max_iter:
-            return Y.reshape((ny, m), order="F"), 3, niter, njev, rel, b
-        _, _, _, J = sys.linearize(problem, Y.reshape((ny, m), order="F"))
+            return out(3)
+        _, _, _, J = sys.linearize(problem, *sys.split(Z))
         njev += 1
         t_lu = time.perf_counter()
         try:
             lu = splu(J)
         except RuntimeError:  # "Factor is exactly singular"
-            return Y.reshape((ny, m), order="F"), 2, niter, njev, rel, b
-        dY = lu.solve(-R)
+            return out(2)
+        dZ = lu.solve(-R)
         timing["linear_solve"] += time.perf_counter() - t_lu
-        if not np.all(np.isfinite(dY)):
-            return Y.reshape((ny, m), order="F"), 2, niter, njev, rel, b
+        if not np.all(np.isfinite(dZ)):
+            return out(2)
         # Armijo backtracking on the 2-norm of the residual: the Newton direction
         # is a descent direction of |R|^2 with slope -2|R|^2.
         r2 = np.linalg.norm(R)
         alpha = 1.0
         while True:
-            Yn = Y + alpha * dY
-            Rn, reln, bn = sys.residual(problem, Yn.reshape((ny, m), order="F"))
+            Zn = Z + alpha * dZ
+            Rn, reln, bn = sys.residual(problem, *sys.split(Zn))
             if np.all(np.isfinite(Rn)) and np.linalg.norm(Rn) <= (1.0 - sigma * alpha) * r2:
                 break
             alpha *= 0.5
             if alpha < min_step:
-                return Y.reshape((ny, m), order="F"), 4, niter, njev, rel, b
-        Y, R, rel, b = Yn, Rn, reln, bn
+                return out(4)
+        Z, R, rel, b = Zn, Rn, reln, bn
         niter += 1
 
 
@@ -608,6 +659,7 @@ def solve_collocation(
     verbose: int = 0,
     scheme=None,
     progress: Callable | None = None,
+    p0=None,
 ) -> BVPResult:
     """Collocation (a pluggable scheme, trapezoidal by default) solved by sparse damped
     Newton, with optional refinement.
@@ -670,6 +722,8 @@ def solve_collocation(
     progress : callable, optional
         ``progress(mesh_pass, nodes, newton_steps, defect_by_group)`` after every
         converged mesh pass.
+    p0 : ndarray, optional
+        Initial parameters of the problem's junctions (default zeros).
 
     Notes
     -----
@@ -677,6 +731,11 @@ def solve_collocation(
     ``defect_groups`` (a list of index arrays, e.g. states and costates), and an
     interval is split at an interior switch when the problem has
     ``switch_times(t, y, pp, intervals)`` returning a time (or NaN) per interval.
+    Interior conditions: a problem with ``junction_times`` (and ``junction_params``,
+    the number of parameters of each) and ``junction(i, y_left, y_right, p_i, jac)``
+    returning the ny + n_p_i residuals of junction i (and, with ``jac``, their
+    derivatives with respect to y_left, y_right and p_i) gets both copies
+    t_s^- and t_s of each junction time in its mesh (:class:`Trapezoid`).
 
     Returns
     -------
@@ -707,6 +766,29 @@ def solve_collocation(
         # snap the fixed times to the mesh values that represent them
         fixed = t[np.argmin(np.abs(t[:, None] - fixed[None, :]), axis=0)]
 
+    # junctions: the mesh holds both copies of each switch time (t_s^-, t_s)
+    j_times = np.asarray(getattr(problem, "junction_times", ()), dtype=float)
+    j_params = [int(v) for v in getattr(problem, "junction_params", [0] * j_times.size)]
+    scale = t[-1] - t[0]
+    for ts in j_times:
+        left = np.nextafter(ts, -np.inf)
+        # a node within round-off of t_s becomes its right copy
+        near = np.flatnonzero((np.abs(t - ts) <= 1e-12 * scale) & (t != left))
+        if near.size:
+            t = t.copy()
+            t[near[0]] = ts
+            t, y = np.delete(t, near[1:]), np.delete(y, near[1:], axis=1)
+        for tt in (left, ts):
+            if not np.any(t == tt):
+                k = np.searchsorted(t, tt)
+                yk = y[:, k] if (k < t.size and tt == left) else np.array([np.interp(tt, t, yi) for yi in y])
+                t = np.insert(t, k, tt)
+                y = np.insert(y, k, yk, axis=1)
+    p = np.zeros(sum(j_params)) if p0 is None else np.asarray(p0, dtype=float).copy()
+
+    def junction_intervals(t):
+        return np.array([int(np.flatnonzero(t == np.nextafter(ts, -np.inf))[0]) for ts in j_times], dtype=int)
+
     scheme = Trapezoid if scheme is None else scheme
     groups = getattr(problem, "defect_groups", None) or [np.arange(ny)]
     counter = _CountedProblem(problem)
@@ -718,9 +800,9 @@ def solve_collocation(
     mesh_note = ""
     while True:
         n_pass += 1
-        sys = scheme(t, ny, _locate(t, fixed))
-        y, status, niter, _, rel, b = _newton(
-            counter, sys, y, tol, bc_tol, max_iter, sigma, min_step, history, verbose, timing
+        sys = scheme(t, ny, _locate(t, fixed), junction_intervals(t), j_params)
+        y, p, status, niter, _, rel, b = _newton(
+            counter, sys, y, p, tol, bc_tol, max_iter, sigma, min_step, history, verbose, timing
         )
         niter_total += niter
         if status != 0:
@@ -735,7 +817,7 @@ def solve_collocation(
             progress(n_pass, t.size, niter, grouped.max(axis=1))
         if not refine or defect.max() <= mesh_tol:
             break
-        bad = np.flatnonzero(defect > mesh_tol)
+        bad = np.flatnonzero((defect > mesh_tol) & sys.regular)
         split = np.ones(defect.size, dtype=int)
         split[bad] = np.clip(np.ceil((defect[bad] / mesh_tol) ** (1.0 / sys.defect_order)), 2, max_split)
         # an interval whose defect comes from a switch inside it (an active set or a
@@ -743,7 +825,7 @@ def solve_collocation(
         at = np.full(defect.size, np.nan)
         if hasattr(problem, "switch_times"):
             at[bad] = problem.switch_times(t, y, pp, bad)
-            inside = (at > t[:-1] + 1e-3 * sys.h) & (at < t[1:] - 1e-3 * sys.h)
+            inside = (at > t[:-1] + 1e-3 * sys.h) & (at < t[1:] - 1e-3 * sys.h) & sys.regular
             at[~inside] = np.nan
         m_new = int(split[np.isnan(at)].sum() + 2 * np.isfinite(at).sum()) + 1
         if m_new > max_nodes or n_pass > max_refinements:
@@ -777,7 +859,7 @@ def solve_collocation(
         fl, fr = sys.rhs(counter, y)
         # a failed iterate may make fun non-finite; fall back to linear then
         finite = np.all(np.isfinite(fl)) and np.all(np.isfinite(fr))
-        pp = _hermite(t, y, fl, fr) if finite else _linear(t, y)
+        pp = _hermite(t, y, fl, fr, ~sys.regular) if finite else _linear(t, y)
     bc_res = float(np.max(np.abs(b))) if np.all(np.isfinite(b)) else np.inf
     seconds = time.perf_counter() - t_start
     figures = (
@@ -810,6 +892,7 @@ def solve_collocation(
         solver="newton",
         linear_solve_seconds=timing["linear_solve"],
         defect_by_group=defect_by_group,
+        p=p,
     )
 
 
@@ -844,6 +927,9 @@ class _CountedProblem:
         self.nfev += 1
         self.njev += int(jac)
         return self.problem.rhs(t, y, jac)
+
+    def junction(self, i, yl, yr, p, jac=False):
+        return self.problem.junction(i, yl, yr, p, jac)
 
 
 def _linear(t, y) -> PPoly:

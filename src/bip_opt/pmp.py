@@ -59,6 +59,33 @@ class Tracking:
 
 
 @dataclass(frozen=True)
+class ClosureMultipliers:
+    """Multiplier estimates nu(t) of the closure (method of multipliers, docs/ocp.md).
+
+    The closure term of L becomes nu^T c + 1/2 r_h |c|^2 with c = C / unit, which the
+    update nu <- nu + r_h c(q(t)) drives to c = 0 at a fixed, moderate r_h.  One table
+    per piece (the pieces meet at a switch where nu may jump), piecewise linear in t.
+
+    Attributes
+    ----------
+    breaks : ndarray
+        Piece boundaries (s, phase time), as in :class:`PhaseProblem`.
+    tables : tuple of (times, values)
+        Per piece: node times (m_k,) and nu (m_k, nh_k), in the closure's penalty units.
+    """
+
+    breaks: np.ndarray
+    tables: tuple
+
+    def at(self, t, nh: int) -> np.ndarray:
+        """nu at times t (K,) of one piece, shape (K, nh)."""
+        t = np.asarray(t, dtype=float)
+        k = int(np.clip(np.searchsorted(self.breaks, t[0], side="right") - 1, 0, len(self.tables) - 1))
+        times, values = self.tables[k]
+        return np.stack([np.interp(t, times, values[:, i]) for i in range(nh)], axis=1)
+
+
+@dataclass(frozen=True)
 class StageParams:
     """Parameters of one homotopy stage (immutable).
 
@@ -76,6 +103,8 @@ class StageParams:
         rows' multipliers the rows hold exactly; lower values let them give way
         (a continuation from the free to the constrained problem).
     tracking : Tracking, optional
+    closure_multipliers : ClosureMultipliers, optional
+        Double support: the multiplier estimates of the closure (None: pure penalty).
     """
 
     label: str
@@ -85,6 +114,7 @@ class StageParams:
     contact: bool = True
     contact_weight: float = RHO_L1
     tracking: Tracking | None = None
+    closure_multipliers: ClosureMultipliers | None = None
 
 
 @dataclass(frozen=True)
@@ -410,10 +440,12 @@ class Piece:
             hi = np.concatenate([np.full((K, nE), INF), np.broadcast_to(self.hi_c, (K, len(self.hi_c)))], axis=1)
         return g, G, lo, hi
 
-    def penalty_terms(self, kin, r_S, r_h):
+    def penalty_terms(self, kin, r_S, r_h, t=None, nu: ClosureMultipliers | None = None):
         """The penalized violations at K nodes: list of (factor, v, dv/dq), v (K, j) in
         the penalty's units (0 where satisfied; branches on real parts, so complex-safe)
-        and dv/dq (K, j, n); the penalty is 1/2 sum factor |v|^2 (eqs 36-39)."""
+        and dv/dq (K, j, n); the penalty is 1/2 sum factor |v|^2 (eqs 36-39).  With
+        closure multipliers ``nu`` (at times ``t``) the closure's v is c + nu / r_h:
+        1/2 r_h |c + nu/r_h|^2 = nu^T c + 1/2 r_h |c|^2 + |nu|^2 / (2 r_h)."""
         q = kin["q"]
         sp = self.spec
         out = []
@@ -450,17 +482,24 @@ class Piece:
                 dcols.append(np.where(on[:, None], best[1], 0.0) / sp.clearance_unit)
             out.append((r_S, np.stack(cols, axis=1), np.stack(dcols, axis=1)))
         if self.nh and r_h > 0.0:
-            out.append((r_h, kin["C"] / self.closure_scale, kin["Phi"] / self.closure_scale[:, None]))
+            c = kin["C"] / self.closure_scale
+            if nu is not None:
+                c = c + nu.at(t, self.nh) / r_h
+            out.append((r_h, c, kin["Phi"] / self.closure_scale[:, None]))
         return out
 
-    def _penalties(self, st, params: StageParams):
-        """Value (K,) and q-gradient (K, n) of r_S psi_S + r_h psi_h."""
+    def _penalties(self, st, params: StageParams, t):
+        """Value (K,) and q-gradient (K, n) of r_S psi_S + r_h psi_h (+ nu^T c)."""
         q = st["q"]
         val = np.zeros(q.shape[0], dtype=q.dtype)
         grad = np.zeros_like(q)
-        for factor, v, dv in self.penalty_terms(st, params.r_S, params.r_h):
+        nu = params.closure_multipliers if self.nh else None
+        for factor, v, dv in self.penalty_terms(st, params.r_S, params.r_h, t, nu):
             val = val + 0.5 * factor * (v * v).sum(axis=1)
             grad = grad + factor * np.einsum("kj,kji->ki", v, dv)
+        if nu is not None and params.r_h > 0.0:
+            m = nu.at(t, self.nh)
+            val = val - 0.5 * (m * m).sum(axis=1) / params.r_h
         return val, grad
 
     def _finish(self, st, Y, t, z, z_rows, params: StageParams):
@@ -479,7 +518,7 @@ class Piece:
         wdot_q = -(np.einsum("kji,kj->ki", v_q, w_q) + np.einsum("kij,kj->ki", pdot_q, w_p))
         wdot_p = -(np.einsum("kij,kj->ki", Minv, w_q) - np.einsum("kij,kj->ki", v_q, w_p))
         # dL/dx: penalties and tracking
-        pen, pen_q = self._penalties(st, params)
+        pen, pen_q = self._penalties(st, params, t)
         wdot_q = wdot_q + pen_q
         if params.kappa > 0.0:
             tr = params.tracking
@@ -616,7 +655,8 @@ class Piece:
         Y = np.asarray(Y, dtype=float)
         ev = self.evaluate(t, Y, params)
         kin = self.kinematics(Y[:, : self.n])
-        pen = [(v != 0).astype(np.int8) for _, v, _ in self.penalty_terms(kin, params.r_S, params.r_h)]
+        pen = [(v != 0).astype(np.int8) for _, v, _ in self.penalty_terms(kin, params.r_S, params.r_h, t,
+                                                                         params.closure_multipliers)]
         return np.concatenate([ev.act_row, ev.act_box] + pen, axis=1)
 
     def qp_problem(self, Y, params: StageParams):
@@ -712,7 +752,7 @@ class PhaseProblem:
         stages of a phase to save QP solves (it never changes a result).
     """
 
-    def __init__(self, pieces, breaks, x0, x1, params: StageParams, cache=None):
+    def __init__(self, pieces, breaks, x0, x1, params: StageParams, cache=None, landing: bool = False):
         self.pieces = list(pieces)
         self.breaks = np.asarray(breaks, dtype=float)
         self.x0, self.x1 = np.asarray(x0, float), np.asarray(x1, float)
@@ -720,12 +760,62 @@ class PhaseProblem:
         self.ny = self.pieces[0].ny
         self.nx = self.pieces[0].nx
         self.cache = {} if cache is None else cache
+        self.landing = landing
+        # the switches between pieces are junctions: x continuous; with ``landing`` the
+        # front foot lands flat and at rest there (C3 = dC3/dt = 0, two multipliers pi
+        # and a costate jump), otherwise w is continuous too
+        self.junction_times = tuple(self.breaks[1:-1])
+        self.junction_params = tuple(2 if landing else 0 for _ in self.junction_times)
         #: work counters of this problem: node evaluations (with and without the
         #: Jacobian), seconds in right-hand sides, in pointwise QPs and in Jacobians
         self.stats = dict(nodes=0, jacobian_nodes=0, rhs_seconds=0.0, qp_seconds=0.0, jacobian_seconds=0.0)
 
     def with_params(self, params: StageParams) -> "PhaseProblem":
-        return PhaseProblem(self.pieces, self.breaks, self.x0, self.x1, params, self.cache)
+        return PhaseProblem(self.pieces, self.breaks, self.x0, self.x1, params, self.cache, self.landing)
+
+    def landing_conditions(self, x):
+        """N(x) = (C3, dC3/dt) of the flat foot (rad, rad/s) and dN/dx (2, nx), at a switch
+        state x (real or complex): theta_6 - theta_6_flat and the rate (M^-1 p)_6."""
+        piece = self.pieces[-1]
+        n = piece.n
+        st = piece._state(np.concatenate([x, np.zeros_like(x)])[None])
+        N = np.array([x[5] - piece.theta6_flat, st["v"][0, 5]])
+        dN = np.zeros((2, self.nx), dtype=st["v"].dtype)
+        dN[0, 5] = 1.0
+        dN[1, :n] = st["v_q"][0, 5]
+        dN[1, n:] = st["Minv"][0, 5]
+        return N, dN
+
+    def junction(self, i, yl, yr, p, jac=False):
+        """Residuals at switch i (ny [+ 2]): x_R - x_L; w_R - w_L - (dN/dx)^T pi (landing)
+        or w_R - w_L; N(x_L) (landing).  Interior-point conditions of Bryson and Ho:
+        a condition on the state at an interior instant makes the costate jump along its
+        gradient, by a free multiplier fixed by the condition."""
+        nx, ny = self.nx, self.ny
+        if not self.landing:
+            res = yr - yl
+            if not jac:
+                return res
+            return res, -np.eye(ny), np.eye(ny), np.zeros((ny, 0))
+        xl = yl[:nx]
+        N, dN = self.landing_conditions(xl)
+        res = np.concatenate([yr - yl - np.concatenate([np.zeros(nx), dN.T @ p]), N])
+        if not jac:
+            return res
+        d_yl = np.zeros((ny + 2, ny))
+        d_yl[:ny] = -np.eye(ny)
+        d_yl[ny:, :nx] = dN
+        # d/dx of dN^T pi: only the rate row is nonlinear; its Hessian by complex step
+        h = 1e-30
+        for j in range(nx):
+            e = np.zeros(nx, dtype=complex)
+            e[j] = 1j * h
+            _, dNc = self.landing_conditions(xl + e)
+            d_yl[nx:ny, j] -= (dNc.T @ p).imag / h
+        d_yr = np.vstack([np.eye(ny), np.zeros((2, ny))])
+        d_p = np.zeros((ny + 2, 2))
+        d_p[nx:ny] = -dN.T
+        return res, d_yl, d_yr, d_p
 
     @property
     def defect_groups(self):

@@ -90,13 +90,12 @@ def max_closure(pieces, breaks, t, Y) -> float | None:
     for k, piece in enumerate(pieces):
         if not piece.nh:
             continue
-        sel = (t >= breaks[k] - 1e-12) & (t <= breaks[k + 1] + 1e-12)
+        sel = k_of == k
         C, _ = piece.closure(Y[: piece.n, sel].T)
         c = np.abs(C[:, :2]).max(axis=1)
         if piece.nh == 3:
             c = np.maximum(c, np.abs(C[:, 2]) * piece.ell)
         worst = float(c.max()) if worst is None else max(worst, float(c.max()))
-    del k_of
     return worst
 
 
@@ -266,7 +265,7 @@ def _run_plan(problem: PhaseProblem, todo: list, t, Y, solver, name: str, say, a
     """Solve the stages of ``todo`` in turn from (t, Y), inserting smaller steps on failure."""
     todo = list(todo)
     out = _PlanOutcome([], True, False, "converged", t, Y, None, None)
-    fixed = problem.breaks[1:-1] if len(problem.breaks) > 2 else None
+    fixed = None  # the switches are the problem's junctions
     inserted = 0
     while todo:
         params = todo.pop(0)
@@ -397,10 +396,14 @@ def _dynamics(bip, kind):
 
 
 def _unstack(spec, breaks, t, Y):
-    """Absolute times and per-node (x, w), each piece's nodes in turn (a switch node once per piece)."""
+    """Absolute times and per-node (x, w), each piece's nodes in turn (a switch node once
+    per piece: the left copy t_s^- ends the piece before it, the right copy starts the next)."""
+    k_of = np.clip(np.searchsorted(breaks, t, side="right") - 1, 0, len(breaks) - 2)
     ts, ys, idx = [], [], []
     for k in range(len(breaks) - 1):
-        sel = np.flatnonzero((t >= breaks[k] - 1e-12) & (t <= breaks[k + 1] + 1e-12))
+        sel = np.flatnonzero(k_of == k)
+        if k + 1 < len(breaks) - 1 and not np.any(t == np.nextafter(breaks[k + 1], -np.inf)):
+            sel = np.append(sel, sel[-1] + 1)  # a shared switch node (no junction copies yet)
         ts.append(spec.t0 + t[sel])
         ys.append(Y[:, sel].T)
         idx.append(np.full(sel.size, k))
