@@ -23,13 +23,15 @@ def solved(bip):
 
 def test_node_jacobian_at_the_solution(solved, rng):
     """At random nodes of the converged cyclic SSP where a central-difference step of
-    every component leaves the QP's active set unchanged (away from its switches), the
-    exact Jacobian agrees with the differences to 1e-6 relative (their own error is
+    every component leaves the QP's active set and the penalties' activity unchanged
+    (away from their switches, where the error-controlled mesh puts nodes on purpose),
+    the exact Jacobian agrees with the differences to 1e-6 relative (their own error is
     ~1e-9, test_pmp.py)."""
     _, spec, res = solved
     piece = res.pieces[0]
     t = res.t - spec.t0
     ev = piece.evaluate(t, res.y, res.params, jac=True)
+    act = piece.activity(t, res.y, res.params)
     checked = 0
     for j in rng.permutation(t.size):
         y = res.y[j:j + 1]
@@ -42,8 +44,8 @@ def test_node_jacobian_at_the_solution(solved, rng):
             ym[0, k] -= h
             ep = piece.evaluate(t[j:j + 1], yp, res.params)
             em = piece.evaluate(t[j:j + 1], ym, res.params)
-            if not (np.array_equal(ep.act_row, ev.act_row[j:j + 1]) and np.array_equal(em.act_row, ev.act_row[j:j + 1])
-                    and np.array_equal(ep.act_box, ev.act_box[j:j + 1]) and np.array_equal(em.act_box, ev.act_box[j:j + 1])):
+            same = [np.array_equal(piece.activity(t[j:j + 1], yy, res.params), act[j:j + 1]) for yy in (yp, ym)]
+            if not all(same):
                 smooth = False
                 break
             J_fd[:, k] = (ep.ydot[0] - em.ydot[0]) / (2 * h)
@@ -58,37 +60,42 @@ def test_node_jacobian_at_the_solution(solved, rng):
 
 
 def test_newton_converges_quadratically(solved, rng):
-    """From the solution with its costates perturbed by 1 %, Newton's residuals obey
-    |R_k+1| <= C |R_k|^2 with C = 1e-4 (measured 3e-7 to 3e-5) from |R| < 1e3 until
-    round-off (|R| ~ 1e-8 of residual entries ~1e5).  A linearly converging iteration
-    with rate 0.1 would have |R_k+1| / |R_k|^2 = 0.1 / |R_k|, 0.2 at |R_k| = 0.5."""
-    _, spec, res = solved
+    """From the solution on its error-controlled mesh with the costates perturbed by
+    1 %, Newton converges in a few steps, and the observed order of its last steps, p = log(r_k+1 / r_k) / log(r_k / r_k-1), is at least 1.8 (a
+    linearly converging iteration has p = 1; measured 7)."""
+    from bip_opt.gait.phase import SCHEMES
+
+    cfg, spec, res = solved
     piece = res.pieces[0]
     t = res.t - spec.t0
     Y = res.y.T.copy()
     nx = piece.nx
     problem = PhaseProblem(res.pieces, res.breaks, Y[:nx, 0], Y[:nx, -1], res.params)
     Y[nx:] *= 1 + 1e-2 * rng.normal(size=Y[nx:].shape)
-    out = solve_collocation(problem, t, Y, tol=1e-9, max_iter=10)
+    out = solve_collocation(problem, t, Y, tol=1e-7, max_iter=10, scheme=SCHEMES[cfg.solver.scheme])
     assert out.success, out.message
-    hist = out.residual_history
-    assert hist[0] > 1e3
-    steps = [(a, b) for a, b in zip(hist, hist[1:]) if a < 1e3 and b > 1e-7]
-    assert len(steps) >= 2
-    for a, b in steps:
-        assert b <= 1e-4 * a * a, hist
     assert out.niter <= 6
+    hist = np.array(out.residual_history)
+    assert hist.size >= 3, hist
+    a, b, c = hist[-3:]  # the last steps, down to the tolerance (1e-7 relative, above round-off)
+    order = np.log(c / b) / np.log(b / a)
+    assert order >= 1.8, (hist, order)
 
 
 def test_continuation_from_a_neighbouring_gait(solved, bip):
     """A phase of a nearby gait (0.8 m/s) started from the solution of the default one
-    converges in one stage, to the solution the full plan finds from scratch."""
+    converges in one stage (then the error control), to the solution the full plan finds
+    from scratch: both meshes meet the defect tolerance 1e-3, so J agrees to ~1e-4."""
+    from bip_opt.gait.report import analyse
+
     _, _, res = solved
     cfg = load_config(overrides={"gait": {"speed_m_s": 0.8}})
     spec = cyclic_step_specs(bip, cfg)[1]
     near = solve_phase(bip, cfg, spec, initial=res)
     assert near.success and near.message.startswith("converged (from a neighbouring gait)")
-    assert [s.label for s in near.stages] == ["neighbour"]
+    assert [s.label for s in near.stages][0] == "neighbour"
     scratch = solve_phase(bip, cfg, spec)
     assert scratch.success
-    np.testing.assert_allclose(near.y, scratch.y, rtol=1e-6, atol=1e-6 * np.abs(scratch.y).max())
+    a, b = analyse(bip, cfg, near)[0], analyse(bip, cfg, scratch)[0]
+    assert a["cost"] == pytest.approx(b["cost"], rel=1e-4)
+    assert a["energy_J"] == pytest.approx(b["energy_J"], rel=1e-3)

@@ -11,6 +11,8 @@ References:
 * purity: no result depends on the order of evaluation or on the active-set cache.
 """
 
+from dataclasses import replace
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -25,6 +27,7 @@ from bip_opt.planar import PlanarChain
 from bip_opt.pmp import Piece, StageParams
 
 KINDS = [("ssp", 0), ("dsp", 2), ("dsp", 3)]
+EXACT = [("dsp", 2), ("dsp", 3)]
 HEEL_X = 0.5 - 0.29
 
 
@@ -38,11 +41,11 @@ def chain(bip):
     return PlanarChain(bip)
 
 
-def make_piece(bip, chain, cfg, kind, nh):
+def make_piece(bip, chain, cfg, kind, nh, closure="penalty"):
     if kind == "ssp":
         L = cfg.gait.step_length_m
         return Piece(bip, chain, piece_spec(bip, cfg, "ssp", curve=(-L, L - bip.foot.sole_length)))
-    return Piece(bip, chain, piece_spec(bip, cfg, "dsp", nh, HEEL_X))
+    return Piece(bip, chain, replace(piece_spec(bip, cfg, "dsp", nh, HEEL_X), closure=closure))
 
 
 def pinocchio_dynamics(bip, piece):
@@ -90,10 +93,7 @@ def test_state_equation_and_reactions_match_pinocchio(bip, chain, cfg, rng, kind
     piece = make_piece(bip, chain, cfg, kind, nh)
     Y = node_points(bip, cfg, piece, rng, 12)
     ev = piece.evaluate(np.zeros(len(Y)), Y, StageParams("t", 150.0, 150.0))
-    dyn = pinocchio_dynamics(bip, piece)
-    dd = dyn.create_data()
-    rm = ReactionMap(dyn)
-    rd = rm.create_data()
+    dyn, dd, rm, rd = _pinocchio_kernels(bip, piece)
     for j, y in enumerate(Y):
         x = y[: piece.nx]
         np.testing.assert_allclose(ev.ydot[j, : piece.nx], dyn.calc(dd, x, ev.u[j]), rtol=1e-11, atol=1e-9)
@@ -126,6 +126,24 @@ def _pinocchio_penalty(bip, piece, q, r_S, r_h):
     return val
 
 
+def _assert_adjoint(wdot, lagrangian, x):
+    """wdot = -dL/dx by central differences (h = 1e-6 (1 + |x|)); L ~ |w| |F| ~ 1e5, so
+    the differences' error is ~1e-4 absolute: 1e-6 relative to the largest component."""
+    g = np.zeros(x.size)
+    for k in range(x.size):
+        e = np.zeros(x.size)
+        e[k] = 1e-6 * (1 + abs(x[k]))
+        g[k] = (lagrangian(x + e) - lagrangian(x - e)) / (2 * e[k])
+    np.testing.assert_allclose(wdot, -g, rtol=1e-6, atol=1e-6 * max(1.0, np.abs(g).max()))
+
+
+def _pinocchio_kernels(bip, piece):
+    """Pinocchio's dynamics and reaction map of the piece, each with its data."""
+    dyn = pinocchio_dynamics(bip, piece)
+    rm = ReactionMap(dyn)
+    return dyn, dyn.create_data(), rm, rm.create_data()
+
+
 @pytest.mark.parametrize("kind,nh", KINDS)
 def test_adjoint_is_minus_dL_dx(bip, chain, cfg, rng, kind, nh):
     """wdot = -d/dx [w^T F(x, u) - L(x, u) - mu^T c(x, u)] at fixed (w, u, mu), the
@@ -135,10 +153,7 @@ def test_adjoint_is_minus_dL_dx(bip, chain, cfg, rng, kind, nh):
     params = StageParams("t", 150.0, 150.0)
     Y = node_points(bip, cfg, piece, rng, 10)
     ev = piece.evaluate(np.zeros(len(Y)), Y, params)
-    dyn = pinocchio_dynamics(bip, piece)
-    dd = dyn.create_data()
-    rm = ReactionMap(dyn)
-    rd = rm.create_data()
+    dyn, dd, rm, rd = _pinocchio_kernels(bip, piece)
     nx, n = piece.nx, piece.n
     mixed = 0
     for j, y in enumerate(Y):
@@ -151,16 +166,23 @@ def test_adjoint_is_minus_dL_dx(bip, chain, cfg, rng, kind, nh):
             pen = _pinocchio_penalty(bip, piece, x[:n], params.r_S, params.r_h)
             return w @ F - 0.5 * u @ (piece.D * u) - pen - zE @ (piece.E @ (r0 + R @ u))
 
-        x = y[:nx]
-        g = np.zeros(nx)
-        for k in range(nx):
-            h = 1e-6 * (1 + abs(x[k]))
-            e = np.zeros(nx)
-            e[k] = h
-            g[k] = (lagrangian(x + e) - lagrangian(x - e)) / (2 * h)
-        # central differences of a function of size |w| |F| ~ 1e5: error ~1e-4 absolute
-        np.testing.assert_allclose(ev.ydot[j, nx:], -g, rtol=1e-6, atol=1e-6 * max(1.0, np.abs(g).max()))
+        _assert_adjoint(ev.ydot[j, nx:], lagrangian, y[:nx])
     assert mixed > 0, "no node with an active reaction row: the mixed term was not tested"
+
+
+def _jacobian_error(piece, t, Y, params, ev, rel_step):
+    """Per node: max |central differences - ev.jac| / max |ev.jac|, the active sets of
+    ``ev`` fixed (a step that changes the active set of a row fails the test)."""
+    act = (ev.act_row, ev.act_box)
+    J_fd = np.zeros_like(ev.jac)
+    for k in range(piece.ny):
+        h = rel_step * (1 + np.abs(Y[:, k]))
+        Yp, Ym = Y.copy(), Y.copy()
+        Yp[:, k] += h
+        Ym[:, k] -= h
+        ep, em = piece.evaluate(t, Yp, params, act=act), piece.evaluate(t, Ym, params, act=act)
+        J_fd[:, :, k] = (ep.ydot - em.ydot) / (2 * h[:, None])
+    return np.abs(J_fd - ev.jac).max(axis=(1, 2)) / np.abs(ev.jac).max(axis=(1, 2))
 
 
 @pytest.mark.parametrize("kind,nh", KINDS)
@@ -174,19 +196,7 @@ def test_node_jacobian_matches_finite_differences(bip, chain, cfg, rng, kind, nh
     Y = node_points(bip, cfg, piece, rng, 16)
     t = np.zeros(len(Y))
     ev = piece.evaluate(t, Y, params, jac=True)
-    act = (ev.act_row, ev.act_box)
-    J_fd = np.zeros_like(ev.jac)
-    for k in range(piece.ny):
-        h = 1e-6 * (1 + np.abs(Y[:, k]))
-        Yp, Ym = Y.copy(), Y.copy()
-        Yp[:, k] += h
-        Ym[:, k] -= h
-        ep, em = piece.evaluate(t, Yp, params, act=act), piece.evaluate(t, Ym, params, act=act)
-        same = np.all(ep.act_row == ev.act_row, axis=1) & np.all(em.act_row == ev.act_row, axis=1)
-        assert same.all(), "a finite-difference step changed an active set"
-        J_fd[:, :, k] = (ep.ydot - em.ydot) / (2 * h[:, None])
-    scale = np.abs(ev.jac).max(axis=(1, 2))
-    err = np.abs(J_fd - ev.jac).max(axis=(1, 2)) / scale
+    err = _jacobian_error(piece, t, Y, params, ev, 1e-6)
     assert err.max() < 1e-6, err
 
 
@@ -254,3 +264,67 @@ def test_piece_rejects_bad_closure_size(bip, chain, cfg):
         Piece(bip, chain, piece_spec(bip, cfg, "dsp", 4, HEEL_X))
     with pytest.raises(ValueError, match="no closure"):
         Piece(bip, chain, piece_spec(bip, cfg, "ssp", 3))
+
+
+def _closure_acceleration(bip, piece, x, u):
+    """d2C/dt2 by Pinocchio: the classical acceleration of the frame A6 and theta_6's,
+    the accelerations from ABA with the closure forces Phi^T lambda."""
+    dyn = pinocchio_dynamics(bip, piece)
+    d = dyn.create_data()
+    ph = bip.dsp
+    n = piece.n
+    q, qdot = x[:n], dyn.calc(d, x, u)[:n]
+    phi, v = ph.S_inv @ q, ph.S_inv @ qdot
+    cl = Closure(bip, piece.spec.heel_x, piece.nh)
+    cd = cl.create_data()
+    cl.calc(cd, q)
+    tau = ph.B_phi @ u[:6] + ph.S.T @ (cd.Phi.T @ u[6:])
+    m, data = ph.model, ph.model.createData()
+    a = pin.aba(m, data, phi, v, tau)
+    pin.forwardKinematics(m, data, phi, v, a)
+    acc = pin.getFrameClassicalAcceleration(m, data, m.getFrameId("A6"), pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+    out = [acc.linear[0], acc.linear[2]]
+    if piece.nh == 3:
+        out.append((ph.S @ a)[5])
+    return np.array(out)
+
+
+@pytest.mark.parametrize("kind,nh", EXACT)
+def test_exact_closure_rows(bip, chain, cfg, rng, kind, nh):
+    """Exact closure: u* makes d2C/dt2 = 0 (Pinocchio's classical acceleration of A6),
+    and the adjoint is -dL/dx with L = H - mu^T c, the closure rows included."""
+    piece = make_piece(bip, chain, cfg, kind, nh, closure="exact")
+    assert piece.nc == nh and piece.n_rows == piece.nE + nh + piece.A_c.shape[0]
+    params = StageParams("t", 150.0, 0.0)
+    Y = node_points(bip, cfg, piece, rng, 8)
+    ev = piece.evaluate(np.zeros(len(Y)), Y, params)
+    dyn, dd, rm, rd = _pinocchio_kernels(bip, piece)
+    nx, n, nE = piece.nx, piece.n, piece.nE
+    for j, y in enumerate(Y):
+        x, w, u = y[:nx], y[nx:], ev.u[j]
+        np.testing.assert_allclose(_closure_acceleration(bip, piece, x, u), 0.0, atol=1e-8)
+        zE, zc = ev.z_rows[j, :nE], ev.z_rows[j, nE:nE + nh]
+
+        def lagrangian(xx):
+            F = dyn.calc(dd, xx, u)
+            r0, R = rm.calc(rd, dyn.create_data(), xx)
+            pen = _pinocchio_penalty(bip, piece, xx[:n], params.r_S, 0.0)
+            return (w @ F - 0.5 * u @ (piece.D * u) - pen - zE @ (piece.E @ (r0 + R @ u))
+                    - zc @ _closure_acceleration(bip, piece, xx, u))
+
+        _assert_adjoint(ev.ydot[j, nx:], lagrangian, x)
+
+
+@pytest.mark.parametrize("kind,nh", EXACT)
+def test_exact_closure_jacobian(bip, chain, cfg, rng, kind, nh):
+    """As test_node_jacobian_matches_finite_differences, with the closure rows.  At these
+    random states some front-foot rows cannot be met and give way (slack 380-820 N at a
+    weight of 1e6 per N), so the differences' round-off eps 1e6 |f| / h is larger: h = 1e-5
+    (measured error 2e-7; at h = 1e-6 and 1e-7 it grows like 1/h, 2.5e-6 and 2e-5)."""
+    piece = make_piece(bip, chain, cfg, kind, nh, closure="exact")
+    params = StageParams("t", 150.0, 0.0)
+    Y = node_points(bip, cfg, piece, rng, 8)
+    t = np.zeros(len(Y))
+    ev = piece.evaluate(t, Y, params, jac=True)
+    err = _jacobian_error(piece, t, Y, params, ev, 1e-5)
+    assert err.max() < 1e-6, err

@@ -79,6 +79,43 @@ def test_contact_checks_every_phase(walk):
             assert ph["max_closure_residual_m"] <= 0.3e-3
 
 
+def test_error_control_every_phase(walk):
+    """"Converged" is about the continuous problem: the defect of the collocation
+    polynomial (states and costates) is within the solver's tolerance on every
+    interval, and the controls replayed open loop through Pinocchio's dynamics stay
+    within the drift tolerance of the solution."""
+    cfg, summary, _ = walk
+    for ph in summary["phases"]:
+        assert ph["scheme"] == cfg.solver.scheme
+        assert ph["defect_tol"] <= cfg.solver.tol
+        assert ph["max_defect_states"] <= ph["defect_tol"]
+        assert ph["max_defect_costates"] <= ph["defect_tol"]
+        assert sum(ph["mesh_nodes_per_piece"]) == ph["mesh_nodes"] <= cfg.solver.max_nodes
+        drift = ph["forward_sim_drift"]
+        assert "failed" not in drift, drift
+        assert drift["max_angle_deviation_rad"] <= cfg.solver.drift_tol_rad
+        assert max(drift["per_piece"]) == drift["max_angle_deviation_rad"]
+
+
+def test_torques_are_smooth(walk):
+    """No node-to-node chatter: a torque history that alternates in sign of its second
+    difference over many consecutive nodes is an active-set oscillation, not a gait."""
+    _, _, out = walk
+    _, phases = read_results(out)
+    for ph in phases:
+        t, tau = np.asarray(ph["t"]), np.asarray(ph["tau"])
+        keep = np.concatenate([[True], np.diff(t) > 0])  # junction copies out
+        t, tau = t[keep], tau[keep]
+        span = np.ptp(tau, axis=0) + 1e-9
+        d2 = np.diff(tau, 2, axis=0) / span
+        big = np.abs(d2) > 0.05
+        flips = (np.sign(d2[1:]) != np.sign(d2[:-1])) & big[1:] & big[:-1]
+        run = 0
+        for row in flips:
+            run = run + 1 if row.any() else 0
+            assert run < 6, (ph["name"], "torques chatter")
+
+
 def test_standing_ends_are_balanced(walk, bip):
     _, summary, out = walk
     for key in ("x_start", "x_end"):

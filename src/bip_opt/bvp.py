@@ -825,7 +825,9 @@ def solve_collocation(
         at = np.full(defect.size, np.nan)
         if hasattr(problem, "switch_times"):
             at[bad] = problem.switch_times(t, y, pp, bad)
-            inside = (at > t[:-1] + 1e-3 * sys.h) & (at < t[1:] - 1e-3 * sys.h) & sys.regular
+            # a switch at an end (a node already placed on it, moved a little since) is
+            # left to the uniform split, which halves the interval around it
+            inside = (at > t[:-1] + 0.05 * sys.h) & (at < t[1:] - 0.05 * sys.h) & sys.regular
             at[~inside] = np.nan
         m_new = int(split[np.isnan(at)].sum() + 2 * np.isfinite(at).sum()) + 1
         if m_new > max_nodes or n_pass > max_refinements:

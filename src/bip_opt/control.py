@@ -785,13 +785,14 @@ def solve_on_active_sets(D, g, G, lower, upper, box_lower, box_upper, act_row, a
     return out[0], out[1], out[2], act_row, act_box, ok
 
 
-def solve_qp_batch(qp: PointwiseQP, D, g, G, lower, upper, box_lower, box_upper, act=None, steps: int = 6):
+def solve_qp_batch(qp, D, g, G, lower, upper, box_lower, box_upper, act=None, steps: int = 6):
     """Exact solutions of a batch of pointwise QPs (real data), sharing D and the box.
 
     Tries the given active sets (a cache from an earlier evaluation, or none), corrects
     them by primal-dual active-set steps (:func:`solve_on_active_sets`), and solves the
-    nodes that still fail with ProxSuite (``qp``), whose solution's active set is then
-    refined the same way.  Every returned solution satisfies the optimality conditions
+    nodes that still fail with ProxSuite (``qp``: a PointwiseQP, or a sequence of them
+    tried in turn, e.g. moderate then strict tolerances), whose solution's active set
+    is then refined the same way.  Without given sets, the equality rows start active.  Every returned solution satisfies the optimality conditions
     on its active set (:func:`active_set_violations`); so the result does not depend on
     the cache or on ProxSuite's warm start, only on the data.
 
@@ -804,31 +805,33 @@ def solve_qp_batch(qp: PointwiseQP, D, g, G, lower, upper, box_lower, box_upper,
         failed); their other outputs are meaningless.
     """
     B, nr, nz = G.shape
+    qps = list(qp) if isinstance(qp, (list, tuple)) else [qp]
     if act is None:
-        act_row = np.zeros((B, nr), dtype=np.int8)
+        act_row = np.where(lower == upper, 1, 0).astype(np.int8)
         act_box = np.zeros((B, nz), dtype=np.int8)
     else:
         act_row, act_box = act
     z, zr, zb, act_row, act_box, ok = solve_on_active_sets(D, g, G, lower, upper, box_lower, box_upper,
                                                            act_row, act_box, steps)
     failed = np.zeros(B, dtype=bool)
-    for k in np.flatnonzero(~ok):
-        try:
-            res = qp.solve(g[k], G[k], lower[k], upper[k])
-        except QPFailure:
+    finite = np.all(np.isfinite(g), axis=1) & np.all(np.isfinite(G), axis=(1, 2))
+    failed[~ok & ~finite] = True  # a Newton trial far out: no QP to solve
+    for k in np.flatnonzero(~ok & finite):
+        failed[k] = True
+        for solver in qps:
             try:
-                res = qp.solve(g[k], G[k], lower[k], upper[k])
+                res = solver.solve(g[k], G[k], lower[k], upper[k])
             except QPFailure:
-                failed[k] = True
                 continue
-        ar, ab = active_set_of(g[k], res.z_rows, res.z_box, lower[k], upper[k], box_lower, box_upper)
-        one = solve_on_active_sets(D, g[k:k + 1], G[k:k + 1], lower[k:k + 1], upper[k:k + 1], box_lower,
-                                   box_upper, ar[None], ab[None], steps)
-        if one[-1][0]:
-            for arr, val in zip((z, zr, zb, act_row, act_box), one[:5]):
-                arr[k] = val[0]
-        else:
-            failed[k] = True
+            ar, ab = active_set_of(g[k], res.z_rows, res.z_box, lower[k], upper[k], box_lower, box_upper)
+            ar = np.where(lower[k] == upper[k], 1, ar).astype(np.int8)
+            one = solve_on_active_sets(D, g[k:k + 1], G[k:k + 1], lower[k:k + 1], upper[k:k + 1], box_lower,
+                                       box_upper, ar[None], ab[None], steps)
+            if one[-1][0]:
+                for arr, val in zip((z, zr, zb, act_row, act_box), one[:5]):
+                    arr[k] = val[0]
+                failed[k] = False
+                break
     return z, zr, zb, act_row, act_box, failed
 
 

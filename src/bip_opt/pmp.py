@@ -39,7 +39,7 @@ INF = np.inf
 RHO_L1 = 1e6  # exact-penalty weight of the elastic reaction rows (per N)
 SLACK_QUADRATIC = 1e-6  # keeps the QP Hessian positive definite
 COMPLEX_STEP = 1e-30
-PDAS_STEPS = 6  # primal-dual active-set corrections before falling back to ProxSuite
+PDAS_STEPS = 12  # primal-dual active-set corrections before falling back to ProxSuite
 
 
 @dataclass(frozen=True)
@@ -142,6 +142,10 @@ class PieceSpec:
         Clearance bell curves (m), single support.
     points : tuple of str
         Swing-foot points kept above the curves.
+    closure : {"penalty", "exact"}
+        Double support: the closure penalized (psi_h, eq. 37, the paper's way), or held
+        exactly by the acceleration-level equalities d2C/dt2 = 0, rows of the pointwise
+        QP (docs/ocp.md).
     """
 
     kind: str
@@ -159,6 +163,7 @@ class PieceSpec:
     closure_unit: float = 1e-3
     curves: tuple = ()
     points: tuple = ()
+    closure: str = "penalty"
 
 
 @dataclass
@@ -172,8 +177,8 @@ class NodeEval:
     jac : ndarray, shape (K, ny, ny) or None
         d ydot / dy (exact, for the active sets in ``act_row``/``act_box``).
     u : ndarray, shape (K, nu)
-    slack : ndarray, shape (K, nE)
-        Elastic slack of the reaction rows (N); 0 at a true solution.
+    slack : ndarray, shape (K, n_slack)
+        Elastic slack of the elastic rows (N); 0 at a true solution.
     z_rows, z_box : ndarray
         QP multipliers (ProxSuite convention, control.py).
     reactions : ndarray, shape (K, nr)
@@ -256,37 +261,58 @@ class Piece:
         self.E_lo, self.E_hi = np.array(E_lo), np.array(E_hi)
         self.nE = nE = self.E.shape[0]
         self.nr = self.E.shape[1]
-        A_c, lo_c, hi_c = [], [], []
+        if spec.closure not in ("penalty", "exact"):
+            raise ValueError(f"closure must be 'penalty' or 'exact', got {spec.closure!r}")
+        self.exact_closure = spec.kind == "dsp" and spec.closure == "exact"
+        self.nc = self.nh if self.exact_closure else 0  # acceleration-level closure rows
+        A_c, lo_c, hi_c, front_names = [], [], [], []
+        lam_names = ()
         if spec.kind == "dsp":  # front foot, eqs (32)-(33): u = (tau, lambda)
             e = np.eye(self.nu)
             A_c += [e[6] - f * e[7], -e[6] - f * e[7]]
             lo_c += [-INF, -INF]
             hi_c += [0.0, 0.0]
-            row_names += ["T_AB6 <= f lambda_2 (front friction)", "-T_AB6 <= f lambda_2 (front friction)"]
-            if self.nh == 2:
-                box_lo[7] = nmin  # N_A6 = lambda_2
-            else:
-                box_lo[8] = ell * nmin  # N_B6 = lambda_3 / l
+            front_names += ["T_AB6 <= f lambda_2 (front friction)", "-T_AB6 <= f lambda_2 (front friction)"]
+            if self.nh == 3:
                 A_c.append(e[7] - e[8] / ell)  # N_A6 = lambda_2 - lambda_3 / l
                 lo_c.append(nmin)
                 hi_c.append(INF)
-                row_names.append("N_A6 >= N_min (front heel)")
-        from .model import PAPER_TORQUE_NAMES
-
-        self.row_names = tuple(row_names)
-        self.box_names = tuple(f"|{n}| <= torque_Nm" for n in PAPER_TORQUE_NAMES) + (
-            () if self.nh == 0 else ("lambda_1", "N_A6 >= N_min (front heel)") if self.nh == 2
-            else ("lambda_1", "lambda_2", "N_B6 >= N_min (front tip)"))
+                front_names.append("N_A6 >= N_min (front heel)")
+            # the normal force at the point the foot rests on: N_A6 = lambda_2 (heel rocker)
+            # or N_B6 = lambda_3 / l (flat); a box bound on lambda, or with the exact closure
+            # (lambda then follows from the motion) an elastic row like the reactions
+            j, bound = (7, nmin) if self.nh == 2 else (8, ell * nmin)
+            name = "N_A6 >= N_min (front heel)" if self.nh == 2 else "N_B6 >= N_min (front tip)"
+            if self.exact_closure:
+                A_c.append(e[j])
+                lo_c.append(bound)
+                hi_c.append(INF)
+                front_names.append(name)
+                lam_names = ("lambda_1", "lambda_2", "lambda_3")[: self.nh]
+            else:
+                box_lo[j] = bound
+                lam_names = ("lambda_1", name) if self.nh == 2 else ("lambda_1", "lambda_2", name)
         self.A_c = np.array(A_c, dtype=float).reshape(-1, self.nu)
         self.lo_c, self.hi_c = np.array(lo_c, dtype=float), np.array(hi_c, dtype=float)
         self.box_lo, self.box_hi = box_lo, box_hi
-        # QP variables z = (u, s): slacks s >= 0 on the reaction rows, cost RHO_L1 s
-        self.nz = self.nu + nE
-        self.n_rows = nE + self.A_c.shape[0]
-        self.slack_sign = np.where(np.isfinite(self.E_lo), 1.0, -1.0)
-        self.Dz = np.concatenate([self.D, np.full(nE, SLACK_QUADRATIC)])
-        self.z_lo = np.concatenate([box_lo, np.zeros(nE)])
-        self.z_hi = np.concatenate([box_hi, np.full(nE, INF)])
+        from .model import PAPER_TORQUE_NAMES
+
+        closure_names = [f"d2C{i + 1}/dt2 = 0 (closure)" for i in range(self.nc)]
+        self.row_names = tuple(row_names + closure_names + front_names)
+        self.box_names = tuple(f"|{n}| <= torque_Nm" for n in PAPER_TORQUE_NAMES) + lam_names
+        # QP variables z = (u, s): slacks s >= 0 on the elastic rows (the reaction rows, and
+        # with the exact closure the front-foot rows too), cost contact_weight * s
+        n_front = self.A_c.shape[0]
+        self.n_rows = nE + self.nc + n_front
+        n_elastic_front = n_front if self.exact_closure else 0
+        self.slack_rows = np.r_[np.arange(nE), nE + self.nc + np.arange(n_elastic_front)].astype(int)
+        self.n_slack = n_slack = int(self.slack_rows.size)
+        slack_lo = np.concatenate([self.E_lo, self.lo_c[:n_elastic_front]])
+        self.slack_sign = np.where(np.isfinite(slack_lo), 1.0, -1.0)
+        self.nz = self.nu + n_slack
+        self.Dz = np.concatenate([self.D, np.full(n_slack, SLACK_QUADRATIC)])
+        self.z_lo = np.concatenate([box_lo, np.zeros(n_slack)])
+        self.z_hi = np.concatenate([box_hi, np.full(n_slack, INF)])
         # joint ranges (25): relative angle across joint j = row j + 1 of the DSP's S_inv
         S_inv = bip.dsp.S_inv
         rows = {1: (0.0, spec.rear_knee_max), 4: (spec.front_knee_min, 0.0), 5: (-bip.foot.gamma, 0.0)}
@@ -296,8 +322,12 @@ class Piece:
         self.joint_hi = np.array([rows[j][1] for j in sorted(rows)])
         self.curves = tuple(spec.curves)
         self.points = tuple(spec.points) if self.curves else ()
-        self._qp = PointwiseQP(self.nz, self.n_rows, self.Dz, box_lower=self.z_lo, box_upper=self.z_hi,
-                               polish=False)
+        # ProxSuite only has to find the active set that the exact KKT solve on it then
+        # verifies (control.solve_qp_batch), so moderate tolerances do
+        self._qp = (PointwiseQP(self.nz, self.n_rows, self.Dz, box_lower=self.z_lo, box_upper=self.z_hi,
+                                polish=False, eps_abs=1e-8, eps_rel=1e-10, max_iter=2000),
+                    PointwiseQP(self.nz, self.n_rows, self.Dz, box_lower=self.z_lo, box_upper=self.z_hi,
+                                polish=False))  # then the strict defaults
         self.closure_scale = np.full(self.nh, spec.closure_unit)
         if self.nh == 3:
             self.closure_scale[2] = spec.closure_unit / ell
@@ -418,7 +448,30 @@ class Piece:
             R[:, 0, 6] -= 1.0
             R[:, 1, 7] -= 1.0
         st["R"] = R
+        if self.nc:
+            c_const, dc_da, extra = self.closure_acceleration_terms(st, v)
+            st.update(extra)
+            st["dc_da"] = dc_da
+            st["c0"] = c_const + np.einsum("kri,ki->kr", dc_da, st["a0"])
+            st["Cu"] = dc_da @ st["Au"]
         return st
+
+    def closure_acceleration_terms(self, kin, v):
+        """d2C/dt2 = c_const + dc_da a of the closure (m/s^2, m/s^2[, rad/s^2]): the heel
+        A6's acceleration sum_k (z0 x R_k d_k a_k - R_k d_k v_k^2) (planar: no mixed
+        second derivatives) and theta_6's; c_const (K, nc), dc_da (K, nc, n)."""
+        I = self.idx
+        _, D = self.chain.points["A6"]
+        Rd = _rotated(D, kin["c"], kin["s"])[..., I]
+        JRd = rot90_rows(Rd)
+        K = v.shape[0]
+        c_const = np.zeros((K, self.nc), dtype=np.result_type(Rd, v))
+        c_const[:, :2] = -np.einsum("kij,kj->ki", Rd, v * v)
+        dc_da = np.zeros((K, self.nc, self.n), dtype=c_const.dtype)
+        dc_da[:, :2] = JRd
+        if self.nc == 3:
+            dc_da[:, 2, 5] = 1.0
+        return c_const, dc_da, {"Rd": Rd, "JRd": JRd}
 
     def _qp_data(self, st, Y, params: StageParams):
         """g (K, nz), G (K, nr, nz), lower/upper (K, nr) of the pointwise QPs."""
@@ -426,19 +479,25 @@ class Piece:
         n, nu, nE = self.n, self.nu, self.nE
         w_p = Y[:, 3 * n:]
         g = np.concatenate([np.einsum("kiu,ki->ku", st["Bstar"], w_p),
-                            np.full((K, nE), -params.contact_weight, dtype=w_p.dtype)], axis=1)
+                            np.full((K, self.n_slack), -params.contact_weight, dtype=w_p.dtype)], axis=1)
+        nc = self.nc
         G = np.zeros((K, self.n_rows, self.nz), dtype=st["R"].dtype)
         G[:, :nE, :nu] = np.einsum("er,kru->keu", self.E, st["R"])
-        G[:, np.arange(nE), nu + np.arange(nE)] = self.slack_sign
-        G[:, nE:, :nu] = self.A_c
+        G[:, self.slack_rows, nu + np.arange(self.n_slack)] = self.slack_sign
+        G[:, nE + nc:, :nu] = self.A_c
         shift = np.einsum("er,kr->ke", self.E, st["r0"])
         if params.contact:
-            lo = np.concatenate([self.E_lo - shift, np.broadcast_to(self.lo_c, (K, len(self.lo_c)))], axis=1)
-            hi = np.concatenate([self.E_hi - shift, np.broadcast_to(self.hi_c, (K, len(self.hi_c)))], axis=1)
+            lo_E, hi_E = self.E_lo - shift, self.E_hi - shift
         else:
-            lo = np.concatenate([np.full((K, nE), -INF), np.broadcast_to(self.lo_c, (K, len(self.lo_c)))], axis=1)
-            hi = np.concatenate([np.full((K, nE), INF), np.broadcast_to(self.hi_c, (K, len(self.hi_c)))], axis=1)
-        return g, G, lo, hi
+            lo_E, hi_E = np.full((K, nE), -INF), np.full((K, nE), INF)
+        lo_parts, hi_parts = [lo_E], [hi_E]
+        if nc:  # d2C/dt2 = c0 + Cu u = 0, equality rows
+            G[:, nE:nE + nc, :nu] = st["Cu"]
+            lo_parts.append(-st["c0"])
+            hi_parts.append(-st["c0"])
+        lo_parts.append(np.broadcast_to(self.lo_c, (K, len(self.lo_c))))
+        hi_parts.append(np.broadcast_to(self.hi_c, (K, len(self.hi_c))))
+        return g, G, np.concatenate(lo_parts, axis=1), np.concatenate(hi_parts, axis=1)
 
     def penalty_terms(self, kin, r_S, r_h, t=None, nu: ClosureMultipliers | None = None):
         """The penalized violations at K nodes: list of (factor, v, dv/dq), v (K, j) in
@@ -481,7 +540,7 @@ class Piece:
                 cols.append(np.where(on, best[0], 0.0) / sp.clearance_unit)
                 dcols.append(np.where(on[:, None], best[1], 0.0) / sp.clearance_unit)
             out.append((r_S, np.stack(cols, axis=1), np.stack(dcols, axis=1)))
-        if self.nh and r_h > 0.0:
+        if self.nh and r_h > 0.0 and not self.exact_closure:
             c = kin["C"] / self.closure_scale
             if nu is not None:
                 c = c + nu.at(t, self.nh) / r_h
@@ -525,10 +584,12 @@ class Piece:
             dx = Y[:, :2 * n] - tr.x_ref(t)
             wdot_q = wdot_q + params.kappa * tr.W[:n] * dx[:, :n]
             wdot_p = wdot_p + params.kappa * tr.W[n:] * dx[:, n:]
-        # mixed-constraint term (dr/dx)^T rho, rho = E^T z_E
+        # mixed-constraint terms (dr/dx)^T rho, rho = E^T z_E, and (dc/dx)^T mu_c of the
+        # exact closure rows
         rho = np.einsum("er,ke->kr", self.E, z_rows[:, :nE])
-        if params.contact or np.any(rho != 0):
-            rq, rp = self._reaction_vjp(st, u, pdot_q, rho)
+        mu_c = z_rows[:, nE:nE + self.nc] if self.nc else None
+        if params.contact or np.any(rho != 0) or self.nc:
+            rq, rp = self._reaction_vjp(st, u, pdot_q, rho, mu_c)
             wdot_q = wdot_q + rq
             wdot_p = wdot_p + rp
         ydot = np.concatenate([v, pdot, wdot_q, wdot_p], axis=1)
@@ -537,8 +598,9 @@ class Piece:
              - 0.5 * np.einsum("ku,u,ku->k", u, self.D, u) - pen)
         return ydot, reactions, pen, H
 
-    def _reaction_vjp(self, st, u, pdot_q, rho):
-        """(dr/dq)^T rho and (dr/dp)^T rho at fixed u (the chain rule through qddot)."""
+    def _reaction_vjp(self, st, u, pdot_q, rho, mu_c=None):
+        """(dr/dq)^T rho and (dr/dp)^T rho at fixed u (the chain rule through qddot), plus
+        the same for the closure accelerations with mu_c when they are rows."""
         n = self.n
         v, Minv, N, Mo, v_q = st["v"], st["Minv"], st["N"], st["Mo"], st["v_q"]
         a = st["a0"] + np.einsum("kiu,ku->ki", st["Au"], u)
@@ -569,10 +631,20 @@ class Piece:
         Pv2 = _dN(Mo, v2)
         cvel_q = v[:, :, None] * Pv - Pv2
         cvel_v = _diag(st["Nv"]) + v[:, :, None] * N - 2.0 * N * v[:, None, :]
-        # vector-Jacobian products with lam = Minv^T (dr/da)^T rho
-        lam = np.einsum("kji,kj->ki", Minv, np.einsum("kri,kr->ki", st["dr_da"], rho))
-        gv = np.einsum("kri,kr->ki", dr_dv, rho) - np.einsum("kji,kj->ki", cvel_v, lam)
-        gq = (np.einsum("kri,kr->ki", dr_dq, rho) + np.einsum("kji,kj->ki", pdot_q, lam)
+        # partial sums over the rows: (d/da, d/dv, d/dq at fixed v and a)^T of the weights
+        ga = np.einsum("kri,kr->ki", st["dr_da"], rho)
+        gv0 = np.einsum("kri,kr->ki", dr_dv, rho)
+        gq0 = np.einsum("kri,kr->ki", dr_dq, rho)
+        if mu_c is not None:
+            Rd, JRd = st["Rd"], st["JRd"]
+            ga = ga + np.einsum("kri,kr->ki", st["dc_da"], mu_c)
+            m2 = mu_c[:, :2]
+            gq0 = gq0 + np.einsum("kri,kr->ki", -Rd * a[:, None, :] - JRd * v2[:, None, :], m2)
+            gv0 = gv0 + np.einsum("kri,kr->ki", -2.0 * Rd * v[:, None, :], m2)
+        # vector-Jacobian products with lam = Minv^T (d/da)^T
+        lam = np.einsum("kji,kj->ki", Minv, ga)
+        gv = gv0 - np.einsum("kji,kj->ki", cvel_v, lam)
+        gq = (gq0 + np.einsum("kji,kj->ki", pdot_q, lam)
               - np.einsum("kji,kj->ki", cvel_q + K_a, lam) + np.einsum("kji,kj->ki", v_q, gv))
         gp = -np.einsum("kij,kj->ki", v_q, lam) + np.einsum("kji,kj->ki", Minv, gv)
         return gq, gp
@@ -637,23 +709,23 @@ class Piece:
                 on = (act[:, i] != 0) & ok
                 if on.any():
                     out[name] = {"nodes": int(on.sum()), "slack": 0.0, "t": float(t[np.argmax(on)])}
-        for i in range(self.nE):
+        for i, row in enumerate(self.slack_rows):
             s = np.where(ok, ev.slack[:, i], 0.0)
             if s.max() > 1e-6:
                 j = int(np.argmax(s))
-                entry = out.setdefault(self.row_names[i], {"nodes": 0, "slack": 0.0, "t": float(t[j])})
+                entry = out.setdefault(self.row_names[row], {"nodes": 0, "slack": 0.0, "t": float(t[j])})
                 entry["slack"], entry["t"] = float(s[j]), float(t[j])
         if ev.failed.any():
             out["pointwise QP unsolvable"] = {"nodes": int(ev.failed.sum()), "slack": 0.0,
                                               "t": float(t[np.argmax(ev.failed)])}
         return out
 
-    def activity(self, t, Y, params: StageParams) -> np.ndarray:
+    def activity(self, t, Y, params: StageParams, act=None) -> np.ndarray:
         """Which sides of the control set and which penalties are active at K nodes:
         int8 (K, n_rows + nz + n_penalty_columns); the node function is smooth (C2)
-        wherever this does not change."""
+        wherever this does not change.  ``act``: active sets to try first (a cache)."""
         Y = np.asarray(Y, dtype=float)
-        ev = self.evaluate(t, Y, params)
+        ev = self.evaluate(t, Y, params, act=act)
         kin = self.kinematics(Y[:, : self.n])
         pen = [(v != 0).astype(np.int8) for _, v, _ in self.penalty_terms(kin, params.r_S, params.r_h, t,
                                                                          params.closure_multipliers)]
@@ -760,18 +832,45 @@ class PhaseProblem:
         self.ny = self.pieces[0].ny
         self.nx = self.pieces[0].nx
         self.cache = {} if cache is None else cache
+        #: work counters of this problem: node evaluations (with and without the
+        #: Jacobian), seconds in right-hand sides, in pointwise QPs and in Jacobians
+        self.stats = dict(nodes=0, jacobian_nodes=0, rhs_seconds=0.0, qp_seconds=0.0, jacobian_seconds=0.0)
         self.landing = landing
         # the switches between pieces are junctions: x continuous; with ``landing`` the
         # front foot lands flat and at rest there (C3 = dC3/dt = 0, two multipliers pi
         # and a costate jump), otherwise w is continuous too
         self.junction_times = tuple(self.breaks[1:-1])
         self.junction_params = tuple(2 if landing else 0 for _ in self.junction_times)
-        #: work counters of this problem: node evaluations (with and without the
-        #: Jacobian), seconds in right-hand sides, in pointwise QPs and in Jacobians
-        self.stats = dict(nodes=0, jacobian_nodes=0, rhs_seconds=0.0, qp_seconds=0.0, jacobian_seconds=0.0)
+        # exact closure: x(t1) = x1 is 2 nc conditions more than the motion can miss (it
+        # stays on C = dC/dt = 0), and the costate is determined only up to the gradients
+        # of those constraints; the terminal rows are the tangential part of x(t1) - x1
+        # and, fixing that freedom, the constraint-gradient part of w(t1) set to zero
+        self.terminal_gauge = None
+        last = self.pieces[-1]
+        if last.nc:
+            G = self._constraint_gradients(self.x1)
+            _, _, Vt = np.linalg.svd(G)
+            self.terminal_gauge = (Vt[G.shape[0]:], G)
+
+    def _constraint_gradients(self, x):
+        """d(C, dC/dt)/dx (2 nc, nx) of the last piece's closure at a state x (complex step)."""
+        piece = self.pieces[-1]
+        n, nx = piece.n, self.nx
+
+        def psi(xx):
+            C, Phi = piece.closure(xx[:n][None])
+            st = piece._state(np.concatenate([xx, np.zeros_like(xx)])[None])
+            return np.concatenate([C[0], np.einsum("hi,i->h", Phi[0], st["v"][0])])
+
+        h = 1e-30
+        return np.array([psi(x + 1j * h * np.eye(nx)[j]).imag / h for j in range(nx)]).T
 
     def with_params(self, params: StageParams) -> "PhaseProblem":
-        return PhaseProblem(self.pieces, self.breaks, self.x0, self.x1, params, self.cache, self.landing)
+        out = PhaseProblem.__new__(PhaseProblem)
+        out.__dict__.update(self.__dict__)
+        out.params = params
+        out.stats = dict(nodes=0, jacobian_nodes=0, rhs_seconds=0.0, qp_seconds=0.0, jacobian_seconds=0.0)
+        return out
 
     def landing_conditions(self, x):
         """N(x) = (C3, dC3/dt) of the flat foot (rad, rad/s) and dN/dx (2, nx), at a switch
@@ -822,7 +921,7 @@ class PhaseProblem:
         """States and costates: the collocation defect is measured and reported for each."""
         return [np.arange(self.nx), np.arange(self.nx, self.ny)]
 
-    def switch_times(self, t, y, pp, intervals, bisections: int = 40):
+    def switch_times(self, t, y, pp, intervals, bisections: int = 30):
         """Where inside each interval the active set or a penalty first changes (NaN: none
         seen at its ends and midpoint), by bisection on the interpolant ``pp``.
 
@@ -841,8 +940,8 @@ class PhaseProblem:
             if sel.size == 0:
                 continue
 
-            def act(tau):
-                return piece.activity(tau, pp(tau).T, self.params)
+            def act(tau, k=k, piece=piece):
+                return piece.activity(tau, pp(tau).T, self.params, act=self._cached_sets(k, tau))
 
             lo, hi = a[sel] + 1e-9 * h[sel], b[sel] - 1e-9 * h[sel]
             s_lo, s_hi, s_mid = act(lo), act(hi), act(0.5 * (lo + hi))
@@ -853,7 +952,7 @@ class PhaseProblem:
             if not cand.any():
                 continue
             lo, hi, s0 = lo[cand], hi[cand], s_lo[cand]
-            for _ in range(bisections):
+            for _ in range(bisections):  # to 2^-30 of the interval
                 mid = 0.5 * (lo + hi)
                 same = np.all(act(mid) == s0, axis=1)
                 lo, hi = np.where(same, mid, lo), np.where(same, hi, mid)
@@ -874,16 +973,34 @@ class PhaseProblem:
             if sel.size == 0:
                 out.append((sel, None))
                 continue
-            keys = [(k, float(tt)) for tt in t[sel]]
-            act = None
-            if all(key in self.cache for key in keys):
-                act = (np.array([self.cache[key][0] for key in keys]),
-                       np.array([self.cache[key][1] for key in keys]))
+            act = self._cached_sets(k, t[sel])
             ev = piece.evaluate(t[sel], y[:, sel].T, self.params, act=act, jac=jac)
-            for j, key in enumerate(keys):
-                self.cache[key] = (ev.act_row[j], ev.act_box[j])
+            store = self.cache.setdefault(k, {})
+            for j, tt in enumerate(t[sel]):
+                store[float(tt)] = (ev.act_row[j], ev.act_box[j])
+            self.cache.pop(("times", k), None)
             out.append((sel, ev))
         return out
+
+    def evaluate_piece(self, k, t, Y):
+        """NodeEval of piece k at times t (K,) and nodes Y (K, ny), with the cache."""
+        return self.pieces[k].evaluate(t, Y, self.params, act=self._cached_sets(k, np.asarray(t, float)))
+
+    def _cached_sets(self, k, times):
+        """Active sets to try first at ``times`` of piece k: those of the last evaluation at
+        the same time, else at the nearest cached time (the sets change rarely along t)."""
+        store = self.cache.get(k)
+        if not store:
+            return None
+        key = ("times", k)
+        if key not in self.cache:
+            self.cache[key] = np.array(sorted(store))
+        known = self.cache[key]
+        j = np.clip(np.searchsorted(known, times), 1, known.size - 1) if known.size > 1 else np.zeros(times.size, int)
+        if known.size > 1:
+            j = np.where(np.abs(known[j - 1] - times) <= np.abs(known[j] - times), j - 1, j)
+        sets = [store[float(known[i])] for i in j]
+        return np.array([a for a, _ in sets]), np.array([b for _, b in sets])
 
     def rhs(self, t, y, jac=False):
         t0 = time.perf_counter()
@@ -906,14 +1023,22 @@ class PhaseProblem:
 
     def bc(self, ya, yb):
         nx = self.nx
-        return np.concatenate([ya[:nx] - self.x0, yb[:nx] - self.x1])
+        if self.terminal_gauge is None:
+            return np.concatenate([ya[:nx] - self.x0, yb[:nx] - self.x1])
+        P, G = self.terminal_gauge
+        return np.concatenate([ya[:nx] - self.x0, P @ (yb[:nx] - self.x1), G @ yb[nx:]])
 
     def bc_jac(self, ya, yb):
         nx, ny = self.nx, self.ny
         Ja = np.zeros((ny, ny))
         Jb = np.zeros((ny, ny))
         Ja[:nx, :nx] = np.eye(nx)
-        Jb[nx:, :nx] = np.eye(nx)
+        if self.terminal_gauge is None:
+            Jb[nx:, :nx] = np.eye(nx)
+        else:
+            P, G = self.terminal_gauge
+            Jb[nx:nx + P.shape[0], :nx] = P
+            Jb[nx + P.shape[0]:, nx:] = G
         return Ja, Jb
 
 

@@ -268,7 +268,7 @@ class _Distribution:
             for b, sg in ((piece.hi_c[i], 1.0), (piece.lo_c[i], -1.0)):
                 if np.isfinite(b):
                     rows.append(sg * piece.A_c[i]), bound.append(sg * b), e_idx.append(0)
-                    names.append(piece.row_names[piece.nE + i])
+                    names.append(piece.row_names[piece.nE + piece.nc + i])
         for j in range(nu):
             for b, sg in ((piece.box_hi[j], 1.0), (piece.box_lo[j], -1.0)):
                 if np.isfinite(b):

@@ -155,6 +155,15 @@ def validate(cfg: dict) -> dict:
         _positive(cfg, "weights", key)
     s = cfg["solver"]
     _positive(cfg, "solver", "paper_level")
+    if s["closure"] not in ("exact", "penalty"):
+        raise ConfigError("solver.closure", s["closure"], 'must be "exact" or "penalty"')
+    if s["scheme"] not in ("hermite-simpson", "trapezoid"):
+        raise ConfigError("solver.scheme", s["scheme"], 'must be "hermite-simpson" or "trapezoid"')
+    if not 1e-8 <= s["tol"] <= 1e-1:
+        raise ConfigError("solver.tol", s["tol"], "must lie in [1e-8, 0.1] (relative defect)")
+    if not 1e-12 <= s["newton_tol"] <= 1e-3:
+        raise ConfigError("solver.newton_tol", s["newton_tol"], "must lie in [1e-12, 1e-3]")
+    _positive(cfg, "solver", "drift_tol_rad")
     cl = s["closure_levels"]
     if (any(not math.isfinite(v) for v in cl) or any(b <= a for a, b in zip(cl, cl[1:]))
             or any(v <= s["paper_level"] for v in cl)):
@@ -285,9 +294,13 @@ class Weights:
 @dataclass(frozen=True)
 class Solver:
     paper_level: float
+    closure: str
     closure_levels: tuple
+    scheme: str
     nodes: int
     tol: float
+    newton_tol: float
+    drift_tol_rad: float
     max_nodes: int
 
 

@@ -29,17 +29,23 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from threadpoolctl import threadpool_limits
 
-from ..bvp import solve_collocation
+from ..bvp import HermiteSimpson, Trapezoid, solve_collocation
 from ..model import BipModel
 from ..planar import PlanarChain
 from ..pmp import PhaseProblem, Piece, PieceSpec, StageParams, Tracking, phase_mesh
 from ..warmstart import warm_start
+from .replay import forward_drift
 from .transitions import TransitionState
 
 TRACK_KAPPA_START = 1.0
+TRACK_KAPPA_START_EXACT = 1000.0
 TRACK_KAPPA_MAX = 1e3
 TRACK_KAPPAS_DOWN = (0.3, 0.1, 0.03, 0.01, 1e-3, 0.0)
 NEWTON_MAX_ITER = 25
+FIRST_STAGE_MAX_ITER = 25
+CLOSURE_TOL_M = 1e-5  # the exact closure is held to 0.01 mm along the whole double support
+MIN_DEFECT_TOL = 1e-7
+SCHEMES = {"hermite-simpson": HermiteSimpson, "trapezoid": Trapezoid}
 MAX_INSERTED_STAGES = 8
 #: tracking weights: 1 / (0.01 rad)^2 on angles, 1 / (1 N m s)^2 on momenta
 TRACK_ANGLE_UNIT = 0.01
@@ -142,6 +148,9 @@ class PhaseResult:
     warm_objective: float
     warm_seconds: float
     seconds: float
+    #: error control of the final solution (_accuracy): scheme, tolerances, nodes per
+    #: piece, defects of states and costates, replay drift, closure between the nodes
+    accuracy: dict | None = None
 
     @property
     def r_S(self) -> float:
@@ -159,7 +168,7 @@ def piece_spec(bip: BipModel, cfg: dict, kind: str, nh: int = 0, heel_x: float =
     curves = ((float(curve[0]), float(curve[1]), h),) if (kind == "ssp" and curve is not None and h > 0) else ()
     points = ("A6", "B6") + (("M6",) if cfg.clearance.mid_sole else ()) if curves else ()
     return PieceSpec(
-        kind=kind, nh=nh, heel_x=heel_x, D_tau=w.D_tau, D_lambda=w.D_lambda,
+        kind=kind, nh=nh, heel_x=heel_x, D_tau=w.D_tau, D_lambda=w.D_lambda, closure=cfg.solver.closure,
         friction=g.friction_coefficient, n_min=g.min_normal_force_N, torque_max=lim.torque_Nm,
         rear_knee_max=math.radians(lim.rear_knee_max_deg),
         front_knee_min=math.radians(lim.front_knee_min_deg),
@@ -187,9 +196,15 @@ def homotopy_plan(kind: str, solver: dict, tracking: Tracking) -> list:
     support) the closure factor alone up through ``solver.closure_levels``.
     """
     r = solver.paper_level
-    plan = [StageParams("track", r, r, TRACK_KAPPA_START, tracking=tracking)]
+    # the direct stage's costates ignore the closure's multipliers (they are determined
+    # only up to them, docs/ocp.md): with the exact closure the extremal starts farther
+    # from them and the tracking starts stronger (measured on the walk's two double
+    # supports: kappa = 1 and 10 fail on both, 100 on the cyclic one, 1000 converges)
+    k0 = TRACK_KAPPA_START_EXACT if (kind == "dsp" and solver.closure == "exact") else TRACK_KAPPA_START
+    plan = [StageParams("track", r, r, k0, tracking=tracking)]
+    plan += [StageParams("track", r, r, k, tracking=tracking) for k in (100.0, 10.0, 1.0) if k < k0]
     plan += [StageParams("untrack", r, r, k, tracking=tracking if k > 0 else None) for k in TRACK_KAPPAS_DOWN]
-    if kind == "dsp":
+    if kind == "dsp" and solver.closure == "penalty":
         plan += [StageParams("closure", r, r_h) for r_h in solver.closure_levels if r_h > r]
     return plan
 
@@ -259,19 +274,22 @@ class _PlanOutcome:
     Y: np.ndarray
     params: StageParams | None
     failed: tuple | None  # (problem, BVPResult) of the stage that ended the plan
+    p: np.ndarray | None = None  # the junctions' parameters
 
 
 def _run_plan(problem: PhaseProblem, todo: list, t, Y, solver, name: str, say, adapt: bool = True) -> _PlanOutcome:
     """Solve the stages of ``todo`` in turn from (t, Y), inserting smaller steps on failure."""
     todo = list(todo)
     out = _PlanOutcome([], True, False, "converged", t, Y, None, None)
-    fixed = None  # the switches are the problem's junctions
+    scheme = SCHEMES[solver.scheme]
     inserted = 0
     while todo:
         params = todo.pop(0)
         stage_problem = problem.with_params(params)
-        res = solve_collocation(stage_problem, out.t, out.Y, tol=solver.tol, max_iter=NEWTON_MAX_ITER,
-                                fixed_nodes=fixed)
+        # from the direct stage, a failing first stage is given up early (a smaller step follows)
+        max_iter = NEWTON_MAX_ITER if out.params is not None else FIRST_STAGE_MAX_ITER
+        res = solve_collocation(stage_problem, out.t, out.Y, tol=solver.newton_tol, max_iter=max_iter,
+                                scheme=scheme, p0=out.p)
         work = dict(stage_problem.stats, linear_solve_seconds=res.linear_solve_seconds)
         closure = max_closure(problem.pieces, problem.breaks, res.t, res.y) if res.success else None
         out.stages.append(Stage(params.label, params.r_S, params.r_h, params.kappa, res.success, res.niter,
@@ -293,7 +311,7 @@ def _run_plan(problem: PhaseProblem, todo: list, t, Y, solver, name: str, say, a
                            f"kappa={params.kappa:g}) did not converge: {res.message}")
             out.failed = (stage_problem, res)
             return out
-        out.t, out.Y, out.params = res.t, res.y, params
+        out.t, out.Y, out.params, out.p = res.t, res.y, params, res.p
         if params.kappa == 0.0 and params.r_S >= solver.paper_level:
             out.paper_ok = True
     return out
@@ -310,8 +328,8 @@ def neighbour_guess(initial: PhaseResult, breaks) -> tuple:
         s = (t_old[sel] - a) / (b - a)
         tk = breaks[k] + s * (breaks[k + 1] - breaks[k])
         yk = initial.y[sel]
-        if k > 0:  # the switch node is shared
-            tk, yk = tk[1:], yk[1:]
+        tk[0] = breaks[k]
+        tk[-1] = breaks[k + 1] if k == len(breaks) - 2 else np.nextafter(breaks[k + 1], -np.inf)
         parts_t.append(tk)
         parts_y.append(yk)
     return np.concatenate(parts_t), np.concatenate(parts_y).T
@@ -331,14 +349,15 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None) -> PhaseResult:
             raise ValueError(f"initial guess of a {initial.spec.kind} phase for a {spec.kind} phase")
         final = homotopy_plan(spec.kind, solver, None)[-1]
         t0, Y0 = neighbour_guess(initial, breaks)
-        problem = PhaseProblem(pieces, breaks, x0, x1, final)
+        problem = PhaseProblem(pieces, breaks, x0, x1, final, landing=_landing(cfg, spec))
         say(f"{spec.name}: from the solution of a neighbouring gait")
         out = _run_plan(problem, [replace(final, label="neighbour")], t0, Y0, solver, spec.name, say, adapt=False)
         if out.success:
+            ok, msg, acc = _accuracy(bip, problem, out, solver, spec.name, say)
             t_abs, Yn, idx = _unstack(spec, breaks, out.t, out.Y)
-            return PhaseResult(spec, True, out.paper_ok, "converged (from a neighbouring gait)", out.stages,
-                               t_abs, Yn, idx, pieces, breaks, out.params, np.nan, np.nan, 0.0,
-                               time.perf_counter() - t_start)
+            return PhaseResult(spec, ok, out.paper_ok, "converged (from a neighbouring gait)" if ok else msg,
+                               out.stages, t_abs, Yn, idx, pieces, breaks, out.params, np.nan, np.nan, 0.0,
+                               time.perf_counter() - t_start, acc)
         say(f"{spec.name}: the neighbour's solution did not converge; solving from the direct stage")
     t, switch = phase_mesh(breaks, solver.nodes)
     say(f"{spec.name}: direct warm start")
@@ -350,18 +369,94 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None) -> PhaseResult:
     tracking = Tracking(ref, np.concatenate([np.full(nq, TRACK_ANGLE_UNIT**-2),
                                              np.full(nq, TRACK_MOMENTUM_UNIT**-2)]))
     todo = homotopy_plan(spec.kind, solver, tracking)
-    problem = PhaseProblem(pieces, breaks, x0, x1, todo[0])
+    problem = PhaseProblem(pieces, breaks, x0, x1, todo[0], landing=_landing(cfg, spec))
     out = _run_plan(problem, todo, t, Y, solver, spec.name, say)
     success, message = out.success, out.message
+    acc = None
     if not success:
         message += _binding_note(*out.failed, ws)
     elif not out.paper_ok:
         success = False
         message = "the plan ended below the paper's penalty level"
+    else:
+        success, message, acc = _accuracy(bip, problem, out, solver, spec.name, say)
     params = out.params if out.params is not None else replace(todo[-1], kappa=0.0, tracking=None)
     t_abs, Yn, idx = _unstack(spec, breaks, out.t, out.Y)
     return PhaseResult(spec, success, out.paper_ok, message, out.stages, t_abs, Yn, idx, pieces, breaks, params,
-                       ws.cost, ws.objective, ws.seconds, time.perf_counter() - t_start)
+                       ws.cost, ws.objective, ws.seconds, time.perf_counter() - t_start, acc)
+
+
+def _accuracy(bip, problem: PhaseProblem, out: _PlanOutcome, solver, name: str, say):
+    """Error control of the converged plan's solution (docs/ocp.md): refine the mesh until
+    the continuous defect of every interval, states and costates, is <= ``solver.tol``;
+    then replay the controls open loop (``replay.forward_drift``) and measure the
+    closure between the nodes; while the drift exceeds ``solver.drift_tol_rad`` (or the
+    closure 0.01 mm), divide the defect tolerance by ten and refine on.  Fails when
+    the mesh limit ``solver.max_nodes`` comes first.
+
+    Updates ``out`` (t, Y, p, stages); returns (success, message, accuracy dict).
+    """
+    scheme = SCHEMES[solver.scheme]
+    final = problem.with_params(out.params)
+    tol = solver.tol
+    acc = {"scheme": solver.scheme, "order": scheme.order, "tol": solver.tol, "drift_tol_rad": solver.drift_tol_rad,
+           "closure_tol_m": CLOSURE_TOL_M if final.pieces[-1].nc else None, "max_nodes": solver.max_nodes}
+    while True:
+        stage_problem = final.with_params(replace(out.params, label="refine"))
+
+        def report(n_pass, nodes, niter, d):
+            say(f"{name}: refine   mesh {nodes} nodes, {niter} Newton steps, defect states {d[0]:.1e} "
+                f"costates {d[1]:.1e} (tol {tol:.0e})")
+
+        res = solve_collocation(stage_problem, out.t, out.Y, tol=min(solver.newton_tol, 0.01 * tol),
+                                max_iter=NEWTON_MAX_ITER, refine=True, mesh_tol=tol, max_nodes=solver.max_nodes,
+                                max_refinements=60, scheme=scheme, p0=out.p, progress=report)
+        work = dict(stage_problem.stats, linear_solve_seconds=res.linear_solve_seconds)
+        closure = max_closure(final.pieces, final.breaks, res.t, res.y) if res.success else None
+        out.stages.append(Stage(f"refine {tol:.0e}", out.params.r_S, out.params.r_h, 0.0, res.success, res.niter,
+                                res.n_nodes, res.max_residual, res.seconds, res.message, closure,
+                                [float(r) for r in res.residual_history], work))
+        acc["defect_tol_used"] = tol
+        if not res.success:
+            acc["converged"] = False
+            return False, f"error control at defect tolerance {tol:.0e} did not converge: {res.message}", acc
+        out.t, out.Y, out.p = res.t, res.y, res.p
+        k_of = final.piece_of(res.t)
+        acc["nodes_per_piece"] = [int(np.sum(k_of == k)) for k in range(len(final.pieces))]
+        acc["max_defect_states"], acc["max_defect_costates"] = res.defect_by_group
+        drift = forward_drift(bip, stage_problem, res.t, res.y, scheme)
+        acc["forward_drift"] = drift
+        dev = drift.get("max_angle_deviation_rad", np.inf)
+        cl = between_closure(final, res.t, res.y, scheme) if final.pieces[-1].nc else None
+        acc["max_closure_between_nodes_m"] = cl
+        say(f"{name}: replay   drift {dev:.2e} rad (limit {solver.drift_tol_rad:g})"
+            + (f", closure {1e3 * cl:.4f} mm between the nodes (limit {1e3 * CLOSURE_TOL_M:g})" if cl is not None else ""))
+        if dev <= solver.drift_tol_rad and (cl is None or cl <= CLOSURE_TOL_M):
+            acc["converged"] = True
+            return True, "converged", acc
+        if tol / 10 < MIN_DEFECT_TOL:
+            acc["converged"] = False
+            what = (f"the open-loop replay drifts {dev:.2e} rad (limit {solver.drift_tol_rad:g})"
+                    if dev > solver.drift_tol_rad else f"the closure reaches {1e3 * cl:.4f} mm")
+            return False, f"{what} with the defect at {tol:.0e}, the smallest tolerance tried", acc
+        tol /= 10
+
+
+def between_closure(problem: PhaseProblem, t, Y, scheme) -> float:
+    """Largest closure residual (m) at the nodes and at the defect points of every interval
+    of the solution's interpolant, over the pieces with a closure."""
+    from ..bvp import DEFECT_POINTS
+
+    sys = scheme(t, problem.ny, (), _junction_intervals(t, problem), problem.junction_params)
+    pp = sys.interpolant(problem, Y)
+    reg = np.flatnonzero(sys.regular)
+    tau = np.concatenate([t, (t[reg, None] + DEFECT_POINTS[None, :] * sys.h[reg, None]).ravel()])
+    return max_closure(problem.pieces, problem.breaks, tau, pp(tau))
+
+
+def _junction_intervals(t, problem):
+    return np.array([int(np.flatnonzero(t == np.nextafter(ts, -np.inf))[0]) for ts in problem.junction_times],
+                    dtype=int)
 
 
 def _binding_note(problem: PhaseProblem, res, ws) -> str:
@@ -386,6 +481,11 @@ def _binding_note(problem: PhaseProblem, res, ws) -> str:
         parts.append("the direct stage could not meet " + "; ".join(
             f"{n} (by {v:.3g} at t = {tt:.3f} s)" for n, v, tt in ws.violations[:3]))
     return (". " + ". ".join(parts)) if parts else ""
+
+
+def _landing(cfg, spec) -> bool:
+    """With the exact closure the foot lands flat and at rest at the heel-rocker switch."""
+    return spec.kind == "dsp" and cfg.solver.closure == "exact"
 
 
 def _dynamics(bip, kind):

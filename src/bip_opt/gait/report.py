@@ -9,7 +9,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from ..constraints import contact_forces_from_lambda, energy
 from ..control import QPResult, kkt_residual
@@ -143,7 +142,8 @@ def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
     end_state = TransitionState("end", theta[-1], theta_dot[-1])
     if kind == "ssp":
         impact = float(max(np.linalg.norm(point_velocity(bip, end_state, p)) for p in ("A6", "B6")))
-    drift = _forward_drift(res, U, lam, dyn)
+    acc = res.accuracy or {}
+    drift = acc.get("forward_drift", {"note": "no replay: the phase did not reach the error control"})
     q_start = bip.dsp.phi_from_theta(theta[0])
     q_end = bip.dsp.phi_from_theta(theta[-1])
     entry = {
@@ -155,7 +155,15 @@ def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
         "paper_level_converged": bool(res.paper_level_converged),
         "message": res.message,
         "newton_iterations": int(sum(s.niter for s in res.stages)),
-        "mesh_nodes": int(np.unique(t).size),
+        "mesh_nodes": int(sum(acc.get("nodes_per_piece", [np.unique(t).size]))),
+        "mesh_nodes_per_piece": acc.get("nodes_per_piece"),
+        "scheme": acc.get("scheme"),
+        "defect_tol": acc.get("defect_tol_used"),
+        "solver_tol": acc.get("tol"),
+        "max_defect_states": acc.get("max_defect_states"),
+        "max_defect_costates": acc.get("max_defect_costates"),
+        "drift_tol_rad": acc.get("drift_tol_rad"),
+        "max_closure_between_nodes_m": acc.get("max_closure_between_nodes_m"),
         "max_bvp_residual": float(res.stages[-1].max_residual) if res.stages else None,
         "stages": [s.__dict__ for s in res.stages],
         "cost": J,
@@ -258,32 +266,6 @@ def _clearance_violation(bip, cfg, res: PhaseResult, theta) -> float:
                 else:
                     worst = max(worst, -Y)
     return float(worst) if np.isfinite(worst) else 0.0
-
-
-def _forward_drift(res: PhaseResult, U, lam, dyn) -> dict:
-    """Integrate xdot = F(x, u(t)) with u linear between mesh nodes (RK45, rtol 1e-9)
-    from the BVP's initial state; max deviation of the angles from the BVP solution."""
-    out = {"integrator": "RK45 rtol=1e-9 atol=1e-9, u piecewise linear between mesh nodes"}
-    n = res.pieces[0].n
-    worst = 0.0
-    for k, piece in enumerate(res.pieces):
-        sel = res.piece_index == k
-        t = res.t[sel]
-        u = np.concatenate([U[sel], lam[sel][:, : piece.nh]], axis=1)
-        x0 = res.y[sel][0, : 2 * n]
-        d, dd = dyn[k]
-
-        def rhs(tt, x, d=d, dd=dd, t=t, u=u):
-            uu = np.array([np.interp(tt, t, u[:, i]) for i in range(u.shape[1])])
-            return d.calc(dd, x, uu).copy()
-
-        sol = solve_ivp(rhs, (t[0], t[-1]), x0, t_eval=t, rtol=1e-9, atol=1e-9)
-        if not sol.success:
-            out["failed"] = sol.message
-            return out
-        worst = max(worst, float(np.abs(sol.y[:n].T - res.y[sel][:, :n]).max()))
-    out["max_angle_deviation_rad"] = worst
-    return out
 
 
 def write_phase_file(path, spec: PhaseSpec, arrays: dict, run_id: str | None = None) -> None:

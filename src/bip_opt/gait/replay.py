@@ -1,0 +1,111 @@
+"""Open-loop replay of a solved phase: is the gait a trajectory of the dynamics?
+
+The controls of a collocation solution are defined at its collocation points: the
+pointwise QP's u* at the nodes (and, for Hermite–Simpson, at the interval midpoints,
+where the collocation polynomial is evaluated).  Between them the scheme's own
+interpolation applies: linear for the trapezoid, the quadratic through (u_k, u_mid,
+u_k+1) for Hermite–Simpson.  The replay integrates xdot = F(x, u(t)) with Pinocchio's
+dynamics (independent of the closed forms the solver used) from the phase's start
+state through all its pieces (DOP853, rtol = atol = 1e-10), and reports the largest
+deviation of the angles from the solution at the nodes.  The open loop is unstable
+(single support especially), so the drift measures the solution's accuracy as seen
+by a robot that plays the torques: docs/results.md.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from ..bvp import HermiteSimpson
+from ..constraints import Closure
+from ..dynamics import HamiltonianDynamics
+
+RTOL = ATOL = 1e-10
+
+
+def scheme_controls(problem, t, Y, scheme):
+    """Per piece: (node times, controls at the nodes, controls at the midpoints or None).
+
+    Parameters
+    ----------
+    problem : PhaseProblem
+        At the solution's stage parameters.
+    t : ndarray, shape (m,)
+        Phase mesh (junction copies included).
+    Y : ndarray, shape (ny, m)
+    scheme : class
+        The collocation scheme of the solution (bvp.Trapezoid or bvp.HermiteSimpson).
+    """
+    k_of = problem.piece_of(t)
+    F, _ = problem.rhs(t, Y)
+    out = []
+    for k, piece in enumerate(problem.pieces):
+        sel = np.flatnonzero(k_of == k)
+        tk, yk = t[sel], Y[:, sel]
+        u_nodes = problem.evaluate_piece(k, tk, yk.T).u
+        u_mid = None
+        if scheme is HermiteSimpson and sel.size > 1:
+            h = np.diff(tk)
+            tm = tk[:-1] + 0.5 * h
+            fk = F[:, sel]
+            ym = 0.5 * (yk[:, :-1] + yk[:, 1:]) - 0.125 * h * (fk[:, 1:] - fk[:, :-1])
+            u_mid = problem.evaluate_piece(k, tm, ym.T).u
+        out.append((tk, u_nodes, u_mid))
+    return out
+
+
+def _interpolator(tk, u_nodes, u_mid):
+    """u(tau): linear between nodes, or the quadratic through (u_k, u_mid, u_k+1)."""
+
+    def u(tau):
+        k = int(np.clip(np.searchsorted(tk, tau, side="right") - 1, 0, tk.size - 2))
+        s = (tau - tk[k]) / (tk[k + 1] - tk[k])
+        if u_mid is None:
+            return (1 - s) * u_nodes[k] + s * u_nodes[k + 1]
+        return (2 * (s - 0.5) * (s - 1) * u_nodes[k] - 4 * s * (s - 1) * u_mid[k]
+                + 2 * s * (s - 0.5) * u_nodes[k + 1])
+
+    return u
+
+
+def forward_drift(bip, problem, t, Y, scheme) -> dict:
+    """Replay the phase open loop from its start state; the angles' largest deviation.
+
+    Returns
+    -------
+    dict
+        ``max_angle_deviation_rad`` (or ``failed`` with the integrator's message),
+        ``per_piece``, ``integrator``, ``controls``.
+    """
+    kind = problem.pieces[0].kind
+    n = problem.pieces[0].n
+    nx = 2 * n
+    controls = scheme_controls(problem, t, Y, scheme)
+    label = ("quadratic through the nodes and midpoints" if scheme is HermiteSimpson
+             else "linear between the nodes")
+    out = {"integrator": f"DOP853 rtol={RTOL:g} atol={ATOL:g} from the phase's start state, through its pieces",
+           "controls": f"the pointwise QP's u* at the collocation points, {label}"}
+    x = Y[:nx, 0].copy()
+    worst, per_piece = 0.0, []
+    for piece, (tk, u_nodes, u_mid) in zip(problem.pieces, controls):
+        closure = Closure(bip, piece.spec.heel_x, piece.nh) if kind == "dsp" else None
+        dyn = HamiltonianDynamics(bip, kind, closure)
+        data = dyn.create_data()
+        u_of = _interpolator(tk, u_nodes, u_mid)
+
+        def rhs(tau, xx, dyn=dyn, data=data, u_of=u_of):
+            return dyn.calc(data, xx, u_of(tau)).copy()
+
+        sol = solve_ivp(rhs, (tk[0], tk[-1]), x, method="DOP853", t_eval=tk, rtol=RTOL, atol=ATOL)
+        if not sol.success:
+            out["failed"] = str(sol.message)
+            return out
+        sel = np.flatnonzero(problem.piece_of(t) == problem.pieces.index(piece))
+        dev = float(np.abs(sol.y[:n] - Y[:n, sel]).max())
+        per_piece.append(dev)
+        worst = max(worst, dev)
+        x = sol.y[:, -1].copy()
+    out["max_angle_deviation_rad"] = worst
+    out["per_piece"] = per_piece
+    return out
