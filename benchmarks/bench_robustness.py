@@ -58,7 +58,10 @@ def main():
                     "converged": p["converged"], "message": p["message"], "cost": p["cost"],
                     "energy_J": p["energy_J"], "newton_iterations": p["newton_iterations"],
                     "stages": len(p["stages"]), "solve_seconds": p["solve_seconds"],
-                    "warm_start_seconds": p["warm_start_seconds"],
+                    "warm_start_seconds": p["warm_start_seconds"], "mesh_nodes": p["mesh_nodes"],
+                    "closure_treatment": p.get("closure_treatment"), "closure_fallback": p.get("closure_fallback"),
+                    "max_closure_residual_m": p.get("max_closure_residual_m"),
+                    "drift_rad": p["forward_sim_drift"].get("max_angle_deviation_rad"),
                 } for p in summary["phases"]},
             })
         out["cases"][name] = {
@@ -71,6 +74,7 @@ def main():
         print(f"{name:32s} {'ok' if out['cases'][name]['success'] else 'FAILED':6s} "
               f"{out['cases'][name]['median_wall_seconds']:6.1f} s  "
               + "  ".join(f"{n}: {'ok' if p['converged'] else 'FAIL'} {p['newton_iterations']} Newton"
+                          + (f" ({p['closure_treatment']} closure)" if p["closure_treatment"] else "")
                           for n, p in ph.items()), flush=True)
         for n, p in ph.items():
             if not p["converged"]:

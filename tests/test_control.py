@@ -23,6 +23,7 @@ from bip_opt.control import (
     kkt_residuals,
     one_sided_multipliers,
     solve_along,
+    solve_qp_batch,
 )
 from bip_opt.errors import BipOptError, DimensionError
 
@@ -382,3 +383,25 @@ def test_sign_convention_by_hand():
     # mu = [rows+, rows-, box+, box-]
     np.testing.assert_allclose(sol.mu(), [0.0, 80.0, 400.0, 0.0, 0.0, 0.0], atol=1e-9 * 500)
     assert kkt_residual(D, g, A, [0.0], [INF], [-100.0, -INF], [100.0, INF], sol) <= TOL
+
+
+def test_batch_fails_nodes_with_absurd_data_at_once(rng):
+    """A Newton trial far out gives QP data at 1e15-1e20 (measured); ProxSuite would spend
+    minutes at its iteration limit on each such node.  solve_qp_batch marks the node
+    failed without calling ProxSuite, and still solves the sane nodes beside it."""
+    d = contact_qp(rng, 9)
+    B = 3
+    g = np.tile(d["g"], (B, 1))
+    G = np.tile(d["A"], (B, 1, 1))
+    lo, hi = np.tile(d["lower"], (B, 1)), np.tile(d["upper"], (B, 1))
+    g[1] *= 1e13
+    lo[2] = np.where(np.isfinite(lo[2]), 1e20, lo[2])
+    qp = PointwiseQP(9, d["A"].shape[0], d["D"], box_lower=d["box_lower"], box_upper=d["box_upper"])
+    calls = []
+    solve = qp.solve
+    qp.solve = lambda *a, **k: calls.append(1) or solve(*a, **k)
+    z, zr, zb, ar, ab, failed = solve_qp_batch(qp, d["D"], g, G, lo, hi, d["box_lower"], d["box_upper"], None, 12)
+    assert failed.tolist() == [False, True, True]
+    assert len(calls) <= 1  # only the sane node may need ProxSuite
+    ref = solve_data(PointwiseQP(9, d["A"].shape[0], d["D"], box_lower=d["box_lower"], box_upper=d["box_upper"]), d)
+    np.testing.assert_allclose(z[0], ref.u, atol=1e-7 * max(1.0, np.abs(ref.u).max()))

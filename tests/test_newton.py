@@ -99,3 +99,33 @@ def test_continuation_from_a_neighbouring_gait(solved, bip):
     a, b = analyse(bip, cfg, near)[0], analyse(bip, cfg, scratch)[0]
     assert a["cost"] == pytest.approx(b["cost"], rel=1e-4)
     assert a["energy_J"] == pytest.approx(b["energy_J"], rel=1e-3)
+
+
+def test_exact_closure_failure_falls_back_to_the_penalty(bip, monkeypatch):
+    """A double support whose exact-closure plan fails is solved again with the paper's
+    penalty, and the result says so; a single support is never re-solved."""
+    from dataclasses import replace
+
+    from bip_opt.gait import phase
+
+    cfg = load_config()
+    calls = []
+
+    def fake(bip_, cfg_, spec, progress, chain, initial=None):
+        calls.append(cfg_.solver.closure)
+        ok = cfg_.solver.closure == "penalty" or spec.kind == "ssp"
+        return phase.PhaseResult(spec, ok, ok, "converged" if ok else "stage track failed: test", [], np.zeros(1),
+                                 np.zeros((1, 1)), np.zeros(1, int), [], np.zeros(2), None, 0.0, 0.0, 0.0, 1.0)
+
+    monkeypatch.setattr(phase, "_solve_phase", fake)
+    dsp, ssp = cyclic_step_specs(bip, cfg)
+    res = solve_phase(bip, cfg, dsp)
+    assert calls == ["exact", "penalty"]
+    assert res.success and res.closure == "penalty" and res.closure_fallback == "stage track failed: test"
+    assert res.seconds == 2.0
+    calls.clear()
+    assert not solve_phase(bip, cfg, ssp).closure_fallback and calls == ["exact"]
+    calls.clear()
+    pen = replace(cfg, solver=replace(cfg.solver, closure="penalty"))
+    res = solve_phase(bip, pen, dsp)
+    assert calls == ["penalty"] and res.closure == "penalty" and res.closure_fallback is None

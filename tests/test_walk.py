@@ -5,14 +5,14 @@ final level), continuity of q and qdot between phases to 1e-9, the contact check
 every phase, static balance at both ends, and the energy report.  The same run
 carries the cyclic step's checks (its two phases are those of `bip-opt step cyclic`,
 with the same configuration).  Same tolerances as the default run; the phases are
-solved in two processes (`run(..., workers=2)`), about 6 minutes on two cores.
+solved in two processes (`run(..., workers=2)`), about 30 s on two cores.
 """
 
 import numpy as np
 import pytest
 
 from bip_opt.gait.config import load_config
-from bip_opt.gait.sequence import run, walk_specs
+from bip_opt.gait.sequence import cyclic_step_specs, run, walk_specs
 from bip_opt.gait.transitions import TransitionState, static_reactions, swap_legs
 from bip_opt.io import read_results
 
@@ -43,7 +43,12 @@ def test_sequence_converges(walk):
 
 def test_continuity_between_phases(walk, bip):
     """End state of each phase = start state of the next: same posture where the
-    stance foot is kept (SSP -> DSP), legs swapped where it changes (DSP -> SSP)."""
+    stance foot is kept (SSP -> DSP), legs swapped where it changes (DSP -> SSP).
+
+    With the exact closure a double support's end state is imposed along the closure
+    manifold only; across it (C, dC/dt) are what the discretized motion gives, so at
+    toe-off the rates agree to the closure's rate residual (measured 2e-8 m/s at the
+    nodes, 1.1e-7 rad/s in the rates), the angles to 1e-9."""
     _, summary, _ = walk
     phases = summary["phases"]
     for a, b in zip(phases, phases[1:]):
@@ -53,7 +58,8 @@ def test_continuity_between_phases(walk, bip):
         else:  # toe-off: the next frame's legs are this one's swapped
             sw = swap_legs(bip, TransitionState("b", xb[:7], xb[7:]))
             np.testing.assert_allclose(xa[:7], sw.theta, atol=1e-9)
-            np.testing.assert_allclose(xa[7:], sw.theta_dot, atol=1e-9)
+            assert a["max_closure_rate_m_s"] <= 1e-6
+            np.testing.assert_allclose(xa[7:], sw.theta_dot, atol=1e-6)
         assert a["t1"] == pytest.approx(b["t0"], abs=1e-12)
 
 
@@ -76,7 +82,7 @@ def test_contact_checks_every_phase(walk):
             assert ph["max_clearance_violation_m"] < 1e-3
             assert ph["max_impact_velocity_m_s"] < 1e-9
         else:
-            assert ph["max_closure_residual_m"] <= 0.3e-3
+            assert ph["max_closure_residual_m"] <= 1e-5
 
 
 def test_error_control_every_phase(walk):
@@ -128,14 +134,31 @@ def test_standing_ends_are_balanced(walk, bip):
     assert [f["name"] for f in files] == NAMES
 
 
-def test_closure_falls_with_the_closure_factor(walk):
-    """Beyond the paper's level only r_h grows; the closure residual must fall at each level."""
-    _, summary, _ = walk
+def test_exact_closure_holds_along_the_double_supports(walk):
+    """The default closure is exact: C = 0 to 0.01 mm at the nodes and between them."""
+    cfg, summary, _ = walk
+    assert cfg.solver.closure == "exact"
     for ph in summary["phases"]:
-        if ph["kind"] != "DSP":
-            continue
-        closures = [st["max_closure_residual_m"] for st in ph["stages"] if st["label"] == "closure"]
-        assert len(closures) >= 2 and all(b < a for a, b in zip(closures, closures[1:]))
+        if ph["kind"] == "DSP":
+            assert ph["max_closure_residual_m"] <= 1e-5
+            assert ph["max_closure_between_nodes_m"] <= 1e-5
+            assert ph["max_closure_rate_m_s"] <= 1e-6
+            assert not any(st["label"] == "closure" for st in ph["stages"])
+
+
+def test_paper_penalty_closure_stays_selectable(tmp_path, bip):
+    """closure = "penalty": the paper's psi_h, r_h raised alone beyond the paper's level;
+    the closure residual falls at each level and ends within 0.3 mm (measured 0.204 mm)."""
+    cfg = load_config(overrides={"solver": {"closure": "penalty"}})
+    spec = cyclic_step_specs(bip, cfg)[:1]
+    summary = run(spec, bip, cfg, tmp_path / "out")
+    (ph,) = summary["phases"]
+    assert ph["converged"], ph["message"]
+    closures = [st["max_closure_residual_m"] for st in ph["stages"] if st["label"] == "closure"]
+    assert [st["r_h"] for st in ph["stages"] if st["label"] == "closure"] == list(cfg.solver.closure_levels)
+    assert all(b < a for a, b in zip(closures, closures[1:]))
+    assert ph["max_closure_residual_m"] <= 0.3e-3
+    assert ph["max_defect_states"] <= cfg.solver.tol and ph["max_defect_costates"] <= cfg.solver.tol
 
 
 def test_cyclic_phases_join_and_files_are_finite(walk, bip):

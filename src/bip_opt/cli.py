@@ -168,7 +168,9 @@ def _finish(args, summary, printed) -> int:
     for ph in summary["phases"]:
         status = "converged" if ph["converged"] else "NOT CONVERGED"
         close = ph["max_closure_residual_m"]
-        extra = f", closure {1e3 * close:.3f} mm" if close is not None else ""
+        extra = f", closure {1e3 * close:.4f} mm ({ph.get('closure_treatment')})" if close is not None else ""
+        if ph.get("closure_fallback"):
+            extra += " after the exact closure failed"
         print(f"{ph['name']}: {status}, J = {ph['cost']:.1f}, E = {ph['energy_J']:.1f} J{extra}")
     print(f"total energy {summary['total_energy_J']:.1f} J over {summary['total_duration_s']:.3f} s; "
           f"results in {out}/ (run {summary['run_id']})")

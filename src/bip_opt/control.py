@@ -74,6 +74,8 @@ from .errors import BipOptError, ConfigError, DimensionError, check_shape
 
 _proxqp = proxsuite.proxqp
 _SOLVED = _proxqp.QPSolverOutput.PROXQP_SOLVED
+#: data beyond this (|g|, finite bounds) is no pointwise QP of a gait: the node fails
+QP_DATA_LIMIT = 1e12
 
 __all__ = [
     "QPFailure",
@@ -815,7 +817,13 @@ def solve_qp_batch(qp, D, g, G, lower, upper, box_lower, box_upper, act=None, st
                                                            act_row, act_box, steps)
     failed = np.zeros(B, dtype=bool)
     finite = np.all(np.isfinite(g), axis=1) & np.all(np.isfinite(G), axis=(1, 2))
-    failed[~ok & ~finite] = True  # a Newton trial far out: no QP to solve
+    # a Newton trial far out (g ~ 1e15, bounds ~ 1e20 measured, against 1e5 and 1e4 at
+    # solutions) is no QP to solve: ProxSuite spends ~45 ms per outer iteration on
+    # such data, minutes per node at its iteration limit
+    bounds = np.concatenate([lower, upper], axis=1)
+    finite &= (np.abs(g).max(axis=1) < QP_DATA_LIMIT) & (np.abs(np.where(np.isfinite(bounds), bounds, 0.0)).max(axis=1)
+                                                        < QP_DATA_LIMIT)
+    failed[~ok & ~finite] = True
     for k in np.flatnonzero(~ok & finite):
         failed[k] = True
         for solver in qps:

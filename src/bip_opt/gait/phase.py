@@ -39,7 +39,7 @@ from .transitions import TransitionState
 
 TRACK_KAPPA_START = 1.0
 TRACK_KAPPA_START_EXACT = 1000.0
-TRACK_KAPPA_MAX = 1e3
+TRACK_KAPPA_MAX = 1e5
 TRACK_KAPPAS_DOWN = (0.3, 0.1, 0.03, 0.01, 1e-3, 0.0)
 NEWTON_MAX_ITER = 25
 FIRST_STAGE_MAX_ITER = 25
@@ -151,6 +151,11 @@ class PhaseResult:
     #: error control of the final solution (_accuracy): scheme, tolerances, nodes per
     #: piece, defects of states and costates, replay drift, closure between the nodes
     accuracy: dict | None = None
+    #: double support: "exact" or "penalty" (the configured one, or "penalty" when the
+    #: exact closure failed and the phase fell back to the paper's penalty)
+    closure: str | None = None
+    #: why the exact closure was given up (None when it was not)
+    closure_fallback: str | None = None
 
     @property
     def r_S(self) -> float:
@@ -259,9 +264,33 @@ def solve_phase(bip: BipModel, cfg, spec: PhaseSpec, progress=None, chain=None,
         not converge, the phase is solved from the direct stage as usual.
     """
     if blas_threads is None:
-        return _solve_phase(bip, cfg, spec, progress, chain, initial)
+        return _solve_with_fallback(bip, cfg, spec, progress, chain, initial)
     with threadpool_limits(limits=blas_threads):
-        return _solve_phase(bip, cfg, spec, progress, chain, initial)
+        return _solve_with_fallback(bip, cfg, spec, progress, chain, initial)
+
+
+def _solve_with_fallback(bip, cfg, spec, progress, chain, initial) -> PhaseResult:
+    """The phase with the configured closure; a double support whose exact closure fails
+    is solved again with the paper's penalty (``closure_fallback`` says why).
+
+    The exact closure's BVP is the harder one to start (docs/ocp.md): of the twelve
+    one-change cases of benchmarks/bench_robustness.py, one fails from the direct stage
+    while its penalty version converges.  The fallback's result is the penalized
+    problem's, with its closure residual reported (mm, not 0.01 mm).
+    """
+    res = _solve_phase(bip, cfg, spec, progress, chain, initial)
+    if spec.kind != "dsp":
+        return res
+    res.closure = cfg.solver.closure
+    if res.success or cfg.solver.closure != "exact":
+        return res
+    say = progress or (lambda msg: None)
+    say(f"{spec.name}: the exact closure failed ({res.message[:120]}); solving with the paper's penalty")
+    pen = replace(cfg, solver=replace(cfg.solver, closure="penalty"))
+    again = _solve_phase(bip, pen, spec, progress, chain, initial if initial and initial.closure == "penalty" else None)
+    again.closure, again.closure_fallback = "penalty", res.message
+    again.seconds += res.seconds
+    return again
 
 
 @dataclass
@@ -364,8 +393,11 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None) -> PhaseResult:
     ws = warm_start(bip, pieces, breaks, t, spec.start, spec.end, paper, heel_x=spec.heel_x)
     say(f"{spec.name}: warm start J = {ws.cost:.1f} in {ws.seconds:.1f} s"
         + (f" (largest control-set violation {ws.max_violation:.3g})" if ws.max_violation > 1e-6 else ""))
-    Y = np.concatenate([ws.x, ws.w], axis=1).T
-    ref = CubicSpline(t, ws.x, axis=0)
+    x_ws = ws.x
+    if spec.kind == "dsp" and solver.closure == "exact":
+        x_ws = project_to_closure(pieces, breaks, t, ws.x)
+    Y = np.concatenate([x_ws, ws.w], axis=1).T
+    ref = CubicSpline(t, x_ws, axis=0)
     tracking = Tracking(ref, np.concatenate([np.full(nq, TRACK_ANGLE_UNIT**-2),
                                              np.full(nq, TRACK_MOMENTUM_UNIT**-2)]))
     todo = homotopy_plan(spec.kind, solver, tracking)
@@ -384,6 +416,45 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None) -> PhaseResult:
     t_abs, Yn, idx = _unstack(spec, breaks, out.t, out.Y)
     return PhaseResult(spec, success, out.paper_ok, message, out.stages, t_abs, Yn, idx, pieces, breaks, params,
                        ws.cost, ws.objective, ws.seconds, time.perf_counter() - t_start, acc)
+
+
+def project_to_closure(pieces, breaks, t, X, iterations: int = 4):
+    """States on the closure manifold: at each node of a piece with a closure, the
+    configuration moved (Gauss-Newton, least change) to C(q) = 0 and the velocity
+    projected onto Phi v = 0, the momentum p = M v recomputed.
+
+    The direct stage meets the closure only in the penalized sense (mm); with the exact
+    closure the BVP's motion stays on C = dC/dt = 0, so its first stage starts there.
+
+    Parameters
+    ----------
+    pieces, breaks : as in :class:`PhaseProblem`
+    t : ndarray, shape (m,)
+    X : ndarray, shape (m, 2 n)
+        (q, p) at the nodes; not modified.
+
+    Returns
+    -------
+    ndarray, shape (m, 2 n)
+    """
+    X = np.array(X, dtype=float)
+    k_of = np.clip(np.searchsorted(breaks, t, side="right") - 1, 0, len(pieces) - 1)
+    for k, piece in enumerate(pieces):
+        sel = np.flatnonzero(k_of == k)
+        if not piece.nh or sel.size == 0:
+            continue
+        n = piece.n
+        q, p = X[sel, :n], X[sel, n:]
+        M = piece.kinematics(q)["M"]
+        v = np.linalg.solve(M, p[..., None])[..., 0]
+        for _ in range(iterations):
+            C, Phi = piece.closure(q)
+            q = q - np.einsum("kij,kj->ki", np.linalg.pinv(Phi), C)
+        C, Phi = piece.closure(q)
+        v = v - np.einsum("kij,kj->ki", np.linalg.pinv(Phi), np.einsum("kij,kj->ki", Phi, v))
+        M = piece.kinematics(q)["M"]
+        X[sel, :n], X[sel, n:] = q, np.einsum("kij,kj->ki", M, v)
+    return X
 
 
 def _accuracy(bip, problem: PhaseProblem, out: _PlanOutcome, solver, name: str, say):

@@ -124,7 +124,7 @@ def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
     # state constraints
     jv = _joint_violation(bip, cfg, theta)
     cv = _clearance_violation(bip, cfg, res, theta) if kind == "ssp" else None
-    closure = 0.0
+    closure = closure_rate = 0.0  # m and m/s (the foot angle as the tip's displacement)
     if kind == "dsp":
         from ..constraints import Closure
 
@@ -133,9 +133,12 @@ def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
             cd = cl.create_data()
             for j in np.flatnonzero(res.piece_index == k):
                 C = cl.calc(cd, X[j, :n])
+                Cdot = cd.Phi @ qdot[j]
                 closure = max(closure, float(np.abs(C[:2]).max()))
+                closure_rate = max(closure_rate, float(np.abs(Cdot[:2]).max()))
                 if piece.nh == 3:
                     closure = max(closure, float(abs(C[2]) * ell))
+                    closure_rate = max(closure_rate, float(abs(Cdot[2]) * ell))
     kkt = float(outs["kkt"].max())
     # impact at heel-touch: velocity of the front foot's heel and tip at the end of SSP
     impact = None
@@ -158,6 +161,8 @@ def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
         "mesh_nodes": int(sum(acc.get("nodes_per_piece", [np.unique(t).size]))),
         "mesh_nodes_per_piece": acc.get("nodes_per_piece"),
         "scheme": acc.get("scheme"),
+        "closure_treatment": res.closure,
+        "closure_fallback": res.closure_fallback,
         "defect_tol": acc.get("defect_tol_used"),
         "solver_tol": acc.get("tol"),
         "max_defect_states": acc.get("max_defect_states"),
@@ -173,6 +178,7 @@ def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
         "warm_start_objective": float(res.warm_objective),
         "energy_J": E,
         "max_closure_residual_m": closure if kind == "dsp" else None,
+        "max_closure_rate_m_s": closure_rate if kind == "dsp" else None,
         "min_normal_force_N": min_N,
         "max_tangential_ratio": ratio,
         "friction_coefficient": f,
