@@ -1,5 +1,7 @@
 """Shared helpers of the tests."""
 
+import os
+
 import numpy as np
 
 from bip_opt.constraints import Closure
@@ -17,3 +19,41 @@ def standing_theta(bip):
     return np.array(
         [bip.theta1_flat, half_pi, half_pi, -half_pi, -half_pi, bip.theta6_flat, half_pi]
     )
+
+
+# --- processes (Linux /proc) -----------------------------------------------------------
+def children(pid: int) -> list[tuple[int, str]]:
+    """(pid, start time) of the child processes of ``pid`` (Linux /proc)."""
+    out = []
+    for task in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{task}/children") as fh:
+            out += [int(c) for c in fh.read().split()]
+    return [(c, start_time(c)) for c in out]
+
+
+def start_time(pid: int):
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+    except FileNotFoundError:
+        return None
+    return None if fields[0] == "Z" else fields[19]  # state, starttime (field 22)
+
+
+def still_running(procs) -> list[int]:
+    """Those of ``procs`` that still run (same pid and start time, not a zombie)."""
+    return [pid for pid, start in procs if start_time(pid) == start]
+
+
+def descendants(pid: int) -> list[tuple[int, str]]:
+    """(pid, start time) of every living process below ``pid``, children first."""
+    out = []
+    try:
+        kids = children(pid)
+    except FileNotFoundError:
+        return out
+    for c, start in kids:
+        if start is not None:
+            out.append((c, start))
+            out += descendants(c)
+    return out

@@ -15,7 +15,7 @@ def run(*args, **kw):
 
 
 def test_help_of_every_subcommand():
-    for sub in ("model", "step", "plot", "view"):
+    for sub in ("model", "step", "sweep", "plot", "view"):
         out = run(sub, "--help")
         assert out.returncode == 0 and "usage: bip-opt" in out.stdout
 

@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 from fake_results import make_fake_results
+from helpers import children, still_running
 
 CLI = [sys.executable, "-m", "bip_opt.cli"]
 EXIT_TIME_S = 2.0  # the issue's bound: a command stops within 2 s of SIGINT or SIGTERM
@@ -54,29 +55,6 @@ def snapshot(root: Path) -> dict:
         st = p.lstat()
         snap[str(p.relative_to(root))] = (st.st_mode, p.read_bytes() if p.is_file() else None)
     return snap
-
-
-def children(pid: int) -> list[tuple[int, str]]:
-    """(pid, start time) of the child processes of ``pid`` (Linux /proc)."""
-    out = []
-    for task in os.listdir(f"/proc/{pid}/task"):
-        with open(f"/proc/{pid}/task/{task}/children") as fh:
-            out += [int(c) for c in fh.read().split()]
-    return [(c, _start_time(c)) for c in out]
-
-
-def _start_time(pid: int):
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            fields = fh.read().rsplit(")", 1)[1].split()
-    except FileNotFoundError:
-        return None
-    return None if fields[0] == "Z" else fields[19]  # state, starttime (field 22)
-
-
-def still_running(procs) -> list[int]:
-    """Those of ``procs`` that still run (same pid and start time, not a zombie)."""
-    return [pid for pid, start in procs if _start_time(pid) == start]
 
 
 def wait_for(predicate, timeout: float, what: str, proc=None):

@@ -183,6 +183,55 @@ def _finish(args, summary, printed) -> int:
     return EXIT_OK
 
 
+def _cmd_sweep(args) -> int:
+    """A gait map: the cyclic step over a grid of speed, step length (and k) on a Dask cluster."""
+    from .gait.config import load_config
+    from .gait.sweep import ProgressDisplay, SweepGrid, SweepInterrupted, load_sweep_file, parse_axis, run_sweep
+
+    cfg = load_config(args.config)
+    axes = load_sweep_file(args.sweep) if args.sweep else {}
+    for opt, name in (("speed", "speed_m_s"), ("step_length", "step_length_m"), ("dsp_fraction", "dsp_fraction")):
+        text = getattr(args, opt)
+        if text is not None:
+            axes[name] = parse_axis(text, name, "--" + opt.replace("_", "-"))
+    grid = SweepGrid.make(cfg, **axes)
+    display = ProgressDisplay(sys.stderr) if not args.quiet else None
+    try:
+        result = run_sweep(grid, cfg, args.out, workers=args.workers, scheduler=args.scheduler,
+                           continuation=not args.no_continuation, retry=args.retry, progress=display,
+                           connect_timeout_s=args.connect_timeout)
+    except SweepInterrupted as exc:
+        if display is not None:
+            display.close()
+        r = exc.result
+        print(f"bip-opt: sweep interrupted: {r.solved} points solved in this run kept; {len(r.rows)} of "
+              f"{grid.size} points in {Path(args.out) / 'sweep.csv'} (re-run the command to go on)", file=sys.stderr)
+        raise
+    finally:
+        if display is not None:  # a bar left open on a terminal ends its line before any message
+            display.close()
+    counts = ", ".join(f"{result.count(s)} {s}" for s in ("converged", "not converged", "infeasible", "error"))
+    print(f"{grid.size} points: {counts}; {result.solved} solved in this run in {result.seconds:.1f} s, "
+          f"{result.skipped} already done; {Path(args.out) / 'sweep.csv'}")
+    ok = [r for r in result.rows if r["status"] == "converged"]
+    if ok:
+        best = min(ok, key=lambda r: r["cost_of_transport"])
+        print(f"lowest cost of transport {best['cost_of_transport']:.3f} at V = {best['speed_m_s']:g} m/s, "
+              f"L = {best['step_length_m']:g} m, k = {best['dsp_fraction']:g} ({best['step_energy_J']:.1f} J per step, "
+              f"{best['steady_power_W']:.0f} W)")
+    if args.plot:
+        from .viz import plot_results
+
+        for path in plot_results(args.out):
+            print(path)
+    if not result.success:
+        bad = [r for r in result.rows if r["status"] in ("not converged", "error")]
+        print(f"bip-opt: {len(bad)} points did not converge (first: {bad[0]['id']}: {bad[0]['message'][:300]})",
+              file=sys.stderr)
+        return EXIT_NOT_CONVERGED
+    return EXIT_OK
+
+
 def _cmd_plot(args) -> int:
     from .viz import plot_results
 
@@ -236,8 +285,35 @@ def build_parser() -> argparse.ArgumentParser:
     _solve_options(st, "results/cyclic")
     st.set_defaults(func=_cmd_step)
 
-    pl = sub.add_parser("plot", help="time charts, stick diagrams and a GIF of a results directory")
-    pl.add_argument("dir", help="results directory")
+    sw = sub.add_parser("sweep", help="gait map: the cyclic step over a grid of speed and step length (Dask)",
+                        description="Solve the cyclic step at every point of a grid of speed V, step length L and "
+                        "optionally the double-support fraction k, on a local Dask cluster or an existing one; "
+                        "one row per point in DIR/sweep.csv, written as points finish; re-running skips the points "
+                        "done (docs/sweep.md). Axis values: START:STOP:COUNT (both ends included), a number, or "
+                        "comma-separated numbers; an axis not given takes the configuration's value.")
+    sw.add_argument("--config", default=None, help="gait configuration TOML (default: the shipped one)")
+    sw.add_argument("--sweep", default=None, metavar="FILE",
+                    help="TOML file with a [sweep] table (speed_m_s, step_length_m, dsp_fraction); options override it")
+    sw.add_argument("--speed", default=None, metavar="SPEC", help="speeds V in m/s, e.g. 0.5:1.0:6")
+    sw.add_argument("--step-length", default=None, metavar="SPEC", help="step lengths L in m, e.g. 0.4:0.6:5")
+    sw.add_argument("--dsp-fraction", default=None, metavar="SPEC", help="double-support fractions k, e.g. 0.2,0.25")
+    sw.add_argument("--out", default="results/sweep", help="sweep directory (default: results/sweep)")
+    sw.add_argument("--workers", type=int, default=None,
+                    help="worker processes of the local Dask cluster, one thread each (default: one per core)")
+    sw.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                    help="use the Dask scheduler at ADDRESS (tcp://host:port) instead of a local cluster")
+    sw.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
+                    help="seconds to wait for --scheduler (default 10)")
+    sw.add_argument("--no-continuation", action="store_true",
+                    help="solve every point from the direct stage instead of from a solved neighbour")
+    sw.add_argument("--retry", action="store_true", help="solve again the points that did not converge")
+    sw.add_argument("--plot", action="store_true", help="draw the maps into DIR/plots at the end")
+    sw.add_argument("--quiet", action="store_true", help="no progress display")
+    sw.set_defaults(func=_cmd_sweep)
+
+    pl = sub.add_parser("plot", help="time charts, stick diagrams and a GIF of a results directory; "
+                        "maps of a sweep directory")
+    pl.add_argument("dir", help="results directory, or sweep directory (with sweep.csv)")
     pl.add_argument("--out", default=None, help="output folder (default: DIR/plots)")
     pl.add_argument("--formats", default="png,svg", help="comma-separated image formats (default: png,svg)")
     pl.add_argument("--no-gif", action="store_true", help="skip the animated GIF")

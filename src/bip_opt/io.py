@@ -81,19 +81,33 @@ def publish(tmp, path) -> Path:
     return Path(path)
 
 
-def atomic_write(path, write) -> Path:
-    """Write ``path`` through ``write(binary file)`` atomically, with :data:`FILE_MODE`."""
+def atomic_write(path, write, durable: bool = False) -> Path:
+    """Write ``path`` through ``write(binary file)`` atomically, with :data:`FILE_MODE`.
+
+    A process killed at any moment leaves either the previous file or the new one.
+    With ``durable``, the data and the rename are also flushed to the disk (fsync of the
+    file, then of its folder), so that a power cut leaves one of the two as well.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as fh:
             write(fh)
+            if durable:
+                fh.flush()
+                os.fsync(fh.fileno())
         publish(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    if durable:
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
     return path
 
 
@@ -306,6 +320,72 @@ def is_results_directory(path: Path) -> bool:
     return (Path(path) / "summary.json").is_file()
 
 
+class DirectoryLock:
+    """The lock of a directory that one run writes: ``.<name>.lock`` beside it, held with ``flock``.
+
+    :meth:`acquire` refuses at once (:class:`BipOptError` naming the directory, the pid and
+    the run id of the holder) while another process holds it; the file then holds this
+    process's pid and run id.  The kernel releases the lock when its process ends, however
+    it ends, so a lock file left by a killed run does not block the next one.
+
+    Parameters
+    ----------
+    target : pathlib.Path
+        The directory (absolute, symbolic links resolved).
+    what : str
+        What it is, in the error message.
+    run_id : str
+    """
+
+    def __init__(self, target: Path, what: str, run_id: str):
+        self.target = Path(target)
+        self.what = what
+        self.run_id = run_id
+        self.path = self.target.parent / f".{self.target.name}.lock"
+        self._fd = None
+
+    def acquire(self) -> None:
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, FILE_MODE)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                raise BipOptError(f"{self.what} {self.target} is being written by another run "
+                                  f"({self._holder()}); wait for it to end or choose another directory") from None
+            except BaseException:
+                os.close(fd)
+                raise
+            # the file may have been removed by its previous holder meanwhile: lock the one in place
+            try:
+                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        self._fd = fd
+        info = {"pid": os.getpid(), "run_id": self.run_id, "target": str(self.target)}
+        os.ftruncate(fd, 0)
+        os.write(fd, (json.dumps(info) + "\n").encode())
+
+    def _holder(self) -> str:
+        try:
+            info = json.loads(self.path.read_text())
+            return f"pid {info['pid']}, run id {info['run_id']}, lock file {self.path}"
+        except (OSError, ValueError, KeyError, TypeError):
+            return f"lock file {self.path}"
+
+    def release(self) -> None:
+        """Remove the lock file and release the lock (nothing if not held)."""
+        if self._fd is None:
+            return
+        with contextlib.suppress(OSError):
+            os.unlink(self.path)
+        os.close(self._fd)
+        self._fd = None
+
+
 class StagedDirectory:
     """Write a directory all-or-nothing: stage it beside the target, swap it in at the end.
 
@@ -350,10 +430,10 @@ class StagedDirectory:
         self.replaceable = replaceable
         self.run_id = new_run_id()
         parent, name = self.target.parent, self.target.name
-        self.lock_path = parent / f".{name}.lock"
+        self._lock = DirectoryLock(self.target, what, self.run_id)
+        self.lock_path = self._lock.path
         self.path = parent / f".{name}.staging-{self.run_id}"
         self._old = parent / f".{name}.old-{self.run_id}"
-        self._lock_fd = None
         self._created = []
         self.committed = False
 
@@ -367,7 +447,7 @@ class StagedDirectory:
         self._created = make_dirs(t.parent, f"{self.what} {t}")
         try:
             with signals_deferred():
-                self._lock()
+                self._lock.acquire()
                 self._clean_leftovers()
                 if t.is_dir() and any(t.iterdir()) and not self.replaceable(t):
                     raise BipOptError(
@@ -382,38 +462,6 @@ class StagedDirectory:
                 raise BipOptError(f"cannot write {self.what} {t}: {_reason(exc)}") from None
             raise
         return self
-
-    def _lock(self):
-        while True:
-            fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, FILE_MODE)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                os.close(fd)
-                raise BipOptError(f"{self.what} {self.target} is being written by another run "
-                                  f"({self._holder()}); wait for it to end or choose another directory") from None
-            except BaseException:
-                os.close(fd)
-                raise
-            # the file may have been removed by its previous holder meanwhile: lock the one in place
-            try:
-                same = os.fstat(fd).st_ino == os.stat(self.lock_path).st_ino
-            except FileNotFoundError:
-                same = False
-            if same:
-                break
-            os.close(fd)
-        self._lock_fd = fd
-        info = {"pid": os.getpid(), "run_id": self.run_id, "target": str(self.target)}
-        os.ftruncate(fd, 0)
-        os.write(fd, (json.dumps(info) + "\n").encode())
-
-    def _holder(self) -> str:
-        try:
-            info = json.loads(self.lock_path.read_text())
-            return f"pid {info['pid']}, run id {info['run_id']}, lock file {self.lock_path}"
-        except (OSError, ValueError, KeyError, TypeError):
-            return f"lock file {self.lock_path}"
 
     def _clean_leftovers(self):
         """Staging and old directories of runs that were killed (we hold the lock)."""
@@ -455,9 +503,4 @@ class StagedDirectory:
         remove_dirs(self._created)
 
     def _release(self):
-        if self._lock_fd is None:
-            return
-        with contextlib.suppress(OSError):
-            os.unlink(self.lock_path)
-        os.close(self._lock_fd)
-        self._lock_fd = None
+        self._lock.release()

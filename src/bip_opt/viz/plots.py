@@ -281,8 +281,18 @@ def _gif(res: Results, bip: BipModel, path: Path, max_frames: int = GIF_MAX_FRAM
 
 
 # --- entry point -------------------------------------------------------------------------
+def check_formats(formats) -> tuple:
+    """Normalized image formats ("png", ".SVG" -> "svg"); BipOptError for an unknown one."""
+    formats = tuple(f.lower().lstrip(".") for f in ([formats] if isinstance(formats, str) else formats))
+    bad = [f for f in formats if f not in FORMATS]
+    if bad or not formats:
+        raise BipOptError(f"plot formats {list(bad) or '[]'} not supported; choose among {', '.join(FORMATS)}")
+    return formats
+
+
 def plot_results(directory, out_dir=None, formats=("png", "svg"), gif: bool = True) -> list[Path]:
-    """Draw the time charts, stick diagrams and a stick animation of a results directory.
+    """Draw the time charts, stick diagrams and a stick animation of a results directory,
+    or the maps of a sweep directory (one with a ``sweep.csv``: :func:`bip_opt.viz.maps.plot_sweep`).
 
     Parameters
     ----------
@@ -316,10 +326,11 @@ def plot_results(directory, out_dir=None, formats=("png", "svg"), gif: bool = Tr
     summary.json reports as not converged is marked in the title of every figure
     that shows it ("— NOT CONVERGED", in red).
     """
-    formats = tuple(f.lower().lstrip(".") for f in ([formats] if isinstance(formats, str) else formats))
-    bad = [f for f in formats if f not in FORMATS]
-    if bad or not formats:
-        raise BipOptError(f"plot formats {list(bad) or '[]'} not supported; choose among {', '.join(FORMATS)}")
+    if (Path(directory) / "sweep.csv").is_file():
+        from .maps import plot_sweep
+
+        return plot_sweep(directory, out_dir=out_dir, formats=formats)
+    formats = check_formats(formats)
     res = load(directory)
     out = Path(out_dir) if out_dir is not None else res.directory / "plots"
     # the plot directory is replaced as a whole, or not at all (Ctrl-C, an error)

@@ -1,0 +1,509 @@
+"""Gait maps (`bip-opt sweep`): grid parsing and bad input, the sweep directory, the choice
+of neighbours, and real sweeps on Dask clusters.
+
+The solving tests use a short mesh (``solver.nodes = 21``) and grids of at most 2 x 2:
+  * a 2 x 2 sweep on a LocalCluster of two worker processes, checked row by row against
+    solving the same points one by one in this process;
+  * a sweep killed (SIGKILL) after its first point and re-run: nothing recomputed, the
+    infeasible points recorded, the remaining point solved from its neighbour's file;
+  * Ctrl-C (SIGINT to the process group, as a terminal sends it) while both workers solve;
+  * a sweep on an external scheduler and worker started here, stopped by their pids.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bip_opt import cli
+from bip_opt.errors import ConfigError
+from bip_opt.gait.config import load_config
+from bip_opt.gait.phase import solve_phase
+from bip_opt.gait.report import analyse
+from bip_opt.gait.sequence import cyclic_step_specs
+from bip_opt.gait.sweep import (
+    CSV_COLUMNS, NEIGHBOUR_RADIUS, Point, SweepGrid, _Planner, build_point, format_csv, load_sweep_file,
+    parse_axis, read_csv, solve_from_neighbour, user_settings,
+)  # fmt: skip
+from bip_opt.io import read_results
+from helpers import descendants, start_time, still_running
+
+CLI = [sys.executable, "-m", "bip_opt.cli"]
+SHORT = "[solver]\nnodes = 21\n"  # a short mesh: each point solves in a few seconds
+
+
+def run(*args, timeout=300, **kw):
+    return subprocess.run(CLI + [str(a) for a in args], capture_output=True, text=True, timeout=timeout,
+                          stdin=subprocess.DEVNULL, **kw)
+
+
+@pytest.fixture
+def short_config(tmp_path):
+    path = tmp_path / "short.toml"
+    path.write_text(SHORT)
+    return path
+
+
+def one_line_error(code, err, *needles):
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    for n in needles:
+        assert str(n) in lines[0], (n, lines[0])
+
+
+def in_process(capsys, *args):
+    code = cli.main([str(a) for a in args])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def wait_for(cond, seconds, what):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        if cond():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {seconds} s waiting for {what}")
+
+
+def solved_rows(path):
+    return [r for r in read_csv(path) if r["status"] not in ("infeasible",)] if Path(path).exists() else []
+
+
+# --------------------------------------------------------------------------------------
+# grid and bad input (no solving)
+# --------------------------------------------------------------------------------------
+def test_parse_axis_forms():
+    assert parse_axis("0.5:1.0:6", "speed_m_s") == (0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+    assert parse_axis("0.75", "speed_m_s") == (0.75,)
+    assert parse_axis("0.5, 0.4,0.5", "step_length_m") == (0.4, 0.5)  # sorted, distinct
+    assert parse_axis("0.4:0.6:5", "step_length_m")[2] == 0.5  # rounded to 1e-9: stable ids
+
+
+@pytest.mark.parametrize("text,axis,needle", [
+    ("0.5:1.0:0", "speed_m_s", "COUNT must be an integer >= 1"),
+    ("0.5:1.0", "speed_m_s", "START:STOP:COUNT"),
+    ("0.5:1.0:x", "speed_m_s", "START:STOP:COUNT"),
+    ("-0.5", "speed_m_s", "must be > 0"),
+    ("0,0.5", "step_length_m", "must be > 0"),
+    ("0.25,1.0", "dsp_fraction", "must lie in (0, 1)"),
+    ("nan", "speed_m_s", "finite"),
+])
+def test_parse_axis_errors_name_key_value_limit(text, axis, needle):
+    with pytest.raises(ConfigError) as e:
+        parse_axis(text, axis, "--opt")
+    assert e.value.key == "--opt" and e.value.value == text and needle in str(e.value)
+
+
+def test_sweep_file(tmp_path):
+    f = tmp_path / "grid.toml"
+    f.write_text('[sweep]\nspeed_m_s = "0.5:0.7:3"\nstep_length_m = [0.5, 0.4]\ndsp_fraction = 0.2\n')
+    assert load_sweep_file(f) == {"speed_m_s": (0.5, 0.6, 0.7), "step_length_m": (0.4, 0.5), "dsp_fraction": (0.2,)}
+    f.write_text("[sweep]\nspeed = 0.5\n")
+    with pytest.raises(ConfigError, match="sweep.speed.*unknown key"):
+        load_sweep_file(f)
+    f.write_text("[sweep]\nspeed_m_s = 0.5\n[gait]\nstep_length_m = 0.5\n")
+    with pytest.raises(ConfigError, match="nothing else.*gait settings go in --config"):
+        load_sweep_file(f)
+    f.write_text("[sweep]\nstep_length_m = true\n")
+    with pytest.raises(ConfigError, match="sweep.step_length_m"):
+        load_sweep_file(f)
+
+
+@pytest.mark.parametrize("args,needles", [
+    (["--speed", "0.5:1.0:0"], ["--speed", "0.5:1.0:0", "COUNT"]),
+    (["--step-length", "-0.4"], ["--step-length", "must be > 0"]),
+    (["--workers", "0"], ["--workers", ">= 1"]),
+    (["--workers", "2", "--scheduler", "tcp://127.0.0.1:1"], ["--workers", "--scheduler"]),
+    (["--sweep", "missing.toml"], ["--sweep", "missing.toml", "file not found"]),
+    (["--config", "missing.toml"], ["--config", "missing.toml", "file not found"]),
+])
+def test_bad_input_exit_2_before_anything(capsys, tmp_path, args, needles):
+    out = tmp_path / "res"
+    code, _, err = in_process(capsys, "sweep", "--out", out, *args)
+    one_line_error(code, err, *needles)
+    assert not out.exists()
+
+
+def test_unreachable_scheduler_exit_2_nothing_written(capsys, tmp_path, short_config):
+    out = tmp_path / "res"
+    code, _, err = in_process(capsys, "sweep", "--config", short_config, "--scheduler", "tcp://127.0.0.1:9",
+                              "--connect-timeout", "1", "--out", out)
+    one_line_error(code, err, "cannot connect", "tcp://127.0.0.1:9")
+    assert sorted(os.listdir(tmp_path)) == ["short.toml"]  # no directory, no lock
+
+
+def test_infeasible_points_recorded_with_reason_and_config_change_refused(capsys, tmp_path, short_config):
+    """Every point out of the swing leg's reach: rows with the reason, no cluster needed;
+    then the same directory with another configuration is refused, naming the key."""
+    out = tmp_path / "res"
+    code, stdout, err = in_process(capsys, "sweep", "--config", short_config, "--speed", "0.7,0.8",
+                                   "--step-length", "0.58,0.6", "--out", out, "--quiet")
+    assert code == 0, err
+    rows = read_csv(out / "sweep.csv")
+    assert [r["status"] for r in rows] == ["infeasible"] * 4
+    for r in rows:
+        assert "gait.step_length_m" in r["message"] and "unreachable" in r["message"], r["message"]
+        assert r["converged"] is False and r["step_energy_J"] is None
+    assert "4 infeasible" in stdout
+    manifest = json.loads((out / "sweep.json").read_text())
+    assert manifest["configuration"]["solver"]["nodes"] == 21
+    assert manifest["configuration"]["toe_off"]["hip_x_m"] == "auto"  # the user's settings, not the numbers
+    before = (out / "sweep.csv").read_bytes()
+    other = tmp_path / "other.toml"
+    other.write_text("[solver]\nnodes = 31\n")
+    code, _, err = in_process(capsys, "sweep", "--config", other, "--speed", "0.7,0.8", "--step-length", "0.6",
+                              "--out", out)
+    one_line_error(code, err, "another configuration", "solver.nodes: 21 in the directory, 31 now")
+    assert (out / "sweep.csv").read_bytes() == before
+    stranger = tmp_path / "stranger"
+    stranger.mkdir()
+    (stranger / "notes.txt").write_text("mine")
+    code, _, err = in_process(capsys, "sweep", "--config", short_config, "--out", stranger)
+    one_line_error(code, err, "not written by bip-opt sweep")
+
+
+def test_point_configuration_is_the_users_with_the_grid_values(bip, short_config):
+    cfg = load_config(short_config)
+    assert load_config(overrides=user_settings(cfg)) == cfg  # the settings load back to the configuration
+    p = build_point(bip, user_settings(cfg), 0.9, 0.45, 0.2)
+    ref = load_config(short_config, overrides={"gait": {"speed_m_s": 0.9, "step_length_m": 0.45,
+                                                        "dsp_fraction": 0.2}})
+    assert p.infeasible is None and p.cfg == ref
+    assert p.cfg.heel_touch.hip_vx_m_s == 0.9  # "auto": the transitions follow the gait
+    assert p.id == "V0.9_L0.45_k0.2"
+
+
+def test_csv_round_trip_exact(tmp_path):
+    row = dict.fromkeys(CSV_COLUMNS, None)
+    row.update(id="V0.7_L0.5_k0.25", speed_m_s=0.7, step_length_m=0.5, dsp_fraction=0.25, status="converged",
+               converged=True, message='a "quoted", message', step_energy_J=1 / 3, dsp_newton_iterations=12,
+               worker="tcp://127.0.0.1:1", finished_utc="2026-01-01T00:00:00Z")
+    for c in ("dsp_start", "ssp_start", "dsp_neighbour", "ssp_neighbour"):
+        row[c] = ""
+    (tmp_path / "s.csv").write_text(format_csv([row]))
+    back = read_csv(tmp_path / "s.csv")[0]
+    assert back == row  # floats exact (repr), booleans and ints typed, missing values None
+
+
+def test_error_point_recorded_with_traceback(tmp_path):
+    """An exception in a worker (here a made-up output) is a row with status "error" and a
+    point folder with the traceback; a later successful solve may replace that folder."""
+    from bip_opt.gait.sweep import SweepDirectory, point_row
+
+    p = Point("V0.7_L0.5_k0.25", 0.7, 0.5, 0.25, None, None)
+    out = {"id": p.id, "error": "FloatingPointError: overflow", "traceback": "Traceback (most recent call last): ...",
+           "seconds": 1.5, "worker": "tcp://127.0.0.1:1"}
+    row = point_row(p, out, ("", ""), 104.81, 9.81)
+    assert row["status"] == "error" and row["converged"] is False and row["message"] == out["error"]
+    sd = SweepDirectory(tmp_path / "map")
+    sd.write_point(p, out, row)
+    text = (tmp_path / "map" / "points" / p.id / "error.txt").read_text()
+    assert text.startswith("FloatingPointError: overflow") and "Traceback" in text
+    sd.write_point(p, dict(out, error="RuntimeError: again"), row)  # replaced as a whole
+    assert (tmp_path / "map" / "points" / p.id / "error.txt").read_text().startswith("RuntimeError: again")
+
+
+def test_progress_display_bar_and_lines():
+    import io
+
+    from bip_opt.gait.sweep import ProgressDisplay, SweepProgress
+
+    row = {"id": "V0.7_L0.5_k0.25", "status": "converged", "message": "converged", "step_energy_J": 217.49,
+           "steady_power_W": 304.5, "worker": "tcp://127.0.0.1:1", "solve_seconds": 6.4}
+    state = SweepProgress(total=4, done=1, converged=1, running=1, elapsed_s=7.3, remaining_s=19.0, last=row)
+    tty = io.StringIO()
+    ProgressDisplay(tty, tty=True)(state)
+    assert tty.getvalue().startswith("\r\x1b[2Ksweep [######------------------] 1/4 points | 1 converged")
+    assert "0:07 elapsed, ~0:19 left" in tty.getvalue() and "\n" not in tty.getvalue()
+    log = io.StringIO()
+    show = ProgressDisplay(log, tty=False)
+    show(replace_last(state, None))  # a periodic update: nothing in a log
+    show(state)
+    assert log.getvalue() == ("[    7.3 s] V0.7_L0.5_k0.25: converged, E = 217.5 J, 304 W (tcp://127.0.0.1:1, 6.4 s)"
+                              " | 1/4 points | 1 converged, 0 failed, 0 infeasible | 1 running | 0:07 elapsed,"
+                              " ~0:19 left\n")
+
+
+def replace_last(state, last):
+    from dataclasses import replace
+
+    return replace(state, last=last)
+
+
+def _fake_point(V, L):
+    return Point(f"V{V}_L{L}", V, L, 0.25, None, None)
+
+
+def test_planner_starts_from_nearest_solved_neighbour():
+    grid = [(V, L) for V in (0.5, 0.6, 0.7) for L in (0.4, 0.45, 0.5)]
+    pts = [_fake_point(V, L) for V, L in grid]
+    pl = _Planner(pts, (0.1, 0.05, 1.0), (0.6, 0.45, 0.25), continuation=True)
+    p, seeds, ids = pl.next()
+    assert (p.speed_m_s, p.step_length_m) == (0.6, 0.45) and seeds == (None, None)  # the configuration's gait
+    p2, seeds, _ = pl.next()  # nothing solved yet: the next nearest to the configuration's gait, from scratch
+    assert seeds == (None, None)
+    assert abs(p2.speed_m_s - 0.6) / 0.1 + abs(p2.step_length_m - 0.45) / 0.05 == pytest.approx(1.0)
+    for phase in ("cyclic_dsp", "cyclic_ssp"):
+        pl.add(p.id, p.values, phase, f"seed of {p.id} {phase}")
+    q, seeds, ids = pl.next()
+    assert ids == (p.id, p.id) and seeds == (f"seed of {p.id} cyclic_dsp", f"seed of {p.id} cyclic_ssp")
+    d = np.hypot((q.speed_m_s - 0.6) / 0.1, (q.step_length_m - 0.45) / 0.05)
+    assert d == pytest.approx(1.0)  # an adjacent point before a diagonal one
+    # a seed that cannot be loaded (a damaged file) is dropped and another choice made
+    far = _fake_point(0.5, 0.4)
+    pl2 = _Planner([far], (0.1, 0.05, 1.0), (0.6, 0.45, 0.25), continuation=True)
+    pl2.add("gone", (0.6, 0.45, 0.25), "cyclic_dsp", lambda: None)
+    assert pl2.next() == (far, (None, None), ("", ""))
+    assert NEIGHBOUR_RADIUS < 2  # two grid steps away is too far to start from
+
+
+def test_grid_order_and_scales(short_config):
+    g = SweepGrid.make(load_config(short_config), speed_m_s=(0.8, 0.7), step_length_m=(0.5,))
+    assert g.values() == [(0.7, 0.5, 0.25), (0.8, 0.5, 0.25)] and g.size == 2
+    assert g.scales() == pytest.approx((0.1, 1.0, 1.0))
+
+
+# --------------------------------------------------------------------------------------
+# maps (synthetic rows: a made-up table, only to exercise the drawing)
+# --------------------------------------------------------------------------------------
+def _synthetic_rows():
+    rows = []
+    for V in (0.6, 0.75, 0.9):
+        for L in (0.4, 0.5, 0.6):
+            r = dict.fromkeys(CSV_COLUMNS, None)
+            E = 100 + 200 * (L - 0.45) ** 2 * 10 + 50 * V
+            r.update(id=f"V{V}_L{L}", speed_m_s=V, step_length_m=L, dsp_fraction=0.25, status="converged",
+                     converged=True, message="converged", step_energy_J=E, steady_power_W=E * V / L,
+                     cost_of_transport=E / (104.81 * 9.81 * L))
+            rows.append(r)
+    rows[2].update(status="infeasible", step_energy_J=None, steady_power_W=None, cost_of_transport=None)
+    rows[4].update(status="not converged")
+    return rows
+
+
+def test_sweep_maps_png_svg_and_cheapest_curve(tmp_path):
+    from bip_opt.viz import plot_results
+    from bip_opt.viz.maps import cheapest_step_lengths
+
+    rows = _synthetic_rows()
+    d = tmp_path / "sweep"
+    d.mkdir()
+    (d / "sweep.csv").write_text(format_csv(rows))
+    written = plot_results(d)  # detected as a sweep by its sweep.csv
+    names = sorted(p.name for p in written)
+    assert names == sorted(f"{s}.{e}" for s in ("map_step_energy", "map_steady_power", "map_cost_of_transport")
+                           for e in ("png", "svg"))
+    for p in written:
+        assert p.stat().st_size > 5000
+    svg = (d / "plots" / "map_cost_of_transport.svg").read_text()
+    assert "infeasible" in svg and "did not converge (1)" in svg and "cheapest L per speed" in svg
+    best = cheapest_step_lengths(read_csv(d / "sweep.csv"))
+    # V = 0.6: L = 0.6 infeasible, 0.4 and 0.5 converged; V = 0.75: L = 0.5 did not converge
+    by_v = {V: L for V, L, _ in best}
+    for V, L in by_v.items():
+        conv = [r for r in rows if r["speed_m_s"] == V and r["status"] == "converged"]
+        assert L == min(conv, key=lambda r: r["cost_of_transport"])["step_length_m"]
+    assert by_v[0.75] != 0.5
+
+
+# --------------------------------------------------------------------------------------
+# real sweeps
+# --------------------------------------------------------------------------------------
+def test_two_by_two_on_two_local_workers_matches_one_by_one(bip, tmp_path, short_config):
+    out = tmp_path / "map"
+    res = run("sweep", "--config", short_config, "--speed", "0.7,0.75", "--step-length", "0.48,0.5",
+              "--workers", "2", "--out", out)
+    assert res.returncode == 0, res.stderr
+    assert "4 converged" in res.stdout
+    rows = {r["id"]: r for r in read_csv(out / "sweep.csv")}
+    assert len(rows) == 4 and all(r["status"] == "converged" for r in rows.values())
+    assert len({r["worker"] for r in rows.values()}) == 2  # both worker processes solved points
+    lines = [ln for ln in res.stderr.splitlines() if "points |" in ln]
+    assert len(lines) == 4 and "4/4 points" in lines[-1]  # a progress line per point (stderr is no terminal)
+    # two of the points solved one by one here, with the starts the sweep recorded: one from
+    # scratch and one whose phases the sweep started from that point's solutions (the other
+    # two points repeat the same two cases and would double the test's time)
+    ref, starts = {}, {}
+    first = next(r for r in sorted(rows.values(), key=lambda r: r["id"])
+                 if r["dsp_start"] == r["ssp_start"] == "scratch")
+    second = [r for r in rows.values() if r["dsp_neighbour"] == r["ssp_neighbour"] == first["id"]]
+    assert len(second) == 1, [(r["id"], r["dsp_neighbour"], r["ssp_neighbour"]) for r in rows.values()]
+    order = [first] + second
+    for r in order:
+        cfg = load_config(short_config, overrides={"gait": {"speed_m_s": r["speed_m_s"],
+                                                            "step_length_m": r["step_length_m"]}})
+        phases = []
+        for i, (spec, ph) in enumerate(zip(cyclic_step_specs(bip, cfg), ("dsp", "ssp"))):
+            nb = r[f"{ph}_neighbour"]
+            if nb:
+                solved = solve_from_neighbour(bip, cfg, spec, ref[nb][i])
+                result, start = solved.result, solved.start
+            else:
+                result, start = solve_phase(bip, cfg, spec), "scratch"
+            assert start == r[f"{ph}_start"]
+            phases.append(result)
+            starts[(r["id"], ph)] = start
+        ref[r["id"]] = phases
+        E = []
+        for res1, ph in zip(phases, ("dsp", "ssp")):
+            entry, _ = analyse(bip, cfg, res1)
+            assert entry["converged"]
+            assert r[f"{ph}_cost"] == pytest.approx(entry["cost"], rel=1e-9)
+            assert r[f"{ph}_energy_J"] == pytest.approx(entry["energy_J"], rel=1e-9)
+            E.append(entry["energy_J"])
+        T = r["step_length_m"] / r["speed_m_s"]
+        assert r["step_energy_J"] == pytest.approx(sum(E), rel=1e-9)
+        assert r["steady_power_W"] == pytest.approx(sum(E) / T, rel=1e-9)
+        assert r["cost_of_transport"] == pytest.approx(sum(E) / (bip.total_mass * 9.81 * r["step_length_m"]), rel=1e-9)
+    assert any(s != "scratch" for s in starts.values())  # continuation was exercised
+    # each point's directory: phase files of one run, model built once per worker process
+    for pid in rows:
+        summary, phases = read_results(out / "points" / pid)
+        assert [p["name"] for p in phases] == ["cyclic_dsp", "cyclic_ssp"]
+        assert summary["sweep_point"]["worker_model_loads"] == 1
+        assert summary["sweep_point"]["worker_malloc_trim_threshold"] is None  # not Dask's 65536 (docs/sweep.md)
+        assert summary["sweep_point"]["row"]["step_energy_J"] == rows[pid]["step_energy_J"]
+    # the map of this sweep
+    code = cli.main(["plot", str(out), "--formats", "png"])
+    assert code == 0 and (out / "plots" / "map_cost_of_transport.png").stat().st_size > 5000
+    # the same command again, with --retry: only the point recorded as not converged (here: marked so by
+    # hand) is solved again; the others are skipped
+    marked = dict(rows)
+    pid = sorted(rows)[0]
+    marked[pid] = dict(rows[pid], status="not converged", converged=False)
+    (out / "sweep.csv").write_text(format_csv(marked.values()))
+    again = run("sweep", "--config", short_config, "--speed", "0.7,0.75", "--step-length", "0.48,0.5",
+                "--workers", "1", "--retry", "--quiet", "--out", out)
+    assert again.returncode == 0 and "1 solved in this run" in again.stdout, again.stderr
+    assert "3 already done" in again.stdout
+    after = {r["id"]: r for r in read_csv(out / "sweep.csv")}
+    assert after[pid]["status"] == "converged" and after[pid]["finished_utc"] >= rows[pid]["finished_utc"]
+    # the same solution, to the error control's accuracy: it may have started from another
+    # neighbour this time, and the refined mesh differs with the start (defects <= 1e-3;
+    # measured 9e-5 relative in the step energy)
+    assert after[pid]["step_energy_J"] == pytest.approx(rows[pid]["step_energy_J"], rel=1e-3)
+    assert all(after[q] == rows[q] for q in rows if q != pid)
+
+
+def test_killed_sweep_resumes_without_recomputing(tmp_path, short_config):
+    """SIGKILL after the first point; the re-run solves only the point that was in flight,
+    from its neighbour's continuation file, and records the infeasible points."""
+    out = tmp_path / "map"
+    args = ["sweep", "--config", short_config, "--speed", "0.7,0.8", "--step-length", "0.5,0.56",
+            "--workers", "1", "--out", out, "--quiet"]
+    proc = subprocess.Popen(CLI + [str(a) for a in args], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        wait_for(lambda: len(solved_rows(out / "sweep.csv")) >= 1, 120, "the first point's row")
+        procs = descendants(proc.pid)
+        proc.kill()
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    wait_for(lambda: not still_running(procs), 10, "the local cluster's processes to end after the kill")
+    rows = {r["id"]: r for r in read_csv(out / "sweep.csv")}
+    first = [r for r in rows.values() if r["status"] != "infeasible"]
+    assert len(first) == 1 and first[0]["status"] == "converged"
+    infeasible = [r for r in rows.values() if r["status"] == "infeasible"]
+    assert len(infeasible) == 2 and all("unreachable" in r["message"] for r in infeasible)
+    point_dir = out / "points" / first[0]["id"]
+    stamps = {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in point_dir.iterdir()}
+    res = run(*args)
+    assert res.returncode == 0, res.stderr
+    assert "1 solved in this run" in res.stdout and "3 already done" in res.stdout
+    after = {r["id"]: r for r in read_csv(out / "sweep.csv")}
+    assert after[first[0]["id"]] == first[0]  # the same row: same solve time, worker, finish time
+    assert {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in point_dir.iterdir()} == stamps
+    second = [r for pid, r in after.items() if pid not in rows]
+    assert len(second) == 1 and second[0]["status"] == "converged"
+    assert second[0]["dsp_neighbour"] == second[0]["ssp_neighbour"] == first[0]["id"]  # from the file of run 1
+    assert not [p for p in out.rglob("*") if p.name.endswith(".tmp") or ".staging-" in p.name]
+    manifest = json.loads((out / "sweep.json").read_text())
+    assert [r.get("state") for r in manifest["runs"]] == [None, "finished"]  # the killed run never ended
+
+
+def test_ctrl_c_stops_sweep_and_local_workers(tmp_path, short_config):
+    out = tmp_path / "map"
+    proc = subprocess.Popen(CLI + ["sweep", "--config", str(short_config), "--speed", "0.7,0.8",
+                                   "--step-length", "0.5", "--workers", "2", "--out", str(out)],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        # both workers up (a nanny's worker process each) and the points handed out
+        wait_for(lambda: len(descendants(proc.pid)) >= 3 and (out / "sweep.json").exists(), 60, "the workers")
+        time.sleep(1.0)
+        procs = descendants(proc.pid)
+        t0 = time.monotonic()
+        os.killpg(proc.pid, signal.SIGINT)  # what a terminal does on Ctrl-C
+        _, err = proc.communicate(timeout=30)
+        took = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err, err
+    assert took < 5.0, took
+    wait_for(lambda: not still_running(procs), 5, "the worker processes to end")
+    assert read_csv(out / "sweep.csv") == []  # nothing finished, nothing half-written
+    assert not (tmp_path / ".map.lock").exists()
+    manifest = json.loads((out / "sweep.json").read_text())
+    assert manifest["runs"][-1]["state"] == "interrupted"
+
+
+def test_external_scheduler(tmp_path, short_config):
+    sched_file = tmp_path / "scheduler.json"
+    started = []
+    scheduler = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+                                  "--port", "0", "--no-dashboard", "--scheduler-file", str(sched_file)],
+                                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    started.append(scheduler)
+    try:
+        wait_for(lambda: sched_file.exists() and sched_file.stat().st_size > 0, 60, "the scheduler file")
+        address = json.loads(sched_file.read_text())["address"]
+        assert address.startswith("tcp://127.0.0.1:")
+        # the worker set up as docs/sweep.md advises: one thread, an allocator that keeps its memory
+        env = dict(os.environ, MALLOC_TRIM_THRESHOLD_="134217728")
+        worker = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
+                                   "--nworkers", "1", "--no-dashboard", "--name", "external-1"],
+                                  stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                  env=env)
+        started.append(worker)
+        out = tmp_path / "map"
+        res = run("sweep", "--config", short_config, "--scheduler", address, "--speed", "0.75",
+                  "--step-length", "0.48,0.5", "--out", out)
+        assert res.returncode == 0, res.stderr
+        rows = read_csv(out / "sweep.csv")
+        assert [r["status"] for r in rows] == ["converged", "converged"]
+        worker_procs = [(worker.pid, start_time(worker.pid))] + descendants(worker.pid)
+        worker_addresses = {r["worker"] for r in rows}
+        assert len(worker_addresses) == 1 and worker_addresses.pop().startswith("tcp://127.0.0.1:")
+        assert rows[1]["ssp_neighbour"] == rows[0]["id"] or rows[0]["ssp_neighbour"] == rows[1]["id"]
+        # the cluster is not ours: the sweep leaves it running
+        assert scheduler.poll() is None and worker.poll() is None and len(still_running(worker_procs)) >= 2
+        manifest = json.loads((out / "sweep.json").read_text())
+        assert manifest["runs"][-1]["cluster"] == address
+        summary, _ = read_results(out / "points" / rows[0]["id"])
+        assert summary["sweep_point"]["worker_model_loads"] == 1
+        assert summary["sweep_point"]["worker_malloc_trim_threshold"] == "134217728"  # not Dask's 65536
+    finally:
+        for p in reversed(started):  # worker first, then the scheduler, by their pids
+            below = descendants(p.pid)
+            os.kill(p.pid, signal.SIGTERM)
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+            wait_for(lambda: not still_running(below), 10, f"the processes below pid {p.pid}")
+    assert all(p.poll() is not None for p in started)
