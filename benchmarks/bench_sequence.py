@@ -38,7 +38,7 @@ def phase_figures(p):
         "mesh_nodes": p["mesh_nodes"],
         "stages": [{k2: st[k2] for k2 in ("label", "r_S", "r_h", "kappa", "niter", "seconds")}
                    for st in p["stages"]],
-        **{f"node_evaluations" if k == "nodes" else k: work[k] for k in WORK_KEYS},
+        **{"node_evaluations" if k == "nodes" else k: work[k] for k in WORK_KEYS},
     }
 
 

@@ -101,7 +101,8 @@ def neighbour_study(bip, cfg, rows, n_pairs):
             case["phases"][spec.name] = {
                 "scratch": {"converged": a.success, "seconds": ta},
                 "final_level_directly": {"converged": b.success, "seconds": tb,
-                                         "from_neighbour": all(s.label == "neighbour" for s in b.stages)},
+                                         "from_neighbour": bool(b.stages) and b.stages[0].label == "neighbour"
+                                         and b.stages[0].success},
                 "sweep_continuation": {"converged": c.result.success, "seconds": c.seconds, "start": c.start,
                                        "newton_iterations": c.newton_iterations},
             }

@@ -149,6 +149,11 @@ def test_auto_transitions_follow_the_gait(tmp_path):
     with pytest.raises(ConfigError) as err:
         load_config(overrides={"gait": {"speed_m_s": "auto"}})
     assert err.value.key == "gait.speed_m_s"
+    # the decelerated toe-off's hip: a number by default, "auto" by choice (docs/gait.md):
+    # heel_touch.hip_x_m + (V + V_decel) / 2 * k L / V - L
+    dec = load_config(overrides={"decel_toe_off": {"hip_x_m": "auto"}})
+    assert load_config().decel_toe_off.hip_x_m == -0.368 and "decel_toe_off.hip_x_m" in dec.auto
+    assert dec.decel_toe_off.hip_x_m == pytest.approx(0.015 + 0.5 * (0.75 + 0.65) * 0.125 / 0.75 - 0.5, abs=1e-15)
     with pytest.raises(ConfigError) as err:
         load_config(overrides={"toe_off": {"hip_x_m": "fast"}})
     assert err.value.key == "toe_off.hip_x_m" and "auto" in str(err.value)

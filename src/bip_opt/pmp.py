@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .control import PointwiseQP, kkt_on_active_set, solve_qp_batch
-from .planar import PlanarChain, rot90
+from .planar import PlanarChain
 
 INF = np.inf
 RHO_L1 = 1e6  # exact-penalty weight of the elastic reaction rows (per N)
@@ -601,7 +601,6 @@ class Piece:
     def _reaction_vjp(self, st, u, pdot_q, rho, mu_c=None):
         """(dr/dq)^T rho and (dr/dp)^T rho at fixed u (the chain rule through qddot), plus
         the same for the closure accelerations with mu_c when they are rows."""
-        n = self.n
         v, Minv, N, Mo, v_q = st["v"], st["Minv"], st["N"], st["Mo"], st["v_q"]
         a = st["a0"] + np.einsum("kiu,ku->ki", st["Au"], u)
         m = self.chain.mass
@@ -673,7 +672,6 @@ class Piece:
         """
         Y = np.asarray(Y, dtype=float)
         t = np.asarray(t, dtype=float)
-        K = Y.shape[0]
         st = self._state(Y)
         g, G, lo, hi = self._qp_data(st, Y, params)
         t0 = time.perf_counter()

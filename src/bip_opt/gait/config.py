@@ -48,7 +48,7 @@ def _merge(base: dict, over: dict, prefix: str = "") -> dict:
         if key not in base:
             raise ConfigError(name, val, f"unknown key; known keys here: {', '.join(sorted(base))}")
         ref = base[key]
-        if ref == AUTO:
+        if ref == AUTO or name in AUTO_BY_CHOICE:
             if not (val == AUTO or (isinstance(val, (int, float)) and not isinstance(val, bool))):
                 raise ConfigError(name, val, f'must be a number or "{AUTO}" (follow the gait)')
             out[key] = float(val) if val != AUTO else val
@@ -84,6 +84,8 @@ def _positive(cfg, section, key):
 
 
 AUTO = "auto"
+#: keys whose default is a number that also accept "auto" (docs/gait.md)
+AUTO_BY_CHOICE = frozenset({"decel_toe_off.hip_x_m"})
 
 
 def _resolve_auto(cfg: dict) -> dict:

@@ -68,10 +68,12 @@ def _two_link(base, target, l1, l2, sign, where: str, key: str, value=None, hint
     d = np.asarray(target) - np.asarray(base)
     D = float(np.linalg.norm(d))
     if D > l1 + l2 - 1e-9:
+        why = (f"too far by {D - (l1 + l2):.2e} m" if D > l1 + l2
+               else "the knee would be straight, a singular posture")
         raise ConfigError(
             key, value,
             f"{where}: unreachable posture, the hip is {D:.4f} m from the ankle but the leg "
-            f"reaches {l1 + l2:.3f} m (too far by {D - (l1 + l2):.4f} m){hint}",
+            f"reaches {l1 + l2:.3f} m ({why}){hint}",
         )
     if D < abs(l1 - l2) + 1e-9:
         raise ConfigError(key, value, f"{where}: the hip is only {D:.4f} m from the ankle")
