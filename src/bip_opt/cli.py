@@ -168,7 +168,7 @@ def _finish(args, summary, printed) -> int:
     for ph in summary["phases"]:
         status = "converged" if ph["converged"] else "NOT CONVERGED"
         close = ph["max_closure_residual_m"]
-        extra = f", closure {1e3 * close:.4f} mm ({ph.get('closure_treatment')})" if close is not None else ""
+        extra = f", closure {1e3 * close:.2g} mm ({ph.get('closure_treatment')})" if close is not None else ""
         if ph.get("closure_fallback"):
             extra += " after the exact closure failed"
         print(f"{ph['name']}: {status}, J = {ph['cost']:.1f}, E = {ph['energy_J']:.1f} J{extra}")
