@@ -25,7 +25,7 @@ from pathlib import Path
 from bip_opt.gait.config import load_config
 from bip_opt.gait.phase import solve_phase
 from bip_opt.gait.sweep import (
-    SweepGrid, build_point, parse_axis, run_sweep, solve_from_neighbour, user_settings,
+    SweepGrid, build_point, parse_axis, run_sweep, solve_from_neighbour, started_from_neighbour, user_settings,
 )  # fmt: skip
 from bip_opt.model import BipModel
 
@@ -101,8 +101,7 @@ def neighbour_study(bip, cfg, rows, n_pairs):
             case["phases"][spec.name] = {
                 "scratch": {"converged": a.success, "seconds": ta},
                 "final_level_directly": {"converged": b.success, "seconds": tb,
-                                         "from_neighbour": bool(b.stages) and b.stages[0].label == "neighbour"
-                                         and b.stages[0].success},
+                                         "from_neighbour": started_from_neighbour(b)},
                 "sweep_continuation": {"converged": c.result.success, "seconds": c.seconds, "start": c.start,
                                        "newton_iterations": c.newton_iterations},
             }

@@ -1,8 +1,10 @@
 """Shared helpers of the tests."""
 
 import os
+import time
 
 import numpy as np
+import pytest
 
 from bip_opt.constraints import Closure
 from bip_opt.dynamics import HamiltonianDynamics
@@ -57,3 +59,17 @@ def descendants(pid: int) -> list[tuple[int, str]]:
             out.append((c, start))
             out += descendants(c)
     return out
+
+
+def wait_for(predicate, timeout: float, what: str, proc=None):
+    """The first true value of ``predicate()``, polled every 0.05 s for ``timeout`` s; the
+    test fails on the timeout, or as soon as ``proc`` (a Popen) has ended."""
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        value = predicate()
+        if value:
+            return value
+        if proc is not None and proc.poll() is not None:
+            pytest.fail(f"the command ended before {what}: {proc.communicate()[1][-2000:]}")
+        time.sleep(0.05)
+    pytest.fail(f"timed out after {timeout} s waiting for {what}")

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from fake_results import make_fake_results
-from helpers import children, still_running
+from helpers import children, still_running, wait_for
 
 CLI = [sys.executable, "-m", "bip_opt.cli"]
 EXIT_TIME_S = 2.0  # the bound: a command stops within 2 s of SIGINT or SIGTERM
@@ -55,18 +55,6 @@ def snapshot(root: Path) -> dict:
         st = p.lstat()
         snap[str(p.relative_to(root))] = (st.st_mode, p.read_bytes() if p.is_file() else None)
     return snap
-
-
-def wait_for(predicate, timeout: float, what: str, proc=None):
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        value = predicate()
-        if value:
-            return value
-        if proc is not None and proc.poll() is not None:
-            pytest.fail(f"the command ended before {what}: {proc.communicate()[1][-2000:]}")
-        time.sleep(0.05)
-    pytest.fail(f"timed out waiting for {what}")
 
 
 @contextlib.contextmanager

@@ -34,7 +34,7 @@ from bip_opt.gait.sweep import (
     parse_axis, read_csv, solve_from_neighbour, user_settings,
 )  # fmt: skip
 from bip_opt.io import read_results
-from helpers import descendants, start_time, still_running
+from helpers import descendants, start_time, still_running, wait_for
 
 CLI = [sys.executable, "-m", "bip_opt.cli"]
 SHORT = "[solver]\nnodes = 21\n"  # a short mesh: each point solves in a few seconds
@@ -64,15 +64,6 @@ def in_process(capsys, *args):
     code = cli.main([str(a) for a in args])
     out = capsys.readouterr()
     return code, out.out, out.err
-
-
-def wait_for(cond, seconds, what):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < seconds:
-        if cond():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {seconds} s waiting for {what}")
 
 
 def solved_rows(path):

@@ -365,6 +365,13 @@ class PhaseSolve:
     seconds: float
 
 
+def started_from_neighbour(res: PhaseResult) -> bool:
+    """Whether ``solve_phase(initial=...)`` converged from the neighbour's solution (its
+    first stage, "neighbour", converged; the error control's stages follow it) rather
+    than falling back to the direct stage."""
+    return bool(res.stages) and res.stages[0].label == "neighbour" and res.stages[0].success
+
+
 def solve_from_neighbour(bip, cfg: GaitConfig, spec, seed: PhaseResult | None, chain=None) -> PhaseSolve:
     """Solve a phase, from the solved phase ``seed`` of a neighbouring gait if given.
 
@@ -393,7 +400,7 @@ def solve_from_neighbour(bip, cfg: GaitConfig, spec, seed: PhaseResult | None, c
     for c in continuation_configs(cfg, spec.kind):
         res = solve_phase(bip, c, spec, chain=chain, initial=res)
         stages += res.stages
-        if not (res.stages and res.stages[0].label == "neighbour" and res.stages[0].success):
+        if not started_from_neighbour(res):
             start = "fallback"
         if not res.success:
             break
