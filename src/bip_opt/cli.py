@@ -142,8 +142,25 @@ def _solve(args, build_specs) -> int:
             view_results(stage, static_html=stage / html.relative_to(out) if inside else html)
             printed.append(args.html)
 
+    solve = None
+    if args.optimize_transitions:
+        from .gait import optimize
+
+        which = optimize.optimized_walk if build_specs.__name__ == "walk_specs" else optimize.optimized_step
+        progress = _progress(args)
+
+        def solve():
+            return which(bip, cfg, progress, workers=args.jobs)
+
     summary = run(specs, bip, cfg, args.out, progress=_progress(args), workers=args.jobs,
-                  before_commit=before_commit)
+                  before_commit=before_commit, solve=solve)
+    for name, block in summary.get("transition_optimization", {}).items():
+        state = "converged" if block["success"] else "NOT CONVERGED"
+        print(f"optimized transitions ({name}): {state}, J* {block['initial_total_cost']:.1f} -> "
+              f"{block['total_cost']:.1f} in {block['iterations']} iterations, {block['evaluations']} evaluations, "
+              f"max |dJ*/dz| / J* = {block['max_scaled_projected_gradient']:.1e} (gtol {block['gtol']:g})")
+    if summary.get("transition_optimization"):
+        printed.append(str(Path(args.out) / "optimized_gait.toml"))
     if summary.get("steady_power_W") is not None:
         print(f"steady walking power {summary['steady_power_W']:.0f} W (cyclic step)")
     return _finish(args, summary, printed)
@@ -178,7 +195,12 @@ def _finish(args, summary, printed) -> int:
         print(p)
     if not summary["success"]:
         bad = [p for p in summary["phases"] if not p["converged"]]
-        print(f"bip-opt: solver did not converge: {bad[0]['name']}: {bad[0]['message']}", file=sys.stderr)
+        if bad:
+            print(f"bip-opt: solver did not converge: {bad[0]['name']}: {bad[0]['message']}", file=sys.stderr)
+        for name, block in summary.get("transition_optimization", {}).items():
+            if not block["success"]:
+                print(f"bip-opt: the transition optimization ({name}) did not converge: {block['message']}",
+                      file=sys.stderr)
         return EXIT_NOT_CONVERGED
     return EXIT_OK
 
@@ -261,6 +283,9 @@ def _solve_options(p: argparse.ArgumentParser, default_out: str) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
                    help="phases solved in parallel processes (default: min(2, cores))")
+    p.add_argument("--optimize-transitions", action="store_true",
+                   help="make the transition states outputs: minimize the total criterion over the values with a "
+                   "range in the <table>_bounds tables (docs/ocp.md); writes DIR/optimized_gait.toml")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -176,7 +176,41 @@ def validate(cfg: dict) -> dict:
     _positive(cfg, "solver", "tol")
     for section in ("start", "stop"):
         _positive(cfg, section, "duration_s")
+    _validate_bounds(cfg)
     return cfg
+
+
+#: the tables of bounds of --optimize-transitions and the transition each one bounds
+BOUND_TABLES = {f"{name}_bounds": name for name in ("toe_off", "heel_touch", "start", "decel_toe_off", "stop")}
+#: angles that must stay in [0, 90) degrees wherever they move (transitions._angle_param)
+_ANGLE_KEYS = ("rear_heel_lift_deg", "front_toe_up_deg")
+
+
+def _validate_bounds(cfg: dict) -> None:
+    """[low, high] pairs, low <= high, the lift and toe-up angles within [0, 90); the
+    [optimize] numbers in range."""
+    for table in BOUND_TABLES:
+        for key, v in cfg[table].items():
+            name = f"{table}.{key}"
+            if len(v) != 2:
+                raise ConfigError(name, v, "must be [low, high], two numbers")
+            lo, hi = float(v[0]), float(v[1])
+            if lo > hi:
+                raise ConfigError(name, v, f"low = {lo:g} must not exceed high = {hi:g}")
+            if key in _ANGLE_KEYS and not (0.0 <= lo and hi < 90.0):
+                raise ConfigError(name, v, "must lie in [0, 90) degrees")
+    o = cfg["optimize"]
+    if o["closure"] not in ("exact", "penalty"):
+        raise ConfigError("optimize.closure", o["closure"], 'must be "exact" or "penalty"')
+    for key in ("gtol", "max_step", "perturbation_size"):
+        _positive(cfg, "optimize", key)
+    if not o["max_step"] <= 1.0:
+        raise ConfigError("optimize.max_step", o["max_step"], "must lie in (0, 1] (a fraction of each range)")
+    if not o["perturbation_size"] <= 0.5:
+        raise ConfigError("optimize.perturbation_size", o["perturbation_size"], "must lie in (0, 0.5]")
+    for key, low in (("max_iterations", 1), ("perturbations", 0), ("seed", 0)):
+        if o[key] < low:
+            raise ConfigError(f"optimize.{key}", o[key], f"must be an integer >= {low}")
 
 
 def _read_toml(path: Path) -> dict:
@@ -306,6 +340,34 @@ class Solver:
     max_nodes: int
 
 
+def _bounds_class(name: str, keys: tuple, doc: str):
+    """A frozen table of [low, high] pairs, one per free value (--optimize-transitions)."""
+    return dataclasses.make_dataclass(name, [(k, tuple) for k in keys], frozen=True, namespace={"__doc__": doc})
+
+
+_HIP_AND_TRUNK = tuple(f.name for f in dataclasses.fields(_HipAndTrunk))
+ToeOffBounds = _bounds_class("ToeOffBounds", _HIP_AND_TRUNK + ("rear_heel_lift_deg", "rear_foot_rate_rad_s"),
+                             "[low, high] of each free value of a toe-off.")
+HeelTouchBounds = _bounds_class("HeelTouchBounds", _HIP_AND_TRUNK + ("front_toe_up_deg",),
+                                "[low, high] of each free value of the heel-touch (the foot's rate stays 0: "
+                                "impactless).")
+StandingBounds = _bounds_class("StandingBounds", ("hip_x_m", "hip_y_m", "trunk_angle_deg"),
+                               "[low, high] of each free value of a standing posture (its duration stays fixed).")
+
+
+@dataclass(frozen=True)
+class Optimize:
+    """Settings of --optimize-transitions (docs/ocp.md)."""
+
+    max_iterations: int
+    gtol: float
+    max_step: float
+    perturbations: int
+    perturbation_size: float
+    seed: int
+    closure: str
+
+
 @dataclass(frozen=True)
 class GaitConfig:
     """The whole configuration, one frozen dataclass per TOML table (units in the names)."""
@@ -320,6 +382,12 @@ class GaitConfig:
     clearance: Clearance
     weights: Weights
     solver: Solver
+    toe_off_bounds: ToeOffBounds
+    heel_touch_bounds: HeelTouchBounds
+    start_bounds: StandingBounds
+    decel_toe_off_bounds: ToeOffBounds
+    stop_bounds: StandingBounds
+    optimize: Optimize
     #: "table.key" of the values given as "auto" (resolved to numbers, docs/gait.md)
     auto: frozenset = frozenset()
 
@@ -355,7 +423,24 @@ class GaitConfig:
 
 _TABLES = {"gait": Gait, "toe_off": ToeOff, "heel_touch": HeelTouch, "start": Standing,
            "decel_toe_off": ToeOff, "stop": Standing, "limits": Limits, "clearance": Clearance,
-           "weights": Weights, "solver": Solver}
+           "weights": Weights, "solver": Solver, "toe_off_bounds": ToeOffBounds,
+           "heel_touch_bounds": HeelTouchBounds, "start_bounds": StandingBounds,
+           "decel_toe_off_bounds": ToeOffBounds, "stop_bounds": StandingBounds, "optimize": Optimize}
+
+
+def with_values(cfg: GaitConfig, values: dict) -> GaitConfig:
+    """The configuration with ``values`` ({"table.key": number}) set, no longer "auto";
+    the other "auto" values resolved again (one may follow a value set here, as
+    decel_toe_off.hip_x_m follows heel_touch.hip_x_m), everything validated again."""
+    d = cfg.to_dict()
+    for name, v in values.items():
+        table, key = name.split(".")
+        d[table][key] = float(v)
+    for name in cfg.auto - set(values):
+        table, key = name.split(".")
+        d[table][key] = AUTO
+    resolved, auto = _resolve_auto(d)
+    return GaitConfig.from_dict(validate(resolved), auto)
 
 
 def to_toml(cfg: GaitConfig, header: str = "") -> str:

@@ -47,6 +47,8 @@ CLOSURE_TOL_M = 1e-5  # the exact closure is held to 0.01 mm along the whole dou
 MIN_DEFECT_TOL = 1e-7
 SCHEMES = {"hermite-simpson": HermiteSimpson, "trapezoid": Trapezoid}
 MAX_INSERTED_STAGES = 8
+#: with ``fail_fast`` (trial points of the outer optimization): fewer smaller steps
+FAIL_FAST_INSERTED_STAGES = 2
 #: tracking weights: 1 / (0.01 rad)^2 on angles, 1 / (1 N m s)^2 on momenta
 TRACK_ANGLE_UNIT = 0.01
 TRACK_MOMENTUM_UNIT = 1.0
@@ -156,6 +158,8 @@ class PhaseResult:
     closure: str | None = None
     #: why the exact closure was given up (None when it was not)
     closure_fallback: str | None = None
+    #: multipliers of the junctions (the landing conditions), for a warm start
+    junction_params: np.ndarray | None = None
 
     @property
     def r_S(self) -> float:
@@ -240,7 +244,8 @@ def intermediate_stage(prev: StageParams | None, failed: StageParams) -> StagePa
 
 
 def solve_phase(bip: BipModel, cfg, spec: PhaseSpec, progress=None, chain=None,
-                blas_threads: int | None = 1, initial: PhaseResult | None = None) -> PhaseResult:
+                blas_threads: int | None = 1, initial: PhaseResult | None = None,
+                error_control: bool = True, fail_fast: bool = False) -> PhaseResult:
     """Solve one phase by the homotopy plan of the module docstring.
 
     Parameters
@@ -262,14 +267,26 @@ def solve_phase(bip: BipModel, cfg, spec: PhaseSpec, progress=None, chain=None,
         gait parameters): its solution, mapped onto this phase in normalized time,
         starts the final stage directly (no direct stage, no homotopy).  If that does
         not converge, the phase is solved from the direct stage as usual.
+    error_control : bool
+        False: the solution of the discrete equations on the initial mesh
+        (``solver.nodes`` per piece), without refinement, replay or closure checks
+        between the nodes (``accuracy`` None; ``success`` says only that the plan
+        converged there).  The mesh then depends on the phase's times alone, so J* is
+        a smooth function of the end states: what a finite difference of J* and the
+        outer optimization of :mod:`bip_opt.gait.optimize` need.
+    fail_fast : bool
+        Give up sooner: at most FAIL_FAST_INSERTED_STAGES smaller continuation steps, no
+        fallback to the penalty (the outer optimization's trial points: a failure there
+        shortens the step, and the closure treatment stays that of the start).
     """
     if blas_threads is None:
-        return _solve_with_fallback(bip, cfg, spec, progress, chain, initial)
+        return _solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control, fail_fast)
     with threadpool_limits(limits=blas_threads):
-        return _solve_with_fallback(bip, cfg, spec, progress, chain, initial)
+        return _solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control, fail_fast)
 
 
-def _solve_with_fallback(bip, cfg, spec, progress, chain, initial) -> PhaseResult:
+def _solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control=True,
+                         fail_fast=False) -> PhaseResult:
     """The phase with the configured closure; a double support whose exact closure fails
     is solved again with the paper's penalty (``closure_fallback`` says why).
 
@@ -278,16 +295,18 @@ def _solve_with_fallback(bip, cfg, spec, progress, chain, initial) -> PhaseResul
     while its penalty version converges.  The fallback's result is the penalized
     problem's, with its closure residual reported (mm, not 0.01 mm).
     """
-    res = _solve_phase(bip, cfg, spec, progress, chain, initial)
+    res = _solve_phase(bip, cfg, spec, progress, chain, initial, error_control,
+                       adapt=FAIL_FAST_INSERTED_STAGES if fail_fast else MAX_INSERTED_STAGES)
     if spec.kind != "dsp":
         return res
     res.closure = cfg.solver.closure
-    if res.success or cfg.solver.closure != "exact":
+    if res.success or cfg.solver.closure != "exact" or fail_fast:
         return res
     say = progress or (lambda msg: None)
     say(f"{spec.name}: the exact closure failed ({res.message[:120]}); solving with the paper's penalty")
     pen = replace(cfg, solver=replace(cfg.solver, closure="penalty"))
-    again = _solve_phase(bip, pen, spec, progress, chain, initial if initial and initial.closure == "penalty" else None)
+    again = _solve_phase(bip, pen, spec, progress, chain, initial if initial and initial.closure == "penalty" else None,
+                         error_control)
     again.closure, again.closure_fallback = "penalty", res.message
     again.seconds += res.seconds
     return again
@@ -306,10 +325,12 @@ class _PlanOutcome:
     p: np.ndarray | None = None  # the junctions' parameters
 
 
-def _run_plan(problem: PhaseProblem, todo: list, t, Y, solver, name: str, say, adapt: bool = True) -> _PlanOutcome:
-    """Solve the stages of ``todo`` in turn from (t, Y), inserting smaller steps on failure."""
+def _run_plan(problem: PhaseProblem, todo: list, t, Y, solver, name: str, say, adapt: int = MAX_INSERTED_STAGES,
+              p0=None) -> _PlanOutcome:
+    """Solve the stages of ``todo`` in turn from (t, Y) (junction parameters ``p0``),
+    inserting at most ``adapt`` smaller steps on failure."""
     todo = list(todo)
-    out = _PlanOutcome([], True, False, "converged", t, Y, None, None)
+    out = _PlanOutcome([], True, False, "converged", t, Y, None, None, p=p0)
     scheme = SCHEMES[solver.scheme]
     inserted = 0
     while todo:
@@ -329,7 +350,7 @@ def _run_plan(problem: PhaseProblem, todo: list, t, Y, solver, name: str, say, a
             f"kappa={params.kappa:<7g} {'ok' if res.success else 'FAILED'} in {res.niter} Newton steps, "
             f"defect {res.max_residual:.1e}{extra}, {res.seconds:.1f} s")
         if not res.success:
-            between = intermediate_stage(out.params, params) if adapt and inserted < MAX_INSERTED_STAGES else None
+            between = intermediate_stage(out.params, params) if inserted < adapt else None
             if between is not None:
                 inserted += 1
                 say(f"{name}: smaller continuation step: kappa={between.kappa:g}, r_h={between.r_h:g}")
@@ -364,30 +385,68 @@ def neighbour_guess(initial: PhaseResult, breaks) -> tuple:
     return np.concatenate(parts_t), np.concatenate(parts_y).T
 
 
-def _solve_phase(bip, cfg, spec, progress, chain, initial=None) -> PhaseResult:
+def resolve_phase(bip, cfg, spec: PhaseSpec, initial: PhaseResult, progress=None, chain=None,
+                  error_control: bool = True, label: str = "warm") -> PhaseResult:
+    """Solve a phase from a solved phase of the same kind (another end state or gait):
+    its nodes mapped onto this phase in normalized time, its junction multipliers, then
+    the final stage only (no direct stage, no homotopy) and, with ``error_control``,
+    the error control of :func:`solve_phase`.
+
+    Without ``error_control`` the solution is that of the discrete collocation
+    equations on ``initial``'s mesh (``accuracy`` None).
+
+    There is no fallback: a failed solve is returned with ``success`` False (its
+    ``y`` is ``initial``'s guess).  The caller decides (a smaller step, or
+    :func:`solve_phase`).
+    """
+    t_start = time.perf_counter()
+    say = progress or (lambda msg: None)
+    solver = cfg.solver
+    if initial.spec.kind != spec.kind:
+        raise ValueError(f"initial guess of a {initial.spec.kind} phase for a {spec.kind} phase")
+    pieces, breaks = make_pieces(bip, cfg, spec, chain)
+    x0 = spec.start.phase_x(_dynamics(bip, spec.kind))
+    x1 = spec.end.phase_x(_dynamics(bip, spec.kind))
+    final = homotopy_plan(spec.kind, cfg.solver, None)[-1]
+    t0, Y0 = neighbour_guess(initial, breaks)
+    problem = PhaseProblem(pieces, breaks, x0, x1, final, landing=_landing(cfg, spec))
+    p0 = initial.junction_params
+    if p0 is not None and np.size(p0) != sum(problem.junction_params):
+        p0 = None  # another closure treatment: other junction conditions
+    todo = [replace(final, label=label)]
+    out = _run_plan(problem, todo, t0, Y0, solver, spec.name, say, adapt=0, p0=p0)
+    acc = None
+    ok, msg = out.success, out.message
+    if ok and error_control:
+        ok, msg, acc = _accuracy(bip, problem, out, solver, spec.name, say)
+    elif ok:
+        msg = "converged on the fixed mesh (no error control)"
+    t_abs, Yn, idx = _unstack(spec, breaks, out.t, out.Y)
+    res = PhaseResult(spec, ok, out.paper_ok and ok, msg, out.stages, t_abs, Yn, idx, pieces, breaks,
+                      out.params if out.params is not None else final, np.nan, np.nan, 0.0,
+                      time.perf_counter() - t_start, acc, junction_params=out.p)
+    if spec.kind == "dsp":
+        res.closure = cfg.solver.closure
+    return res
+
+
+def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=True,
+                 adapt: int = MAX_INSERTED_STAGES) -> PhaseResult:
     t_start = time.perf_counter()
     say = progress or (lambda msg: None)
     solver = cfg.solver
     paper = solver.paper_level
+    if initial is not None:
+        say(f"{spec.name}: from the solution of a neighbouring gait")
+        res = resolve_phase(bip, cfg, spec, initial, progress, chain, error_control, label="neighbour")
+        if res.success:
+            res.message = "converged (from a neighbouring gait)"
+            return res
+        say(f"{spec.name}: the neighbour's solution did not converge; solving from the direct stage")
     pieces, breaks = make_pieces(bip, cfg, spec, chain)
     x0 = spec.start.phase_x(_dynamics(bip, spec.kind))
     x1 = spec.end.phase_x(_dynamics(bip, spec.kind))
     nq = pieces[0].n
-    if initial is not None:
-        if initial.spec.kind != spec.kind:
-            raise ValueError(f"initial guess of a {initial.spec.kind} phase for a {spec.kind} phase")
-        final = homotopy_plan(spec.kind, solver, None)[-1]
-        t0, Y0 = neighbour_guess(initial, breaks)
-        problem = PhaseProblem(pieces, breaks, x0, x1, final, landing=_landing(cfg, spec))
-        say(f"{spec.name}: from the solution of a neighbouring gait")
-        out = _run_plan(problem, [replace(final, label="neighbour")], t0, Y0, solver, spec.name, say, adapt=False)
-        if out.success:
-            ok, msg, acc = _accuracy(bip, problem, out, solver, spec.name, say)
-            t_abs, Yn, idx = _unstack(spec, breaks, out.t, out.Y)
-            return PhaseResult(spec, ok, out.paper_ok, "converged (from a neighbouring gait)" if ok else msg,
-                               out.stages, t_abs, Yn, idx, pieces, breaks, out.params, np.nan, np.nan, 0.0,
-                               time.perf_counter() - t_start, acc)
-        say(f"{spec.name}: the neighbour's solution did not converge; solving from the direct stage")
     t, switch = phase_mesh(breaks, solver.nodes)
     say(f"{spec.name}: direct warm start")
     ws = warm_start(bip, pieces, breaks, t, spec.start, spec.end, paper, heel_x=spec.heel_x)
@@ -402,7 +461,7 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None) -> PhaseResult:
                                              np.full(nq, TRACK_MOMENTUM_UNIT**-2)]))
     todo = homotopy_plan(spec.kind, solver, tracking)
     problem = PhaseProblem(pieces, breaks, x0, x1, todo[0], landing=_landing(cfg, spec))
-    out = _run_plan(problem, todo, t, Y, solver, spec.name, say)
+    out = _run_plan(problem, todo, t, Y, solver, spec.name, say, adapt)
     success, message = out.success, out.message
     acc = None
     if not success:
@@ -410,12 +469,14 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None) -> PhaseResult:
     elif not out.paper_ok:
         success = False
         message = "the plan ended below the paper's penalty level"
+    elif not error_control:
+        message = "converged on the initial mesh (no error control)"
     else:
         success, message, acc = _accuracy(bip, problem, out, solver, spec.name, say)
     params = out.params if out.params is not None else replace(todo[-1], kappa=0.0, tracking=None)
     t_abs, Yn, idx = _unstack(spec, breaks, out.t, out.Y)
     return PhaseResult(spec, success, out.paper_ok, message, out.stages, t_abs, Yn, idx, pieces, breaks, params,
-                       ws.cost, ws.objective, ws.seconds, time.perf_counter() - t_start, acc)
+                       ws.cost, ws.objective, ws.seconds, time.perf_counter() - t_start, acc, junction_params=out.p)
 
 
 def project_to_closure(pieces, breaks, t, X, iterations: int = 4):

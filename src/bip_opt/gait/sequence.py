@@ -58,14 +58,14 @@ def walk_specs(bip: BipModel, cfg: dict):
     return [start, dsp, ssp, decel, stop]
 
 
-def _solve_one(bip, cfg, spec, say, blas_threads=1):
-    """(summary entry, phase arrays) of one phase."""
-    res = solve_phase(bip, cfg, spec, progress=say, blas_threads=blas_threads)
+def _solve_one(bip, cfg, spec, say, blas_threads=1, options=None):
+    """(summary entry, phase arrays) of one phase (``options``: more keywords of solve_phase)."""
+    res = solve_phase(bip, cfg, spec, progress=say, blas_threads=blas_threads, **(options or {}))
     say(f"{spec.name}: analysing {res.t.size} nodes")
     return analyse(bip, cfg, res)
 
 
-def _worker(conn, parent_pid, bip, cfg, spec, quiet, blas_threads):
+def _worker(conn, parent_pid, bip, cfg, spec, quiet, blas_threads, options=None):
     """Body of a worker process (forked): solve one phase, send the outcome through ``conn``.
 
     The worker ignores SIGINT (the parent decides: a Ctrl-C in the terminal reaches the
@@ -86,7 +86,7 @@ def _worker(conn, parent_pid, bip, cfg, spec, quiet, blas_threads):
             print(f"[{time.perf_counter() - t0:7.1f} s] {msg}", file=sys.stderr, flush=True)
 
     try:
-        conn.send(("ok", _solve_one(bip, cfg, spec, say, blas_threads)))
+        conn.send(("ok", _solve_one(bip, cfg, spec, say, blas_threads, options)))
     except BaseException as exc:  # sent to the parent, which stops the run
         conn.send(("error", isinstance(exc, BipOptError), type(exc).__name__, str(exc), traceback.format_exc()))
     finally:
@@ -107,7 +107,7 @@ def _die_with_parent(parent_pid: int):
         os._exit(1)
 
 
-def _solve_parallel(bip, cfg, specs, workers: int, quiet: bool, blas_threads=1):
+def _solve_parallel(bip, cfg, specs, workers: int, quiet: bool, blas_threads=1, options=None):
     """Solve the phases in at most ``workers`` forked processes; results in ``specs`` order.
 
     A phase that does not converge is a result like any other.  An exception in a
@@ -129,7 +129,8 @@ def _solve_parallel(bip, cfg, specs, workers: int, quiet: bool, blas_threads=1):
             while queue and len(running) < workers:
                 i, spec = queue.pop(0)
                 recv, send = ctx.Pipe(duplex=False)
-                proc = ctx.Process(target=_worker, args=(send, os.getpid(), bip, cfg, spec, quiet, blas_threads), daemon=True,
+                proc = ctx.Process(target=_worker, args=(send, os.getpid(), bip, cfg, spec, quiet, blas_threads,
+                                                         options), daemon=True,
                                    name=f"bip-opt {spec.name}")
                 proc.start()
                 send.close()
@@ -159,8 +160,21 @@ def _solve_parallel(bip, cfg, specs, workers: int, quiet: bool, blas_threads=1):
     return results
 
 
+def solve_phases(bip: BipModel, cfg, specs, progress=None, workers: int = 1, blas_threads: int | None = 1,
+                 options: dict | None = None) -> list:
+    """(summary entry, phase arrays) of each phase, in ``workers`` processes if > 1
+    (the phases are independent two-point problems; same results either way).
+    ``options``: more keywords of :func:`bip_opt.gait.phase.solve_phase`
+    (``error_control``, ``fail_fast``)."""
+    say = progress or (lambda m: None)
+    if workers > 1 and len(specs) > 1:
+        return _solve_parallel(bip, cfg, specs, workers, quiet=progress is None, blas_threads=blas_threads,
+                               options=options)
+    return [_solve_one(bip, cfg, spec, say, blas_threads, options) for spec in specs]
+
+
 def run(specs, bip: BipModel, cfg, out_dir, progress=None, workers: int = 1, before_commit=None,
-        blas_threads: int | None = 1) -> dict:
+        blas_threads: int | None = 1, solve=None) -> dict:
     """Solve the phases, write each phase file and the summary; return the summary.
 
     The phases are independent two-point problems (their end states are fixed by the
@@ -182,18 +196,27 @@ def run(specs, bip: BipModel, cfg, out_dir, progress=None, workers: int = 1, bef
         the same all-or-nothing directory.
     blas_threads : int or None
         BLAS threads of each solving process (:func:`bip_opt.gait.phase.solve_phase`).
+    solve : callable() -> (specs, cfg, results, extra), optional
+        Replaces the solve of ``specs`` (``--optimize-transitions``): the phases it
+        solved with their configuration, and ``extra``, a dict with ``summary`` (merged
+        into summary.json) and ``files`` (name -> text, written beside it).
     """
-    say = progress or (lambda m: None)
     t_start = time.perf_counter()
     with StagedDirectory(out_dir) as stage:
-        if workers > 1 and len(specs) > 1:
-            results = _solve_parallel(bip, cfg, specs, workers, quiet=progress is None, blas_threads=blas_threads)
+        extra = {}
+        if solve is None:
+            results = solve_phases(bip, cfg, specs, progress, workers, blas_threads)
         else:
-            results = [_solve_one(bip, cfg, spec, say, blas_threads) for spec in specs]
+            specs, cfg, results, extra = solve()
         entries = [entry for entry, _ in results]
         for spec, (_, arrays) in zip(specs, results):
             write_phase_file(stage.path / f"{spec.name}.npz", spec, arrays, run_id=stage.run_id)
         summary = _summary(specs, entries, time.perf_counter() - t_start, workers, cfg, stage.run_id)
+        summary.update(extra.get("summary", {}))
+        if "success" in extra.get("summary", {}):
+            summary["success"] = bool(summary["success"] and all(e["converged"] for e in entries))
+        for name, text in extra.get("files", {}).items():
+            (stage.path / name).write_text(text)
         write_summary(stage.path / "summary.json", summary)
         if before_commit is not None:
             before_commit(stage.path, summary)

@@ -1,0 +1,546 @@
+"""Optimized transition states: the end states of the phases become outputs of the
+optimization (Sections 7.4 and 8 of the paper; docs/ocp.md, "Optimized transitions").
+
+The speed, the step length and the double-support fraction stay fixed; the values of
+the transition tables (hip position and velocity, trunk angle and rate, rear-foot lift
+and rate at toe-off, front-foot angle at heel-touch, standing postures) that have a
+range ``[low, high]`` with low < high in the ``<table>_bounds`` tables are free.
+Each phase stays the two-point problem it is in the fixed-transition solves (end states
+built by :mod:`bip_opt.gait.transitions`, the swap map of eqs (21)-(22) closing the
+cycle), so impactless heel-touch, closure and the static checks hold as they do there.
+
+The total criterion J*(pi) = sum of the phases' optimal augmented criteria is minimized
+over the free values pi by an outer quasi-Newton method with bounds.  Its gradient
+comes from the costates (../shared/notes: dJ*/dx1 = w(t1), dJ*/dx0 = -w(t0)):
+
+    dJ*/dpi = sum over phases of  w(t1)^T dx1/dpi - w(t0)^T dx0/dpi,
+
+where x0(pi), x1(pi) are the phase's end states (q, p) and their derivatives are central
+differences of the posture equations (algebraic, solved to 1e-13; no BVP is
+differentiated numerically).  Each trial point is solved from the last accepted
+solution on its mesh (:func:`bip_opt.gait.phase.resolve_phase` without error control:
+J* is then a smooth function of pi); the optimum is then solved again with the error
+control, and the optimization goes on on the refined meshes until the optimum of a mesh
+meets the error control without changing its criterion's gradient beyond ``gtol``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from ..errors import BipOptError, ConfigError
+from .config import _TABLES, BOUND_TABLES
+from .config import with_values as config_with_values
+from .phase import _dynamics
+from .sequence import solve_phases
+
+#: the free values of each transition table: the keys of its ``<table>_bounds`` table
+FREE_KEYS = {table: tuple(f.name for f in dataclasses.fields(_TABLES[bounds])) for bounds, table in BOUND_TABLES.items()}
+#: relative step of the central differences of the end states (fraction of each range)
+STATE_FD_STEP = 1e-6
+#: Armijo's sufficient-decrease factor and the halvings of a line search
+ARMIJO = 1e-4
+#: relative change of J* below which two error-controlled solves are not told apart
+#: (their meshes differ; docs/ocp.md measures it)
+NOISE = 1e-5
+#: smallest step bound (fraction of the ranges) before the search stops
+MIN_STEP = 1e-4
+
+
+@dataclass(frozen=True)
+class FreeParameter:
+    """One free transition value: ``section.key`` within [lo, hi] (units of the key)."""
+
+    section: str
+    key: str
+    lo: float
+    hi: float
+
+    @property
+    def name(self) -> str:
+        return f"{self.section}.{self.key}"
+
+    @property
+    def span(self) -> float:
+        return self.hi - self.lo
+
+
+def free_parameters(cfg, sections) -> tuple:
+    """The free values of the transition tables ``sections`` (a range with low < high)."""
+    out = []
+    for section in sections:
+        bounds = cfg.table(f"{section}_bounds")
+        for key in FREE_KEYS[section]:
+            lo, hi = getattr(bounds, key)
+            if hi > lo:
+                out.append(FreeParameter(section, key, float(lo), float(hi)))
+    if not out:
+        raise ConfigError(f"{sections[0]}_bounds", None, "no free transition value: every range has low = high")
+    return tuple(out)
+
+
+def current_values(cfg, params) -> np.ndarray:
+    """The configured values of ``params``, each checked within its range (ConfigError)."""
+    vals = np.array([getattr(cfg.table(p.section), p.key) for p in params], dtype=float)
+    for p, v in zip(params, vals):
+        if not p.lo <= v <= p.hi:
+            raise ConfigError(p.name, float(v), f"outside its range {p.section}_bounds.{p.key} = "
+                              f"[{p.lo:g}, {p.hi:g}], where --optimize-transitions starts from it")
+    return vals
+
+
+def with_values(cfg, params, values):
+    """The configuration with the free values set (:func:`bip_opt.gait.config.with_values`)."""
+    return config_with_values(cfg, {p.name: float(v) for p, v in zip(params, values)})
+
+
+@dataclass
+class Evaluation:
+    """J* and its gradient at one point of the free values."""
+
+    values: np.ndarray
+    success: bool
+    message: str
+    cost: float = np.nan
+    costs: list = field(default_factory=list)
+    grad: np.ndarray | None = None
+    #: (summary entry, phase arrays) of each phase (bip_opt.gait.report.analyse)
+    results: list = field(default_factory=list)
+    cfg: object = None
+    specs: list = field(default_factory=list)
+    seconds: float = 0.0
+
+
+class TransitionProblem:
+    """J*(pi), the sum of the optimal criteria of the phases ``build_specs(cfg(pi))``.
+
+    Parameters
+    ----------
+    bip : BipModel
+    cfg : GaitConfig
+        Everything but the free values.
+    params : tuple of FreeParameter
+    build_specs : callable(bip, cfg) -> list of PhaseSpec
+        Raises ConfigError where the transition values give no feasible posture
+        (unreachable, static balance, holding torques): such a point is infeasible.
+    """
+
+    def __init__(self, bip, cfg, params, build_specs, progress=None, workers: int = 1):
+        self.bip, self.cfg, self.params, self.build_specs = bip, cfg, tuple(params), build_specs
+        self.workers = workers
+        self.closure_treatment = None
+        #: nodes per piece of the fixed meshes (evaluations without error control)
+        self.nodes = cfg.solver.nodes
+        self.say = progress or (lambda msg: None)
+        self.lo = np.array([p.lo for p in self.params])
+        self.span = np.array([p.span for p in self.params])
+        self._dyn = {kind: _dynamics(bip, kind) for kind in ("ssp", "dsp")}
+        self.evaluations = 0
+        self.phase_solves = 0
+
+    # -- end states ------------------------------------------------------------------
+    def end_states(self, specs) -> list:
+        """(x0, x1) of each phase in its own coordinates (q, p)."""
+        return [(s.start.phase_x(self._dyn[s.kind]), s.end.phase_x(self._dyn[s.kind])) for s in specs]
+
+    def state_jacobians(self, values) -> list:
+        """(dx0/dpi, dx1/dpi), each (nx, n_free), of every phase: central differences of the
+        posture equations, one-sided where one side is not a feasible posture."""
+        cols = []
+        for i, p in enumerate(self.params):
+            h = STATE_FD_STEP * p.span
+            sides = []
+            for sign in (+1.0, -1.0):
+                v = np.array(values, dtype=float)
+                v[i] += sign * h
+                try:
+                    sides.append(self.end_states(self.build_specs(self.bip, with_values(self.cfg, self.params, v))))
+                except ConfigError:
+                    sides.append(None)
+            if sides[0] is None or sides[1] is None:
+                mid = self.end_states(self.build_specs(self.bip, with_values(self.cfg, self.params, values)))
+                a, b, div = (sides[0], mid, h) if sides[1] is None else (mid, sides[1], h)
+                if sides[0] is None and sides[1] is None:
+                    raise BipOptError(f"{p.name}: no feasible posture within {h:.1e} of {values[i]:g}")
+            else:
+                a, b, div = sides[0], sides[1], 2 * h
+            cols.append([((x0a - x0b) / div, (x1a - x1b) / div) for (x0a, x1a), (x0b, x1b) in zip(a, b)])
+        n_ph = len(cols[0])
+        return [(np.stack([c[k][0] for c in cols], axis=1), np.stack([c[k][1] for c in cols], axis=1))
+                for k in range(n_ph)]
+
+    # -- J* and its gradient ---------------------------------------------------------
+    def evaluate(self, values, error_control: bool = True, fail_fast: bool = True) -> Evaluation:
+        """Solve every phase at ``values`` (:func:`bip_opt.gait.sequence.solve_phases`, from
+        the direct stage, ``self.workers`` processes), then J* and its gradient from the
+        costates.  Infeasible transition values, a phase that does not converge, or a
+        double support whose closure treatment differs from the starting point's (the
+        exact closure's fallback to the penalty is another problem) fail the evaluation."""
+        t0 = time.perf_counter()
+        values = np.asarray(values, dtype=float)
+        self.evaluations += 1
+        try:
+            cfg = with_values(self.cfg, self.params, values)
+            specs = self.build_specs(self.bip, cfg)
+            solve_cfg = cfg if error_control else replace(cfg, solver=replace(cfg.solver, nodes=self.nodes))
+            options = {"error_control": error_control, "fail_fast": fail_fast}
+        except ConfigError as exc:
+            return Evaluation(values, False, f"infeasible transition: {exc}", seconds=time.perf_counter() - t0)
+        self.phase_solves += len(specs)
+        results = solve_phases(self.bip, solve_cfg, specs, None, self.workers, options=options)
+        entries = [e for e, _ in results]
+        for spec, e in zip(specs, entries):
+            if not e["converged"]:
+                return Evaluation(values, False, f"{spec.name}: {e['message']}", results=results, cfg=cfg,
+                                  specs=specs, seconds=time.perf_counter() - t0)
+        treatment = [e.get("closure_treatment") for e in entries]
+        if self.closure_treatment is None:
+            self.closure_treatment = treatment
+        elif treatment != self.closure_treatment:
+            return Evaluation(values, False, f"closure treatment {treatment} differs from {self.closure_treatment} "
+                              "at the start", results=results, cfg=cfg, specs=specs,
+                              seconds=time.perf_counter() - t0)
+        costs = [float(e["augmented_cost"]) for e in entries]
+        grad = np.zeros(len(self.params))
+        for (_, arrays), (dx0, dx1) in zip(results, self.state_jacobians(values)):
+            W = arrays["w"]
+            grad += W[-1] @ dx1 - W[0] @ dx0
+        return Evaluation(values, True, "converged", float(sum(costs)), costs, grad, results, cfg, specs,
+                          time.perf_counter() - t0)
+
+    # -- scaled coordinates z = (pi - lo) / span in [0, 1] -----------------------------
+    def to_z(self, values):
+        return (np.asarray(values, float) - self.lo) / self.span
+
+    def from_z(self, z):
+        return self.lo + self.span * np.clip(z, 0.0, 1.0)
+
+
+def projected_gradient(z, g) -> np.ndarray:
+    """dJ*/dz with the components that push a value held at a bound out of its range set to 0."""
+    pg = np.array(g, dtype=float)
+    pg[(z <= 0.0) & (pg > 0.0)] = 0.0
+    pg[(z >= 1.0) & (pg < 0.0)] = 0.0
+    return pg
+
+
+@dataclass
+class OptimizationResult:
+    """Outcome of :func:`optimize_transitions` (SciPy's OptimizeResult in spirit).
+
+    Attributes
+    ----------
+    success : bool
+        The projected gradient met ``optimize.gtol`` at an optimum whose phases all
+        passed the error control.
+    status : int
+        0 converged, 1 iteration limit, 2 line search could not lower J*, 3 a phase
+        failed at the starting point, 4 mesh rounds exhausted.
+    message : str
+    params : tuple of FreeParameter
+    values, initial_values : ndarray
+    cost, initial_cost : float
+        Total J* at the optimum (error-controlled meshes) and at the start.
+    grad : ndarray
+        dJ*/dpi at the optimum (from the costates), units of J* per unit of each value.
+    point, start : Evaluation
+        The error-controlled solutions at the optimum and at the configured values
+        (``point.results``: (summary entry, phase arrays) of each phase).
+    cfg : GaitConfig
+        The configuration with the optimized values.
+    history : list of dict
+    """
+
+    success: bool
+    status: int
+    message: str
+    params: tuple
+    values: np.ndarray
+    initial_values: np.ndarray
+    cost: float
+    initial_cost: float
+    initial_costs: list
+    costs: list
+    grad: np.ndarray
+    point: Evaluation
+    start: Evaluation
+    history: list
+    evaluations: int
+    phase_solves: int
+    seconds: float
+    gtol: float
+    checks: dict = field(default_factory=dict)
+    label: str = ""
+
+    @property
+    def cfg(self):
+        """The configuration with the optimized values."""
+        return self.point.cfg
+
+    def active(self) -> np.ndarray:
+        """Which values are held at a bound (the gradient pushes them out of their range)."""
+        z = (self.values - np.array([p.lo for p in self.params])) / np.array([p.span for p in self.params])
+        g = self.grad * np.array([p.span for p in self.params])
+        return ((z <= 1e-12) & (g > 0)) | ((z >= 1 - 1e-12) & (g < 0))
+
+    def scaled_projected_gradient(self) -> np.ndarray:
+        """dJ*/dz / J* with the bound-held components zeroed (what ``gtol`` bounds)."""
+        span = np.array([p.span for p in self.params])
+        z = (self.values - np.array([p.lo for p in self.params])) / span
+        z = np.where(np.isclose(z, 0.0, atol=1e-12), 0.0, np.where(np.isclose(z, 1.0, atol=1e-12), 1.0, z))
+        return projected_gradient(z, self.grad * span) / abs(self.cost)
+
+    def summary(self) -> dict:
+        """The JSON block of summary.json."""
+        act = self.active()
+        pg = self.scaled_projected_gradient()
+        return {
+            "success": bool(self.success), "status": int(self.status), "message": self.message,
+            "method": "projected BFGS over the scaled values z = (value - low) / (high - low); "
+                      "gradient from the costates (docs/ocp.md)",
+            "gtol": self.gtol,
+            "total_cost": self.cost, "initial_total_cost": self.initial_cost,
+            "phase_costs": self.costs, "initial_phase_costs": self.initial_costs,
+            "max_scaled_projected_gradient": float(np.abs(pg).max()),
+            "gradient_norm": float(np.linalg.norm(self.grad)),
+            "parameters": [
+                {"name": p.name, "value": float(v), "initial": float(v0), "low": p.lo, "high": p.hi,
+                 "active_bound": ("low" if v <= p.lo else "high") if a else None,
+                 "dJ_dvalue": float(g), "scaled_projected_gradient": float(s)}
+                for p, v, v0, a, g, s in zip(self.params, self.values, self.initial_values, act, self.grad, pg)],
+            "iterations": len([h for h in self.history if h.get("accepted")]),
+            "evaluations": self.evaluations, "phase_solves": self.phase_solves,
+            "seconds": self.seconds, "history": self.history, "checks": self.checks,
+        }
+
+
+def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: list):
+    """Projected BFGS in z from the evaluated point ``cur``, its steps held within a box
+    of half-width ``delta`` (a trust region in the max-norm): halved when J* does not
+    decrease enough (Armijo, with the error control's noise allowance), quartered when a
+    phase fails at the trial point, doubled (up to ``opt.max_step``) after a full step
+    that it limited.  Returns (point, status, message)."""
+    n = len(problem.params)
+    z = problem.to_z(cur.values)
+    z_start = z.copy()
+    g = cur.grad * problem.span
+    H = np.eye(n)
+    delta = opt.max_step
+    noise = NOISE * abs(cur.cost)
+    it = 0
+    while True:
+        pg = projected_gradient(z, g)
+        crit = float(np.abs(pg).max() / abs(cur.cost))
+        history.append({"iteration": it, "cost": cur.cost, "max_scaled_projected_gradient": crit,
+                        "step_bound": delta, "evaluations": problem.evaluations})
+        moved = np.argsort(-np.abs(z - z_start))[:3]
+        say(f"optimize: iteration {it}: J* = {cur.cost:.3f}, max |dJ*/dz| / J* = {crit:.2e} (gtol {opt.gtol:g}), "
+            f"step bound {delta:.3g}, {problem.evaluations} evaluations; moved most: "
+            + ", ".join(f"{problem.params[i].name} {cur.values[i]:.4g}" for i in moved if z[i] != z_start[i]))
+        if crit <= opt.gtol:
+            return cur, 0, "converged: the projected gradient is below gtol"
+        if it >= opt.max_iterations:
+            return cur, 1, f"iteration limit ({opt.max_iterations}) reached"
+        free = pg != 0.0
+        d = np.zeros(n)
+        d[free] = -H[np.ix_(free, free)] @ g[free]
+        if g @ d >= 0.0:  # not a descent direction: steepest descent, memory cleared
+            H = np.eye(n)
+            d = np.zeros(n)
+            d[free] = -g[free]
+        trial = None
+        while delta >= MIN_STEP:
+            limited = np.abs(d).max() > delta
+            step = d * (delta / np.abs(d).max()) if limited else d
+            z_new = np.clip(z + step, 0.0, 1.0)
+            trial = problem.evaluate(problem.from_z(z_new))
+            if trial.success and trial.cost <= cur.cost + ARMIJO * float(g @ (z_new - z)) + noise:
+                break
+            why = trial.message if not trial.success else f"J* = {trial.cost:.3f}, not lower enough"
+            say(f"optimize:   step of {np.abs(z_new - z).max():.3g} rejected ({why[:200]})")
+            delta = min(delta, np.abs(z_new - z).max()) * (0.25 if not trial.success else 0.5)
+            trial = None
+        if trial is None:
+            return cur, 2, (f"no step longer than {MIN_STEP:g} of the ranges lowers J* (max |dJ*/dz| / J* = "
+                            f"{crit:.2e}, gtol {opt.gtol:g})")
+        g_new = trial.grad * problem.span
+        s, y = z_new - z, g_new - g
+        sy = float(s @ y)
+        if sy > 1e-10 * np.linalg.norm(s) * np.linalg.norm(y):
+            if it == 0:
+                H = np.eye(n) * sy / float(y @ y)
+            rho = 1.0 / sy
+            V = np.eye(n) - rho * np.outer(s, y)
+            H = V @ H @ V.T + rho * np.outer(s, s)
+        if limited:
+            delta = min(2.0 * delta, opt.max_step)
+        z, g, cur = z_new, g_new, trial
+        it += 1
+
+
+def optimize_transitions(bip, cfg, sections, build_specs, progress=None, workers: int = 1) -> OptimizationResult:
+    """Minimize the total J* of the phases ``build_specs(bip, cfg)`` over the free values of
+    the transition tables ``sections`` (module docstring).  Every evaluation is a
+    solve of each phase with the error control; the checks of
+    :func:`optimality_checks` follow at the optimum."""
+    t_start = time.perf_counter()
+    say = progress or (lambda msg: None)
+    params = free_parameters(cfg, sections)
+    v0 = current_values(cfg, params)
+    opt = cfg.optimize
+    cfg = replace(cfg, solver=replace(cfg.solver, closure=opt.closure))
+    problem = TransitionProblem(bip, cfg, params, build_specs, progress, workers)
+    say(f"optimize: {len(params)} free transition values ({', '.join(p.name for p in params)})")
+    history = []
+    start = problem.evaluate(v0, fail_fast=False)
+    if not start.success:
+        return OptimizationResult(False, 3, f"at the configured transition values: {start.message}", params, v0, v0,
+                                  np.nan, np.nan, [], [], np.full(len(params), np.nan), start, start, history,
+                                  problem.evaluations, problem.phase_solves, time.perf_counter() - t_start, opt.gtol)
+    point, status, message = _minimize(problem, start, opt, say, history)
+    checks = optimality_checks(problem, point, opt, say)
+    return OptimizationResult(status == 0, status, message, params, point.values, v0, point.cost, start.cost,
+                              start.costs, point.costs, point.grad, point, start, history, problem.evaluations,
+                              problem.phase_solves, time.perf_counter() - t_start, opt.gtol, checks)
+
+
+def _criterion(problem, point) -> float:
+    pg = projected_gradient(problem.to_z(point.values), point.grad * problem.span)
+    return float(np.abs(pg).max() / abs(point.cost))
+
+
+def optimality_checks(problem: TransitionProblem, point: Evaluation, opt, say) -> dict:
+    """Checks at the optimum ``point`` (error-controlled).
+
+    * The costate gradient against a central difference of J*, on the fixed uniform
+      meshes of ``solver.nodes`` per piece (J* smooth there; the error control's meshes
+      change from one solve to the next), for the two values with the largest
+      |dJ*/dz| there, step 1e-3 of the range.
+    * ``opt.perturbations`` random feasible perturbations of every free value by
+      +-``opt.perturbation_size`` of its range (inwards at a bound), error-controlled:
+      none should lower J*.
+    """
+    z = problem.to_z(point.values)
+    out = {"mesh_nodes_per_piece": problem.nodes, "central_difference": [], "perturbations": []}
+    base = problem.evaluate(point.values, error_control=False)
+    if not base.success:
+        out["message"] = f"the optimum on the fixed meshes: {base.message}"
+    else:
+        g = base.grad * problem.span
+        out["fixed_mesh_cost"] = base.cost
+        out["fixed_mesh_max_scaled_projected_gradient"] = _criterion(problem, base)
+        h = 1e-3
+        for i in np.argsort(-np.abs(g))[:2]:
+            zp, zm = z.copy(), z.copy()
+            zp[i] = min(z[i] + h, 1.0)
+            zm[i] = max(z[i] - h, 0.0)
+            ep = problem.evaluate(problem.from_z(zp), error_control=False)
+            em = problem.evaluate(problem.from_z(zm), error_control=False)
+            p = problem.params[i]
+            row = {"name": p.name, "costate_dJ_dz": float(g[i])}
+            if ep.success and em.success:
+                fd = (ep.cost - em.cost) / (zp[i] - zm[i])
+                row.update(central_difference_dJ_dz=float(fd), step_z=float(zp[i] - zm[i]),
+                           relative_difference=float(abs(fd - g[i]) / max(abs(fd), abs(g[i]), 1e-300)))
+            else:
+                row["message"] = (ep.message if not ep.success else em.message)[:300]
+            out["central_difference"].append(row)
+            say(f"optimize: check {p.name} (fixed meshes): dJ*/dz from the costates {g[i]:.6g}, central "
+                f"difference {row.get('central_difference_dJ_dz', float('nan')):.6g}")
+    rng = np.random.default_rng(opt.seed)
+    s = opt.perturbation_size
+    for _ in range(opt.perturbations):
+        dz = s * rng.choice([-1.0, 1.0], size=z.size)
+        dz = np.where(z + dz > 1.0, -np.abs(dz), np.where(z + dz < 0.0, np.abs(dz), dz))  # stay feasible
+        e = problem.evaluate(problem.from_z(z + dz))
+        row = {"dz": dz.tolist(), "success": bool(e.success)}
+        if e.success:
+            row["delta_cost"] = float(e.cost - point.cost)
+        else:
+            row["message"] = e.message[:300]
+        out["perturbations"].append(row)
+    d = [r["delta_cost"] for r in out["perturbations"] if r["success"]]
+    out["min_delta_cost"] = float(min(d)) if d else None
+    out["lowered"] = int(sum(x < 0 for x in d))
+    if opt.perturbations:
+        say(f"optimize: {len(d)} random perturbations of {s:g} of each range: J* rises by at least "
+            f"{out['min_delta_cost'] if d else float('nan'):.4g}, lowered {out['lowered']} times")
+    return out
+
+
+CYCLIC_SECTIONS = ("toe_off", "heel_touch")
+END_SECTIONS = ("start", "decel_toe_off", "stop")
+END_PHASES = ("start_ssp", "decel_dsp", "stop_ssp")
+
+
+def _end_specs(bip, cfg):
+    from .sequence import walk_specs
+
+    return [s for s in walk_specs(bip, cfg) if s.name in END_PHASES]
+
+
+def _toml(cfg, what: str, results) -> str:
+    from .config import to_toml
+
+    lines = [f"optimized gait of bip-opt {what} --optimize-transitions ({time.strftime('%Y-%m-%d %H:%M:%S')})"]
+    for r in results:
+        lines.append(f"{r.label}: {'converged' if r.success else 'NOT CONVERGED'} ({r.message}); "
+                     f"J* {r.initial_cost:.3f} -> {r.cost:.3f}")
+    lines.append("load it back with --config: the fixed-transition commands then solve the optimized gait")
+    return to_toml(cfg, "\n".join(lines))
+
+
+def optimized_step(bip, cfg, progress=None, workers: int = 1):
+    """The cyclic step at its optimized transitions: (specs, cfg, results, extra) for
+    :func:`bip_opt.gait.sequence.run` (``extra``: the summary block and the TOML)."""
+    from .sequence import cyclic_step_specs
+
+    res = optimize_transitions(bip, cfg, CYCLIC_SECTIONS, cyclic_step_specs, progress, workers)
+    res.label = "cyclic step"
+    block = res.summary()
+    return res.point.specs, res.cfg or cfg, res.point.results, {
+        "summary": {"success": res.success, "transition_optimization": {"cyclic": block}},
+        "files": {"optimized_gait.toml": _toml(res.cfg or cfg, "step cyclic", [res])},
+    }
+
+
+def optimized_walk(bip, cfg, progress=None, workers: int = 1):
+    """The walk at optimized transitions: the cyclic step's first (``toe_off``,
+    ``heel_touch``), then, the cyclic transitions held there, the start, the
+    decelerated toe-off and the stop together (the three phases that touch them)."""
+    from .sequence import cyclic_step_specs, walk_specs
+
+    say = progress or (lambda m: None)
+    cyc = optimize_transitions(bip, cfg, CYCLIC_SECTIONS, cyclic_step_specs, progress, workers)
+    cyc.label = "cyclic step"
+    runs = [cyc]
+    if cyc.point.cfg is None or not cyc.point.success:
+        raise BipOptError(f"the cyclic step could not be solved at its configured transitions: {cyc.message}")
+    say("optimize: the start, the decelerated toe-off and the stop, at the optimized cyclic transitions")
+    ends = optimize_transitions(bip, cyc.cfg, END_SECTIONS, _end_specs, progress, workers)
+    ends.label = "start, deceleration and stop"
+    runs.append(ends)
+    if not ends.point.results:
+        raise BipOptError(f"the start, deceleration and stop: {ends.message}")
+    final = ends.cfg or cyc.cfg
+    specs = walk_specs(bip, final)
+    by_name = {}
+    for run_ in runs:
+        for spec, (entry, arrays) in zip(run_.point.specs, run_.point.results):
+            by_name[spec.name] = (spec, entry, arrays)
+    results = []
+    for spec in specs:  # the cyclic phases were solved in the cyclic step's time frame
+        old, entry, arrays = by_name[spec.name]
+        shift = spec.t0 - old.t0
+        entry = dict(entry, t0=entry["t0"] + shift, t1=entry["t1"] + shift)
+        arrays = dict(arrays, t=arrays["t"] + shift)
+        results.append((entry, arrays))
+    return specs, final, results, {
+        "summary": {"success": all(r.success for r in runs),
+                    "transition_optimization": {"cyclic": cyc.summary(), "ends": ends.summary()}},
+        "files": {"optimized_gait.toml": _toml(final, "walk", runs)},
+    }

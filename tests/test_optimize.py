@@ -1,0 +1,132 @@
+"""Optimized transition states (docs/ocp.md, "Optimized transitions"): the costate
+gradient of the total criterion against a central difference on fixed meshes, the
+periodicity of an optimized cycle, its TOML loaded back, and the bounds' errors."""
+
+import json
+import subprocess
+import sys
+import tomllib
+
+import numpy as np
+import pytest
+
+from bip_opt.errors import ConfigError
+from bip_opt.gait import optimize as O
+from bip_opt.gait.config import load_config, with_values
+from bip_opt.gait.sequence import cyclic_step_specs
+from bip_opt.gait.transitions import TransitionState, swap_legs
+
+CLI = [sys.executable, "-m", "bip_opt.cli"]
+
+
+def test_costate_gradient_matches_central_difference_on_a_short_mesh(bip):
+    """dJ*/dz from the costates (w(t1) dx1/dz - w(t0) dx0/dz over both phases) against
+    (J*(z + h) - J*(z - h)) / 2h, both phases solved on fixed 21-node meshes (the
+    double support with the penalty closure, as the optimization solves it)."""
+    cfg = load_config(overrides={"solver": {"nodes": 21, "closure": "penalty"}})
+    params = O.free_parameters(cfg, O.CYCLIC_SECTIONS)
+    problem = O.TransitionProblem(bip, cfg, params, cyclic_step_specs, workers=2)
+    v0 = O.current_values(cfg, params)
+    base = problem.evaluate(v0, error_control=False)
+    assert base.success, base.message
+    g = base.grad * problem.span
+    h = 1e-3
+    for name in ("toe_off.hip_x_m", "heel_touch.trunk_angle_deg"):
+        i = [p.name for p in params].index(name)
+        z = problem.to_z(v0)
+        costs = []
+        for sign in (1.0, -1.0):
+            zz = z.copy()
+            zz[i] += sign * h
+            e = problem.evaluate(problem.from_z(zz), error_control=False)
+            assert e.success, e.message
+            costs.append(e.cost)
+        fd = (costs[0] - costs[1]) / (2 * h)
+        assert abs(g[i]) > 100.0  # a gradient far from zero: the check is not 0 = 0
+        assert abs(fd - g[i]) <= REL_TOL * abs(fd), (name, g[i], fd)
+
+
+#: measured 2026-12-16 (docs/ocp.md): 5e-4 (toe_off.hip_x_m) and 4e-3
+#: (heel_touch.trunk_angle_deg) relative, 2e-2 on toe_off.hip_vx_m_s; the costates of the
+#: 21-node Hermite-Simpson solution approximate the continuous ones, they are not the
+#: exact gradient of the discrete J* (docs/ocp.md)
+REL_TOL = 0.02
+
+
+def _state(entry, which):
+    x = np.array(entry[f"x_{which}"])
+    return TransitionState(which, x[:7], x[7:])
+
+
+def test_optimized_cycle_is_periodic_and_its_toml_loads_back(bip, tmp_path):
+    """Two outer iterations from the default gait through the command line: J* lower
+    than at the configured transitions, the cycle closed by the leg swap, summary and
+    exit code saying "not converged" (gtol is not met in two iterations), and the
+    printed TOML giving the same cyclic step through the fixed-transition command."""
+    cfg_file = tmp_path / "short.toml"
+    cfg_file.write_text("[optimize]\nmax_iterations = 2\nperturbations = 1\n")
+    out = tmp_path / "opt"
+    r = subprocess.run(CLI + ["step", "cyclic", "--optimize-transitions", "--config", str(cfg_file),
+                              "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 1, r.stderr  # not converged: the iteration limit
+    assert "transition optimization (cyclic) did not converge" in r.stderr
+    s = json.loads((out / "summary.json").read_text())
+    block = s["transition_optimization"]["cyclic"]
+    assert s["success"] is False and block["success"] is False and block["status"] == 1
+    assert all(ph["converged"] for ph in s["phases"])  # the phases themselves are solved
+    assert block["total_cost"] < block["initial_total_cost"]
+    assert abs(sum(ph["augmented_cost"] for ph in s["phases"]) - block["total_cost"]) < 1e-9 * block["total_cost"]
+    names = [p["name"] for p in block["parameters"]]
+    assert len(names) == 15 and "heel_touch.front_toe_up_deg" in names
+    for p in block["parameters"]:
+        assert p["low"] <= p["value"] <= p["high"]
+    dsp, ssp = s["phases"]
+    # periodic: the double support ends in the single support's start with the legs swapped,
+    # and starts where the single support ends (heel-touch)
+    swapped = swap_legs(bip, _state(ssp, "start"))
+    end = _state(dsp, "end")
+    assert np.abs(end.theta - swapped.theta).max() < 1e-6
+    assert np.abs(end.theta_dot - swapped.theta_dot).max() < 1e-5
+    assert np.abs(np.array(dsp["x_start"]) - np.array(ssp["x_end"])).max() < 1e-5
+    # the TOML loads back: the fixed-transition command solves the same cyclic step
+    toml = out / "optimized_gait.toml"
+    opt_cfg = load_config(toml)
+    for p in block["parameters"]:
+        section, key = p["name"].split(".")
+        assert getattr(opt_cfg.table(section), key) == p["value"]
+    again = tmp_path / "again"
+    r2 = subprocess.run(CLI + ["step", "cyclic", "--config", str(toml), "--out", str(again), "--quiet"],
+                        capture_output=True, text=True, timeout=600)
+    assert r2.returncode == 0, r2.stderr
+    s2 = json.loads((again / "summary.json").read_text())
+    for a, b in zip(s["phases"], s2["phases"]):
+        assert abs(a["augmented_cost"] - b["augmented_cost"]) <= 1e-9 * a["augmented_cost"]
+    assert tomllib.loads(toml.read_text())["optimize"]["max_iterations"] == 2
+
+
+def test_bounds_are_checked_with_the_key_the_value_and_the_limit():
+    with pytest.raises(ConfigError, match=r"toe_off_bounds\.hip_x_m.*low = -0.2 must not exceed high = -0.3"):
+        load_config(overrides={"toe_off_bounds": {"hip_x_m": [-0.2, -0.3]}})
+    with pytest.raises(ConfigError, match=r"heel_touch_bounds\.front_toe_up_deg.*\[0, 90\)"):
+        load_config(overrides={"heel_touch_bounds": {"front_toe_up_deg": [-1.0, 10.0]}})
+    with pytest.raises(ConfigError, match=r"start_bounds\.hip_y_m.*two numbers"):
+        load_config(overrides={"start_bounds": {"hip_y_m": [0.8]}})
+    with pytest.raises(ConfigError, match=r"optimize\.max_step"):
+        load_config(overrides={"optimize": {"max_step": 2.0}})
+    cfg = load_config(overrides={"toe_off": {"hip_y_m": 0.9}})
+    with pytest.raises(ConfigError, match=r"toe_off\.hip_y_m.*outside its range toe_off_bounds\.hip_y_m"):
+        O.current_values(cfg, O.free_parameters(cfg, O.CYCLIC_SECTIONS))
+
+
+def test_fixed_values_and_auto_values():
+    """low = high fixes a value; setting a value resolves the "auto" ones that follow it."""
+    cfg = load_config(overrides={"toe_off_bounds": {"hip_vy_m_s": [0.0, 0.0]}})
+    names = [p.name for p in O.free_parameters(cfg, O.CYCLIC_SECTIONS)]
+    assert "toe_off.hip_vy_m_s" not in names and len(names) == 14
+    cfg = load_config(overrides={"decel_toe_off": {"hip_x_m": "auto"}})
+    moved = with_values(cfg, {"heel_touch.hip_x_m": cfg.heel_touch.hip_x_m + 0.01})
+    assert moved.decel_toe_off.hip_x_m == pytest.approx(cfg.decel_toe_off.hip_x_m + 0.01)
+    assert "heel_touch.hip_x_m" not in moved.auto and "decel_toe_off.hip_x_m" in moved.auto
+    all_fixed = {f"{s}_bounds": {k: [0.0, 0.0] for k in O.FREE_KEYS[s]} for s in O.CYCLIC_SECTIONS}
+    with pytest.raises(ConfigError, match="no free transition value"):
+        O.free_parameters(load_config(overrides=all_fixed), O.CYCLIC_SECTIONS)
