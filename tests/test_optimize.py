@@ -59,12 +59,13 @@ def _state(entry, which):
 
 
 def test_optimized_cycle_is_periodic_and_its_toml_loads_back(bip, tmp_path):
-    """Two outer iterations from the default gait through the command line: J* lower
-    than at the configured transitions, the cycle closed by the leg swap, summary and
-    exit code saying "not converged" (gtol is not met in two iterations), and the
-    printed TOML giving the same cyclic step through the fixed-transition command."""
+    """One outer iteration from the default gait through the command line (21-node
+    initial meshes to keep it short): J* lower than at the configured transitions, the
+    cycle closed by the leg swap, summary and exit code saying "not converged" (gtol is
+    not met in one iteration), the checks' central differences run, and the printed
+    TOML giving the same cyclic step through the fixed-transition command."""
     cfg_file = tmp_path / "short.toml"
-    cfg_file.write_text("[optimize]\nmax_iterations = 2\nperturbations = 1\n")
+    cfg_file.write_text("[solver]\nnodes = 21\n[optimize]\nmax_iterations = 1\nperturbations = 0\n")
     out = tmp_path / "opt"
     r = subprocess.run(CLI + ["step", "cyclic", "--optimize-transitions", "--config", str(cfg_file),
                               "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=900)
@@ -101,7 +102,11 @@ def test_optimized_cycle_is_periodic_and_its_toml_loads_back(bip, tmp_path):
     s2 = json.loads((again / "summary.json").read_text())
     for a, b in zip(s["phases"], s2["phases"]):
         assert abs(a["augmented_cost"] - b["augmented_cost"]) <= 1e-9 * a["augmented_cost"]
-    assert tomllib.loads(toml.read_text())["optimize"]["max_iterations"] == 2
+    opt_toml = tomllib.loads(toml.read_text())
+    assert opt_toml["optimize"]["max_iterations"] == 1 and opt_toml["solver"]["closure"] == "penalty"
+    rows = block["checks"]["central_difference"]
+    assert len(rows) == 2 and all("central_difference_dJ_dz" in r for r in rows), rows
+    assert block["history"][0]["cost"] == block["initial_total_cost"]
 
 
 def test_bounds_are_checked_with_the_key_the_value_and_the_limit():

@@ -234,6 +234,28 @@ def _stick_figure(res, bip, phases, n_postures, title) -> Figure:
     return fig
 
 
+def stick_comparison(directories, titles, path, n_postures: int = 16) -> Path:
+    """Stick diagrams of the whole sequence of each results directory, one above the
+    other on the same scale (e.g. the fixed-transition and the optimized cyclic step);
+    written atomically to ``path`` (its suffix is the format)."""
+    if len(directories) != len(titles):
+        raise BipOptError(f"{len(directories)} directories but {len(titles)} titles")
+    bip = BipModel()
+    fig = Figure(figsize=(9, 4.2 * len(directories)))
+    axes = [fig.add_subplot(len(directories), 1, k + 1) for k in range(len(directories))]
+    for ax, d, title in zip(axes, directories, titles):
+        res = load(d)
+        _stick_axes(ax, res, bip, res.phases, n_postures, title)
+    x0 = min(ax.get_xlim()[0] for ax in axes)
+    x1 = max(ax.get_xlim()[1] for ax in axes)
+    y1 = max(ax.get_ylim()[1] for ax in axes)
+    for ax in axes:
+        ax.set_xlim(x0, x1)
+        ax.set_ylim(-0.03, y1)
+    fig.tight_layout()
+    return _save(fig, Path(path))
+
+
 # --- animation ---------------------------------------------------------------------------
 def _gif(res: Results, bip: BipModel, path: Path, max_frames: int = GIF_MAX_FRAMES) -> Path:
     """Animated stick figure, <= max_frames frames of 400 x 300 px, real-time pace."""
