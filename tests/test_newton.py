@@ -109,10 +109,11 @@ def test_exact_closure_failure_falls_back_to_the_penalty(bip, monkeypatch):
     from bip_opt.gait import phase
 
     cfg = load_config()
-    calls = []
+    calls, adapts = [], []
 
-    def fake(bip_, cfg_, spec, progress, chain, initial=None):
+    def fake(bip_, cfg_, spec, progress, chain, initial=None, error_control=True, adapt=phase.MAX_INSERTED_STAGES):
         calls.append(cfg_.solver.closure)
+        adapts.append(adapt)
         ok = cfg_.solver.closure == "penalty" or spec.kind == "ssp"
         return phase.PhaseResult(spec, ok, ok, "converged" if ok else "stage track failed: test", [], np.zeros(1),
                                  np.zeros((1, 1)), np.zeros(1, int), [], np.zeros(2), None, 0.0, 0.0, 0.0, 1.0)
@@ -129,3 +130,9 @@ def test_exact_closure_failure_falls_back_to_the_penalty(bip, monkeypatch):
     pen = replace(cfg, solver=replace(cfg.solver, closure="penalty"))
     res = solve_phase(bip, pen, dsp)
     assert calls == ["penalty"] and res.closure == "penalty" and res.closure_fallback is None
+    # fail_fast (the outer optimization's trial points): no fallback, fewer smaller steps
+    calls.clear()
+    adapts.clear()
+    res = solve_phase(bip, cfg, dsp, fail_fast=True)
+    assert calls == ["exact"] and not res.success and res.closure == "exact" and res.closure_fallback is None
+    assert adapts == [phase.FAIL_FAST_INSERTED_STAGES]
