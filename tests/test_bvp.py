@@ -30,12 +30,10 @@ from scipy.optimize import brentq
 
 from bip_opt.bvp import (
     BVPResult,
-    FunctionProblem,
     HermiteSimpson,
     continuation,
     solve_bvp_newton,
     solve_bvp_scipy,
-    solve_collocation,
 )
 from bip_opt.errors import BipOptError
 
@@ -527,6 +525,9 @@ class _ThroughAPoint:
 def test_junction_interior_condition_matches_clamped_spline(scheme, bound):
     from scipy.interpolate import CubicSpline
 
+    from bip_opt.bvp import FunctionProblem  # noqa: F401  (the protocol this problem follows)
+    from bip_opt.bvp import solve_collocation
+
     prob = _ThroughAPoint([0.0, 1.0], [0.2, -0.5], c=1.1)
     t = np.linspace(0.0, 2.0, 21)
     res = solve_collocation(prob, t, np.zeros((4, 21)), tol=1e-10, scheme=scheme)
@@ -539,35 +540,3 @@ def test_junction_interior_condition_matches_clamped_spline(scheme, bound):
     k = int(np.flatnonzero(res.t == 0.7)[0])
     assert abs(res.y[2, k] - res.y[2, k - 1] - res.p[0]) < 1e-10 and abs(res.p[0]) > 0.1
     assert abs(res.y[3, k] - res.y[3, k - 1]) < 1e-10
-
-
-class _KinkProblem(FunctionProblem):
-    """y' = max(0, t - 0.37), y(0) = 0: a right-hand side whose derivative in t jumps at
-    0.37, found by ``switch_times`` as the phase problems find their active-set changes."""
-
-    T_S = 0.37
-
-    def __init__(self):
-        super().__init__(lambda t, y: np.maximum(0.0, t - self.T_S)[None] + 0.0 * y,
-                         lambda t, y: np.zeros((1, 1, t.size)),
-                         lambda ya, yb: np.array([ya[0]]),
-                         lambda ya, yb: (np.eye(1), np.zeros((1, 1))), 1)
-
-    def switch_times(self, t, y, pp, intervals):
-        a, b = t[intervals], t[intervals + 1]
-        return np.where((a < self.T_S) & (self.T_S < b), self.T_S, np.nan)
-
-
-@pytest.mark.parametrize("at_switches", [True, False])
-def test_refinement_at_switches_or_uniform(at_switches):
-    """Both refinements meet mesh_tol and the exact solution (t - 0.37)^2 / 2 after the
-    kink; only the split at the switches puts a node on it (the uniform one is the phase
-    solver's retry when Newton fails on a mesh split at its switches)."""
-    t = np.linspace(0.0, 1.0, 6)
-    res = solve_collocation(_KinkProblem(), t, np.zeros((1, t.size)), tol=1e-10, refine=True, mesh_tol=1e-6,
-                            scheme=HermiteSimpson, split_at_switches=at_switches, max_refinements=40)
-    assert res.success, res.message
-    exact = np.maximum(0.0, res.t - 0.37) ** 2 / 2
-    assert np.abs(res.y[0] - exact).max() < 1e-6
-    on_switch = np.abs(res.t - 0.37).min() < 1e-12
-    assert on_switch == at_switches

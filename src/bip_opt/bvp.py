@@ -660,7 +660,6 @@ def solve_collocation(
     scheme=None,
     progress: Callable | None = None,
     p0=None,
-    split_at_switches: bool = True,
 ) -> BVPResult:
     """Collocation (a pluggable scheme, trapezoidal by default) solved by sparse damped
     Newton, with optional refinement.
@@ -725,9 +724,6 @@ def solve_collocation(
         converged mesh pass.
     p0 : ndarray, optional
         Initial parameters of the problem's junctions (default zeros).
-    split_at_switches : bool
-        Split an interval at the switch the problem's ``switch_times`` finds in it (see
-        Notes); False splits every interval uniformly.
 
     Notes
     -----
@@ -827,7 +823,7 @@ def solve_collocation(
         # an interval whose defect comes from a switch inside it (an active set or a
         # penalty changing) is split at the switch instead: each side is then smooth
         at = np.full(defect.size, np.nan)
-        if split_at_switches and hasattr(problem, "switch_times"):
+        if hasattr(problem, "switch_times"):
             at[bad] = problem.switch_times(t, y, pp, bad)
             # a switch at an end (a node already placed on it, moved a little since) is
             # left to the uniform split, which halves the interval around it

@@ -144,13 +144,13 @@ def _solve(args, build_specs) -> int:
 
     solve = None
     if args.optimize_transitions:
+        from functools import partial
+
         from .gait import optimize
+        from .gait.sequence import walk_specs
 
-        which = optimize.optimized_walk if build_specs.__name__ == "walk_specs" else optimize.optimized_step
-        progress = _progress(args)
-
-        def solve():
-            return which(bip, cfg, progress, workers=args.jobs)
+        which = optimize.optimized_walk if build_specs is walk_specs else optimize.optimized_step
+        solve = partial(which, bip, cfg, _progress(args), workers=args.jobs)
 
     summary = run(specs, bip, cfg, args.out, progress=_progress(args), workers=args.jobs,
                   before_commit=before_commit, solve=solve)

@@ -540,23 +540,14 @@ def _accuracy(bip, problem: PhaseProblem, out: _PlanOutcome, solver, name: str, 
             say(f"{name}: refine   mesh {nodes} nodes, {niter} Newton steps, defect states {d[0]:.1e} "
                 f"costates {d[1]:.1e} (tol {tol:.0e})")
 
-        for at_switches in (True, False):
-            res = solve_collocation(stage_problem, out.t, out.Y, tol=min(solver.newton_tol, 0.01 * tol),
-                                    max_iter=NEWTON_MAX_ITER, refine=True, mesh_tol=tol, max_nodes=solver.max_nodes,
-                                    max_refinements=60, scheme=scheme, p0=out.p, progress=report,
-                                    split_at_switches=at_switches)
-            work = dict(stage_problem.stats, linear_solve_seconds=res.linear_solve_seconds)
-            closure = max_closure(final.pieces, final.breaks, res.t, res.y) if res.success else None
-            label = f"refine {tol:.0e}" + ("" if at_switches else " uniform")
-            out.stages.append(Stage(label, out.params.r_S, out.params.r_h, 0.0, res.success, res.niter,
-                                    res.n_nodes, res.max_residual, res.seconds, res.message, closure,
-                                    [float(r) for r in res.residual_history], work))
-            if res.success or res.status == 1 or not at_switches:  # converged, or the mesh limit
-                break
-            # a node placed on a penalty switch has a one-sided Jacobian (docs/ocp.md): from the
-            # last converged mesh again, splitting the intervals uniformly instead
-            say(f"{name}: refine   Newton failed on a mesh split at the switches; refining uniformly instead")
-            acc["uniform_refinement"] = True
+        res = solve_collocation(stage_problem, out.t, out.Y, tol=min(solver.newton_tol, 0.01 * tol),
+                                max_iter=NEWTON_MAX_ITER, refine=True, mesh_tol=tol, max_nodes=solver.max_nodes,
+                                max_refinements=60, scheme=scheme, p0=out.p, progress=report)
+        work = dict(stage_problem.stats, linear_solve_seconds=res.linear_solve_seconds)
+        closure = max_closure(final.pieces, final.breaks, res.t, res.y) if res.success else None
+        out.stages.append(Stage(f"refine {tol:.0e}", out.params.r_S, out.params.r_h, 0.0, res.success, res.niter,
+                                res.n_nodes, res.max_residual, res.seconds, res.message, closure,
+                                [float(r) for r in res.residual_history], work))
         acc["defect_tol_used"] = tol
         if not res.success:
             acc["converged"] = False
