@@ -74,6 +74,7 @@ def test_optimized_cycle_is_periodic_and_its_toml_loads_back(bip, tmp_path):
     s = json.loads((out / "summary.json").read_text())
     block = s["transition_optimization"]["cyclic"]
     assert s["success"] is False and block["success"] is False and block["status"] == 1
+    assert block["iterations"] == 1 and block["evaluations"] >= 2
     assert all(ph["converged"] for ph in s["phases"])  # the phases themselves are solved
     assert block["total_cost"] < block["initial_total_cost"]
     assert abs(sum(ph["augmented_cost"] for ph in s["phases"]) - block["total_cost"]) < 1e-9 * block["total_cost"]
@@ -135,3 +136,47 @@ def test_fixed_values_and_auto_values():
     all_fixed = {f"{s}_bounds": {k: [0.0, 0.0] for k in O.FREE_KEYS[s]} for s in O.CYCLIC_SECTIONS}
     with pytest.raises(ConfigError, match="no free transition value"):
         O.free_parameters(load_config(overrides=all_fixed), O.CYCLIC_SECTIONS)
+
+
+def test_optimized_walk_assembles_both_optimizations(bip, monkeypatch):
+    """The walk's glue, with the optimizations replaced by a stand-in that "solves" each
+    phase as a record of its spec: the cyclic step is optimized first, the start,
+    deceleration and stop then at its optimized transitions; the five phases come back in
+    the walk's order on the walk's time line (the cyclic ones were solved in the step's
+    own frame), with the TOML of the final configuration."""
+    calls = []
+
+    class Fake:
+        def __init__(self, cfg, sections, build_specs):
+            self.label, self.success, self.message = "", True, "converged"
+            self.initial_cost, self.cost = 2.0, 1.0
+            moved = {f"{sections[0]}.hip_y_m": getattr(cfg.table(sections[0]), "hip_y_m") - 0.001}
+            self.cfg = with_values(cfg, moved)
+            specs = build_specs(bip, self.cfg)
+            results = [({"name": s.name, "t0": s.t0, "t1": s.t0 + s.duration, "converged": True},
+                        {"t": np.linspace(s.t0, s.t0 + s.duration, 5)}) for s in specs]
+            self.point = O.Evaluation(np.zeros(1), True, "converged", 1.0, [1.0] * len(specs), np.zeros(1),
+                                      results, self.cfg, specs)
+
+        def summary(self):
+            return {"success": True}
+
+    def fake(bip_, cfg, sections, build_specs, progress=None, workers=1):
+        calls.append((sections, cfg.toe_off.hip_y_m, cfg.start.hip_y_m))
+        return Fake(cfg, sections, build_specs)
+
+    monkeypatch.setattr(O, "optimize_transitions", fake)
+    cfg = load_config()
+    specs, final, results, extra = O.optimized_walk(bip, cfg, workers=1)
+    assert [c[0] for c in calls] == [O.CYCLIC_SECTIONS, O.END_SECTIONS]
+    assert calls[1][1] == pytest.approx(cfg.toe_off.hip_y_m - 0.001)  # the ends see the optimized cycle
+    assert [s.name for s in specs] == ["start_ssp", "cyclic_dsp", "cyclic_ssp", "decel_dsp", "stop_ssp"]
+    assert final.toe_off.hip_y_m == pytest.approx(cfg.toe_off.hip_y_m - 0.001)
+    assert final.start.hip_y_m == pytest.approx(cfg.start.hip_y_m - 0.001)
+    for spec, (entry, arrays) in zip(specs, results):
+        assert entry["name"] == spec.name
+        assert entry["t0"] == pytest.approx(spec.t0) and arrays["t"][0] == pytest.approx(spec.t0)
+    assert results[1][0]["t0"] == pytest.approx(cfg.start.duration_s)  # shifted from the step's 0
+    assert set(extra["summary"]["transition_optimization"]) == {"cyclic", "ends"}
+    toml = extra["files"]["optimized_gait.toml"]
+    assert tomllib.loads(toml)["start"]["hip_y_m"] == pytest.approx(final.start.hip_y_m)

@@ -312,7 +312,7 @@ class OptimizationResult:
                  "active_bound": ("low" if v <= p.lo else "high") if a else None,
                  "dJ_dvalue": float(g), "scaled_projected_gradient": float(s)}
                 for p, v, v0, a, g, s in zip(self.params, self.values, self.initial_values, act, self.grad, pg)],
-            "iterations": len([h for h in self.history if h.get("accepted")]),
+            "iterations": max((h["iteration"] for h in self.history), default=0),
             "evaluations": self.evaluations, "phase_solves": self.phase_solves,
             "seconds": self.seconds, "history": self.history, "checks": self.checks,
         }
