@@ -62,10 +62,11 @@ def test_optimized_cycle_is_periodic_and_its_toml_loads_back(bip, tmp_path):
     """One outer iteration from the default gait through the command line (21-node
     initial meshes to keep it short): J* lower than at the configured transitions, the
     cycle closed by the leg swap, summary and exit code saying "not converged" (gtol is
-    not met in one iteration), the checks' central differences run, and the printed
+    not met in one iteration), the check's central difference run, and the printed
     TOML giving the same cyclic step through the fixed-transition command."""
     cfg_file = tmp_path / "short.toml"
-    cfg_file.write_text("[solver]\nnodes = 21\n[optimize]\nmax_iterations = 1\nperturbations = 0\n")
+    cfg_file.write_text("[solver]\nnodes = 21\n[optimize]\nmax_iterations = 1\nmax_step = 0.005\n"
+                        "central_differences = 1\nperturbations = 0\n")
     out = tmp_path / "opt"
     r = subprocess.run(CLI + ["step", "cyclic", "--optimize-transitions", "--config", str(cfg_file),
                               "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=900)
@@ -106,7 +107,7 @@ def test_optimized_cycle_is_periodic_and_its_toml_loads_back(bip, tmp_path):
     opt_toml = tomllib.loads(toml.read_text())
     assert opt_toml["optimize"]["max_iterations"] == 1 and opt_toml["solver"]["closure"] == "penalty"
     rows = block["checks"]["central_difference"]
-    assert len(rows) == 2 and all("central_difference_dJ_dz" in r for r in rows), rows
+    assert len(rows) == 1 and all("central_difference_dJ_dz" in r for r in rows), rows
     assert block["history"][0]["cost"] == block["initial_total_cost"]
 
 

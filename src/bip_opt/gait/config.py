@@ -208,7 +208,7 @@ def _validate_bounds(cfg: dict) -> None:
         raise ConfigError("optimize.max_step", o["max_step"], "must lie in (0, 1] (a fraction of each range)")
     if not o["perturbation_size"] <= 0.5:
         raise ConfigError("optimize.perturbation_size", o["perturbation_size"], "must lie in (0, 0.5]")
-    for key, low in (("max_iterations", 1), ("perturbations", 0), ("seed", 0)):
+    for key, low in (("max_iterations", 1), ("central_differences", 0), ("perturbations", 0), ("seed", 0)):
         if o[key] < low:
             raise ConfigError(f"optimize.{key}", o[key], f"must be an integer >= {low}")
 
@@ -362,6 +362,7 @@ class Optimize:
     max_iterations: int
     gtol: float
     max_step: float
+    central_differences: int
     perturbations: int
     perturbation_size: float
     seed: int

@@ -418,23 +418,25 @@ def optimality_checks(problem: TransitionProblem, point: Evaluation, opt, say) -
 
     * The costate gradient against a central difference of J*, on the fixed uniform
       meshes of ``solver.nodes`` per piece (J* smooth there; the error control's meshes
-      change from one solve to the next), for the two values with the largest
-      |dJ*/dz| there, step 1e-3 of the range.
+      change from one solve to the next), for the values with the largest
+      |dJ*/dz| there (``opt.central_differences`` of them), step 1e-3 of the range.
     * ``opt.perturbations`` random feasible perturbations of every free value by
       +-``opt.perturbation_size`` of its range (inwards at a bound), error-controlled:
       none should lower J*.
     """
     z = problem.to_z(point.values)
     out = {"mesh_nodes_per_piece": problem.nodes, "central_difference": [], "perturbations": []}
-    base = problem.evaluate(point.values, error_control=False)
-    if not base.success:
+    base = problem.evaluate(point.values, error_control=False) if opt.central_differences else None
+    if base is None:
+        pass
+    elif not base.success:
         out["message"] = f"the optimum on the fixed meshes: {base.message}"
     else:
         g = base.grad * problem.span
         out["fixed_mesh_cost"] = base.cost
         out["fixed_mesh_max_scaled_projected_gradient"] = _criterion(problem, base)
         h = 1e-3
-        for i in np.argsort(-np.abs(g))[:2]:
+        for i in np.argsort(-np.abs(g))[:opt.central_differences]:
             zp, zm = z.copy(), z.copy()
             zp[i] = min(z[i] + h, 1.0)
             zm[i] = max(z[i] - h, 0.0)

@@ -235,14 +235,14 @@ def _stick_figure(res, bip, phases, n_postures, title) -> Figure:
 
 
 def stick_comparison(directories, titles, path, n_postures: int = 16) -> Path:
-    """Stick diagrams of the whole sequence of each results directory, one above the
-    other on the same scale (e.g. the fixed-transition and the optimized cyclic step);
+    """Stick diagrams of the whole sequence of each results directory, side by side on
+    the same scale (e.g. the fixed-transition and the optimized cyclic step);
     written atomically to ``path`` (its suffix is the format)."""
     if len(directories) != len(titles):
         raise BipOptError(f"{len(directories)} directories but {len(titles)} titles")
     bip = BipModel()
-    fig = Figure(figsize=(9, 4.2 * len(directories)))
-    axes = [fig.add_subplot(len(directories), 1, k + 1) for k in range(len(directories))]
+    fig = Figure(figsize=(4.6 * len(directories), 6.0))
+    axes = [fig.add_subplot(1, len(directories), k + 1) for k in range(len(directories))]
     for ax, d, title in zip(axes, directories, titles):
         res = load(d)
         _stick_axes(ax, res, bip, res.phases, n_postures, title)
