@@ -142,6 +142,7 @@ def _solve(args, build_specs) -> int:
             view_results(stage, static_html=stage / html.relative_to(out) if inside else html)
             printed.append(args.html)
 
+    progress = _progress(args)
     solve = None
     if args.optimize_transitions:
         from functools import partial
@@ -150,9 +151,9 @@ def _solve(args, build_specs) -> int:
         from .gait.sequence import walk_specs
 
         which = optimize.optimized_walk if build_specs is walk_specs else optimize.optimized_step
-        solve = partial(which, bip, cfg, _progress(args), workers=args.jobs)
+        solve = partial(which, bip, cfg, progress, workers=args.jobs)
 
-    summary = run(specs, bip, cfg, args.out, progress=_progress(args), workers=args.jobs,
+    summary = run(specs, bip, cfg, args.out, progress=progress, workers=args.jobs,
                   before_commit=before_commit, solve=solve)
     for name, block in summary.get("transition_optimization", {}).items():
         state = "converged" if block["success"] else "NOT CONVERGED"

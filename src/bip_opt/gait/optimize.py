@@ -42,10 +42,11 @@ from .sequence import solve_phases
 FREE_KEYS = {table: tuple(f.name for f in dataclasses.fields(_TABLES[bounds])) for bounds, table in BOUND_TABLES.items()}
 #: relative step of the central differences of the end states (fraction of each range)
 STATE_FD_STEP = 1e-6
-#: Armijo's sufficient-decrease factor and the halvings of a line search
+#: Armijo's sufficient-decrease factor
 ARMIJO = 1e-4
-#: relative change of J* below which two error-controlled solves are not told apart
-#: (their meshes differ; docs/ocp.md measures it)
+#: allowance (relative to J*) in the decrease test: two error-controlled solves end on
+#: different refined meshes; a choice, below the 3.5e-4 spread of J over initial meshes
+#: of the mesh study (docs/results.md)
 NOISE = 1e-5
 #: smallest step bound (fraction of the ranges) before the search stops
 MIN_STEP = 1e-4
@@ -93,6 +94,18 @@ def current_values(cfg, params) -> np.ndarray:
     return vals
 
 
+def bounds_arrays(params) -> tuple:
+    """(low, high - low) of ``params`` as arrays."""
+    return np.array([p.lo for p in params]), np.array([p.span for p in params])
+
+
+def scaled_values(params, values) -> np.ndarray:
+    """z = (value - low) / (high - low), within 1e-12 of a bound taken on it."""
+    lo, span = bounds_arrays(params)
+    z = (np.asarray(values, dtype=float) - lo) / span
+    return np.where(np.isclose(z, 0.0, atol=1e-12), 0.0, np.where(np.isclose(z, 1.0, atol=1e-12), 1.0, z))
+
+
 def with_values(cfg, params, values):
     """The configuration with the free values set (:func:`bip_opt.gait.config.with_values`)."""
     return config_with_values(cfg, {p.name: float(v) for p, v in zip(params, values)})
@@ -112,7 +125,6 @@ class Evaluation:
     results: list = field(default_factory=list)
     cfg: object = None
     specs: list = field(default_factory=list)
-    seconds: float = 0.0
 
 
 class TransitionProblem:
@@ -129,15 +141,13 @@ class TransitionProblem:
         (unreachable, static balance, holding torques): such a point is infeasible.
     """
 
-    def __init__(self, bip, cfg, params, build_specs, progress=None, workers: int = 1):
+    def __init__(self, bip, cfg, params, build_specs, workers: int = 1):
         self.bip, self.cfg, self.params, self.build_specs = bip, cfg, tuple(params), build_specs
         self.workers = workers
         self.closure_treatment = None
         #: nodes per piece of the fixed meshes (evaluations without error control)
         self.nodes = cfg.solver.nodes
-        self.say = progress or (lambda msg: None)
-        self.lo = np.array([p.lo for p in self.params])
-        self.span = np.array([p.span for p in self.params])
+        self.lo, self.span = bounds_arrays(self.params)
         self._dyn = {kind: _dynamics(bip, kind) for kind in ("ssp", "dsp")}
         self.evaluations = 0
         self.phase_solves = 0
@@ -150,24 +160,24 @@ class TransitionProblem:
     def state_jacobians(self, values) -> list:
         """(dx0/dpi, dx1/dpi), each (nx, n_free), of every phase: central differences of the
         posture equations, one-sided where one side is not a feasible posture."""
+        def states_at(v):
+            try:
+                return self.end_states(self.build_specs(self.bip, with_values(self.cfg, self.params, v)))
+            except ConfigError:
+                return None
+
+        mid = None
         cols = []
         for i, p in enumerate(self.params):
             h = STATE_FD_STEP * p.span
-            sides = []
-            for sign in (+1.0, -1.0):
-                v = np.array(values, dtype=float)
-                v[i] += sign * h
-                try:
-                    sides.append(self.end_states(self.build_specs(self.bip, with_values(self.cfg, self.params, v))))
-                except ConfigError:
-                    sides.append(None)
-            if sides[0] is None or sides[1] is None:
-                mid = self.end_states(self.build_specs(self.bip, with_values(self.cfg, self.params, values)))
-                a, b, div = (sides[0], mid, h) if sides[1] is None else (mid, sides[1], h)
-                if sides[0] is None and sides[1] is None:
-                    raise BipOptError(f"{p.name}: no feasible posture within {h:.1e} of {values[i]:g}")
-            else:
-                a, b, div = sides[0], sides[1], 2 * h
+            step = h * np.eye(len(self.params))[i]
+            a, b = states_at(values + step), states_at(values - step)
+            if a is None and b is None:
+                raise BipOptError(f"{p.name}: no feasible posture within {h:.1e} of {values[i]:g}")
+            div = 2 * h
+            if a is None or b is None:
+                mid = mid or states_at(values)
+                a, b, div = (a or mid), (b or mid), h
             cols.append([((x0a - x0b) / div, (x1a - x1b) / div) for (x0a, x1a), (x0b, x1b) in zip(a, b)])
         n_ph = len(cols[0])
         return [(np.stack([c[k][0] for c in cols], axis=1), np.stack([c[k][1] for c in cols], axis=1))
@@ -180,7 +190,6 @@ class TransitionProblem:
         costates.  Infeasible transition values, a phase that does not converge, or a
         double support whose closure treatment differs from the starting point's (the
         exact closure's fallback to the penalty is another problem) fail the evaluation."""
-        t0 = time.perf_counter()
         values = np.asarray(values, dtype=float)
         self.evaluations += 1
         try:
@@ -189,32 +198,30 @@ class TransitionProblem:
             solve_cfg = cfg if error_control else replace(cfg, solver=replace(cfg.solver, nodes=self.nodes))
             options = {"error_control": error_control, "fail_fast": fail_fast}
         except ConfigError as exc:
-            return Evaluation(values, False, f"infeasible transition: {exc}", seconds=time.perf_counter() - t0)
+            return Evaluation(values, False, f"infeasible transition: {exc}")
         self.phase_solves += len(specs)
         results = solve_phases(self.bip, solve_cfg, specs, None, self.workers, options=options)
         entries = [e for e, _ in results]
         for spec, e in zip(specs, entries):
             if not e["converged"]:
                 return Evaluation(values, False, f"{spec.name}: {e['message']}", results=results, cfg=cfg,
-                                  specs=specs, seconds=time.perf_counter() - t0)
+                                  specs=specs)
         treatment = [e.get("closure_treatment") for e in entries]
         if self.closure_treatment is None:
             self.closure_treatment = treatment
         elif treatment != self.closure_treatment:
             return Evaluation(values, False, f"closure treatment {treatment} differs from {self.closure_treatment} "
-                              "at the start", results=results, cfg=cfg, specs=specs,
-                              seconds=time.perf_counter() - t0)
+                              "at the start", results=results, cfg=cfg, specs=specs)
         costs = [float(e["augmented_cost"]) for e in entries]
         grad = np.zeros(len(self.params))
         for (_, arrays), (dx0, dx1) in zip(results, self.state_jacobians(values)):
             W = arrays["w"]
             grad += W[-1] @ dx1 - W[0] @ dx0
-        return Evaluation(values, True, "converged", float(sum(costs)), costs, grad, results, cfg, specs,
-                          time.perf_counter() - t0)
+        return Evaluation(values, True, "converged", float(sum(costs)), costs, grad, results, cfg, specs)
 
     # -- scaled coordinates z = (pi - lo) / span in [0, 1] -----------------------------
     def to_z(self, values):
-        return (np.asarray(values, float) - self.lo) / self.span
+        return scaled_values(self.params, values)
 
     def from_z(self, z):
         return self.lo + self.span * np.clip(z, 0.0, 1.0)
@@ -238,20 +245,16 @@ class OptimizationResult:
         The projected gradient met ``optimize.gtol`` at an optimum whose phases all
         passed the error control.
     status : int
-        0 converged, 1 iteration limit, 2 line search could not lower J*, 3 a phase
-        failed at the starting point, 4 mesh rounds exhausted.
+        0 converged, 1 iteration limit, 2 no step could lower J*, 3 a phase failed at
+        the configured values.
     message : str
     params : tuple of FreeParameter
-    values, initial_values : ndarray
-    cost, initial_cost : float
-        Total J* at the optimum (error-controlled meshes) and at the start.
-    grad : ndarray
-        dJ*/dpi at the optimum (from the costates), units of J* per unit of each value.
     point, start : Evaluation
         The error-controlled solutions at the optimum and at the configured values
-        (``point.results``: (summary entry, phase arrays) of each phase).
-    cfg : GaitConfig
-        The configuration with the optimized values.
+        (``point.results``: (summary entry, phase arrays) of each phase); ``point`` is
+        ``start`` when that failed.  ``values``, ``cost``, ``costs``, ``grad`` (dJ*/dpi
+        from the costates, units of J* per unit of each value) and ``cfg`` are the
+        point's, ``initial_values``, ``initial_cost``, ``initial_costs`` the start's.
     history : list of dict
     """
 
@@ -259,13 +262,6 @@ class OptimizationResult:
     status: int
     message: str
     params: tuple
-    values: np.ndarray
-    initial_values: np.ndarray
-    cost: float
-    initial_cost: float
-    initial_costs: list
-    costs: list
-    grad: np.ndarray
     point: Evaluation
     start: Evaluation
     history: list
@@ -276,23 +272,28 @@ class OptimizationResult:
     checks: dict = field(default_factory=dict)
     label: str = ""
 
+    cfg = property(lambda self: self.point.cfg, doc="The configuration with the optimized values.")
+    values = property(lambda self: self.point.values)
+    cost = property(lambda self: self.point.cost)
+    costs = property(lambda self: self.point.costs)
+    initial_values = property(lambda self: self.start.values)
+    initial_cost = property(lambda self: self.start.cost)
+    initial_costs = property(lambda self: self.start.costs)
+
     @property
-    def cfg(self):
-        """The configuration with the optimized values."""
-        return self.point.cfg
+    def grad(self) -> np.ndarray:
+        return self.point.grad if self.point.grad is not None else np.full(len(self.params), np.nan)
 
     def active(self) -> np.ndarray:
         """Which values are held at a bound (the gradient pushes them out of their range)."""
-        z = (self.values - np.array([p.lo for p in self.params])) / np.array([p.span for p in self.params])
-        g = self.grad * np.array([p.span for p in self.params])
-        return ((z <= 1e-12) & (g > 0)) | ((z >= 1 - 1e-12) & (g < 0))
+        z = scaled_values(self.params, self.values)
+        g = self.grad * bounds_arrays(self.params)[1]
+        return ((z <= 0.0) & (g > 0)) | ((z >= 1.0) & (g < 0))
 
     def scaled_projected_gradient(self) -> np.ndarray:
         """dJ*/dz / J* with the bound-held components zeroed (what ``gtol`` bounds)."""
-        span = np.array([p.span for p in self.params])
-        z = (self.values - np.array([p.lo for p in self.params])) / span
-        z = np.where(np.isclose(z, 0.0, atol=1e-12), 0.0, np.where(np.isclose(z, 1.0, atol=1e-12), 1.0, z))
-        return projected_gradient(z, self.grad * span) / abs(self.cost)
+        g = self.grad * bounds_arrays(self.params)[1]
+        return projected_gradient(scaled_values(self.params, self.values), g) / abs(self.cost)
 
     def summary(self) -> dict:
         """The JSON block of summary.json."""
@@ -393,24 +394,53 @@ def optimize_transitions(bip, cfg, sections, build_specs, progress=None, workers
     v0 = current_values(cfg, params)
     opt = cfg.optimize
     cfg = replace(cfg, solver=replace(cfg.solver, closure=opt.closure))
-    problem = TransitionProblem(bip, cfg, params, build_specs, progress, workers)
+    problem = TransitionProblem(bip, cfg, params, build_specs, workers)
     say(f"optimize: {len(params)} free transition values ({', '.join(p.name for p in params)})")
     history = []
     start = problem.evaluate(v0, fail_fast=False)
     if not start.success:
-        return OptimizationResult(False, 3, f"at the configured transition values: {start.message}", params, v0, v0,
-                                  np.nan, np.nan, [], [], np.full(len(params), np.nan), start, start, history,
-                                  problem.evaluations, problem.phase_solves, time.perf_counter() - t_start, opt.gtol)
+        return OptimizationResult(False, 3, f"at the configured transition values: {start.message}", params, start,
+                                  start, history, problem.evaluations, problem.phase_solves,
+                                  time.perf_counter() - t_start, opt.gtol)
     point, status, message = _minimize(problem, start, opt, say, history)
     checks = optimality_checks(problem, point, opt, say)
-    return OptimizationResult(status == 0, status, message, params, point.values, v0, point.cost, start.cost,
-                              start.costs, point.costs, point.grad, point, start, history, problem.evaluations,
+    return OptimizationResult(status == 0, status, message, params, point, start, history, problem.evaluations,
                               problem.phase_solves, time.perf_counter() - t_start, opt.gtol, checks)
 
 
 def _criterion(problem, point) -> float:
     pg = projected_gradient(problem.to_z(point.values), point.grad * problem.span)
     return float(np.abs(pg).max() / abs(point.cost))
+
+
+def _central_differences(problem: TransitionProblem, point: Evaluation, count: int, say, out: dict) -> None:
+    """The first check of :func:`optimality_checks`, into ``out``."""
+    base = problem.evaluate(point.values, error_control=False)
+    if not base.success:
+        out["message"] = f"the optimum on the fixed meshes: {base.message}"
+        return
+    z = problem.to_z(point.values)
+    g = base.grad * problem.span
+    out["fixed_mesh_cost"] = base.cost
+    out["fixed_mesh_max_scaled_projected_gradient"] = _criterion(problem, base)
+    h = 1e-3
+    for i in np.argsort(-np.abs(g))[:count]:
+        zp, zm = z.copy(), z.copy()
+        zp[i] = min(z[i] + h, 1.0)
+        zm[i] = max(z[i] - h, 0.0)
+        ep = problem.evaluate(problem.from_z(zp), error_control=False)
+        em = problem.evaluate(problem.from_z(zm), error_control=False)
+        p = problem.params[i]
+        row = {"name": p.name, "costate_dJ_dz": float(g[i])}
+        if ep.success and em.success:
+            fd = (ep.cost - em.cost) / (zp[i] - zm[i])
+            row.update(central_difference_dJ_dz=float(fd), step_z=float(zp[i] - zm[i]),
+                       relative_difference=float(abs(fd - g[i]) / max(abs(fd), abs(g[i]), 1e-300)))
+        else:
+            row["message"] = (ep.message if not ep.success else em.message)[:300]
+        out["central_difference"].append(row)
+        say(f"optimize: check {p.name} (fixed meshes): dJ*/dz from the costates {g[i]:.6g}, central "
+            f"difference {row.get('central_difference_dJ_dz', float('nan')):.6g}")
 
 
 def optimality_checks(problem: TransitionProblem, point: Evaluation, opt, say) -> dict:
@@ -426,33 +456,8 @@ def optimality_checks(problem: TransitionProblem, point: Evaluation, opt, say) -
     """
     z = problem.to_z(point.values)
     out = {"mesh_nodes_per_piece": problem.nodes, "central_difference": [], "perturbations": []}
-    base = problem.evaluate(point.values, error_control=False) if opt.central_differences else None
-    if base is None:
-        pass
-    elif not base.success:
-        out["message"] = f"the optimum on the fixed meshes: {base.message}"
-    else:
-        g = base.grad * problem.span
-        out["fixed_mesh_cost"] = base.cost
-        out["fixed_mesh_max_scaled_projected_gradient"] = _criterion(problem, base)
-        h = 1e-3
-        for i in np.argsort(-np.abs(g))[:opt.central_differences]:
-            zp, zm = z.copy(), z.copy()
-            zp[i] = min(z[i] + h, 1.0)
-            zm[i] = max(z[i] - h, 0.0)
-            ep = problem.evaluate(problem.from_z(zp), error_control=False)
-            em = problem.evaluate(problem.from_z(zm), error_control=False)
-            p = problem.params[i]
-            row = {"name": p.name, "costate_dJ_dz": float(g[i])}
-            if ep.success and em.success:
-                fd = (ep.cost - em.cost) / (zp[i] - zm[i])
-                row.update(central_difference_dJ_dz=float(fd), step_z=float(zp[i] - zm[i]),
-                           relative_difference=float(abs(fd - g[i]) / max(abs(fd), abs(g[i]), 1e-300)))
-            else:
-                row["message"] = (ep.message if not ep.success else em.message)[:300]
-            out["central_difference"].append(row)
-            say(f"optimize: check {p.name} (fixed meshes): dJ*/dz from the costates {g[i]:.6g}, central "
-                f"difference {row.get('central_difference_dJ_dz', float('nan')):.6g}")
+    if opt.central_differences:
+        _central_differences(problem, point, opt.central_differences, say, out)
     rng = np.random.default_rng(opt.seed)
     s = opt.perturbation_size
     for _ in range(opt.perturbations):

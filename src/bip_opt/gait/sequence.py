@@ -212,9 +212,8 @@ def run(specs, bip: BipModel, cfg, out_dir, progress=None, workers: int = 1, bef
         for spec, (_, arrays) in zip(specs, results):
             write_phase_file(stage.path / f"{spec.name}.npz", spec, arrays, run_id=stage.run_id)
         summary = _summary(specs, entries, time.perf_counter() - t_start, workers, cfg, stage.run_id)
-        summary.update(extra.get("summary", {}))
-        if "success" in extra.get("summary", {}):
-            summary["success"] = bool(summary["success"] and all(e["converged"] for e in entries))
+        more = extra.get("summary", {})
+        summary.update(more, success=bool(summary["success"] and more.get("success", True)))
         for name, text in extra.get("files", {}).items():
             (stage.path / name).write_text(text)
         write_summary(stage.path / "summary.json", summary)
