@@ -540,3 +540,34 @@ def test_junction_interior_condition_matches_clamped_spline(scheme, bound):
     k = int(np.flatnonzero(res.t == 0.7)[0])
     assert abs(res.y[2, k] - res.y[2, k - 1] - res.p[0]) < 1e-10 and abs(res.p[0]) > 0.1
     assert abs(res.y[3, k] - res.y[3, k - 1]) < 1e-10
+
+
+def _bratu_with_round_off(amp):
+    """Bratu (lam = 1) with a bounded error of size ``amp`` in fun that no Newton step can
+    follow (it flips sign at the scale 1e-13 of y): a stand-in for the round-off of a
+    right-hand side that sums terms much larger than itself."""
+    fun, jac, bc, bc_jac = bratu(1.0)
+
+    def noisy(t, y):
+        out = fun(t, y)
+        out[1] += amp * np.sign(np.sin(1e13 * y[0] + 3e12 * y[1]))
+        return out
+
+    return noisy, jac, bc, bc_jac
+
+
+def test_round_off_floor_converges_only_within_ten_tolerances():
+    """A residual stuck at its evaluation's round-off: without ``xtol`` the line search
+    fails; with it the pass converges when the floor is within ROUND_OFF_TOL_FACTOR of
+    tol (the solution as accurate as without the error), and still fails when the floor
+    is a thousand tolerances up."""
+    t = np.linspace(0.0, 1.0, 41)
+    clean = solve_bvp_newton(*bratu(1.0), t, np.zeros((2, 41)), tol=1e-12)
+    assert clean.success
+    off = solve_bvp_newton(*_bratu_with_round_off(1e-9), t, np.zeros((2, 41)), tol=3e-10)
+    assert off.status == 4 and off.round_off_passes == 0
+    on = solve_bvp_newton(*_bratu_with_round_off(1e-9), t, np.zeros((2, 41)), tol=3e-10, xtol=1e-9)
+    assert on.success and on.round_off_passes == 1 and "round-off floor" in on.message
+    assert np.abs(on.y - clean.y).max() < 1e-8
+    far = solve_bvp_newton(*_bratu_with_round_off(1e-9), t, np.zeros((2, 41)), tol=1e-12, xtol=1e-9)
+    assert not far.success and far.status == 4

@@ -12,7 +12,7 @@ import pytest
 
 from bip_opt.errors import ConfigError
 from bip_opt.gait import optimize as O
-from bip_opt.gait.config import load_config, with_values
+from bip_opt.gait.config import Optimize, load_config, with_values
 from bip_opt.gait.sequence import cyclic_step_specs
 from bip_opt.gait.transitions import TransitionState, swap_legs
 
@@ -181,3 +181,60 @@ def test_optimized_walk_assembles_both_optimizations(bip, monkeypatch):
     assert set(extra["summary"]["transition_optimization"]) == {"cyclic", "ends"}
     toml = extra["files"]["optimized_gait.toml"]
     assert tomllib.loads(toml)["start"]["hip_y_m"] == pytest.approx(final.start.hip_y_m)
+
+
+class _Quadratic:
+    """A stand-in TransitionProblem in z itself (span 1): J = 1 + sum a_i (z_i - c_i)^2,
+    its exact gradient, and trial points beyond z_1 > ``wall`` that "cannot be solved"."""
+
+    def __init__(self, a, c, wall=np.inf):
+        self.a, self.c, self.wall = np.asarray(a, float), np.asarray(c, float), wall
+        self.params = tuple(O.FreeParameter("t", f"v{i}", 0.0, 1.0) for i in range(len(a)))
+        self.span = np.ones(len(a))
+        self.evaluations = 0
+
+    def to_z(self, v):
+        return np.asarray(v, float)
+
+    def from_z(self, z):
+        return np.asarray(z, float)
+
+    def evaluate(self, v, fail_fast=True):
+        self.evaluations += 1
+        if v[1] > self.wall:
+            return O.Evaluation(v, False, "phase x: the stand-in cannot be solved here")
+        r = v - self.c
+        return O.Evaluation(v, True, "ok", 1.0 + float(self.a @ r ** 2), grad=2.0 * self.a * r)
+
+
+def _options(**kw):
+    base = dict(max_iterations=60, gtol=1e-6, max_step=0.05, central_differences=0, perturbations=0,
+                perturbation_size=0.01, seed=0, closure="penalty")
+    return Optimize(**{**base, **kw})
+
+
+@pytest.mark.parametrize("c", [(0.3, 0.7, 0.45), (1.4, 0.7, -0.2)])
+def test_projected_bfgs_reaches_the_minimum_or_the_active_bound(c):
+    """On an ill-scaled quadratic the search converges (status 0) to the minimizer clipped
+    to the box: interior, or with values held at their bounds (their projected gradient
+    zero)."""
+    prob = _Quadratic([1.0, 30.0, 4.0], c)
+    start = prob.evaluate(np.array([0.5, 0.2, 0.9]))
+    history = []
+    point, status, message = O._minimize(prob, start, _options(), lambda m: None, history)
+    assert status == 0, message
+    assert np.allclose(point.values, np.clip(c, 0.0, 1.0), atol=1e-4)
+    assert history[-1]["max_scaled_projected_gradient"] <= 1e-6
+
+
+def test_a_minimum_behind_unsolvable_points_ends_in_status_2_after_a_restart():
+    """When the quasi-Newton direction runs into points no phase can be solved at, the
+    search restarts along the steepest descent; where that fails too it stops with status
+    2 (not converged) at a solvable point below the start, the gradient still large."""
+    prob = _Quadratic([1.0, 30.0], (0.6, 0.9), wall=0.5)
+    start = prob.evaluate(np.array([0.1, 0.1]))
+    history = []
+    point, status, message = O._minimize(prob, start, _options(), lambda m: None, history)
+    assert status == 2 and "steepest descent" in message and "1 restart(s)" in message
+    assert point.success and point.values[1] <= 0.5 and point.cost < start.cost
+    assert history[-1]["max_scaled_projected_gradient"] > 1.0

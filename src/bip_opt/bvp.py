@@ -155,6 +155,8 @@ class BVPResult:
     defect_by_group: list | None = None
     #: own solver: the parameters of the problem's junctions (interior conditions)
     p: np.ndarray | None = None
+    #: own solver: mesh passes converged at the round-off floor (``xtol``)
+    round_off_passes: int = 0
 
 
 class _Counted:
@@ -582,11 +584,20 @@ def _interval_defect(problem, t_left, h, pp, groups):
     return np.array([r[g].max(axis=0) for g in groups])
 
 
-def _newton(problem, sys, y, p, tol, bc_tol, max_iter, sigma, min_step, history, verbose, timing=None):
+#: a mesh pass whose line search fails is converged at the round-off floor when its
+#: residual is within this factor of ``tol`` (and |bc| <= bc_tol) and the Newton
+#: correction it cannot take is below ``xtol`` (:func:`solve_collocation`)
+ROUND_OFF_TOL_FACTOR = 10.0
+
+
+def _newton(problem, sys, y, p, tol, bc_tol, max_iter, sigma, min_step, history, verbose, timing=None,
+            xtol=None):
     """Damped Newton on one mesh.  Returns (y, p, status, niter, njev, rel, b); adds the
-    seconds of the sparse factorizations and solves to ``timing["linear_solve"]``."""
+    seconds of the sparse factorizations and solves to ``timing["linear_solve"]``, and
+    counts in ``timing["round_off_passes"]`` a pass that ended at the round-off floor."""
     timing = {} if timing is None else timing
     timing.setdefault("linear_solve", 0.0)
+    timing.setdefault("round_off_passes", 0)
     Z = sys.join(y, p)
     R, rel, b = sys.residual(problem, y, p)
     niter = njev = 0
@@ -629,6 +640,13 @@ def _newton(problem, sys, y, p, tol, bc_tol, max_iter, sigma, min_step, history,
                 break
             alpha *= 0.5
             if alpha < min_step:
+                correction = float(np.max(np.abs(dZ) / (1.0 + np.abs(Z))))
+                if (xtol is not None and correction <= xtol and rel.max() <= ROUND_OFF_TOL_FACTOR * tol
+                        and np.max(np.abs(b)) <= bc_tol):
+                    timing["round_off_passes"] += 1
+                    if verbose >= 2:
+                        print(f"  newton: at the round-off floor (correction {correction:.1e} <= xtol {xtol:.0e})")
+                    return out(0)
                 return out(4)
         Z, R, rel, b = Zn, Rn, reln, bn
         niter += 1
@@ -660,6 +678,7 @@ def solve_collocation(
     scheme=None,
     progress: Callable | None = None,
     p0=None,
+    xtol: float | None = None,
 ) -> BVPResult:
     """Collocation (a pluggable scheme, trapezoidal by default) solved by sparse damped
     Newton, with optional refinement.
@@ -724,6 +743,15 @@ def solve_collocation(
         converged mesh pass.
     p0 : ndarray, optional
         Initial parameters of the problem's junctions (default zeros).
+    xtol : float, optional
+        Round-off floor: a mesh pass whose line search finds no decrease is converged
+        anyway when the Newton correction it could not take is at most ``xtol``
+        relative (max |dZ| / (1 + |Z|)), the relative collocation residual at most
+        ROUND_OFF_TOL_FACTOR * tol and |bc| <= bc_tol.  The iterate then cannot move
+        by more than ``xtol`` of itself: the residual left is the round-off of its own
+        evaluation (stiff penalties make the costate slopes sums of terms ~10^5 times
+        larger).  Such passes are counted in ``round_off_passes`` and named in the
+        message.  None (default): off, such a pass fails (status 4).
 
     Notes
     -----
@@ -802,7 +830,7 @@ def solve_collocation(
         n_pass += 1
         sys = scheme(t, ny, _locate(t, fixed), junction_intervals(t), j_params)
         y, p, status, niter, _, rel, b = _newton(
-            counter, sys, y, p, tol, bc_tol, max_iter, sigma, min_step, history, verbose, timing
+            counter, sys, y, p, tol, bc_tol, max_iter, sigma, min_step, history, verbose, timing, xtol
         )
         niter_total += niter
         if status != 0:
@@ -872,6 +900,9 @@ def solve_collocation(
     )
     if status == 0 and refine:
         figures += f" (mesh_tol {mesh_tol:.1e})"
+    if timing["round_off_passes"]:
+        figures += (f"; {timing['round_off_passes']} mesh pass(es) ended at the round-off floor (the Newton "
+                    f"correction <= xtol {xtol:.0e} relative, the residual <= {ROUND_OFF_TOL_FACTOR:g} tol)")
     message = NEWTON_STATUS[status] + ": " + mesh_note + figures
     if verbose >= 1:
         print(message)
@@ -895,6 +926,7 @@ def solve_collocation(
         linear_solve_seconds=timing["linear_solve"],
         defect_by_group=defect_by_group,
         p=p,
+        round_off_passes=int(timing["round_off_passes"]),
     )
 
 

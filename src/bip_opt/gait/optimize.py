@@ -324,20 +324,26 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
     of half-width ``delta`` (a trust region in the max-norm): halved when J* does not
     decrease enough (Armijo, with the error control's noise allowance), quartered when a
     phase fails at the trial point, doubled (up to ``opt.max_step``) after a full step
-    that it limited.  Returns (point, status, message)."""
+    that it limited.  When no step of the quasi-Newton direction longer than MIN_STEP
+    is accepted, the search restarts once from that point along the steepest descent
+    (memory cleared, step bound back to ``opt.max_step``): the curvature collected along
+    the valley can point into a region where a phase cannot be solved, while -g still
+    leads down (docs/ocp.md).  Status 2 when the steepest descent fails too.
+    Returns (point, status, message)."""
     n = len(problem.params)
     z = problem.to_z(cur.values)
     z_start = z.copy()
     g = cur.grad * problem.span
     H = np.eye(n)
+    updates = 0  # quasi-Newton updates since H was last cleared (0: steepest descent)
     delta = opt.max_step
     noise = NOISE * abs(cur.cost)
-    it = 0
+    it = restarts = 0
     while True:
         pg = projected_gradient(z, g)
         crit = float(np.abs(pg).max() / abs(cur.cost))
         history.append({"iteration": it, "cost": cur.cost, "max_scaled_projected_gradient": crit,
-                        "step_bound": delta, "evaluations": problem.evaluations})
+                        "step_bound": delta, "evaluations": problem.evaluations, "restarts": restarts})
         moved = np.argsort(-np.abs(z - z_start))[:3]
         say(f"optimize: iteration {it}: J* = {cur.cost:.3f}, max |dJ*/dz| / J* = {crit:.2e} (gtol {opt.gtol:g}), "
             f"step bound {delta:.3g}, {problem.evaluations} evaluations; moved most: "
@@ -347,36 +353,46 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
         if it >= opt.max_iterations:
             return cur, 1, f"iteration limit ({opt.max_iterations}) reached"
         free = pg != 0.0
-        d = np.zeros(n)
-        d[free] = -H[np.ix_(free, free)] @ g[free]
-        if g @ d >= 0.0:  # not a descent direction: steepest descent, memory cleared
-            H = np.eye(n)
-            d = np.zeros(n)
-            d[free] = -g[free]
         trial = None
-        while delta >= MIN_STEP:
-            limited = np.abs(d).max() > delta
-            step = d * (delta / np.abs(d).max()) if limited else d
-            z_new = np.clip(z + step, 0.0, 1.0)
-            trial = problem.evaluate(problem.from_z(z_new))
-            if trial.success and trial.cost <= cur.cost + ARMIJO * float(g @ (z_new - z)) + noise:
+        for restart in (False, True):
+            if restart:
+                if updates == 0:  # that was the steepest descent already
+                    break
+                delta = opt.max_step
+                restarts += 1
+                say(f"optimize:   restart along the steepest descent (memory cleared, step bound {delta:g})")
+            d = np.zeros(n)
+            d[free] = -H[np.ix_(free, free)] @ g[free]
+            if g @ d >= 0.0 or restart:  # not a descent direction, or a restart: steepest descent, memory cleared
+                H, updates = np.eye(n), 0
+                d = np.zeros(n)
+                d[free] = -g[free]
+            while delta >= MIN_STEP:
+                limited = np.abs(d).max() > delta
+                step = d * (delta / np.abs(d).max()) if limited else d
+                z_new = np.clip(z + step, 0.0, 1.0)
+                trial = problem.evaluate(problem.from_z(z_new))
+                if trial.success and trial.cost <= cur.cost + ARMIJO * float(g @ (z_new - z)) + noise:
+                    break
+                why = trial.message if not trial.success else f"J* = {trial.cost:.3f}, not lower enough"
+                say(f"optimize:   step of {np.abs(z_new - z).max():.3g} rejected ({why[:200]})")
+                delta = min(delta, np.abs(z_new - z).max()) * (0.25 if not trial.success else 0.5)
+                trial = None
+            if trial is not None:
                 break
-            why = trial.message if not trial.success else f"J* = {trial.cost:.3f}, not lower enough"
-            say(f"optimize:   step of {np.abs(z_new - z).max():.3g} rejected ({why[:200]})")
-            delta = min(delta, np.abs(z_new - z).max()) * (0.25 if not trial.success else 0.5)
-            trial = None
         if trial is None:
-            return cur, 2, (f"no step longer than {MIN_STEP:g} of the ranges lowers J* (max |dJ*/dz| / J* = "
-                            f"{crit:.2e}, gtol {opt.gtol:g})")
+            return cur, 2, (f"no step longer than {MIN_STEP:g} of the ranges along the steepest descent lowers J* "
+                            f"(max |dJ*/dz| / J* = {crit:.2e}, gtol {opt.gtol:g}; {restarts} restart(s))")
         g_new = trial.grad * problem.span
         s, y = z_new - z, g_new - g
         sy = float(s @ y)
         if sy > 1e-10 * np.linalg.norm(s) * np.linalg.norm(y):
-            if it == 0:
+            if updates == 0:
                 H = np.eye(n) * sy / float(y @ y)
             rho = 1.0 / sy
             V = np.eye(n) - rho * np.outer(s, y)
             H = V @ H @ V.T + rho * np.outer(s, s)
+            updates += 1
         if limited:
             delta = min(2.0 * delta, opt.max_step)
         z, g, cur = z_new, g_new, trial

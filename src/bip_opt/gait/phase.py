@@ -43,6 +43,13 @@ TRACK_KAPPA_MAX = 1e5
 TRACK_KAPPAS_DOWN = (0.3, 0.1, 0.03, 0.01, 1e-3, 0.0)
 NEWTON_MAX_ITER = 25
 FIRST_STAGE_MAX_ITER = 25
+#: Newton's round-off floor (bvp.solve_collocation ``xtol``): a stage or mesh pass whose
+#: line search fails with the correction it cannot take <= 1e-9 of the iterate and the
+#: residual within 10 Newton tolerances is converged (docs/ocp.md, "Newton's round-off
+#: floor"; measured at such stalls of refined double supports: rel 2e-5 against 1e-5,
+#: corrections 1.6e-11 and 2.3e-10, far below what the defect (1e-3) or the replay
+#: (1e-3 rad) could see)
+NEWTON_XTOL = 1e-9
 CLOSURE_TOL_M = 1e-5  # the exact closure is held to 0.01 mm along the whole double support
 MIN_DEFECT_TOL = 1e-7
 SCHEMES = {"hermite-simpson": HermiteSimpson, "trapezoid": Trapezoid}
@@ -339,7 +346,7 @@ def _run_plan(problem: PhaseProblem, todo: list, t, Y, solver, name: str, say, a
         # from the direct stage, a failing first stage is given up early (a smaller step follows)
         max_iter = NEWTON_MAX_ITER if out.params is not None else FIRST_STAGE_MAX_ITER
         res = solve_collocation(stage_problem, out.t, out.Y, tol=solver.newton_tol, max_iter=max_iter,
-                                scheme=scheme, p0=out.p)
+                                scheme=scheme, p0=out.p, xtol=NEWTON_XTOL)
         work = dict(stage_problem.stats, linear_solve_seconds=res.linear_solve_seconds)
         closure = max_closure(problem.pieces, problem.breaks, res.t, res.y) if res.success else None
         out.stages.append(Stage(params.label, params.r_S, params.r_h, params.kappa, res.success, res.niter,
@@ -542,7 +549,7 @@ def _accuracy(bip, problem: PhaseProblem, out: _PlanOutcome, solver, name: str, 
 
         res = solve_collocation(stage_problem, out.t, out.Y, tol=min(solver.newton_tol, 0.01 * tol),
                                 max_iter=NEWTON_MAX_ITER, refine=True, mesh_tol=tol, max_nodes=solver.max_nodes,
-                                max_refinements=60, scheme=scheme, p0=out.p, progress=report)
+                                max_refinements=60, scheme=scheme, p0=out.p, progress=report, xtol=NEWTON_XTOL)
         work = dict(stage_problem.stats, linear_solve_seconds=res.linear_solve_seconds)
         closure = max_closure(final.pieces, final.breaks, res.t, res.y) if res.success else None
         out.stages.append(Stage(f"refine {tol:.0e}", out.params.r_S, out.params.r_h, 0.0, res.success, res.niter,
