@@ -822,7 +822,7 @@ def solve_collocation(
     counter = _CountedProblem(problem)
     history: list[float] = []
     niter_total = 0
-    timing = {"linear_solve": 0.0}
+    timing = {"linear_solve": 0.0, "round_off_passes": 0}
     t_start = time.perf_counter()
     n_pass = 0
     mesh_note = ""

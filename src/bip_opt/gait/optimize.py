@@ -353,33 +353,17 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
         if it >= opt.max_iterations:
             return cur, 1, f"iteration limit ({opt.max_iterations}) reached"
         free = pg != 0.0
-        trial = None
-        for restart in (False, True):
-            if restart:
-                if updates == 0:  # that was the steepest descent already
-                    break
-                delta = opt.max_step
-                restarts += 1
-                say(f"optimize:   restart along the steepest descent (memory cleared, step bound {delta:g})")
-            d = np.zeros(n)
-            d[free] = -H[np.ix_(free, free)] @ g[free]
-            if g @ d >= 0.0 or restart:  # not a descent direction, or a restart: steepest descent, memory cleared
-                H, updates = np.eye(n), 0
-                d = np.zeros(n)
-                d[free] = -g[free]
-            while delta >= MIN_STEP:
-                limited = np.abs(d).max() > delta
-                step = d * (delta / np.abs(d).max()) if limited else d
-                z_new = np.clip(z + step, 0.0, 1.0)
-                trial = problem.evaluate(problem.from_z(z_new))
-                if trial.success and trial.cost <= cur.cost + ARMIJO * float(g @ (z_new - z)) + noise:
-                    break
-                why = trial.message if not trial.success else f"J* = {trial.cost:.3f}, not lower enough"
-                say(f"optimize:   step of {np.abs(z_new - z).max():.3g} rejected ({why[:200]})")
-                delta = min(delta, np.abs(z_new - z).max()) * (0.25 if not trial.success else 0.5)
-                trial = None
-            if trial is not None:
-                break
+        steepest = np.where(free, -g, 0.0)
+        d = np.zeros(n)
+        d[free] = -H[np.ix_(free, free)] @ g[free]
+        if g @ d >= 0.0:  # not a descent direction: steepest descent, memory cleared
+            H, updates, d = np.eye(n), 0, steepest
+        trial, z_new, delta, limited = _trust_region_step(problem, cur, z, g, d, delta, noise, say)
+        if trial is None and updates > 0:
+            H, updates, delta = np.eye(n), 0, opt.max_step
+            restarts += 1
+            say(f"optimize:   restart along the steepest descent (memory cleared, step bound {delta:g})")
+            trial, z_new, delta, limited = _trust_region_step(problem, cur, z, g, steepest, delta, noise, say)
         if trial is None:
             return cur, 2, (f"no step longer than {MIN_STEP:g} of the ranges along the steepest descent lowers J* "
                             f"(max |dJ*/dz| / J* = {crit:.2e}, gtol {opt.gtol:g}; {restarts} restart(s))")
@@ -397,6 +381,26 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
             delta = min(2.0 * delta, opt.max_step)
         z, g, cur = z_new, g_new, trial
         it += 1
+
+
+def _trust_region_step(problem, cur, z, g, d, delta, noise, say):
+    """The step of :func:`_minimize` along ``d`` from z, shortened until J* decreases
+    (Armijo with ``noise``) or the bound falls below MIN_STEP.  Returns (trial, z_new,
+    delta, limited): ``trial`` None when no step was accepted; ``limited`` whether the
+    bound cut the accepted step."""
+    trial = z_new = None
+    limited = False
+    while delta >= MIN_STEP:
+        limited = np.abs(d).max() > delta
+        step = d * (delta / np.abs(d).max()) if limited else d
+        z_new = np.clip(z + step, 0.0, 1.0)
+        trial = problem.evaluate(problem.from_z(z_new))
+        if trial.success and trial.cost <= cur.cost + ARMIJO * float(g @ (z_new - z)) + noise:
+            return trial, z_new, delta, limited
+        why = trial.message if not trial.success else f"J* = {trial.cost:.3f}, not lower enough"
+        say(f"optimize:   step of {np.abs(z_new - z).max():.3g} rejected ({why[:200]})")
+        delta = min(delta, np.abs(z_new - z).max()) * (0.25 if not trial.success else 0.5)
+    return None, z_new, delta, limited
 
 
 def optimize_transitions(bip, cfg, sections, build_specs, progress=None, workers: int = 1) -> OptimizationResult:
