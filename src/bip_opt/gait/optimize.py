@@ -17,11 +17,10 @@ comes from the costates (../shared/notes: dJ*/dx1 = w(t1), dJ*/dx0 = -w(t0)):
 
 where x0(pi), x1(pi) are the phase's end states (q, p) and their derivatives are central
 differences of the posture equations (algebraic, solved to 1e-13; no BVP is
-differentiated numerically).  Each trial point is solved from the last accepted
-solution on its mesh (:func:`bip_opt.gait.phase.resolve_phase` without error control:
-J* is then a smooth function of pi); the optimum is then solved again with the error
-control, and the optimization goes on on the refined meshes until the optimum of a mesh
-meets the error control without changing its criterion's gradient beyond ``gtol``.
+differentiated numerically).  Each trial point is solved from the direct stage with
+the error control (:func:`bip_opt.gait.sequence.solve_phases`): Newton from the last
+accepted solution fails at the penalties' switches (docs/ocp.md, "What was tried and
+why the evaluations start from scratch").
 """
 
 from __future__ import annotations
