@@ -571,3 +571,30 @@ def test_round_off_floor_converges_only_within_ten_tolerances():
     assert np.abs(on.y - clean.y).max() < 1e-8
     far = solve_bvp_newton(*_bratu_with_round_off(1e-9), t, np.zeros((2, 41)), tol=1e-12, xtol=1e-9)
     assert not far.success and far.status == 4
+
+
+@pytest.mark.parametrize("name", list(LQ_CASES))
+def test_boundary_sensitivity_is_the_lq_solution_of_unit_end_states(name):
+    """The LQ solution is linear in its end states, so d y / d x0_j is the solution with
+    x0 = e_j, xT = 0 (and likewise for xT): boundary_sensitivity against the expm
+    reference of those problems; and the value function's Hessian it gives,
+    d (-w(0), w(T)) / d (x0, xT), is symmetric."""
+    from bip_opt.bvp import FunctionProblem, boundary_sensitivity
+
+    case = LQ_CASES[name]
+    A, B, Q, R, x0, xT = case()
+    n = A.shape[0]
+    fun, jac, bc, bc_jac = make_lq(*case())
+    t = np.linspace(0.0, T_LQ, 81)
+    res = solve_bvp_newton(fun, jac, bc, bc_jac, t, np.zeros((2 * n, t.size)), tol=1e-12, scheme=HermiteSimpson)
+    assert res.success, res.message
+    problem = FunctionProblem(fun, jac, bc, bc_jac, 2 * n)
+    dy, dp = boundary_sensitivity(problem, res.t, res.y, (), -np.eye(2 * n), HermiteSimpson)
+    assert dy.shape == (2 * n, 2 * n, res.t.size) and dp.shape == (2 * n, 0)
+    for j in range(2 * n):
+        e = np.eye(2 * n)[j]
+        ref = lq_reference(A, B, Q, R, e[:n], e[n:], T_LQ)(res.t)
+        # Hermite-Simpson at h = T/80: ~1e-8 relative (test_hermite_simpson_lq_fourth_order)
+        assert np.max(np.abs(dy[j] - ref)) <= 1e-7 * np.max(np.abs(ref)), j
+    hess = np.vstack([-dy[:, n:, 0].T, dy[:, n:, -1].T])
+    assert np.max(np.abs(hess - hess.T)) <= 1e-7 * np.max(np.abs(hess))

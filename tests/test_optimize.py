@@ -19,31 +19,41 @@ from bip_opt.gait.transitions import TransitionState, swap_legs
 CLI = [sys.executable, "-m", "bip_opt.cli"]
 
 
-def test_costate_gradient_matches_central_difference_on_a_short_mesh(bip):
+def test_costate_gradient_and_hessian_match_central_differences_on_a_short_mesh(bip):
     """dJ*/dz from the costates (w(t1) dx1/dz - w(t0) dx0/dz over both phases) against
-    (J*(z + h) - J*(z - h)) / 2h, both phases solved on fixed 21-node meshes (the
-    double support with the penalty closure, as the optimization solves it)."""
+    (J*(z + h) - J*(z - h)) / 2h, and the Hessian from the costates' sensitivities
+    (TransitionProblem.hessian) against the central difference of that gradient, both
+    phases solved on fixed 21-node meshes (the double support with the penalty closure,
+    as the optimization solves it); each phase's end-state Hessian is symmetric."""
     cfg = load_config(overrides={"solver": {"nodes": 21, "closure": "penalty"}})
     params = O.free_parameters(cfg, O.CYCLIC_SECTIONS)
     problem = O.TransitionProblem(bip, cfg, params, cyclic_step_specs, workers=2)
     v0 = O.current_values(cfg, params)
-    base = problem.evaluate(v0, error_control=False)
+    base = problem.evaluate(v0, error_control=False, hessian=True)
     assert base.success, base.message
+    for _, arrays in base.results:
+        Hx = arrays["end_state_hessian"]
+        assert np.abs(Hx - Hx.T).max() <= SYMMETRY_TOL * np.abs(Hx).max()
     g = base.grad * problem.span
+    Hz = base.hess * np.outer(problem.span, problem.span)
     h = 1e-3
     for name in ("toe_off.hip_x_m", "heel_touch.trunk_angle_deg"):
         i = [p.name for p in params].index(name)
         z = problem.to_z(v0)
-        costs = []
+        costs, grads = [], []
         for sign in (1.0, -1.0):
             zz = z.copy()
             zz[i] += sign * h
             e = problem.evaluate(problem.from_z(zz), error_control=False)
             assert e.success, e.message
             costs.append(e.cost)
+            grads.append(e.grad * problem.span)
         fd = (costs[0] - costs[1]) / (2 * h)
         assert abs(g[i]) > 100.0  # a gradient far from zero: the check is not 0 = 0
         assert abs(fd - g[i]) <= REL_TOL * abs(fd), (name, g[i], fd)
+        fd_col = (grads[0] - grads[1]) / (2 * h)
+        assert np.abs(fd_col).max() > 1e5  # a curvature far from zero
+        assert np.abs(fd_col - Hz[:, i]).max() <= HESS_REL_TOL * np.abs(fd_col).max(), (name, Hz[:, i], fd_col)
 
 
 #: measured 2026-12-16 (docs/ocp.md): 5e-4 (toe_off.hip_x_m) and 4e-3
@@ -51,6 +61,13 @@ def test_costate_gradient_matches_central_difference_on_a_short_mesh(bip):
 #: 21-node Hermite-Simpson solution approximate the continuous ones, they are not the
 #: exact gradient of the discrete J* (docs/ocp.md)
 REL_TOL = 0.02
+#: measured 2026-12-17: the largest difference of the Hessian's column from the central
+#: difference of the costate gradient, relative to the column's largest entry, 2.2e-3
+#: (toe_off.hip_x_m) and 3.1e-3 (heel_touch.trunk_angle_deg); the central difference's
+#: own error is O(h^2) and the penalties' switches make the gradient only piecewise smooth
+HESS_REL_TOL = 0.01
+#: measured 2026-12-17: 5.0e-4 (double support) and 1.9e-4 (single support) relative
+SYMMETRY_TOL = 5e-3
 
 
 def _state(entry, which):
@@ -184,11 +201,12 @@ def test_optimized_walk_assembles_both_optimizations(bip, monkeypatch):
 
 
 class _Quadratic:
-    """A stand-in TransitionProblem in z itself (span 1): J = 1 + sum a_i (z_i - c_i)^2,
-    its exact gradient, and trial points beyond z_1 > ``wall`` that "cannot be solved"."""
+    """A stand-in TransitionProblem in z itself (span 1): J = 1 + sum a_i (z_i - c_i)^2 +
+    b (z_0 - c_0)^3 / 3, its exact gradient and Hessian, and trial points beyond
+    z_1 > ``wall`` that "cannot be solved"."""
 
-    def __init__(self, a, c, wall=np.inf):
-        self.a, self.c, self.wall = np.asarray(a, float), np.asarray(c, float), wall
+    def __init__(self, a, c, wall=np.inf, b=0.0):
+        self.a, self.c, self.wall, self.b = np.asarray(a, float), np.asarray(c, float), wall, b
         self.params = tuple(O.FreeParameter("t", f"v{i}", 0.0, 1.0) for i in range(len(a)))
         self.span = np.ones(len(a))
         self.evaluations = 0
@@ -199,12 +217,16 @@ class _Quadratic:
     def from_z(self, z):
         return np.asarray(z, float)
 
-    def evaluate(self, v, fail_fast=True):
+    def evaluate(self, v, fail_fast=True, hessian=False):
         self.evaluations += 1
         if v[1] > self.wall:
             return O.Evaluation(v, False, "phase x: the stand-in cannot be solved here")
         r = v - self.c
-        return O.Evaluation(v, True, "ok", 1.0 + float(self.a @ r ** 2), grad=2.0 * self.a * r)
+        cubic = np.zeros_like(r)
+        cubic[0] = self.b * r[0]
+        hess = np.diag(2.0 * self.a + 2.0 * cubic) if hessian else None
+        return O.Evaluation(v, True, "ok", 1.0 + float(self.a @ r ** 2) + self.b * r[0] ** 3 / 3,
+                            grad=2.0 * self.a * r + cubic * r, hess=hess)
 
 
 def _options(**kw):
@@ -214,12 +236,12 @@ def _options(**kw):
 
 
 @pytest.mark.parametrize("c", [(0.3, 0.7, 0.45), (1.4, 0.7, -0.2)])
-def test_projected_bfgs_reaches_the_minimum_or_the_active_bound(c):
-    """On an ill-scaled quadratic the search converges (status 0) to the minimizer clipped
-    to the box: interior, or with values held at their bounds (their projected gradient
-    zero)."""
-    prob = _Quadratic([1.0, 30.0, 4.0], c)
-    start = prob.evaluate(np.array([0.5, 0.2, 0.9]))
+def test_trust_region_newton_reaches_the_minimum_or_the_active_bound(c):
+    """On an ill-scaled function with a cubic term (so the Hessian changes along the way)
+    the search converges (status 0) to the minimizer clipped to the box: interior, or
+    with values held at their bounds (their projected gradient zero)."""
+    prob = _Quadratic([1.0, 3000.0, 4.0], c, b=0.5)
+    start = prob.evaluate(np.array([0.5, 0.2, 0.9]), hessian=True)
     history = []
     point, status, message = O._minimize(prob, start, _options(), lambda m: None, history)
     assert status == 0, message
@@ -227,14 +249,31 @@ def test_projected_bfgs_reaches_the_minimum_or_the_active_bound(c):
     assert history[-1]["max_scaled_projected_gradient"] <= 1e-6
 
 
-def test_a_minimum_behind_unsolvable_points_ends_in_status_2_after_a_restart():
-    """When the quasi-Newton direction runs into points no phase can be solved at, the
-    search restarts along the steepest descent; where that fails too it stops with status
-    2 (not converged) at a solvable point below the start, the gradient still large."""
+def test_a_minimum_behind_unsolvable_points_ends_in_status_2():
+    """When the steps run into points no phase can be solved at, the region shrinks; where
+    no step longer than MIN_STEP is left it stops with status 2 (not converged) at a
+    solvable point below the start, the gradient still large."""
     prob = _Quadratic([1.0, 30.0], (0.6, 0.9), wall=0.5)
-    start = prob.evaluate(np.array([0.1, 0.1]))
+    start = prob.evaluate(np.array([0.1, 0.1]), hessian=True)
     history = []
     point, status, message = O._minimize(prob, start, _options(), lambda m: None, history)
-    assert status == 2 and "steepest descent" in message and "1 restart(s)" in message
+    assert status == 2 and "no step longer than" in message, message
     assert point.success and point.values[1] <= 0.5 and point.cost < start.cost
     assert history[-1]["max_scaled_projected_gradient"] > 1.0
+
+
+def test_box_step_solves_the_bounded_model_problem():
+    """_box_step against the KKT conditions of min g^T s + 1/2 s^T B s on a box: at the
+    solution each component of the model gradient is zero inside the box and points
+    outwards at an active bound."""
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(6, 6))
+    B = A @ A.T + 0.1 * np.eye(6)
+    g = rng.normal(size=6)
+    lo, hi = -0.1 * np.ones(6), 0.2 * np.ones(6)
+    s = O._box_step(g, B, lo, hi)
+    r = g + B @ s
+    inside = (s > lo + 1e-9) & (s < hi - 1e-9)
+    assert inside.any() and (~inside).any()  # both kinds of components are checked
+    assert np.allclose(r[inside], 0.0, atol=1e-8)
+    assert np.all(r[np.isclose(s, lo)] >= -1e-8) and np.all(r[np.isclose(s, hi)] <= 1e-8)

@@ -652,6 +652,67 @@ def _newton(problem, sys, y, p, tol, bc_tol, max_iter, sigma, min_step, history,
         niter += 1
 
 
+def junction_intervals(t, j_times) -> np.ndarray:
+    """Index of the interval (t_s^-, t_s) of each junction time t_s in the mesh t."""
+    return np.array([int(np.flatnonzero(t == np.nextafter(ts, -np.inf))[0]) for ts in j_times], dtype=int)
+
+
+def boundary_sensitivity(problem, t, y, p=(), dbc_dtheta=None, scheme=None):
+    """Derivatives of a solution of the collocation equations with respect to
+    parameters theta that enter only its boundary conditions.
+
+    At a solution Z = (y, p) of R(Z, theta) = 0 on the mesh ``t`` (as returned by
+    :func:`solve_collocation`), dZ/dtheta = -(dR/dZ)^-1 dR/dtheta, where dR/dtheta is
+    zero but in the ny rows of ``bc``.  The Jacobian is the one Newton uses (one
+    linearization and one sparse LU, whatever the number of parameters).
+
+    Parameters
+    ----------
+    problem : object
+        The problem protocol of :func:`solve_collocation` (with ``junction_times`` and
+        ``junction_params`` if it has junctions).
+    t : ndarray, shape (m,)
+        The solution's mesh (its junction copies included).
+    y : ndarray, shape (ny, m)
+    p : array_like, shape (n_p,)
+        The junction parameters.
+    dbc_dtheta : ndarray, shape (ny, k)
+        d bc(y_a, y_b; theta) / d theta at the solution.
+    scheme : class, optional
+        The collocation scheme the solution solves (default :class:`Trapezoid`).
+
+    Returns
+    -------
+    dy_dtheta : ndarray, shape (k, ny, m)
+    dp_dtheta : ndarray, shape (k, n_p)
+
+    Raises
+    ------
+    BipOptError
+        The Jacobian is singular there (no unique solution nearby).
+    """
+    scheme = Trapezoid if scheme is None else scheme
+    y = np.asarray(y, dtype=float)
+    ny, m = y.shape
+    dbc = np.asarray(dbc_dtheta, dtype=float)
+    if dbc.ndim != 2 or dbc.shape[0] != ny:
+        raise DimensionError("dbc_dtheta", (ny, "k"), dbc.shape)
+    j_times = np.asarray(getattr(problem, "junction_times", ()), dtype=float)
+    j_params = [int(v) for v in getattr(problem, "junction_params", [0] * j_times.size)]
+    sys = scheme(np.asarray(t, dtype=float), ny, (), junction_intervals(t, j_times), j_params)
+    _, _, _, J = sys.linearize(problem, y, np.asarray(p, dtype=float))
+    rhs = np.zeros((sys.size, dbc.shape[1]))
+    rhs[(m - 1) * ny:m * ny] = dbc
+    try:
+        dZ = splu(J).solve(-rhs)
+    except RuntimeError as exc:  # "Factor is exactly singular"
+        raise BipOptError(f"boundary_sensitivity: the collocation Jacobian is singular ({exc})") from None
+    k = dbc.shape[1]
+    dy = np.stack([sys.split(dZ[:, j])[0] for j in range(k)])
+    dp = np.stack([sys.split(dZ[:, j])[1] for j in range(k)]) if k else np.zeros((0, sys.np))
+    return dy, dp
+
+
 def _locate(t, nodes):
     """Indices of ``nodes`` in mesh t (they must be there)."""
     idx = np.searchsorted(t, nodes)
@@ -814,9 +875,6 @@ def solve_collocation(
                 y = np.insert(y, k, yk, axis=1)
     p = np.zeros(sum(j_params)) if p0 is None else np.asarray(p0, dtype=float).copy()
 
-    def junction_intervals(t):
-        return np.array([int(np.flatnonzero(t == np.nextafter(ts, -np.inf))[0]) for ts in j_times], dtype=int)
-
     scheme = Trapezoid if scheme is None else scheme
     groups = getattr(problem, "defect_groups", None) or [np.arange(ny)]
     counter = _CountedProblem(problem)
@@ -828,7 +886,7 @@ def solve_collocation(
     mesh_note = ""
     while True:
         n_pass += 1
-        sys = scheme(t, ny, _locate(t, fixed), junction_intervals(t), j_params)
+        sys = scheme(t, ny, _locate(t, fixed), junction_intervals(t, j_times), j_params)
         y, p, status, niter, _, rel, b = _newton(
             counter, sys, y, p, tol, bc_tol, max_iter, sigma, min_step, history, verbose, timing, xtol
         )

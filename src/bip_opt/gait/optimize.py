@@ -10,8 +10,8 @@ built by :mod:`bip_opt.gait.transitions`, the swap map of eqs (21)-(22) closing 
 cycle), so impactless heel-touch, closure and the static checks hold as they do there.
 
 The total criterion J*(pi) = sum of the phases' optimal augmented criteria is minimized
-over the free values pi by an outer quasi-Newton method with bounds.  Its gradient
-comes from the costates (../shared/notes: dJ*/dx1 = w(t1), dJ*/dx0 = -w(t0)):
+over the free values pi by an outer trust-region Newton method with bounds.  Its
+gradient comes from the costates (../shared/notes: dJ*/dx1 = w(t1), dJ*/dx0 = -w(t0)):
 
     dJ*/dpi = sum over phases of  w(t1)^T dx1/dpi - w(t0)^T dx0/dpi,
 
@@ -20,7 +20,9 @@ differences of the posture equations (algebraic, solved to 1e-13; no BVP is
 differentiated numerically).  Each trial point is solved from the direct stage with
 the error control (:func:`bip_opt.gait.sequence.solve_phases`): Newton from the last
 accepted solution fails at the penalties' switches (docs/ocp.md, "What was tried and
-why the evaluations start from scratch").
+why the evaluations start from scratch").  Its Hessian comes from the costates'
+sensitivities to the end states (:meth:`TransitionProblem.hessian`): the Newton
+Jacobian of each converged phase, factorized once more.
 """
 
 from __future__ import annotations
@@ -49,6 +51,9 @@ ARMIJO = 1e-4
 NOISE = 1e-5
 #: smallest step bound (fraction of the ranges) before the search stops
 MIN_STEP = 1e-4
+#: relative step (fraction of each range) of the central differences of the end states'
+#: Jacobians that give the posture maps' curvature in the Hessian
+CURVATURE_FD_STEP = 1e-4
 
 
 @dataclass(frozen=True)
@@ -124,6 +129,8 @@ class Evaluation:
     results: list = field(default_factory=list)
     cfg: object = None
     specs: list = field(default_factory=list)
+    #: d^2 J* / dpi^2 (n, n), :meth:`TransitionProblem.hessian` (None: not computed)
+    hess: np.ndarray | None = None
 
 
 class TransitionProblem:
@@ -183,7 +190,8 @@ class TransitionProblem:
                 for k in range(n_ph)]
 
     # -- J* and its gradient ---------------------------------------------------------
-    def evaluate(self, values, error_control: bool = True, fail_fast: bool = True) -> Evaluation:
+    def evaluate(self, values, error_control: bool = True, fail_fast: bool = True,
+                 hessian: bool = False) -> Evaluation:
         """Solve every phase at ``values`` (:func:`bip_opt.gait.sequence.solve_phases`, from
         the direct stage, ``self.workers`` processes), then J* and its gradient from the
         costates.  Infeasible transition values, a phase that does not converge, or a
@@ -195,7 +203,7 @@ class TransitionProblem:
             cfg = with_values(self.cfg, self.params, values)
             specs = self.build_specs(self.bip, cfg)
             solve_cfg = cfg if error_control else replace(cfg, solver=replace(cfg.solver, nodes=self.nodes))
-            options = {"error_control": error_control, "fail_fast": fail_fast}
+            options = {"error_control": error_control, "fail_fast": fail_fast, "end_state_hessian": hessian}
         except ConfigError as exc:
             return Evaluation(values, False, f"infeasible transition: {exc}")
         self.phase_solves += len(specs)
@@ -212,11 +220,54 @@ class TransitionProblem:
             return Evaluation(values, False, f"closure treatment {treatment} differs from {self.closure_treatment} "
                               "at the start", results=results, cfg=cfg, specs=specs)
         costs = [float(e["augmented_cost"]) for e in entries]
-        grad = np.zeros(len(self.params))
-        for (_, arrays), (dx0, dx1) in zip(results, self.state_jacobians(values)):
-            W = arrays["w"]
-            grad += W[-1] @ dx1 - W[0] @ dx0
-        return Evaluation(values, True, "converged", float(sum(costs)), costs, grad, results, cfg, specs)
+        jac = self.state_jacobians(values)
+        grad = _gradient(results, jac)
+        hess = self.hessian(values, results, jac) if hessian else None
+        # the end-state Hessians are the optimizer's, not arrays of the phase files
+        results = [(e, {k: v for k, v in a.items() if k != "end_state_hessian"}) for e, a in results]
+        return Evaluation(values, True, "converged", float(sum(costs)), costs, grad, results, cfg, specs, hess)
+
+    def hessian(self, values, results, jac=None) -> np.ndarray:
+        """d^2 J* / dpi^2 (n, n) at ``values`` from its solved phases ``results`` (each
+        with its ``end_state_hessian``).
+
+        With G = (-w(t0), w(t1)) the gradient of a phase's J* with respect to its end
+        states x = (x0, x1) and X = dx/dpi, dJ*/dpi = sum X^T G, so
+
+            d^2 J*/dpi^2 = sum X^T (dG/dx) X + sum G . d^2 x/dpi^2,
+
+        where dG/dx is the phase's end-state Hessian (the costates' sensitivity to
+        its boundary conditions, :func:`bip_opt.gait.phase.end_state_hessian`) and the
+        posture maps' curvature is a central difference of X at fixed costates (step
+        CURVATURE_FD_STEP of each range; one-sided where one side is no posture).
+        Symmetrized; tests/test_optimize.py checks it against a central difference of
+        the costate gradient on fixed meshes.
+        """
+        values = np.asarray(values, dtype=float)
+        jac = self.state_jacobians(values) if jac is None else jac
+        n = len(self.params)
+        H = np.zeros((n, n))
+        for (_, arrays), (dx0, dx1) in zip(results, jac):
+            X = np.vstack([dx0, dx1])
+            H += X.T @ arrays["end_state_hessian"] @ X
+
+        def grad_fixed_w(v):
+            try:
+                return _gradient(results, self.state_jacobians(v))
+            except (ConfigError, BipOptError):
+                return None
+
+        mid = _gradient(results, jac)
+        for k, p in enumerate(self.params):
+            h = CURVATURE_FD_STEP * p.span
+            a, b = grad_fixed_w(values + h * np.eye(n)[k]), grad_fixed_w(values - h * np.eye(n)[k])
+            if a is not None and b is not None:
+                H[:, k] += (a - b) / (2 * h)
+            elif a is not None or b is not None:
+                H[:, k] += (a - mid) / h if a is not None else (mid - b) / h
+            else:
+                raise BipOptError(f"{p.name}: no feasible posture within {h:.1e} of {values[k]:g}")
+        return 0.5 * (H + H.T)
 
     # -- scaled coordinates z = (pi - lo) / span in [0, 1] -----------------------------
     def to_z(self, values):
@@ -224,6 +275,11 @@ class TransitionProblem:
 
     def from_z(self, z):
         return self.lo + self.span * np.clip(z, 0.0, 1.0)
+
+
+def _gradient(results, jac) -> np.ndarray:
+    """dJ*/dpi = sum over phases of w(t1)^T dx1/dpi - w(t0)^T dx0/dpi (module docstring)."""
+    return sum(arrays["w"][-1] @ dx1 - arrays["w"][0] @ dx0 for (_, arrays), (dx0, dx1) in zip(results, jac))
 
 
 def projected_gradient(z, g) -> np.ndarray:
@@ -300,8 +356,8 @@ class OptimizationResult:
         pg = self.scaled_projected_gradient()
         return {
             "success": bool(self.success), "status": int(self.status), "message": self.message,
-            "method": "projected BFGS over the scaled values z = (value - low) / (high - low); "
-                      "gradient from the costates (docs/ocp.md)",
+            "method": "trust-region Newton over the scaled values z = (value - low) / (high - low); "
+                      "gradient and Hessian from the costates and their sensitivities (docs/ocp.md)",
             "gtol": self.gtol,
             "total_cost": self.cost, "initial_total_cost": self.initial_cost,
             "phase_costs": self.costs, "initial_phase_costs": self.initial_costs,
@@ -319,30 +375,28 @@ class OptimizationResult:
 
 
 def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: list):
-    """Projected BFGS in z from the evaluated point ``cur``, its steps held within a box
-    of half-width ``delta`` (a trust region in the max-norm): halved when J* does not
-    decrease enough (Armijo, with the error control's noise allowance), quartered when a
-    phase fails at the trial point, doubled (up to ``opt.max_step``) after a full step
-    that it limited.  When no step of the quasi-Newton direction longer than MIN_STEP
-    is accepted, the search restarts once from that point along the steepest descent
-    (memory cleared, step bound back to ``opt.max_step``): the curvature collected along
-    the valley can point into a region where a phase cannot be solved, while -g still
-    leads down (docs/ocp.md).  Status 2 when the steepest descent fails too.
-    Returns (point, status, message)."""
-    n = len(problem.params)
+    """Trust-region Newton in z from the evaluated point ``cur`` (docs/ocp.md, "The outer
+    method").  The model is J* + g^T s + 1/2 s^T B s with g and the Hessian from the
+    costates (:meth:`TransitionProblem.hessian`), its negative eigenvalues taken by their
+    magnitude (B positive definite: a direction of negative curvature is then followed
+    as one of small positive curvature, within the region).  The step minimizes the
+    model over the box |s|_inf <= delta within the bounds (:func:`_box_step`).  A trial
+    point is accepted when J* decreases by ARMIJO times the model's decrease, less the
+    error control's noise allowance; delta is halved when it does not, quartered when a
+    phase fails there, doubled (up to ``opt.max_step``) after a step that the region
+    limited and the model predicted well (ratio > 3/4).  Status 2 when no step longer
+    than MIN_STEP is accepted.  Returns (point, status, message)."""
     z = problem.to_z(cur.values)
     z_start = z.copy()
-    g = cur.grad * problem.span
-    H = np.eye(n)
-    updates = 0  # quasi-Newton updates since H was last cleared (0: steepest descent)
+    g, B = _scaled_derivatives(problem, cur)
     delta = opt.max_step
     noise = NOISE * abs(cur.cost)
-    it = restarts = 0
+    it = 0
     while True:
         pg = projected_gradient(z, g)
         crit = float(np.abs(pg).max() / abs(cur.cost))
         history.append({"iteration": it, "cost": cur.cost, "max_scaled_projected_gradient": crit,
-                        "step_bound": delta, "evaluations": problem.evaluations, "restarts": restarts})
+                        "step_bound": delta, "evaluations": problem.evaluations})
         moved = np.argsort(-np.abs(z - z_start))[:3]
         say(f"optimize: iteration {it}: J* = {cur.cost:.3f}, max |dJ*/dz| / J* = {crit:.2e} (gtol {opt.gtol:g}), "
             f"step bound {delta:.3g}, {problem.evaluations} evaluations; moved most: "
@@ -351,55 +405,51 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
             return cur, 0, "converged: the projected gradient is below gtol"
         if it >= opt.max_iterations:
             return cur, 1, f"iteration limit ({opt.max_iterations}) reached"
-        free = pg != 0.0
-        steepest = np.where(free, -g, 0.0)
-        d = np.zeros(n)
-        d[free] = -H[np.ix_(free, free)] @ g[free]
-        if g @ d >= 0.0:  # not a descent direction: steepest descent, memory cleared
-            H, updates, d = np.eye(n), 0, steepest
-        trial, z_new, delta, limited = _trust_region_step(problem, cur, z, g, d, delta, noise, say)
-        if trial is None and updates > 0:
-            H, updates, delta = np.eye(n), 0, opt.max_step
-            restarts += 1
-            say(f"optimize:   restart along the steepest descent (memory cleared, step bound {delta:g})")
-            trial, z_new, delta, limited = _trust_region_step(problem, cur, z, g, steepest, delta, noise, say)
+        trial = None
+        while delta >= MIN_STEP:
+            step = _box_step(g, B, np.maximum(-delta, -z), np.minimum(delta, 1.0 - z))
+            predicted = -float(g @ step + 0.5 * step @ B @ step)
+            z_new = np.clip(z + step, 0.0, 1.0)
+            trial = problem.evaluate(problem.from_z(z_new), hessian=True)
+            if trial.success and cur.cost - trial.cost >= ARMIJO * predicted - noise:
+                break
+            why = trial.message if not trial.success else f"J* = {trial.cost:.3f}, not lower enough"
+            say(f"optimize:   step of {np.abs(step).max():.3g} rejected ({why[:200]})")
+            delta = min(delta, np.abs(step).max()) * (0.25 if not trial.success else 0.5)
+            trial = None
         if trial is None:
-            return cur, 2, (f"no step longer than {MIN_STEP:g} of the ranges along the steepest descent lowers J* "
-                            f"(max |dJ*/dz| / J* = {crit:.2e}, gtol {opt.gtol:g}; {restarts} restart(s))")
-        g_new = trial.grad * problem.span
-        s, y = z_new - z, g_new - g
-        sy = float(s @ y)
-        if sy > 1e-10 * np.linalg.norm(s) * np.linalg.norm(y):
-            if updates == 0:
-                H = np.eye(n) * sy / float(y @ y)
-            rho = 1.0 / sy
-            V = np.eye(n) - rho * np.outer(s, y)
-            H = V @ H @ V.T + rho * np.outer(s, s)
-            updates += 1
-        if limited:
+            return cur, 2, (f"no step longer than {MIN_STEP:g} of the ranges lowers J* "
+                            f"(max |dJ*/dz| / J* = {crit:.2e}, gtol {opt.gtol:g})")
+        ratio = (cur.cost - trial.cost) / predicted if predicted > 0 else 0.0
+        if ratio > 0.75 and np.abs(step).max() >= 0.99 * delta:
             delta = min(2.0 * delta, opt.max_step)
-        z, g, cur = z_new, g_new, trial
+        elif ratio < 0.25:
+            delta = 0.5 * np.abs(step).max()
+        z, cur = z_new, trial
+        g, B = _scaled_derivatives(problem, cur)
         it += 1
 
 
-def _trust_region_step(problem, cur, z, g, d, delta, noise, say):
-    """The step of :func:`_minimize` along ``d`` from z, shortened until J* decreases
-    (Armijo with ``noise``) or the bound falls below MIN_STEP.  Returns (trial, z_new,
-    delta, limited): ``trial`` None when no step was accepted; ``limited`` whether the
-    bound cut the accepted step."""
-    trial = z_new = None
-    limited = False
-    while delta >= MIN_STEP:
-        limited = np.abs(d).max() > delta
-        step = d * (delta / np.abs(d).max()) if limited else d
-        z_new = np.clip(z + step, 0.0, 1.0)
-        trial = problem.evaluate(problem.from_z(z_new))
-        if trial.success and trial.cost <= cur.cost + ARMIJO * float(g @ (z_new - z)) + noise:
-            return trial, z_new, delta, limited
-        why = trial.message if not trial.success else f"J* = {trial.cost:.3f}, not lower enough"
-        say(f"optimize:   step of {np.abs(z_new - z).max():.3g} rejected ({why[:200]})")
-        delta = min(delta, np.abs(z_new - z).max()) * (0.25 if not trial.success else 0.5)
-    return None, z_new, delta, limited
+def _scaled_derivatives(problem, point):
+    """dJ*/dz and the positive definite model Hessian in z: the Hessian's eigenvalues
+    taken by their magnitude, floored at 1e-8 of the largest."""
+    g = point.grad * problem.span
+    Hz = point.hess * np.outer(problem.span, problem.span)
+    lam, V = np.linalg.eigh(0.5 * (Hz + Hz.T))
+    big = max(float(np.abs(lam).max()), 1e-300)
+    return g, (V * np.maximum(np.abs(lam), 1e-8 * big)) @ V.T
+
+
+def _box_step(g, B, lo, hi) -> np.ndarray:
+    """argmin g^T s + 1/2 s^T B s over lo <= s <= hi (B positive definite): a bounded
+    linear least-squares problem in the Cholesky factor, B = L L^T,
+    |L^T s + L^-1 g|^2 / 2 (scipy's lsq_linear, bounded-variable least squares)."""
+    from scipy.optimize import lsq_linear
+
+    L = np.linalg.cholesky(B)
+    rhs = -np.linalg.solve(L, g)
+    res = lsq_linear(L.T, rhs, bounds=(lo, hi), method="bvls", tol=1e-12)
+    return np.clip(res.x, lo, hi)
 
 
 def optimize_transitions(bip, cfg, sections, build_specs, progress=None, workers: int = 1) -> OptimizationResult:
@@ -416,7 +466,7 @@ def optimize_transitions(bip, cfg, sections, build_specs, progress=None, workers
     problem = TransitionProblem(bip, cfg, params, build_specs, workers)
     say(f"optimize: {len(params)} free transition values ({', '.join(p.name for p in params)})")
     history = []
-    start = problem.evaluate(v0, fail_fast=False)
+    start = problem.evaluate(v0, fail_fast=False, hessian=True)
     if not start.success:
         return OptimizationResult(False, 3, f"at the configured transition values: {start.message}", params, start,
                                   start, history, problem.evaluations, problem.phase_solves,

@@ -29,7 +29,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from threadpoolctl import threadpool_limits
 
-from ..bvp import HermiteSimpson, Trapezoid, solve_collocation
+from ..bvp import HermiteSimpson, Trapezoid, boundary_sensitivity, junction_intervals, solve_collocation
 from ..model import BipModel
 from ..planar import PlanarChain
 from ..pmp import PhaseProblem, Piece, PieceSpec, StageParams, Tracking, phase_mesh
@@ -167,6 +167,9 @@ class PhaseResult:
     closure_fallback: str | None = None
     #: multipliers of the junctions (the landing conditions), for a warm start
     junction_params: np.ndarray | None = None
+    #: d^2 J* / d(x0, x1)^2, (2 nx, 2 nx), of the final solution (``end_state_hessian``
+    #: of :func:`solve_phase`; None when not asked for or not converged)
+    end_state_hessian: np.ndarray | None = None
 
     @property
     def r_S(self) -> float:
@@ -252,7 +255,8 @@ def intermediate_stage(prev: StageParams | None, failed: StageParams) -> StagePa
 
 def solve_phase(bip: BipModel, cfg, spec: PhaseSpec, progress=None, chain=None,
                 blas_threads: int | None = 1, initial: PhaseResult | None = None,
-                error_control: bool = True, fail_fast: bool = False) -> PhaseResult:
+                error_control: bool = True, fail_fast: bool = False,
+                end_state_hessian: bool = False) -> PhaseResult:
     """Solve one phase by the homotopy plan of the module docstring.
 
     Parameters
@@ -285,15 +289,47 @@ def solve_phase(bip: BipModel, cfg, spec: PhaseSpec, progress=None, chain=None,
         Give up sooner: at most FAIL_FAST_INSERTED_STAGES smaller continuation steps, no
         fallback to the penalty (the outer optimization's trial points: a failure there
         shortens the step, and the closure treatment stays that of the start).
+    end_state_hessian : bool
+        Also the Hessian of J* with respect to the end states of a converged solution
+        (:func:`end_state_hessian`, into ``PhaseResult.end_state_hessian``).
     """
     if blas_threads is None:
-        return _solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control, fail_fast)
+        return _solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control, fail_fast,
+                                    end_state_hessian)
     with threadpool_limits(limits=blas_threads):
-        return _solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control, fail_fast)
+        return _solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control, fail_fast,
+                                    end_state_hessian)
+
+
+def end_state_hessian(problem: PhaseProblem, t, Y, p, scheme) -> np.ndarray:
+    """d^2 J* / d(x0, x1)^2 of a solution (t, Y, p) of the phase's collocation equations.
+
+    J*'s gradient with respect to the end states is (-w(t0), w(t1)) (../shared/notes);
+    its derivatives are the costates' sensitivities to the boundary conditions
+    (:func:`bip_opt.bvp.boundary_sensitivity`, the Newton Jacobian at the solution).
+
+    Returns
+    -------
+    ndarray, shape (2 nx, 2 nx)
+        Rows (dJ*/dx0, dJ*/dx1) = (-w(t0), w(t1)), columns (x0, x1), units of J* per
+        unit of (q, p) squared.  Symmetric up to the discretization's accuracy (the
+        Hessian of the discrete problem's value is symmetric; tests/test_optimize.py).
+    """
+    nx, ny = problem.nx, problem.ny
+    dbc = np.zeros((ny, 2 * nx))
+    dbc[:nx, :nx] = -np.eye(nx)
+    if problem.terminal_gauge is None:
+        dbc[nx:, nx:] = -np.eye(nx)
+    else:  # P (y_b - x1) = 0, G w_b = 0
+        P, _ = problem.terminal_gauge
+        dbc[nx:nx + P.shape[0], nx:] = -P
+    dy, _ = boundary_sensitivity(problem, t, Y, () if p is None else p, dbc, scheme)
+    dw0, dw1 = dy[:, nx:, 0].T, dy[:, nx:, -1].T  # (nx, 2 nx): rows w, columns (x0, x1)
+    return np.vstack([-dw0, dw1])
 
 
 def _solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control=True,
-                         fail_fast=False) -> PhaseResult:
+                         fail_fast=False, hessian=False) -> PhaseResult:
     """The phase with the configured closure; a double support whose exact closure fails
     is solved again with the paper's penalty (``closure_fallback`` says why).
 
@@ -303,7 +339,7 @@ def _solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control
     problem's, with its closure residual reported (mm, not 0.01 mm).
     """
     res = _solve_phase(bip, cfg, spec, progress, chain, initial, error_control,
-                       adapt=FAIL_FAST_INSERTED_STAGES if fail_fast else MAX_INSERTED_STAGES)
+                       adapt=FAIL_FAST_INSERTED_STAGES if fail_fast else MAX_INSERTED_STAGES, hessian=hessian)
     if spec.kind != "dsp":
         return res
     res.closure = cfg.solver.closure
@@ -313,7 +349,7 @@ def _solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control
     say(f"{spec.name}: the exact closure failed ({res.message[:120]}); solving with the paper's penalty")
     pen = replace(cfg, solver=replace(cfg.solver, closure="penalty"))
     again = _solve_phase(bip, pen, spec, progress, chain, initial if initial and initial.closure == "penalty" else None,
-                         error_control)
+                         error_control, hessian=hessian)
     again.closure, again.closure_fallback = "penalty", res.message
     again.seconds += res.seconds
     return again
@@ -393,7 +429,7 @@ def neighbour_guess(initial: PhaseResult, breaks) -> tuple:
 
 
 def resolve_phase(bip, cfg, spec: PhaseSpec, initial: PhaseResult, progress=None, chain=None,
-                  error_control: bool = True, label: str = "warm") -> PhaseResult:
+                  error_control: bool = True, label: str = "warm", hessian: bool = False) -> PhaseResult:
     """Solve a phase from a solved phase of the same kind (another end state or gait):
     its nodes mapped onto this phase in normalized time, its junction multipliers, then
     the final stage only (no direct stage, no homotopy) and, with ``error_control``,
@@ -404,7 +440,7 @@ def resolve_phase(bip, cfg, spec: PhaseSpec, initial: PhaseResult, progress=None
 
     There is no fallback: a failed solve is returned with ``success`` False (its
     ``y`` is ``initial``'s guess).  The caller decides (a smaller step, or
-    :func:`solve_phase`).
+    :func:`solve_phase`).  ``hessian``: as ``end_state_hessian`` of :func:`solve_phase`.
     """
     t_start = time.perf_counter()
     say = progress or (lambda msg: None)
@@ -428,24 +464,27 @@ def resolve_phase(bip, cfg, spec: PhaseSpec, initial: PhaseResult, progress=None
         ok, msg, acc = _accuracy(bip, problem, out, solver, spec.name, say)
     elif ok:
         msg = "converged on the fixed mesh (no error control)"
+    hess = (end_state_hessian(problem.with_params(out.params), out.t, out.Y, out.p, SCHEMES[solver.scheme])
+            if hessian and ok else None)
     t_abs, Yn, idx = _unstack(spec, breaks, out.t, out.Y)
     res = PhaseResult(spec, ok, out.paper_ok and ok, msg, out.stages, t_abs, Yn, idx, pieces, breaks,
                       out.params if out.params is not None else final, np.nan, np.nan, 0.0,
-                      time.perf_counter() - t_start, acc, junction_params=out.p)
+                      time.perf_counter() - t_start, acc, junction_params=out.p, end_state_hessian=hess)
     if spec.kind == "dsp":
         res.closure = cfg.solver.closure
     return res
 
 
 def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=True,
-                 adapt: int = MAX_INSERTED_STAGES) -> PhaseResult:
+                 adapt: int = MAX_INSERTED_STAGES, hessian: bool = False) -> PhaseResult:
     t_start = time.perf_counter()
     say = progress or (lambda msg: None)
     solver = cfg.solver
     paper = solver.paper_level
     if initial is not None:
         say(f"{spec.name}: from the solution of a neighbouring gait")
-        res = resolve_phase(bip, cfg, spec, initial, progress, chain, error_control, label="neighbour")
+        res = resolve_phase(bip, cfg, spec, initial, progress, chain, error_control, label="neighbour",
+                            hessian=hessian)
         if res.success:
             res.message = "converged (from a neighbouring gait)"
             return res
@@ -481,9 +520,13 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=Tr
     else:
         success, message, acc = _accuracy(bip, problem, out, solver, spec.name, say)
     params = out.params if out.params is not None else replace(todo[-1], kappa=0.0, tracking=None)
+    hess = None
+    if hessian and success:
+        hess = end_state_hessian(problem.with_params(params), out.t, out.Y, out.p, SCHEMES[solver.scheme])
     t_abs, Yn, idx = _unstack(spec, breaks, out.t, out.Y)
     return PhaseResult(spec, success, out.paper_ok, message, out.stages, t_abs, Yn, idx, pieces, breaks, params,
-                       ws.cost, ws.objective, ws.seconds, time.perf_counter() - t_start, acc, junction_params=out.p)
+                       ws.cost, ws.objective, ws.seconds, time.perf_counter() - t_start, acc, junction_params=out.p,
+                       end_state_hessian=hess)
 
 
 def project_to_closure(pieces, breaks, t, X, iterations: int = 4):
@@ -586,16 +629,11 @@ def between_closure(problem: PhaseProblem, t, Y, scheme) -> float:
     of the solution's interpolant, over the pieces with a closure."""
     from ..bvp import DEFECT_POINTS
 
-    sys = scheme(t, problem.ny, (), _junction_intervals(t, problem), problem.junction_params)
+    sys = scheme(t, problem.ny, (), junction_intervals(t, problem.junction_times), problem.junction_params)
     pp = sys.interpolant(problem, Y)
     reg = np.flatnonzero(sys.regular)
     tau = np.concatenate([t, (t[reg, None] + DEFECT_POINTS[None, :] * sys.h[reg, None]).ravel()])
     return max_closure(problem.pieces, problem.breaks, tau, pp(tau))
-
-
-def _junction_intervals(t, problem):
-    return np.array([int(np.flatnonzero(t == np.nextafter(ts, -np.inf))[0]) for ts in problem.junction_times],
-                    dtype=int)
 
 
 def _binding_note(problem: PhaseProblem, res, ws) -> str:

@@ -211,6 +211,8 @@ def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
         tau=U, tau_paper=bip.paper_torques(U), joint_rates=rel_rates, lam=lam,
         contact_rear=rear, contact_front=front,
     )
+    if res.end_state_hessian is not None:  # for the transition optimization, not a phase file's
+        arrays["end_state_hessian"] = res.end_state_hessian
     return entry, arrays
 
 
