@@ -44,12 +44,14 @@ TRACK_KAPPAS_DOWN = (0.3, 0.1, 0.03, 0.01, 1e-3, 0.0)
 NEWTON_MAX_ITER = 25
 FIRST_STAGE_MAX_ITER = 25
 #: Newton's round-off floor (bvp.solve_collocation ``xtol``): a stage or mesh pass whose
-#: line search fails with the correction it cannot take <= 1e-9 of the iterate and the
+#: line search fails with the correction it cannot take <= 1e-8 of the iterate and the
 #: residual within 10 Newton tolerances is converged (docs/ocp.md, "Newton's round-off
-#: floor"; measured at such stalls of refined double supports: rel 2e-5 against 1e-5,
-#: corrections 1.6e-11 and 2.3e-10, far below what the defect (1e-3) or the replay
-#: (1e-3 rad) could see)
-NEWTON_XTOL = 1e-9
+#: floor").  1e-8 is 1e-5 of the defect tolerance (1e-3) and of the replay's (1e-3 rad):
+#: a correction that small changes neither check.  Measured at such stalls of refined
+#: double supports: rel 2e-5 against 1e-5 with corrections 1.6e-11, 2.3e-10 and 1.9e-9
+#: (the last at a trial point of the transition search, 2026-12-17, which the first
+#: value, 1e-9, failed)
+NEWTON_XTOL = 1e-8
 CLOSURE_TOL_M = 1e-5  # the exact closure is held to 0.01 mm along the whole double support
 MIN_DEFECT_TOL = 1e-7
 SCHEMES = {"hermite-simpson": HermiteSimpson, "trapezoid": Trapezoid}
