@@ -1,6 +1,7 @@
 """Optimized transition states (docs/ocp.md, "Optimized transitions"): the costate
-gradient of the total criterion against a central difference on fixed meshes, the
-periodicity of an optimized cycle, its TOML loaded back, and the bounds' errors."""
+gradient of the total criterion and its Hessian from the costates' sensitivities against
+central differences on fixed meshes, the periodicity of an optimized cycle, its TOML
+loaded back, the bounds' errors, and the trust-region Newton search on stand-ins."""
 
 import json
 import subprocess
