@@ -111,7 +111,8 @@ def test_exact_closure_failure_falls_back_to_the_penalty(bip, monkeypatch):
     cfg = load_config()
     calls, adapts = [], []
 
-    def fake(bip_, cfg_, spec, progress, chain, initial=None, error_control=True, adapt=phase.MAX_INSERTED_STAGES):
+    def fake(bip_, cfg_, spec, progress, chain, initial=None, error_control=True, adapt=phase.MAX_INSERTED_STAGES,
+             hessian=False):
         calls.append(cfg_.solver.closure)
         adapts.append(adapt)
         ok = cfg_.solver.closure == "penalty" or spec.kind == "ssp"

@@ -32,8 +32,8 @@ def test_costate_gradient_and_hessian_match_central_differences_on_a_short_mesh(
     v0 = O.current_values(cfg, params)
     base = problem.evaluate(v0, error_control=False, hessian=True)
     assert base.success, base.message
-    for _, arrays in base.results:
-        Hx = arrays["end_state_hessian"]
+    assert len(base.end_state_hessians) == 2
+    for Hx in base.end_state_hessians:
         assert np.abs(Hx - Hx.T).max() <= SYMMETRY_TOL * np.abs(Hx).max()
     g = base.grad * problem.span
     Hz = base.hess * np.outer(problem.span, problem.span)

@@ -833,14 +833,38 @@ def solve_qp_batch(qp, D, g, G, lower, upper, box_lower, box_upper, act=None, st
                 continue
             ar, ab = active_set_of(g[k], res.z_rows, res.z_box, lower[k], upper[k], box_lower, box_upper)
             ar = np.where(lower[k] == upper[k], 1, ar).astype(np.int8)
-            one = solve_on_active_sets(D, g[k:k + 1], G[k:k + 1], lower[k:k + 1], upper[k:k + 1], box_lower,
-                                       box_upper, ar[None], ab[None], steps)
-            if one[-1][0]:
+            one = _refine_degenerate(D, g[k], G[k], lower[k], upper[k], box_lower, box_upper, ar, ab,
+                                     res.z_rows, res.z_box, steps)
+            if one is not None:
                 for arr, val in zip((z, zr, zb, act_row, act_box), one[:5]):
                     arr[k] = val[0]
                 failed[k] = False
                 break
     return z, zr, zb, act_row, act_box, failed
+
+
+def _refine_degenerate(D, g, G, lower, upper, box_lower, box_upper, ar, ab, z_rows, z_box, steps):
+    """The active-set refinement of one node from ProxSuite's active set; at a degenerate
+    vertex (more active sides than the KKT system can hold: its matrix singular, e.g. a
+    force at zero with its box side and both friction rows active) the side with the
+    smallest multiplier is freed and the refinement tried again, until it verifies or no
+    inequality side is left.  Returns solve_on_active_sets' outputs, or None."""
+    ar, ab = ar.copy(), ab.copy()
+    free_ok = lower != upper  # equality rows stay active
+    while True:
+        one = solve_on_active_sets(D, g[None], G[None], lower[None], upper[None], box_lower, box_upper,
+                                   ar[None], ab[None], steps)
+        if one[-1][0]:
+            return one
+        mult = np.concatenate([np.where((ar != 0) & free_ok, np.abs(z_rows), np.inf),
+                               np.where(ab != 0, np.abs(z_box), np.inf)])
+        if not np.isfinite(mult).any():
+            return None
+        i = int(np.argmin(mult))
+        if i < ar.size:
+            ar[i] = 0
+        else:
+            ab[i - ar.size] = 0
 
 
 def active_set_of(g, z_rows, z_box, lower, upper, box_lower, box_upper, tol: float = 1e-9):

@@ -131,6 +131,8 @@ class Evaluation:
     specs: list = field(default_factory=list)
     #: d^2 J* / dpi^2 (n, n), :meth:`TransitionProblem.hessian` (None: not computed)
     hess: np.ndarray | None = None
+    #: each phase's d^2 J* / d(x0, x1)^2 (bip_opt.gait.phase.end_state_hessian), or None
+    end_state_hessians: list = field(default_factory=list)
 
 
 class TransitionProblem:
@@ -224,8 +226,10 @@ class TransitionProblem:
         grad = _gradient(results, jac)
         hess = self.hessian(values, results, jac) if hessian else None
         # the end-state Hessians are the optimizer's, not arrays of the phase files
+        phase_hess = [a.get("end_state_hessian") for _, a in results]
         results = [(e, {k: v for k, v in a.items() if k != "end_state_hessian"}) for e, a in results]
-        return Evaluation(values, True, "converged", float(sum(costs)), costs, grad, results, cfg, specs, hess)
+        return Evaluation(values, True, "converged", float(sum(costs)), costs, grad, results, cfg, specs, hess,
+                          phase_hess)
 
     def hessian(self, values, results, jac=None) -> np.ndarray:
         """d^2 J* / dpi^2 (n, n) at ``values`` from its solved phases ``results`` (each
