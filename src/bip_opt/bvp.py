@@ -697,8 +697,7 @@ def boundary_sensitivity(problem, t, y, p=(), dbc_dtheta=None, scheme=None):
     dbc = np.asarray(dbc_dtheta, dtype=float)
     if dbc.ndim != 2 or dbc.shape[0] != ny:
         raise DimensionError("dbc_dtheta", (ny, "k"), dbc.shape)
-    j_times = np.asarray(getattr(problem, "junction_times", ()), dtype=float)
-    j_params = [int(v) for v in getattr(problem, "junction_params", [0] * j_times.size)]
+    j_times, j_params = _junctions(problem)
     sys = scheme(np.asarray(t, dtype=float), ny, (), junction_intervals(t, j_times), j_params)
     _, _, _, J = sys.linearize(problem, y, np.asarray(p, dtype=float))
     rhs = np.zeros((sys.size, dbc.shape[1]))
@@ -708,9 +707,15 @@ def boundary_sensitivity(problem, t, y, p=(), dbc_dtheta=None, scheme=None):
     except RuntimeError as exc:  # "Factor is exactly singular"
         raise BipOptError(f"boundary_sensitivity: the collocation Jacobian is singular ({exc})") from None
     k = dbc.shape[1]
-    dy = np.stack([sys.split(dZ[:, j])[0] for j in range(k)])
-    dp = np.stack([sys.split(dZ[:, j])[1] for j in range(k)]) if k else np.zeros((0, sys.np))
-    return dy, dp
+    parts = [sys.split(dZ[:, j]) for j in range(k)]
+    return (np.array([a for a, _ in parts]).reshape(k, ny, m),
+            np.array([b for _, b in parts]).reshape(k, sys.np))
+
+
+def _junctions(problem):
+    """(junction times, parameters per junction) of a problem (none by default)."""
+    j_times = np.asarray(getattr(problem, "junction_times", ()), dtype=float)
+    return j_times, [int(v) for v in getattr(problem, "junction_params", [0] * j_times.size)]
 
 
 def _locate(t, nodes):
@@ -856,8 +861,7 @@ def solve_collocation(
         fixed = t[np.argmin(np.abs(t[:, None] - fixed[None, :]), axis=0)]
 
     # junctions: the mesh holds both copies of each switch time (t_s^-, t_s)
-    j_times = np.asarray(getattr(problem, "junction_times", ()), dtype=float)
-    j_params = [int(v) for v in getattr(problem, "junction_params", [0] * j_times.size)]
+    j_times, j_params = _junctions(problem)
     scale = t[-1] - t[0]
     for ts in j_times:
         left = np.nextafter(ts, -np.inf)

@@ -210,6 +210,9 @@ class TransitionProblem:
             return Evaluation(values, False, f"infeasible transition: {exc}")
         self.phase_solves += len(specs)
         results = solve_phases(self.bip, solve_cfg, specs, None, self.workers, options=options)
+        # the end-state Hessians are the optimizer's, not arrays of the phase files (a failed
+        # evaluation's converged phases are written too, when the start fails)
+        phase_hess = [a.pop("end_state_hessian", None) for _, a in results]
         entries = [e for e, _ in results]
         for spec, e in zip(specs, entries):
             if not e["converged"]:
@@ -224,16 +227,13 @@ class TransitionProblem:
         costs = [float(e["augmented_cost"]) for e in entries]
         jac = self.state_jacobians(values)
         grad = _gradient(results, jac)
-        hess = self.hessian(values, results, jac) if hessian else None
-        # the end-state Hessians are the optimizer's, not arrays of the phase files
-        phase_hess = [a.get("end_state_hessian") for _, a in results]
-        results = [(e, {k: v for k, v in a.items() if k != "end_state_hessian"}) for e, a in results]
+        hess = self.hessian(values, results, phase_hess, jac) if hessian else None
         return Evaluation(values, True, "converged", float(sum(costs)), costs, grad, results, cfg, specs, hess,
                           phase_hess)
 
-    def hessian(self, values, results, jac=None) -> np.ndarray:
-        """d^2 J* / dpi^2 (n, n) at ``values`` from its solved phases ``results`` (each
-        with its ``end_state_hessian``).
+    def hessian(self, values, results, end_state_hessians, jac=None) -> np.ndarray:
+        """d^2 J* / dpi^2 (n, n) at ``values`` from its solved phases ``results`` and their
+        ``end_state_hessians``.
 
         With G = (-w(t0), w(t1)) the gradient of a phase's J* with respect to its end
         states x = (x0, x1) and X = dx/dpi, dJ*/dpi = sum X^T G, so
@@ -251,9 +251,9 @@ class TransitionProblem:
         jac = self.state_jacobians(values) if jac is None else jac
         n = len(self.params)
         H = np.zeros((n, n))
-        for (_, arrays), (dx0, dx1) in zip(results, jac):
+        for Hx, (dx0, dx1) in zip(end_state_hessians, jac):
             X = np.vstack([dx0, dx1])
-            H += X.T @ arrays["end_state_hessian"] @ X
+            H += X.T @ Hx @ X
 
         def grad_fixed_w(v):
             try:
@@ -261,13 +261,13 @@ class TransitionProblem:
             except (ConfigError, BipOptError):
                 return None
 
-        mid = _gradient(results, jac)
         for k, p in enumerate(self.params):
             h = CURVATURE_FD_STEP * p.span
             a, b = grad_fixed_w(values + h * np.eye(n)[k]), grad_fixed_w(values - h * np.eye(n)[k])
             if a is not None and b is not None:
                 H[:, k] += (a - b) / (2 * h)
             elif a is not None or b is not None:
+                mid = _gradient(results, jac)
                 H[:, k] += (a - mid) / h if a is not None else (mid - b) / h
             else:
                 raise BipOptError(f"{p.name}: no feasible posture within {h:.1e} of {values[k]:g}")
@@ -439,7 +439,7 @@ def _scaled_derivatives(problem, point):
     taken by their magnitude, floored at 1e-8 of the largest."""
     g = point.grad * problem.span
     Hz = point.hess * np.outer(problem.span, problem.span)
-    lam, V = np.linalg.eigh(0.5 * (Hz + Hz.T))
+    lam, V = np.linalg.eigh(Hz)  # symmetric (TransitionProblem.hessian symmetrizes it)
     big = max(float(np.abs(lam).max()), 1e-300)
     return g, (V * np.maximum(np.abs(lam), 1e-8 * big)) @ V.T
 
