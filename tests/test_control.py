@@ -405,3 +405,26 @@ def test_batch_fails_nodes_with_absurd_data_at_once(rng):
     assert len(calls) <= 1  # only the sane node may need ProxSuite
     ref = solve_data(PointwiseQP(9, d["A"].shape[0], d["D"], box_lower=d["box_lower"], box_upper=d["box_upper"]), d)
     np.testing.assert_allclose(z[0], ref.u, atol=1e-7 * max(1.0, np.abs(ref.u).max()))
+
+
+def test_batch_solution_does_not_depend_on_the_starting_sets():
+    """An elastic row (slack with curvature 1e-6 and linear cost 1e6, as pmp builds them)
+    beside a control whose optimum lies 5e-4 inside its side.  Started from the set with
+    that side active (a cache from a neighbouring node), the refinement used to verify
+    the pinned solution: its wrong-sign multiplier 5e-4 was within 1e-9 of |g| = 1e6.
+    The multiplier tolerance now scales with the controls' part of g only
+    (control.dual_scale), so both starts give the one optimum."""
+    D = np.array([1.0, 1e-6])  # control, elastic slack
+    delta = 5e-4
+    g = np.array([[5.0 + delta, -1e6]])  # unconstrained control 5 + delta; slack cost 1e6
+    G = np.array([[[1.0, 1.0]]])  # row: u + s >= 5
+    lo, hi = np.array([[5.0]]), np.array([[INF]])
+    box_lo, box_hi = np.array([-100.0, 0.0]), np.array([100.0, INF])
+    qp = PointwiseQP(2, 1, D, box_lower=box_lo, box_upper=box_hi)
+    cold = solve_qp_batch(qp, D, g, G, lo, hi, box_lo, box_hi, None)
+    pinned = (np.array([[-1]], dtype=np.int8), np.array([[0, -1]], dtype=np.int8))
+    warm = solve_qp_batch(qp, D, g, G, lo, hi, box_lo, box_hi, pinned)
+    assert not cold[-1][0] and not warm[-1][0]
+    np.testing.assert_allclose(cold[0], [[5.0 + delta, 0.0]], atol=1e-12)
+    np.testing.assert_allclose(warm[0], cold[0], atol=1e-12)
+    assert warm[3][0, 0] == 0  # the row is free in the final set

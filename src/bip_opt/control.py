@@ -716,7 +716,7 @@ def active_set_violations(D, g, G, lower, upper, box_lower, box_upper, z, z_rows
 
     A solution of :func:`kkt_on_active_set` is optimal when every side it ignored
     is satisfied and every multiplier it produced has the sign of its side.  With
-    s_d = max(1, |g|) and s_p = max(1, |z|, |G z|) per node, the tolerance is
+    s_d = :func:`dual_scale` and s_p = max(1, |z|, |G z|) per node, the tolerance is
     ``tol * s_p`` on the sides and ``tol * s_d`` on the multipliers.
 
     Returns
@@ -727,7 +727,7 @@ def active_set_violations(D, g, G, lower, upper, box_lower, box_upper, z, z_rows
         multiplier has the wrong sign (release it), 0 elsewhere.
     """
     Gz = np.einsum("brz,bz->br", G, z)
-    s_d = np.maximum(1.0, np.abs(g).max(axis=1))[:, None]
+    s_d = dual_scale(D, g)[:, None]
     s_p = np.maximum(1.0, np.maximum(np.abs(z).max(axis=1), np.abs(Gz).max(axis=1, initial=0.0)))[:, None]
     out = []
     for val, lo, hi, mult, act in ((Gz, lower, upper, z_rows, act_row), (z, box_lower, box_upper, z_box, act_box)):
@@ -831,7 +831,7 @@ def solve_qp_batch(qp, D, g, G, lower, upper, box_lower, box_upper, act=None, st
                 res = solver.solve(g[k], G[k], lower[k], upper[k])
             except QPFailure:
                 continue
-            ar, ab = active_set_of(g[k], res.z_rows, res.z_box, lower[k], upper[k], box_lower, box_upper)
+            ar, ab = active_set_of(g[k], res.z_rows, res.z_box, lower[k], upper[k], box_lower, box_upper, D=D)
             ar = np.where(lower[k] == upper[k], 1, ar).astype(np.int8)
             one = _refine_degenerate(D, g[k], G[k], lower[k], upper[k], box_lower, box_upper, ar, ab,
                                      res.z_rows, res.z_box, steps)
@@ -867,11 +867,38 @@ def _refine_degenerate(D, g, G, lower, upper, box_lower, box_upper, ar, ab, z_ro
             ab[i - ar.size] = 0
 
 
-def active_set_of(g, z_rows, z_box, lower, upper, box_lower, box_upper, tol: float = 1e-9):
+def dual_scale(D, g):
+    """Scale of the multipliers in the sign tests, per node: max(1, |g_j|) over the
+    entries with curvature (D_j >= 1e-3 max D).
+
+    The entries without curvature (1e-6, pmp.SLACK_QUADRATIC) are the elastic slacks, whose linear cost (1e6, a
+    constant of the problem, not data) would otherwise set a multiplier tolerance of
+    1e-9 * 1e6 = 1e-3: then a side with a multiplier of 1e-3 verified active and also
+    inactive (its value 0.013 N beyond the bound), the solution depended on the active
+    set the refinement started from (the cache), and the node function jumped by that
+    much where the cache changed, which no mesh refinement can resolve (docs/ocp.md).
+
+    Parameters
+    ----------
+    D : ndarray, shape (nz,)
+    g : ndarray, shape (nz,) or (B, nz)
+
+    Returns
+    -------
+    float or ndarray, shape (B,)
+    """
+    g = np.asarray(g)
+    D = np.asarray(D, dtype=float)
+    curved = D >= 1e-3 * D.max(initial=0.0)
+    scale = np.abs(g[..., curved]).max(axis=-1, initial=0.0) if curved.any() else np.abs(g).max(axis=-1, initial=0.0)
+    return np.maximum(1.0, scale)
+
+
+def active_set_of(g, z_rows, z_box, lower, upper, box_lower, box_upper, tol: float = 1e-9, D=None):
     """Active sides read off one node's (ProxSuite) solution.
 
     A side is taken active when its multiplier has the side's sign and exceeds
-    ``tol * max(1, |g|)``; a side with a negligible multiplier is left free (a weakly
+    ``tol`` times :func:`dual_scale` (``D`` None: max(1, |g|)); a side with a negligible multiplier is left free (a weakly
     active side does not move the solution, and either choice is a valid
     linearization at a kink).
 
@@ -879,7 +906,7 @@ def active_set_of(g, z_rows, z_box, lower, upper, box_lower, box_upper, tol: flo
     -------
     act_row, act_box : ndarray of int8, shapes (nr,), (nz,)
     """
-    s_d = max(1.0, float(np.abs(g).max(initial=0.0)))
+    s_d = float(dual_scale(np.ones(np.shape(g)) if D is None else D, g))
     out = []
     for mult, lo, hi in ((z_rows, lower, upper), (z_box, box_lower, box_upper)):
         a = np.where((mult > tol * s_d) & np.isfinite(hi), 1,
