@@ -80,11 +80,11 @@ def test_optimized_cycle_is_periodic_and_its_toml_loads_back(bip, tmp_path):
     """One outer iteration from the default gait through the command line (21-node
     initial meshes to keep it short): J* lower than at the configured transitions, the
     cycle closed by the leg swap, summary and exit code saying "not converged" (gtol is
-    not met in one iteration), the check's central difference run, and the printed
-    TOML giving the same cyclic step through the fixed-transition command."""
+    not met in one iteration), and the printed TOML giving the same cyclic step through the
+    fixed-transition command."""
     cfg_file = tmp_path / "short.toml"
     cfg_file.write_text("[solver]\nnodes = 21\n[optimize]\nmax_iterations = 1\nmax_step = 0.005\n"
-                        "central_differences = 1\nperturbations = 0\n")
+                        "central_differences = 0\nperturbations = 0\n")
     out = tmp_path / "opt"
     r = subprocess.run(CLI + ["step", "cyclic", "--optimize-transitions", "--config", str(cfg_file),
                               "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=900)
@@ -124,8 +124,9 @@ def test_optimized_cycle_is_periodic_and_its_toml_loads_back(bip, tmp_path):
         assert abs(a["augmented_cost"] - b["augmented_cost"]) <= 1e-9 * a["augmented_cost"]
     opt_toml = tomllib.loads(toml.read_text())
     assert opt_toml["optimize"]["max_iterations"] == 1 and opt_toml["solver"]["closure"] == "penalty"
-    rows = block["checks"]["central_difference"]
-    assert len(rows) == 1 and all("central_difference_dJ_dz" in r for r in rows), rows
+    # the checks are off here (they are tested on a stand-in, and against the phases in the
+    # gradient test above); the block still says what was run
+    assert block["checks"]["central_difference"] == [] and block["checks"]["perturbations"] == []
     assert block["history"][0]["cost"] == block["initial_total_cost"]
 
 
@@ -218,7 +219,9 @@ class _Quadratic:
     def from_z(self, z):
         return np.asarray(z, float)
 
-    def evaluate(self, v, fail_fast=True, hessian=False):
+    nodes = 0  # the fixed meshes of the checks: the stand-in has none
+
+    def evaluate(self, v, error_control=True, fail_fast=True, hessian=False):
         self.evaluations += 1
         if v[1] > self.wall:
             return O.Evaluation(v, False, "phase x: the stand-in cannot be solved here")
@@ -261,6 +264,35 @@ def test_a_minimum_behind_unsolvable_points_ends_in_status_2():
     assert status == 2 and "no step longer than" in message, message
     assert point.success and point.values[1] <= 0.5 and point.cost < start.cost
     assert history[-1]["max_scaled_projected_gradient"] > 1.0
+
+
+def test_optimality_checks_on_a_stand_in():
+    """The checks at an optimum (optimize.optimality_checks) on the stand-in, whose J is known:
+    the central differences of the largest gradient components against the exact gradient;
+    perturbations at its minimum all raise J, and those into points that cannot be solved
+    are rows with the reason."""
+    a, c, b = np.array([2.0, 0.5, 1.0]), np.array([0.3, 0.7, 0.45]), 3.0
+    q = _Quadratic(a, c, b=b)
+    off = q.evaluate(c + np.array([0.1, -0.05, 0.2]))
+    out = O.optimality_checks(q, off, _options(central_differences=2), lambda m: None)
+    rows = out["central_difference"]
+    assert [r["name"] for r in rows] == ["t.v0", "t.v2"]  # the two largest |dJ/dz|: 0.4 + 0.03 (cubic), 0.4
+    for r in rows:
+        i = int(r["name"][-1])
+        # the cubic term's central difference is exact but for b h^2 / 3 (h = 1e-3)
+        exact = off.grad[i] + (b * 1e-6 / 3 if i == 0 else 0.0)
+        assert r["costate_dJ_dz"] == off.grad[i]
+        assert abs(r["central_difference_dJ_dz"] - exact) <= 1e-9
+    assert out["fixed_mesh_cost"] == off.cost and out["perturbations"] == []
+    at_min = q.evaluate(c)
+    out = O.optimality_checks(q, at_min, _options(perturbations=4), lambda m: None)
+    assert len(out["perturbations"]) == 4 and all(r["success"] for r in out["perturbations"])
+    assert out["lowered"] == 0 and out["min_delta_cost"] > 0
+    walled = _Quadratic(a, c, wall=c[1] + 0.005, b=b)
+    out = O.optimality_checks(walled, walled.evaluate(c), _options(perturbations=4, seed=1), lambda m: None)
+    failed = [r for r in out["perturbations"] if not r["success"]]
+    assert failed and all("cannot be solved" in r["message"] for r in failed)
+    assert all(r["dz"][1] > 0 for r in failed) and out["lowered"] == 0
 
 
 def test_box_step_solves_the_bounded_model_problem():

@@ -1,6 +1,6 @@
 """The README's Python example runs as written (extracted from README.md, run in a
 fresh directory): the cyclic single support with a 5 cm clearance converges, and the
-walk it then solves writes a complete, converged results directory."""
+cyclic step it then solves writes a complete, converged results directory."""
 
 import json
 import re
@@ -21,6 +21,6 @@ def test_readme_python_example(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     lines = out.stdout.strip().splitlines()
     assert lines[-2].startswith("True converged"), lines[-2]
-    summary = json.loads((tmp_path / "results" / "walk" / "summary.json").read_text())
+    summary = json.loads((tmp_path / "results" / "cyclic" / "summary.json").read_text())
     assert summary["success"], [p["message"] for p in summary["phases"] if not p["converged"]]
     assert summary["config"]["clearance"]["height_m"] == 0.05

@@ -471,15 +471,15 @@ def test_external_scheduler(tmp_path, short_config):
                                   env=env)
         started.append(worker)
         out = tmp_path / "map"
+        # one point: the neighbour starts are tested on the local cluster (two by two, resume)
         res = run("sweep", "--config", short_config, "--scheduler", address, "--speed", "0.75",
-                  "--step-length", "0.48,0.5", "--out", out)
+                  "--step-length", "0.5", "--out", out)
         assert res.returncode == 0, res.stderr
         rows = read_csv(out / "sweep.csv")
-        assert [r["status"] for r in rows] == ["converged", "converged"]
+        assert [r["status"] for r in rows] == ["converged"]
         worker_procs = [(worker.pid, start_time(worker.pid))] + descendants(worker.pid)
         worker_addresses = {r["worker"] for r in rows}
         assert len(worker_addresses) == 1 and worker_addresses.pop().startswith("tcp://127.0.0.1:")
-        assert rows[1]["ssp_neighbour"] == rows[0]["id"] or rows[0]["ssp_neighbour"] == rows[1]["id"]
         # the cluster is not ours: the sweep leaves it running
         assert scheduler.poll() is None and worker.poll() is None and len(still_running(worker_procs)) >= 2
         manifest = json.loads((out / "sweep.json").read_text())
