@@ -580,7 +580,8 @@ def kkt_residuals(H, g, A, lower, upper, box_lower, box_upper, sol, *, scaled: b
     Problem: min 1/2 u^T H u - g^T u s.t. box_lower <= u <= box_upper,
     lower <= A u <= upper, multipliers in the sign of (S) (module docstring).
 
-    Scaling (``scaled=True``): with s_d = max(1, |g|_inf, |H u|_inf) (units of g) and
+    Scaling (``scaled=True``): with s_d = max(1, |g_j|, |(H u)_j|) over the entries with
+    curvature (H_jj >= 1e-3 max H_jj: not the elastic slacks, :func:`dual_scale`) (units of g) and
     s_p = max(1, |u|_inf, |A u|_inf) (units of u and A u),
 
     * stationarity  |H u - g + A^T z_rows + z_box|_inf / s_d
@@ -620,7 +621,11 @@ def kkt_residuals(H, g, A, lower, upper, box_lower, box_upper, sol, *, scaled: b
     Au = A @ u
     Hu = H @ u
     if scaled:
-        s_d = max(1.0, np.max(np.abs(g)), np.max(np.abs(Hu)))
+        # over the entries with curvature only, as in the active-set tests (dual_scale): the
+        # elastic slacks' cost 1e6 would scale every residual down by 1e4-1e6
+        d = np.diag(H)
+        curved = d >= 1e-3 * d.max(initial=0.0)
+        s_d = max(float(dual_scale(d, g)), np.max(np.abs(Hu[curved]), initial=0.0))
         s_p = max(1.0, np.max(np.abs(u)), np.max(np.abs(Au), initial=0.0))
     else:
         s_d = s_p = 1.0
