@@ -581,7 +581,7 @@ def kkt_residuals(H, g, A, lower, upper, box_lower, box_upper, sol, *, scaled: b
     lower <= A u <= upper, multipliers in the sign of (S) (module docstring).
 
     Scaling (``scaled=True``): with s_d = max(1, |g_j|, |(H u)_j|) over the entries with
-    curvature (H_jj >= 1e-3 max H_jj: not the elastic slacks, :func:`dual_scale`) (units of g) and
+    curvature (H_jj >= 1e-3 max H_jj: not the elastic slacks, :func:`_curved`) (units of g) and
     s_p = max(1, |u|_inf, |A u|_inf) (units of u and A u),
 
     * stationarity  |H u - g + A^T z_rows + z_box|_inf / s_d
@@ -624,8 +624,7 @@ def kkt_residuals(H, g, A, lower, upper, box_lower, box_upper, sol, *, scaled: b
         # over the entries with curvature only, as in the active-set tests (dual_scale): the
         # elastic slacks' cost 1e6 would scale every residual down by 1e4-1e6
         d = np.diag(H)
-        curved = d >= 1e-3 * d.max(initial=0.0)
-        s_d = max(float(dual_scale(d, g)), np.max(np.abs(Hu[curved]), initial=0.0))
+        s_d = max(float(dual_scale(d, g)), np.max(np.abs(Hu[_curved(d)]), initial=0.0))
         s_p = max(1.0, np.max(np.abs(u)), np.max(np.abs(Au), initial=0.0))
     else:
         s_d = s_p = 1.0
@@ -872,11 +871,18 @@ def _refine_degenerate(D, g, G, lower, upper, box_lower, box_upper, ar, ab, z_ro
             ab[i - ar.size] = 0
 
 
+def _curved(D):
+    """The entries of a diagonal QP Hessian with curvature, D_j >= 1e-3 max D: not the
+    elastic slacks (1e-6, pmp.SLACK_QUADRATIC)."""
+    D = np.asarray(D, dtype=float)
+    return D >= 1e-3 * D.max(initial=0.0)
+
+
 def dual_scale(D, g):
     """Scale of the multipliers in the sign tests, per node: max(1, |g_j|) over the
-    entries with curvature (D_j >= 1e-3 max D).
+    entries with curvature (:func:`_curved`).
 
-    The entries without curvature (1e-6, pmp.SLACK_QUADRATIC) are the elastic slacks, whose linear cost (1e6, a
+    The entries without curvature are the elastic slacks, whose linear cost (1e6, a
     constant of the problem, not data) would otherwise set a multiplier tolerance of
     1e-9 * 1e6 = 1e-3: then a side with a multiplier of 1e-3 verified active and also
     inactive (its value 0.013 N beyond the bound), the solution depended on the active
@@ -892,20 +898,16 @@ def dual_scale(D, g):
     -------
     float or ndarray, shape (B,)
     """
-    g = np.asarray(g)
-    D = np.asarray(D, dtype=float)
-    curved = D >= 1e-3 * D.max(initial=0.0)
-    scale = np.abs(g[..., curved]).max(axis=-1, initial=0.0) if curved.any() else np.abs(g).max(axis=-1, initial=0.0)
-    return np.maximum(1.0, scale)
+    return np.maximum(1.0, np.abs(np.asarray(g)[..., _curved(D)]).max(axis=-1, initial=0.0))
 
 
 def active_set_of(g, z_rows, z_box, lower, upper, box_lower, box_upper, tol: float = 1e-9, D=None):
     """Active sides read off one node's (ProxSuite) solution.
 
     A side is taken active when its multiplier has the side's sign and exceeds
-    ``tol`` times :func:`dual_scale` (``D`` None: max(1, |g|)); a side with a negligible multiplier is left free (a weakly
-    active side does not move the solution, and either choice is a valid
-    linearization at a kink).
+    ``tol`` times :func:`dual_scale` (``D`` None: max(1, |g|)); a side with a negligible
+    multiplier is left free (a weakly active side does not move the solution, and either
+    choice is a valid linearization at a kink).
 
     Returns
     -------
