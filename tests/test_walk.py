@@ -15,6 +15,7 @@ from bip_opt.gait.config import load_config
 from bip_opt.gait.sequence import cyclic_step_specs, run, walk_specs
 from bip_opt.gait.transitions import TransitionState, static_reactions, swap_legs
 from bip_opt.io import read_results
+from bip_opt.warmstart import DIRECT_MAX_NFEV
 
 NAMES = ["start_ssp", "cyclic_dsp", "cyclic_ssp", "decel_dsp", "stop_ssp"]
 
@@ -34,6 +35,10 @@ def test_sequence_converges(walk):
     for ph in summary["phases"]:
         assert ph["converged"] and ph["paper_level_converged"]
         assert ph["stages"][-1]["kappa"] == 0.0
+        # the direct stage either met its own test or stopped at its cap, and says which
+        assert isinstance(ph["warm_start_converged"], bool)
+        assert 0 < ph["warm_start_evaluations"] <= DIRECT_MAX_NFEV
+        assert ph["warm_start_converged"] or ph["warm_start_evaluations"] == DIRECT_MAX_NFEV
     E = sum(p["energy_J"] for p in summary["phases"])
     assert summary["total_energy_J"] == pytest.approx(E, rel=1e-12)
     cyc = [p for p in summary["phases"] if p["name"].startswith("cyclic")]

@@ -47,6 +47,9 @@ VIOLATION_WEIGHT = 1e4  # residual weight of control-set violations (per N^2, N^
 N_MODES = 5
 COMPLEX_STEP = 1e-30
 TIME_STEP = 1e-4  # s, central differences of the inverse kinematics in time
+#: residual evaluations of ``least_squares``: a starting point, not a converged direct
+#: solution (the phase's ``warm_converged`` says which; docs/ocp.md)
+DIRECT_MAX_NFEV = 200
 
 
 def _hermite_coeffs(y0, v0, y1, v1):
@@ -447,7 +450,7 @@ class _Direct:
 
 
 def warm_start(bip, pieces, breaks, t, spec_start: TransitionState, spec_end: TransitionState, r_S,
-               heel_x=0.0, K=N_MODES, max_nfev=200) -> WarmStart:
+               heel_x=0.0, K=N_MODES, max_nfev=DIRECT_MAX_NFEV) -> WarmStart:
     """The direct stage of a phase on the mesh t (phase time, s).
 
     Parameters

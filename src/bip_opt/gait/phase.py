@@ -142,6 +142,14 @@ class PhaseResult:
         J of the direct warm start.
     warm_objective : float
         The direct problem's objective (J + state penalties + control-set violations).
+    warm_converged : bool or None
+        Whether the direct stage met its own convergence test within its evaluation cap
+        (``warmstart.warm_start``'s ``max_nfev``); None when there was no direct stage.
+        It is a starting point only; a capped direct stage is not a smooth function of
+        the end states, so neighbouring gaits start their homotopies from different
+        motions (docs/results.md).
+    warm_evaluations : int
+        Residual evaluations of the direct stage (0 without one).
     """
 
     spec: PhaseSpec
@@ -172,6 +180,8 @@ class PhaseResult:
     #: d^2 J* / d(x0, x1)^2, (2 nx, 2 nx), of the final solution (``end_state_hessian``
     #: of :func:`solve_phase`; None when not asked for or not converged)
     end_state_hessian: np.ndarray | None = None
+    warm_converged: bool | None = None
+    warm_evaluations: int = 0
 
     @property
     def r_S(self) -> float:
@@ -528,7 +538,7 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=Tr
     t_abs, Yn, idx = _unstack(spec, breaks, out.t, out.Y)
     return PhaseResult(spec, success, out.paper_ok, message, out.stages, t_abs, Yn, idx, pieces, breaks, params,
                        ws.cost, ws.objective, ws.seconds, time.perf_counter() - t_start, acc, junction_params=out.p,
-                       end_state_hessian=hess)
+                       end_state_hessian=hess, warm_converged=ws.success, warm_evaluations=ws.nfev)
 
 
 def project_to_closure(pieces, breaks, t, X, iterations: int = 4):

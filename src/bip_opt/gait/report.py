@@ -205,6 +205,8 @@ def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
         },
         "solve_seconds": float(res.seconds),
         "warm_start_seconds": float(res.warm_seconds),
+        "warm_start_converged": res.warm_converged,
+        "warm_start_evaluations": int(res.warm_evaluations),
     }
     arrays = dict(
         t=t, theta=theta, theta_dot=theta_dot, q=X[:, :n], qdot=qdot, p=X[:, n:], w=W,
