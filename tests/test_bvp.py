@@ -33,6 +33,7 @@ from bip_opt.bvp import (
     HermiteSimpson,
     continuation,
     solve_bvp_newton,
+    solve_collocation,
     solve_bvp_scipy,
 )
 from bip_opt.errors import BipOptError
@@ -598,3 +599,57 @@ def test_boundary_sensitivity_is_the_lq_solution_of_unit_end_states(name):
         assert np.max(np.abs(dy[j] - ref)) <= 1e-7 * np.max(np.abs(ref)), j
     hess = np.vstack([-dy[:, n:, 0].T, dy[:, n:, -1].T])
     assert np.max(np.abs(hess - hess.T)) <= 1e-7 * np.max(np.abs(hess))
+
+
+# --------------------------------------------------------------------------------------
+# pseudo-arclength continuation through turning points
+# --------------------------------------------------------------------------------------
+def _s_curve(lam):
+    """y' = 0 on [0, 1] with bc y(0)^3 - y(0) + lam = 0: constant solutions c with
+    lam = c - c^3, an S-shaped path with turning points at c = -+1/sqrt(3),
+    lam = -+2/(3 sqrt(3)); R is affine in lam, as the homotopy's tracking weight."""
+    from bip_opt.bvp import FunctionProblem
+
+    return FunctionProblem(lambda t, y: np.zeros_like(y), lambda t, y: np.zeros((1, 1, y.shape[1])),
+                           lambda ya, yb: np.array([ya[0] ** 3 - ya[0] + lam]),
+                           lambda ya, yb: (np.array([[3 * ya[0] ** 2 - 1.0]]), np.zeros((1, 1))), 1)
+
+
+def test_arclength_goes_around_both_turning_points_of_an_s_curve():
+    """From the lower branch at lam = 0.5 to lam = -0.5, which only the upper branch
+    reaches: down to the first turning point (-0.385), up the middle branch to the
+    second (+0.385), down the upper branch across -0.5."""
+    from bip_opt.bvp import arclength
+
+    t = np.linspace(0.0, 1.0, 6)
+    c0 = brentq(lambda c: c - c**3 - 0.5, -2.0, -1.0)
+    lam_fold = 2.0 / (3.0 * np.sqrt(3.0))
+    res = arclength(_s_curve, t, np.full((1, t.size), c0), (), 0.5, -0.5, tol=1e-10, lam_scale=0.1, ds_max=0.5)
+    assert res.success, res.message
+    assert res.turning_points == 2
+    path = np.array(res.lam_path)
+    turns = [path[k] for k in range(1, path.size - 1) if (path[k] - path[k - 1]) * (path[k + 1] - path[k]) < 0]
+    assert len(turns) == 2
+    assert turns[0] == pytest.approx(-lam_fold, abs=0.03) and turns[1] == pytest.approx(lam_fold, abs=0.03)
+    assert res.lam == -0.5
+    # the point handed on is near the upper branch's root, and Newton finishes it
+    upper = brentq(lambda c: c - c**3 + 0.5, 1.0 / np.sqrt(3.0), 2.0)
+    assert res.y[0, 0] == pytest.approx(upper, abs=0.05)
+    fin = solve_collocation(_s_curve(-0.5), t, res.y, tol=1e-12)
+    assert fin.success and np.allclose(fin.y, upper, atol=1e-10)
+
+
+def test_arclength_says_when_it_does_not_reach_the_target():
+    from bip_opt.bvp import arclength
+
+    t = np.linspace(0.0, 1.0, 6)
+    c0 = brentq(lambda c: c - c**3 - 0.1, -2.0, -1.0 / np.sqrt(3.0))
+    # the path from 0.1 to -0.5 has to climb to +0.385 on the middle branch: out of [-0.5, 0.2]
+    res = arclength(_s_curve, t, np.full((1, t.size), c0), (), 0.1, -0.5, tol=1e-10, lam_scale=0.1, ds_max=0.5,
+                    lam_max=0.2)
+    assert not res.success and "left [-0.5, 0.2]" in res.message, res.message
+    assert res.turning_points == 1 and 0.2 < res.lam < 0.4
+    # and the step budget
+    res = arclength(_s_curve, t, np.full((1, t.size), c0), (), 0.1, -0.5, tol=1e-10, lam_scale=0.1, ds_max=0.5,
+                    max_steps=3)
+    assert not res.success and "3 steps without crossing" in res.message

@@ -652,6 +652,199 @@ def _newton(problem, sys, y, p, tol, bc_tol, max_iter, sigma, min_step, history,
         niter += 1
 
 
+@dataclass
+class ArclengthResult:
+    """Outcome of :func:`arclength`.
+
+    Attributes
+    ----------
+    success : bool
+        The path crossed ``lam_target``.
+    message : str
+    y : ndarray, shape (ny, m)
+        Success: the path's point at ``lam_target``, linear between the two converged
+        path points on either side of it (a guess for Newton at ``lam_target``);
+        failure: the last converged path point.
+    p : ndarray
+        Junction parameters of that point.
+    lam : float
+        Its parameter value (``lam_target`` on success).
+    lam_path : list of float
+        The parameter at every converged path point, the start first.
+    steps : int
+        Converged path steps.
+    newton_steps : int
+        Corrector iterations over the path.
+    turning_points : int
+        Sign changes of dlam/ds along the path.
+    seconds : float
+    """
+
+    success: bool
+    message: str
+    y: np.ndarray
+    p: np.ndarray
+    lam: float
+    lam_path: list
+    steps: int
+    newton_steps: int
+    turning_points: int
+    seconds: float
+
+
+def arclength(problem_at: Callable, t, y, p, lam0: float, lam_target: float, *, tol: float,
+              bc_tol: float | None = None, scheme=None, lam_scale: float | None = None, ds0: float = 0.2,
+              ds_max: float = 5.0, ds_min: float = 1e-4, max_steps: int = 200, max_corrector: int = 12,
+              lam_max: float | None = None) -> ArclengthResult:
+    """Pseudo-arclength continuation (Keller) of the collocation equations R(Z; lam) = 0
+    in the scalar lam on the fixed mesh ``t``, from a solution (y, p) at ``lam0`` until
+    the path crosses ``lam_target``, through turning points.
+
+    Natural continuation (solving at a sequence of lam values) fails at a turning
+    point, where the path of solutions turns back (dZ/dlam grows like
+    |lam - lam*|^(-1/2)) and no solution exists just beyond lam* on that branch.  Here
+    lam is an unknown too: in the scaled unknowns u = (Z / s_Z, lam / s_lam), with
+    s_Z = 1 + |Z_0| and s_lam = ``lam_scale``, each step predicts u + ds tau along the
+    unit tangent tau and corrects by damped Newton on
+
+        R(Z; lam) = 0,   tau . (u - u_predicted) = 0,
+
+    whose bordered Jacobian [[dR/dZ S_Z, dR/dlam s_lam], [tau^T]] stays regular at a
+    turning point.  The next tangent solves the same matrix with right-hand side
+    (0, 1), which keeps its orientation through the turn.  dR/dlam is
+    R(Z; lam + s_lam) - R(Z; lam) over s_lam: exact for an R affine in lam (the
+    tracking weight kappa of the homotopy), a difference quotient otherwise.
+
+    Parameters
+    ----------
+    problem_at : callable
+        ``problem_at(lam)`` -> a problem of the protocol of :func:`solve_collocation`.
+    t : ndarray, shape (m,)
+        The mesh (kept; its junction copies already in place).
+    y : ndarray, shape (ny, m)
+        A solution at ``lam0`` (to ``tol``).
+    p : array_like
+        Its junction parameters.
+    lam0, lam_target : float
+    tol, bc_tol : float
+        The corrector's test, as ``tol`` and ``bc_tol`` of :func:`solve_collocation`.
+    scheme : class, optional
+        The collocation scheme (default :class:`Trapezoid`).
+    lam_scale : float, optional
+        s_lam (default |lam0 - lam_target|).
+    ds0, ds_max, ds_min : float
+        First, largest and smallest step in the scaled unknowns; a step whose
+        corrector fails is halved, one that converges in at most 3 iterations grows
+        by 1.5.
+    max_steps, max_corrector : int
+    lam_max : float, optional
+        Give up when lam leaves the interval between ``lam_target`` and ``lam_max``
+        (default: 10 ``lam0`` - 9 ``lam_target``), i.e. the path goes away.
+    """
+    t0 = time.perf_counter()
+    scheme = Trapezoid if scheme is None else scheme
+    bc_tol = tol if bc_tol is None else bc_tol
+    ny = y.shape[0]
+    j_times, j_params = _junctions(problem_at(lam0))
+    sys = scheme(np.asarray(t, dtype=float), ny, (), junction_intervals(t, j_times), j_params)
+    Z = sys.join(y, np.asarray(p, dtype=float).ravel() if p is not None else np.zeros(0))
+    sZ = 1.0 + np.abs(Z)
+    s_lam = abs(lam0 - lam_target) if lam_scale is None else float(lam_scale)
+    lam_max = 10.0 * lam0 - 9.0 * lam_target if lam_max is None else lam_max
+    lo, hi = sorted((lam_target, lam_max))
+    side = np.sign(lam0 - lam_target)
+
+    def residual(u):
+        Zu, lam = u[:-1] * sZ, u[-1] * s_lam
+        return sys.residual(problem_at(lam), *sys.split(Zu))
+
+    def bordered(u, row):
+        Zu, lam = u[:-1] * sZ, u[-1] * s_lam
+        yy, pp = sys.split(Zu)
+        R, rel, b, J = sys.linearize(problem_at(lam), yy, pp)
+        R_lam = sys.residual(problem_at(lam + s_lam), yy, pp)[0] - R
+        top = sp.hstack([J @ sp.diags(sZ), sp.csc_matrix(R_lam[:, None])])
+        return R, rel, b, splu(sp.vstack([top, sp.csr_matrix(np.asarray(row)[None])]).tocsc())
+
+    def result(ok, msg, u, path, steps, newton, turns):
+        yy, pp = sys.split(u[:-1] * sZ)
+        return ArclengthResult(ok, msg, yy, pp, float(u[-1] * s_lam), path, steps, newton, turns,
+                               time.perf_counter() - t0)
+
+    u = np.concatenate([Z / sZ, [lam0 / s_lam]])
+    e = np.zeros(u.size)
+    e[-1] = 1.0
+    unit = np.zeros(u.size)
+    unit[-1] = 1.0
+    try:
+        _, _, _, lu = bordered(u, e)  # the lam row: the tangent with dlam = 1
+        tau = lu.solve(unit)
+    except RuntimeError as exc:
+        return result(False, f"singular bordered Jacobian at the start: {exc}", u, [lam0], 0, 0, 0)
+    tau /= np.linalg.norm(tau)
+    if tau[-1] * side > 0:  # towards lam_target
+        tau = -tau
+    ds, path, newton, turns, steps = ds0, [lam0], 0, 0, 0
+    while steps < max_steps:
+        ok = False
+        while ds >= ds_min:
+            pred = u + ds * tau
+            w = pred
+            for it in range(max_corrector + 1):
+                try:
+                    R, rel, b, lu = bordered(w, tau)
+                except RuntimeError:
+                    break
+                g = float(tau @ (w - pred))
+                if rel.max() <= tol and np.max(np.abs(b)) <= bc_tol and abs(g) <= 1e-10:
+                    ok = True
+                    break
+                if it == max_corrector:
+                    break
+                dw = lu.solve(-np.concatenate([R, [g]]))
+                r0 = np.linalg.norm(np.concatenate([R, [g]]))
+                alpha = 1.0
+                while alpha >= 2.0 ** -10:
+                    wn = w + alpha * dw
+                    Rn = residual(wn)[0]
+                    if np.all(np.isfinite(Rn)) and np.linalg.norm(
+                            np.concatenate([Rn, [tau @ (wn - pred)]])) <= (1.0 - 1e-4 * alpha) * r0:
+                        break
+                    alpha *= 0.5
+                else:
+                    break
+                w = wn
+                newton += 1
+            if ok:
+                break
+            ds *= 0.5
+        if not ok:
+            return result(False, f"corrector failed down to a step of {ds_min:g} at lam = {u[-1] * s_lam:.6g}",
+                          u, path, steps, newton, turns)
+        steps += 1
+        new_tau = lu.solve(unit)
+        new_tau /= np.linalg.norm(new_tau)
+        if new_tau @ tau < 0:
+            new_tau = -new_tau
+        if np.sign(new_tau[-1]) != np.sign(tau[-1]):
+            turns += 1
+        lam_old, lam_new = u[-1] * s_lam, w[-1] * s_lam
+        path.append(float(lam_new))
+        if np.sign(lam_new - lam_target) != side:  # crossed: the point at lam_target between the two
+            theta = (lam_old - lam_target) / (lam_old - lam_new)
+            cross = u + theta * (w - u)
+            cross[-1] = lam_target / s_lam
+            return result(True, f"crossed lam = {lam_target:g} after {steps} steps, {turns} turning point(s)",
+                          cross, path, steps, newton, turns)
+        if not lo <= lam_new <= hi:
+            return result(False, f"the path left [{lo:g}, {hi:g}] (lam = {lam_new:.6g}) after {steps} steps",
+                          w, path, steps, newton, turns)
+        u, tau = w, new_tau
+        if it <= 3:
+            ds = min(1.5 * ds, ds_max)
+    return result(False, f"{max_steps} steps without crossing lam = {lam_target:g}", u, path, steps, newton, turns)
+
+
 def junction_intervals(t, j_times) -> np.ndarray:
     """Index of the interval (t_s^-, t_s) of each junction time t_s in the mesh t."""
     return np.array([int(np.flatnonzero(t == np.nextafter(ts, -np.inf))[0]) for ts in j_times], dtype=int)

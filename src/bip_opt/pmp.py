@@ -579,7 +579,7 @@ class Piece:
         # dL/dx: penalties and tracking
         pen, pen_q = self._penalties(st, params, t)
         wdot_q = wdot_q + pen_q
-        if params.kappa > 0.0:
+        if params.kappa != 0.0 and params.tracking is not None:  # kappa < 0 only inside an arclength path
             tr = params.tracking
             dx = Y[:, :2 * n] - tr.x_ref(t)
             wdot_q = wdot_q + params.kappa * tr.W[:n] * dx[:, :n]

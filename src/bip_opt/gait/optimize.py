@@ -133,6 +133,9 @@ class Evaluation:
     hess: np.ndarray | None = None
     #: each phase's d^2 J* / d(x0, x1)^2 (bip_opt.gait.phase.end_state_hessian), or None
     end_state_hessians: list = field(default_factory=list)
+    #: the phases whose homotopy went around a turning point in kappa (an "arclength"
+    #: stage, bip_opt.gait.phase), solved or not
+    arclength_phases: list = field(default_factory=list)
 
 
 class TransitionProblem:
@@ -214,22 +217,24 @@ class TransitionProblem:
         # evaluation's converged phases are written too, when the start fails)
         phase_hess = [a.pop("end_state_hessian", None) for _, a in results]
         entries = [e for e, _ in results]
+        arcs = [spec.name for spec, e in zip(specs, entries)
+                if any(st.get("label") == "arclength" for st in e.get("stages") or [])]
         for spec, e in zip(specs, entries):
             if not e["converged"]:
                 return Evaluation(values, False, f"{spec.name}: {e['message']}", results=results, cfg=cfg,
-                                  specs=specs)
+                                  specs=specs, arclength_phases=arcs)
         treatment = [e.get("closure_treatment") for e in entries]
         if self.closure_treatment is None:
             self.closure_treatment = treatment
         elif treatment != self.closure_treatment:
             return Evaluation(values, False, f"closure treatment {treatment} differs from {self.closure_treatment} "
-                              "at the start", results=results, cfg=cfg, specs=specs)
+                              "at the start", results=results, cfg=cfg, specs=specs, arclength_phases=arcs)
         costs = [float(e["augmented_cost"]) for e in entries]
         jac = self.state_jacobians(values)
         grad = _gradient(results, jac)
         hess = self.hessian(values, results, phase_hess, jac) if hessian else None
         return Evaluation(values, True, "converged", float(sum(costs)), costs, grad, results, cfg, specs, hess,
-                          phase_hess)
+                          phase_hess, arcs)
 
     def hessian(self, values, results, end_state_hessians, jac=None) -> np.ndarray:
         """d^2 J* / dpi^2 (n, n) at ``values`` from its solved phases ``results`` and their
@@ -400,11 +405,13 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
         pg = projected_gradient(z, g)
         crit = float(np.abs(pg).max() / abs(cur.cost))
         history.append({"iteration": it, "cost": cur.cost, "max_scaled_projected_gradient": crit,
-                        "step_bound": delta, "evaluations": problem.evaluations})
+                        "step_bound": delta, "evaluations": problem.evaluations,
+                        "arclength_phases": list(cur.arclength_phases)})
         moved = np.argsort(-np.abs(z - z_start))[:3]
         say(f"optimize: iteration {it}: J* = {cur.cost:.3f}, max |dJ*/dz| / J* = {crit:.2e} (gtol {opt.gtol:g}), "
             f"step bound {delta:.3g}, {problem.evaluations} evaluations; moved most: "
-            + ", ".join(f"{problem.params[i].name} {cur.values[i]:.4g}" for i in moved if z[i] != z_start[i]))
+            + ", ".join(f"{problem.params[i].name} {cur.values[i]:.4g}" for i in moved if z[i] != z_start[i])
+            + (f"; arclength in kappa in {', '.join(cur.arclength_phases)}" if cur.arclength_phases else ""))
         if crit <= opt.gtol:
             return cur, 0, "converged: the projected gradient is below gtol"
         if it >= opt.max_iterations:
@@ -418,6 +425,8 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
             if trial.success and cur.cost - trial.cost >= ARMIJO * predicted - noise:
                 break
             why = trial.message if not trial.success else f"J* = {trial.cost:.3f}, not lower enough"
+            if trial.arclength_phases:
+                why = f"arclength in {', '.join(trial.arclength_phases)}; " + why
             say(f"optimize:   step of {np.abs(step).max():.3g} rejected ({why[:200]})")
             delta = min(delta, np.abs(step).max()) * (0.25 if not trial.success else 0.5)
             trial = None

@@ -29,7 +29,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from threadpoolctl import threadpool_limits
 
-from ..bvp import HermiteSimpson, Trapezoid, boundary_sensitivity, junction_intervals, solve_collocation
+from ..bvp import HermiteSimpson, Trapezoid, arclength, boundary_sensitivity, junction_intervals, solve_collocation
 from ..model import BipModel
 from ..planar import PlanarChain
 from ..pmp import PhaseProblem, Piece, PieceSpec, StageParams, Tracking, phase_mesh
@@ -58,6 +58,8 @@ SCHEMES = {"hermite-simpson": HermiteSimpson, "trapezoid": Trapezoid}
 MAX_INSERTED_STAGES = 8
 #: with ``fail_fast`` (trial points of the outer optimization): fewer smaller steps
 FAIL_FAST_INSERTED_STAGES = 2
+#: path steps of the arclength continuation around a turning point in kappa
+ARCLENGTH_MAX_STEPS = 200
 #: tracking weights: 1 / (0.01 rad)^2 on angles, 1 / (1 N m s)^2 on momenta
 TRACK_ANGLE_UNIT = 0.01
 TRACK_MOMENTUM_UNIT = 1.0
@@ -411,15 +413,58 @@ def _run_plan(problem: PhaseProblem, todo: list, t, Y, solver, name: str, say, a
                 say(f"{name}: smaller continuation step: kappa={between.kappa:g}, r_h={between.r_h:g}")
                 todo[:0] = [between, params]
                 continue
-            out.success = False
-            out.message = (f"stage {params.label} (r_S={params.r_S:g}, r_h={params.r_h:g}, "
-                           f"kappa={params.kappa:g}) did not converge: {res.message}")
-            out.failed = (stage_problem, res)
-            return out
+            rescued, note = _around_turning_point(problem, out, params, solver, scheme, name, say)
+            if rescued is None:
+                out.success = False
+                out.message = (f"stage {params.label} (r_S={params.r_S:g}, r_h={params.r_h:g}, "
+                               f"kappa={params.kappa:g}) did not converge: {res.message}{note}")
+                out.failed = (stage_problem, res)
+                return out
+            res = rescued
         out.t, out.Y, out.params, out.p = res.t, res.y, params, res.p
         if params.kappa == 0.0 and params.r_S >= solver.paper_level:
             out.paper_ok = True
     return out
+
+
+def _around_turning_point(problem: PhaseProblem, out: _PlanOutcome, params: StageParams, solver, scheme, name: str,
+                          say) -> tuple:
+    """The stage ``params`` that natural continuation in kappa could not reach from the
+    last converged stage ``out.params``: pseudo-arclength continuation in kappa
+    (:func:`bip_opt.bvp.arclength`) on the same mesh, then Newton at ``params.kappa``
+    from the path's point there, both recorded as stages of ``out`` ("arclength", then
+    the stage's own label).  Only for a decrease of kappa at the same penalty factors
+    and tracking reference: a turning point of the path in kappa (docs/ocp.md, "The
+    homotopy plan").  Returns (converged BVPResult or None, a note for the message)."""
+    prev = out.params
+    if (prev is None or prev.tracking is None or params.r_S != prev.r_S or params.r_h != prev.r_h
+            or not params.kappa < prev.kappa):
+        return None, ""
+    tracking = prev.tracking
+    arc = arclength(lambda k: problem.with_params(replace(params, kappa=k, tracking=tracking)), out.t, out.Y,
+                    out.p, prev.kappa, params.kappa, tol=solver.newton_tol, scheme=scheme,
+                    max_steps=ARCLENGTH_MAX_STEPS)
+    out.stages.append(Stage("arclength", params.r_S, params.r_h, params.kappa, arc.success, arc.newton_steps,
+                            int(out.t.size), math.nan, arc.seconds, arc.message, None,
+                            [float(k) for k in arc.lam_path]))
+    say(f"{name}: arclength in kappa from {prev.kappa:g} towards {params.kappa:g}: {arc.message} "
+        f"(kappa between {min(arc.lam_path):.4g} and {max(arc.lam_path):.4g}, {arc.newton_steps} Newton steps), "
+        f"{arc.seconds:.1f} s")
+    if not arc.success:
+        return None, f"; arclength continuation from kappa={prev.kappa:g}: {arc.message}"
+    stage_problem = problem.with_params(params)
+    res = solve_collocation(stage_problem, out.t, arc.y, tol=solver.newton_tol, max_iter=NEWTON_MAX_ITER,
+                            scheme=scheme, p0=arc.p, xtol=NEWTON_XTOL)
+    closure = max_closure(problem.pieces, problem.breaks, res.t, res.y) if res.success else None
+    out.stages.append(Stage(params.label, params.r_S, params.r_h, params.kappa, res.success, res.niter, res.n_nodes,
+                            res.max_residual, res.seconds, res.message, closure,
+                            [float(r) for r in res.residual_history],
+                            dict(stage_problem.stats, linear_solve_seconds=res.linear_solve_seconds)))
+    say(f"{name}: {params.label:8s} kappa={params.kappa:<7g} from the arclength path: "
+        f"{'ok' if res.success else 'FAILED'} in {res.niter} Newton steps, {res.seconds:.1f} s")
+    if not res.success:
+        return None, f"; from the arclength path's point at kappa={params.kappa:g}: {res.message}"
+    return res, ""
 
 
 def neighbour_guess(initial: PhaseResult, breaks) -> tuple:
