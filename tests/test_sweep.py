@@ -498,3 +498,34 @@ def test_external_scheduler(tmp_path, short_config):
                 p.wait(5)
             wait_for(lambda: not still_running(below), 10, f"the processes below pid {p.pid}")
     assert all(p.poll() is not None for p in started)
+
+
+def test_continuation_file_keeps_the_seeds_junction_multipliers(bip, tmp_path, short_config):
+    """What continuation.npz keeps of a seed is what a neighbour's start uses, the double
+    support's junction multipliers included, so a resumed sweep starts its neighbours as an
+    uninterrupted one does; a single support (no junctions) has none."""
+    from bip_opt.gait.phase import PhaseResult
+    from bip_opt.gait.sweep import seed_arrays, seed_from_arrays
+
+    cfg = load_config(short_config)
+    specs = cyclic_step_specs(bip, cfg)
+    rng = np.random.default_rng(1)
+    seeds = []
+    for spec, jp in zip(specs, (rng.normal(size=4), None)):
+        t = np.linspace(spec.t0, spec.t0 + spec.duration, 7)
+        seeds.append(PhaseResult(spec, True, True, "converged", [], t, rng.normal(size=(7, 3)), np.zeros(7, int), [],
+                                 np.array([0.0, spec.duration]), None, np.nan, np.nan, 0.0, 0.0, junction_params=jp))
+    arrays = {}
+    for s in seeds:
+        arrays.update(seed_arrays(s))
+    np.savez(tmp_path / "continuation.npz", **arrays)
+    with np.load(tmp_path / "continuation.npz", allow_pickle=False) as z:
+        back = [seed_from_arrays(spec, z) for spec in specs]
+    for s, b in zip(seeds, back):
+        for name in ("t", "y", "piece_index", "breaks"):
+            np.testing.assert_array_equal(getattr(b, name), getattr(s, name))
+    np.testing.assert_array_equal(back[0].junction_params, seeds[0].junction_params)
+    assert back[1].junction_params is None
+    # a file of an earlier version, without the multipliers: a seed without them
+    old = {k: v for k, v in arrays.items() if not k.endswith("junction_params")}
+    assert seed_from_arrays(specs[0], old).junction_params is None

@@ -681,10 +681,7 @@ class SweepDirectory:
                 seeds = {}
                 for ph in out["phases"]:
                     if ph["seed"] is not None:
-                        s = ph["seed"]
-                        n = s.spec.name
-                        seeds.update({f"{n}.t": s.t, f"{n}.y": s.y, f"{n}.piece_index": s.piece_index,
-                                      f"{n}.breaks": s.breaks})
+                        seeds.update(seed_arrays(ph["seed"]))
                 atomic_write(stage.path / "continuation.npz", lambda fh: np.savez(fh, **seeds))
             stage.commit()
 
@@ -697,18 +694,34 @@ class SweepDirectory:
         try:
             with np.load(f, allow_pickle=False) as z:
                 for spec in p.specs:
-                    n = spec.name
-                    if f"{n}.t" in z.files:
-                        out[n] = _seed(spec, z[f"{n}.t"], z[f"{n}.y"], z[f"{n}.piece_index"], z[f"{n}.breaks"])
+                    if f"{spec.name}.t" in z.files:
+                        out[spec.name] = seed_from_arrays(spec, z)
         except (OSError, ValueError, KeyError):
             return {}  # a damaged file: the point simply does not serve as a neighbour
         return out
 
 
-def _seed(spec, t, y, piece_index, breaks) -> PhaseResult:
-    """A converged phase rebuilt from continuation.npz, as :func:`seed_of` gives it."""
-    return PhaseResult(spec, True, True, "converged", [], np.asarray(t), np.asarray(y), np.asarray(piece_index),
-                       [], np.asarray(breaks), None, math.nan, math.nan, 0.0, 0.0)
+def seed_arrays(seed: PhaseResult) -> dict:
+    """The arrays of ``seed`` (:func:`seed_of`) that continuation.npz keeps, keyed
+    ``<phase>.<name>``: nodes, values, pieces and, for a phase with junctions (a double
+    support), their multipliers, which the neighbour's start also uses
+    (:func:`bip_opt.gait.phase.resolve_phase`)."""
+    n = seed.spec.name
+    out = {f"{n}.t": seed.t, f"{n}.y": seed.y, f"{n}.piece_index": seed.piece_index, f"{n}.breaks": seed.breaks}
+    if seed.junction_params is not None:
+        out[f"{n}.junction_params"] = np.asarray(seed.junction_params, dtype=float)
+    return out
+
+
+def seed_from_arrays(spec, z) -> PhaseResult:
+    """The seed of phase ``spec`` rebuilt from the mapping ``z`` of :func:`seed_arrays`
+    (continuation.npz), as :func:`seed_of` gave it.  A file written before the junction
+    multipliers were kept gives a seed without them (the start then sets them to zero)."""
+    n = spec.name
+    jp = f"{n}.junction_params"
+    return PhaseResult(spec, True, True, "converged", [], np.asarray(z[f"{n}.t"]), np.asarray(z[f"{n}.y"]),
+                       np.asarray(z[f"{n}.piece_index"]), [], np.asarray(z[f"{n}.breaks"]), None, math.nan, math.nan,
+                       0.0, 0.0, junction_params=np.asarray(z[jp]) if jp in getattr(z, "files", z) else None)
 
 
 def _is_point_directory(path: Path) -> bool:
