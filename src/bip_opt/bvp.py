@@ -754,30 +754,31 @@ def arclength(problem_at: Callable, t, y, p, lam0: float, lam_target: float, *, 
     lo, hi = sorted((lam_target, lam_max))
     side = np.sign(lam0 - lam_target)
 
+    def point(u):
+        """(y, p, lam) of the scaled unknowns u."""
+        yy, pp = sys.split(u[:-1] * sZ)
+        return yy, pp, u[-1] * s_lam
+
     def residual(u):
-        Zu, lam = u[:-1] * sZ, u[-1] * s_lam
-        return sys.residual(problem_at(lam), *sys.split(Zu))
+        yy, pp, lam = point(u)
+        return sys.residual(problem_at(lam), yy, pp)
 
     def bordered(u, row):
-        Zu, lam = u[:-1] * sZ, u[-1] * s_lam
-        yy, pp = sys.split(Zu)
+        yy, pp, lam = point(u)
         R, rel, b, J = sys.linearize(problem_at(lam), yy, pp)
         R_lam = sys.residual(problem_at(lam + s_lam), yy, pp)[0] - R
         top = sp.hstack([J @ sp.diags(sZ), sp.csc_matrix(R_lam[:, None])])
         return R, rel, b, splu(sp.vstack([top, sp.csr_matrix(np.asarray(row)[None])]).tocsc())
 
     def result(ok, msg, u, path, steps, newton, turns):
-        yy, pp = sys.split(u[:-1] * sZ)
-        return ArclengthResult(ok, msg, yy, pp, float(u[-1] * s_lam), path, steps, newton, turns,
-                               time.perf_counter() - t0)
+        yy, pp, lam = point(u)
+        return ArclengthResult(ok, msg, yy, pp, float(lam), path, steps, newton, turns, time.perf_counter() - t0)
 
     u = np.concatenate([Z / sZ, [lam0 / s_lam]])
-    e = np.zeros(u.size)
-    e[-1] = 1.0
     unit = np.zeros(u.size)
     unit[-1] = 1.0
     try:
-        _, _, _, lu = bordered(u, e)  # the lam row: the tangent with dlam = 1
+        _, _, _, lu = bordered(u, unit)  # the lam row: the tangent with dlam = 1
         tau = lu.solve(unit)
     except RuntimeError as exc:
         return result(False, f"singular bordered Jacobian at the start: {exc}", u, [lam0], 0, 0, 0)

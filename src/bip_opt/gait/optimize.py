@@ -133,9 +133,13 @@ class Evaluation:
     hess: np.ndarray | None = None
     #: each phase's d^2 J* / d(x0, x1)^2 (bip_opt.gait.phase.end_state_hessian), or None
     end_state_hessians: list = field(default_factory=list)
-    #: the phases whose homotopy went around a turning point in kappa (an "arclength"
-    #: stage, bip_opt.gait.phase), solved or not
-    arclength_phases: list = field(default_factory=list)
+
+    @property
+    def arclength_phases(self) -> list:
+        """The phases whose homotopy went around a turning point in kappa (an "arclength"
+        stage, bip_opt.gait.phase), solved or not."""
+        return [spec.name for spec, (e, _) in zip(self.specs, self.results)
+                if any(st["label"] == "arclength" for st in e["stages"])]
 
 
 class TransitionProblem:
@@ -217,24 +221,22 @@ class TransitionProblem:
         # evaluation's converged phases are written too, when the start fails)
         phase_hess = [a.pop("end_state_hessian", None) for _, a in results]
         entries = [e for e, _ in results]
-        arcs = [spec.name for spec, e in zip(specs, entries)
-                if any(st.get("label") == "arclength" for st in e.get("stages") or [])]
         for spec, e in zip(specs, entries):
             if not e["converged"]:
                 return Evaluation(values, False, f"{spec.name}: {e['message']}", results=results, cfg=cfg,
-                                  specs=specs, arclength_phases=arcs)
+                                  specs=specs)
         treatment = [e.get("closure_treatment") for e in entries]
         if self.closure_treatment is None:
             self.closure_treatment = treatment
         elif treatment != self.closure_treatment:
             return Evaluation(values, False, f"closure treatment {treatment} differs from {self.closure_treatment} "
-                              "at the start", results=results, cfg=cfg, specs=specs, arclength_phases=arcs)
+                              "at the start", results=results, cfg=cfg, specs=specs)
         costs = [float(e["augmented_cost"]) for e in entries]
         jac = self.state_jacobians(values)
         grad = _gradient(results, jac)
         hess = self.hessian(values, results, phase_hess, jac) if hessian else None
         return Evaluation(values, True, "converged", float(sum(costs)), costs, grad, results, cfg, specs, hess,
-                          phase_hess, arcs)
+                          phase_hess)
 
     def hessian(self, values, results, end_state_hessians, jac=None) -> np.ndarray:
         """d^2 J* / dpi^2 (n, n) at ``values`` from its solved phases ``results`` and their

@@ -397,15 +397,7 @@ def _run_plan(problem: PhaseProblem, todo: list, t, Y, solver, name: str, say, a
         max_iter = NEWTON_MAX_ITER if out.params is not None else FIRST_STAGE_MAX_ITER
         res = solve_collocation(stage_problem, out.t, out.Y, tol=solver.newton_tol, max_iter=max_iter,
                                 scheme=scheme, p0=out.p, xtol=NEWTON_XTOL)
-        work = dict(stage_problem.stats, linear_solve_seconds=res.linear_solve_seconds)
-        closure = max_closure(problem.pieces, problem.breaks, res.t, res.y) if res.success else None
-        out.stages.append(Stage(params.label, params.r_S, params.r_h, params.kappa, res.success, res.niter,
-                                res.n_nodes, res.max_residual, res.seconds, res.message, closure,
-                                [float(r) for r in res.residual_history], work))
-        extra = f", closure {1e3 * closure:.3f} mm" if closure is not None else ""
-        say(f"{name}: {params.label:8s} r_S={params.r_S:<8g} r_h={params.r_h:<8g} "
-            f"kappa={params.kappa:<7g} {'ok' if res.success else 'FAILED'} in {res.niter} Newton steps, "
-            f"defect {res.max_residual:.1e}{extra}, {res.seconds:.1f} s")
+        _record_stage(out, problem, stage_problem, params, res, name, say)
         if not res.success:
             between = intermediate_stage(out.params, params) if inserted < adapt else None
             if between is not None:
@@ -425,6 +417,20 @@ def _run_plan(problem: PhaseProblem, todo: list, t, Y, solver, name: str, say, a
         if params.kappa == 0.0 and params.r_S >= solver.paper_level:
             out.paper_ok = True
     return out
+
+
+def _record_stage(out: _PlanOutcome, problem: PhaseProblem, stage_problem: PhaseProblem, params: StageParams, res,
+                  name: str, say, how: str = "") -> None:
+    """Append the Stage of the solve ``res`` of ``params`` to ``out`` and say its line."""
+    closure = max_closure(problem.pieces, problem.breaks, res.t, res.y) if res.success else None
+    out.stages.append(Stage(params.label, params.r_S, params.r_h, params.kappa, res.success, res.niter,
+                            res.n_nodes, res.max_residual, res.seconds, res.message, closure,
+                            [float(r) for r in res.residual_history],
+                            dict(stage_problem.stats, linear_solve_seconds=res.linear_solve_seconds)))
+    extra = f", closure {1e3 * closure:.3f} mm" if closure is not None else ""
+    say(f"{name}: {params.label:8s} r_S={params.r_S:<8g} r_h={params.r_h:<8g} "
+        f"kappa={params.kappa:<7g} {'ok' if res.success else 'FAILED'}{how} in {res.niter} Newton steps, "
+        f"defect {res.max_residual:.1e}{extra}, {res.seconds:.1f} s")
 
 
 def _around_turning_point(problem: PhaseProblem, out: _PlanOutcome, params: StageParams, solver, scheme, name: str,
@@ -455,13 +461,7 @@ def _around_turning_point(problem: PhaseProblem, out: _PlanOutcome, params: Stag
     stage_problem = problem.with_params(params)
     res = solve_collocation(stage_problem, out.t, arc.y, tol=solver.newton_tol, max_iter=NEWTON_MAX_ITER,
                             scheme=scheme, p0=arc.p, xtol=NEWTON_XTOL)
-    closure = max_closure(problem.pieces, problem.breaks, res.t, res.y) if res.success else None
-    out.stages.append(Stage(params.label, params.r_S, params.r_h, params.kappa, res.success, res.niter, res.n_nodes,
-                            res.max_residual, res.seconds, res.message, closure,
-                            [float(r) for r in res.residual_history],
-                            dict(stage_problem.stats, linear_solve_seconds=res.linear_solve_seconds)))
-    say(f"{name}: {params.label:8s} kappa={params.kappa:<7g} from the arclength path: "
-        f"{'ok' if res.success else 'FAILED'} in {res.niter} Newton steps, {res.seconds:.1f} s")
+    _record_stage(out, problem, stage_problem, params, res, name, say, how=" from the arclength path")
     if not res.success:
         return None, f"; from the arclength path's point at kappa={params.kappa:g}: {res.message}"
     return res, ""

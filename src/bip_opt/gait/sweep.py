@@ -721,7 +721,7 @@ def seed_from_arrays(spec, z) -> PhaseResult:
     jp = f"{n}.junction_params"
     return PhaseResult(spec, True, True, "converged", [], np.asarray(z[f"{n}.t"]), np.asarray(z[f"{n}.y"]),
                        np.asarray(z[f"{n}.piece_index"]), [], np.asarray(z[f"{n}.breaks"]), None, math.nan, math.nan,
-                       0.0, 0.0, junction_params=np.asarray(z[jp]) if jp in getattr(z, "files", z) else None)
+                       0.0, 0.0, junction_params=np.asarray(z[jp]) if jp in z else None)
 
 
 def _is_point_directory(path: Path) -> bool:
