@@ -3,6 +3,7 @@ gradient of the total criterion and its Hessian from the costates' sensitivities
 central differences on fixed meshes, the periodicity of an optimized cycle, its TOML
 loaded back, the bounds' errors, and the trust-region Newton search on stand-ins."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -182,7 +183,7 @@ def test_optimized_walk_assembles_both_optimizations(bip, monkeypatch):
             return {"success": True}
 
     def fake(bip_, cfg, sections, build_specs, progress=None, workers=1):
-        calls.append((sections, cfg.toe_off.hip_y_m, cfg.start.hip_y_m))
+        calls.append((sections, cfg.toe_off.hip_y_m, cfg.start.hip_y_m, cfg.decel_toe_off.hip_y_m))
         return Fake(cfg, sections, build_specs)
 
     monkeypatch.setattr(O, "optimize_transitions", fake)
@@ -190,6 +191,8 @@ def test_optimized_walk_assembles_both_optimizations(bip, monkeypatch):
     specs, final, results, extra = O.optimized_walk(bip, cfg, workers=1)
     assert [c[0] for c in calls] == [O.CYCLIC_SECTIONS, O.END_SECTIONS]
     assert calls[1][1] == pytest.approx(cfg.toe_off.hip_y_m - 0.001)  # the ends see the optimized cycle
+    # optimize.ends_start = "cyclic": the decelerated toe-off starts at the optimized cyclic one
+    assert calls[1][3] == pytest.approx(cfg.toe_off.hip_y_m - 0.001)
     assert [s.name for s in specs] == ["start_ssp", "cyclic_dsp", "cyclic_ssp", "decel_dsp", "stop_ssp"]
     assert final.toe_off.hip_y_m == pytest.approx(cfg.toe_off.hip_y_m - 0.001)
     assert final.start.hip_y_m == pytest.approx(cfg.start.hip_y_m - 0.001)
@@ -207,14 +210,25 @@ class _Quadratic:
     b (z_0 - c_0)^3 / 3, its exact gradient and Hessian, and trial points beyond
     z_1 > ``wall`` that "cannot be solved"."""
 
-    def __init__(self, a, c, wall=np.inf, b=0.0):
+    def __init__(self, a, c, wall=np.inf, b=0.0, disc=None):
         self.a, self.c, self.wall, self.b = np.asarray(a, float), np.asarray(c, float), wall, b
+        #: (centre, radius): a "posture condition" R^2 - |z - o|^2 >= 0 beyond which no
+        #: point can be solved, given as a margin with its exact derivative
+        self.disc = disc
         self.params = tuple(O.FreeParameter("t", f"v{i}", 0.0, 1.0) for i in range(len(a)))
         self.span = np.ones(len(a))
         self.evaluations = 0
 
     def to_z(self, v):
         return np.asarray(v, float)
+
+    def margin_jacobian(self, v):
+        """(names, margins, d margins / dz) of the disc: exact."""
+        o, R = np.asarray(self.disc[0], float), self.disc[1]
+        return ("t.disc",), np.array([R ** 2 - float((v - o) @ (v - o))]), -2.0 * (np.asarray(v) - o)[None, :]
+
+    def margin_hessian(self, v, name):
+        return -2.0 * np.eye(len(self.a))
 
     def from_z(self, z):
         return np.asarray(z, float)
@@ -225,17 +239,23 @@ class _Quadratic:
         self.evaluations += 1
         if v[1] > self.wall:
             return O.Evaluation(v, False, "phase x: the stand-in cannot be solved here")
+        margin = {}
+        if self.disc is not None:
+            names, m, C = self.margin_jacobian(v)
+            if m[0] < -2e-3:  # a reserve, as the legs' reach has (transitions.REACH_RESERVE_M)
+                return O.Evaluation(v, False, "infeasible transition: outside the stand-in's disc")
+            margin = dict(margin_names=names, margins=m, margin_jac=C)
         r = v - self.c
         cubic = np.zeros_like(r)
         cubic[0] = self.b * r[0]
         hess = np.diag(2.0 * self.a + 2.0 * cubic) if hessian else None
         return O.Evaluation(v, True, "ok", 1.0 + float(self.a @ r ** 2) + self.b * r[0] ** 3 / 3,
-                            grad=2.0 * self.a * r + cubic * r, hess=hess)
+                            grad=2.0 * self.a * r + cubic * r, hess=hess, **margin)
 
 
 def _options(**kw):
     base = dict(max_iterations=60, gtol=1e-6, max_step=0.05, central_differences=0, perturbations=0,
-                perturbation_size=0.01, seed=0, closure="penalty")
+                perturbation_size=0.01, seed=0, closure="penalty", ends_start="cyclic")
     return Optimize(**{**base, **kw})
 
 
@@ -264,6 +284,70 @@ def test_a_minimum_behind_unsolvable_points_ends_in_status_2():
     assert status == 2 and "no step longer than" in message, message
     assert point.success and point.values[1] <= 0.5 and point.cost < start.cost
     assert history[-1]["max_scaled_projected_gradient"] > 1.0
+
+
+def test_a_posture_condition_is_followed_to_a_kkt_point():
+    """A minimum beyond a curved "posture condition" (a disc, nonlinear, the points past it
+    unsolvable): linearized in the steps, it is followed to the constrained minimum, where
+    the search converges (status 0) by the KKT test: the gradient is a non-negative
+    multiple of the condition's inward normal, the condition is active and its
+    multiplier is reported.  Without the condition's margins the same problem stalls."""
+    o, R = np.array([0.2, 0.2]), 0.25
+    prob = _Quadratic([1.0, 30.0], (0.9, 0.8), disc=(o, R))
+    start = prob.evaluate(np.array([0.2, 0.1]), hessian=True)
+    history = []
+    point, status, message = O._minimize(prob, start, _options(max_iterations=100), lambda m: None, history)
+    assert status == 0 and "posture condition" in message, message
+    r = point.values - o
+    assert abs(R - np.linalg.norm(r)) <= 1e-5  # on the circle
+    g = point.grad
+    assert g @ r < 0 and abs(g[0] * r[1] - g[1] * r[0]) <= 1e-5 * np.linalg.norm(g) * R  # g = -mu * 2 r
+    mu = history[-1]["active_posture_conditions"]["t.disc"]["multiplier"]
+    assert mu == pytest.approx(np.linalg.norm(g) / (2 * R), rel=1e-4)
+    # the same problem with the condition known only as unsolvable points
+    blind = _Quadratic([1.0, 30.0], (0.9, 0.8), disc=(o, R))
+    blind_start = dataclasses.replace(blind.evaluate(np.array([0.2, 0.1]), hessian=True), margin_names=(),
+                                      margins=np.zeros(0), margin_jac=None)
+    blind.evaluate = lambda v, _e=blind.evaluate, **kw: dataclasses.replace(
+        _e(v, **kw), margin_names=(), margins=np.zeros(0), margin_jac=None)
+    _, status_blind, _ = O._minimize(blind, blind_start, _options(max_iterations=100), lambda m: None, [])
+    assert status_blind != 0
+
+
+def test_stationarity_is_the_projection_on_the_feasible_cone():
+    """O.stationarity: without active conditions it is minus the projected gradient; with
+    a linear condition s_0 + s_1 <= 0 active, -g = (1, 1) is all normal (s = 0, mu = 1)
+    and -g = (1, -1) all tangent (s = -g, mu = 0); a value at a bound and a condition
+    together give the Moreau projection computed by hand."""
+    z = np.array([0.5, 0.5, 0.0])
+    g = np.array([-1.0, 2.0, 3.0])
+    s, active, mu = O.stationarity(z, g)
+    assert np.array_equal(s, -O.projected_gradient(z, g)) and active.size == 0
+    C = np.array([[-1.0, -1.0, 0.0]])
+    s, active, mu = O.stationarity(z, np.array([-1.0, -1.0, 0.0]), np.array([0.0]), C)
+    assert np.allclose(s, 0.0, atol=1e-10) and list(active) == [0] and mu[0] == pytest.approx(1.0)
+    s, _, mu = O.stationarity(z, np.array([-1.0, 1.0, 0.0]), np.array([0.0]), C)
+    assert np.allclose(s, [1.0, -1.0, 0.0], atol=1e-10) and mu[0] == pytest.approx(0.0, abs=1e-10)
+    # -g = (2, 0, -1): z_2 at its low bound keeps s_2 >= 0; the condition s_0 + s_1 <= 0
+    # leaves the projection of (2, 0) on the half-plane: (1, -1)
+    s, _, mu = O.stationarity(z, np.array([-2.0, 0.0, 1.0]), np.array([5e-4]), C)
+    assert np.allclose(s, [1.0, -1.0, 0.0], atol=1e-9) and mu[0] == pytest.approx(1.0)
+    # an inactive condition (margin above ACTIVE_MARGIN) is not part of the cone
+    s, active, _ = O.stationarity(z, np.array([-1.0, -1.0, 0.0]), np.array([10 * O.ACTIVE_MARGIN]), C)
+    assert active.size == 0 and np.allclose(s, [1.0, 1.0, 0.0])
+
+
+def test_box_step_with_rows_solves_the_constrained_model_problem():
+    """_box_step with rows C s >= d against a hand solution: B = diag(1, 4), g = (-1, -1),
+    s_0 + s_1 <= 0.3 in a box that does not bind: s = (0.3 - mu, ...) from the Lagrange
+    conditions s_i = (1 - mu) / b_i, so mu = 1 - 0.3 / 1.25 and s = (0.24, 0.06)."""
+    B, g = np.diag([1.0, 4.0]), np.array([-1.0, -1.0])
+    s = O._box_step(g, B, -np.ones(2), np.ones(2), np.array([[-1.0, -1.0]]), np.array([-0.3]))
+    assert np.allclose(s, [0.24, 0.06], atol=1e-9)
+    # rows that the box's minimizer meets leave it unchanged
+    s_box = O._box_step(g, B, -np.ones(2), np.ones(2))
+    s_rows = O._box_step(g, B, -np.ones(2), np.ones(2), np.array([[-1.0, -1.0]]), np.array([-5.0]))
+    assert np.array_equal(s_box, s_rows) and np.allclose(s_box, [1.0, 0.25])
 
 
 def test_optimality_checks_on_a_stand_in():

@@ -160,6 +160,9 @@ def _solve(args, build_specs) -> int:
         print(f"optimized transitions ({name}): {state}, J* {block['initial_total_cost']:.1f} -> "
               f"{block['total_cost']:.1f} in {block['iterations']} iterations, {block['evaluations']} evaluations, "
               f"max |dJ*/dz| / J* = {block['max_scaled_projected_gradient']:.1e} (gtol {block['gtol']:g})")
+        held = [c["name"] for c in block.get("posture_conditions", []) if c["active"]]
+        if held:
+            print(f"  posture conditions held at the optimum: {', '.join(held)}")
     if summary.get("transition_optimization"):
         printed.append(str(Path(args.out) / "optimized_gait.toml"))
     if summary.get("steady_power_W") is not None:

@@ -202,6 +202,8 @@ def _validate_bounds(cfg: dict) -> None:
     o = cfg["optimize"]
     if o["closure"] not in ("exact", "penalty"):
         raise ConfigError("optimize.closure", o["closure"], 'must be "exact" or "penalty"')
+    if o["ends_start"] not in ("cyclic", "configured"):
+        raise ConfigError("optimize.ends_start", o["ends_start"], 'must be "cyclic" or "configured"')
     for key in ("gtol", "max_step", "perturbation_size"):
         _positive(cfg, "optimize", key)
     if not o["max_step"] <= 1.0:
@@ -367,6 +369,7 @@ class Optimize:
     perturbation_size: float
     seed: int
     closure: str
+    ends_start: str
 
 
 @dataclass(frozen=True)

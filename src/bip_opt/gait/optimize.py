@@ -38,6 +38,7 @@ from .config import _TABLES, BOUND_TABLES
 from .config import with_values as config_with_values
 from .phase import _dynamics
 from .sequence import solve_phases
+from .transitions import posture_margins
 
 #: the free values of each transition table: the keys of its ``<table>_bounds`` table
 FREE_KEYS = {table: tuple(f.name for f in dataclasses.fields(_TABLES[bounds])) for bounds, table in BOUND_TABLES.items()}
@@ -54,6 +55,10 @@ MIN_STEP = 1e-4
 #: relative step (fraction of each range) of the central differences of the end states'
 #: Jacobians that give the posture maps' curvature in the Hessian
 CURVATURE_FD_STEP = 1e-4
+#: scaled posture margin (:func:`bip_opt.gait.transitions.posture_margins`) at or below
+#: which a posture condition is taken as active in the stopping test (about 0.8 mm of a
+#: leg's reach, 0.25 N m of a 250 N m torque bound, 1 N of a sole's force)
+ACTIVE_MARGIN = 1e-3
 
 
 @dataclass(frozen=True)
@@ -133,6 +138,11 @@ class Evaluation:
     hess: np.ndarray | None = None
     #: each phase's d^2 J* / d(x0, x1)^2 (bip_opt.gait.phase.end_state_hessian), or None
     end_state_hessians: list = field(default_factory=list)
+    #: the posture conditions' names, scaled margins (m,) and d margin / dz (m, n)
+    #: (:meth:`TransitionProblem.margin_jacobian`); empty where not computed
+    margin_names: tuple = ()
+    margins: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    margin_jac: np.ndarray | None = None
 
     @property
     def arclength_phases(self) -> list:
@@ -163,6 +173,8 @@ class TransitionProblem:
         #: nodes per piece of the fixed meshes (evaluations without error control)
         self.nodes = cfg.solver.nodes
         self.lo, self.span = bounds_arrays(self.params)
+        #: the transition tables whose postures the free values move
+        self.sections = tuple(dict.fromkeys(p.section for p in self.params))
         self._dyn = {kind: _dynamics(bip, kind) for kind in ("ssp", "dsp")}
         self.evaluations = 0
         self.phase_solves = 0
@@ -197,6 +209,62 @@ class TransitionProblem:
         n_ph = len(cols[0])
         return [(np.stack([c[k][0] for c in cols], axis=1), np.stack([c[k][1] for c in cols], axis=1))
                 for k in range(n_ph)]
+
+    # -- posture conditions ------------------------------------------------------------
+    def margins(self, values):
+        """{name: scaled margin} of the posture conditions of the free tables at ``values``
+        (:func:`bip_opt.gait.transitions.posture_margins`), None where a posture or the
+        configuration cannot be built there."""
+        try:
+            cfg = with_values(self.cfg, self.params, values)
+            out = {}
+            for section in self.sections:
+                out.update(posture_margins(self.bip, cfg, section))
+            return out
+        except (ConfigError, BipOptError):
+            return None
+
+    def margin_jacobian(self, values) -> tuple:
+        """(names, c, dc/dz): the posture margins c (m,) at ``values`` and their derivatives
+        (m, n) with respect to the scaled values z: central differences of step
+        STATE_FD_STEP in z (the postures are algebraic, solved to 1e-13), one-sided
+        where one side has no posture or lacks a condition."""
+        values = np.asarray(values, dtype=float)
+        mid = self.margins(values)
+        if mid is None:
+            raise BipOptError("the posture conditions cannot be evaluated at an accepted point")
+        names = tuple(mid)
+        c = np.array([mid[k] for k in names])
+        C = np.zeros((len(names), len(self.params)))
+        h = STATE_FD_STEP
+        for i, p in enumerate(self.params):
+            step = h * p.span * np.eye(len(self.params))[i]
+            a, b = self.margins(values + step), self.margins(values - step)
+            a = None if a is None or set(a) != set(names) else np.array([a[k] for k in names])
+            b = None if b is None or set(b) != set(names) else np.array([b[k] for k in names])
+            if a is not None and b is not None:
+                C[:, i] = (a - b) / (2 * h)
+            elif a is not None or b is not None:
+                C[:, i] = (a - c) / h if a is not None else (c - b) / h
+            else:
+                raise BipOptError(f"{p.name}: the posture conditions change within {h * p.span:.1e} of "
+                                  f"{values[i]:g}")
+        return names, c, C
+
+    def margin_hessian(self, values, name: str) -> np.ndarray:
+        """d^2 c / dz^2 (n, n) of the posture condition ``name``: central differences of
+        :meth:`margin_jacobian` (step CURVATURE_FD_STEP in z), symmetrized."""
+        values = np.asarray(values, dtype=float)
+        n = len(self.params)
+        H = np.zeros((n, n))
+        h = CURVATURE_FD_STEP
+        for k, p in enumerate(self.params):
+            cols = []
+            for sign in (1.0, -1.0):
+                names, _, C = self.margin_jacobian(values + sign * h * p.span * np.eye(n)[k])
+                cols.append(C[names.index(name)])
+            H[:, k] = (cols[0] - cols[1]) / (2 * h)
+        return 0.5 * (H + H.T)
 
     # -- J* and its gradient ---------------------------------------------------------
     def evaluate(self, values, error_control: bool = True, fail_fast: bool = True,
@@ -235,8 +303,9 @@ class TransitionProblem:
         jac = self.state_jacobians(values)
         grad = _gradient(results, jac)
         hess = self.hessian(values, results, phase_hess, jac) if hessian else None
+        names, c, C = self.margin_jacobian(values)
         return Evaluation(values, True, "converged", float(sum(costs)), costs, grad, results, cfg, specs, hess,
-                          phase_hess)
+                          phase_hess, names, c, C)
 
     def hessian(self, values, results, end_state_hessians, jac=None) -> np.ndarray:
         """d^2 J* / dpi^2 (n, n) at ``values`` from its solved phases ``results`` and their
@@ -301,6 +370,63 @@ def projected_gradient(z, g) -> np.ndarray:
     return pg
 
 
+def _qp(H, g, lo, hi, C=None, d=None) -> tuple:
+    """(s, mu): argmin g^T s + 1/2 s^T H s over lo <= s <= hi (entries may be infinite)
+    and C s >= d, H positive definite, and the multipliers mu >= 0 of the rows C s >= d.
+    ProxSuite's dense QP on the problem scaled by its largest entry (the solution does
+    not depend on it); BipOptError when it does not report a solution."""
+    import proxsuite
+
+    n = len(g)
+    C = np.zeros((0, n)) if C is None else np.asarray(C, dtype=float)
+    d = np.zeros(0) if d is None else np.asarray(d, dtype=float)
+    scale = max(float(np.abs(H).max()), float(np.abs(g).max()), 1e-300)
+    qp = proxsuite.proxqp.dense.QP(n, 0, len(d), True)
+    st = qp.settings
+    st.eps_abs, st.eps_rel = 1e-13, 0.0
+    st.eps_primal_inf = st.eps_dual_inf = 1e-14  # the default 1e-4 reports false infeasibility
+    st.verbose = False
+    qp.init(H / scale, g / scale, None, None, C if len(d) else None, d if len(d) else None,
+            np.full(len(d), np.inf) if len(d) else None, np.asarray(lo, dtype=float), np.asarray(hi, dtype=float))
+    qp.solve()
+    res = qp.results
+    if res.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
+        raise BipOptError(f"the step's subproblem: ProxSuite reports {res.info.status}")
+    # ProxSuite's multipliers of l <= C s are <= 0 in its sign convention
+    return np.array(res.x, dtype=float), np.maximum(-np.array(res.z[:len(d)], dtype=float), 0.0) * scale
+
+
+def linearized_rows(c, C, restore: bool = True) -> tuple:
+    """(C, d) of the linearized posture conditions written C s >= d, or (None, None)
+    where there are none: c + C s >= 0 (``restore``: a condition violated by the
+    linearization error of an earlier step, within the reach reserve, is restored to
+    first order), else c + C s >= min(c, 0) (a violated one does not get worse; s = 0
+    always meets it)."""
+    if C is None or len(c) == 0:
+        return None, None
+    c = np.asarray(c, dtype=float)
+    return np.asarray(C, dtype=float), (-c if restore else np.minimum(c, 0.0) - c)
+
+
+def stationarity(z, g, c=None, C=None) -> tuple:
+    """(s, active, mu): the steepest feasible direction s = P_T(-g) of the scaled
+    gradient g = dJ*/dz, projected on the cone T of directions that keep the values
+    within [0, 1] (where they sit on a bound) and the active posture conditions met
+    (C_i s >= 0 where c_i <= ACTIVE_MARGIN); the active conditions' indices and their
+    multipliers mu (g = C_A^T mu + the bounds' multipliers - s).
+
+    |s| is the distance of -g from the normal cone, so s = 0 is the first-order (KKT)
+    condition; with no condition active, s = -projected_gradient(z, g)."""
+    z, g = np.asarray(z, dtype=float), np.asarray(g, dtype=float)
+    active = np.zeros(0, dtype=int) if c is None or C is None else np.flatnonzero(np.asarray(c) <= ACTIVE_MARGIN)
+    if active.size == 0:
+        return -projected_gradient(z, g), active, np.zeros(0)
+    lo = np.where(z <= 0.0, 0.0, -np.inf)
+    hi = np.where(z >= 1.0, 0.0, np.inf)
+    s, mu = _qp(np.eye(len(g)), g, lo, hi, np.asarray(C)[active], np.zeros(active.size))
+    return s, active, mu
+
+
 @dataclass
 class OptimizationResult:
     """Outcome of :func:`optimize_transitions` (SciPy's OptimizeResult in spirit).
@@ -356,15 +482,27 @@ class OptimizationResult:
         g = self.grad * bounds_arrays(self.params)[1]
         return ((z <= 0.0) & (g > 0)) | ((z >= 1.0) & (g < 0))
 
-    def scaled_projected_gradient(self) -> np.ndarray:
-        """dJ*/dz / J* with the bound-held components zeroed (what ``gtol`` bounds)."""
+    def stationarity(self) -> tuple:
+        """(-s / J*, active, mu) of :func:`stationarity` at the point: the scaled gradient
+        projected on the feasible directions (what ``gtol`` bounds), the indices of the
+        active posture conditions (``point.margin_names``) and their multipliers."""
         g = self.grad * bounds_arrays(self.params)[1]
-        return projected_gradient(scaled_values(self.params, self.values), g) / abs(self.cost)
+        z = scaled_values(self.params, self.values)
+        if not np.all(np.isfinite(g)):
+            return np.full(len(g), np.nan), np.zeros(0, dtype=int), np.zeros(0)
+        s, active, mu = stationarity(z, g, self.point.margins if len(self.point.margins) else None,
+                                     self.point.margin_jac)
+        return -s / abs(self.cost), active, mu
+
+    def scaled_projected_gradient(self) -> np.ndarray:
+        """dJ*/dz / J* projected on the feasible directions (what ``gtol`` bounds)."""
+        return self.stationarity()[0]
 
     def summary(self) -> dict:
         """The JSON block of summary.json."""
         act = self.active()
-        pg = self.scaled_projected_gradient()
+        pg, held, mu = self.stationarity()
+        mult = dict(zip(held.tolist(), mu.tolist()))
         return {
             "success": bool(self.success), "status": int(self.status), "message": self.message,
             "method": "trust-region Newton over the scaled values z = (value - low) / (high - low); "
@@ -379,6 +517,10 @@ class OptimizationResult:
                  "active_bound": ("low" if v <= p.lo else "high") if a else None,
                  "dJ_dvalue": float(g), "scaled_projected_gradient": float(s)}
                 for p, v, v0, a, g, s in zip(self.params, self.values, self.initial_values, act, self.grad, pg)],
+            "posture_conditions": [
+                {"name": name, "margin": float(m), "active": i in mult, "multiplier": mult.get(i)}
+                for i, (name, m) in enumerate(zip(self.point.margin_names, self.point.margins))],
+            "active_margin": ACTIVE_MARGIN,
             "iterations": max((h["iteration"] for h in self.history), default=0),
             "evaluations": self.evaluations, "phase_solves": self.phase_solves,
             "seconds": self.seconds, "history": self.history, "checks": self.checks,
@@ -404,25 +546,42 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
     noise = NOISE * abs(cur.cost)
     it = 0
     while True:
-        pg = projected_gradient(z, g)
-        crit = float(np.abs(pg).max() / abs(cur.cost))
+        s_kkt, active, mu = stationarity(z, g, cur.margins, cur.margin_jac)
+        crit = float(np.abs(s_kkt).max() / abs(cur.cost))
+        held = {cur.margin_names[i]: float(m) for i, m in zip(active, mu)}
         history.append({"iteration": it, "cost": cur.cost, "max_scaled_projected_gradient": crit,
                         "step_bound": delta, "evaluations": problem.evaluations,
-                        "arclength_phases": list(cur.arclength_phases)})
+                        "arclength_phases": list(cur.arclength_phases),
+                        "active_posture_conditions": {cur.margin_names[i]: {"margin": float(cur.margins[i]),
+                                                                            "multiplier": float(m)}
+                                                      for i, m in zip(active, mu)}})
         moved = np.argsort(-np.abs(z - z_start))[:3]
         say(f"optimize: iteration {it}: J* = {cur.cost:.3f}, max |dJ*/dz| / J* = {crit:.2e} (gtol {opt.gtol:g}), "
             f"step bound {delta:.3g}, {problem.evaluations} evaluations; moved most: "
             + ", ".join(f"{problem.params[i].name} {cur.values[i]:.4g}" for i in moved if z[i] != z_start[i])
+            + (f"; posture conditions held: {', '.join(held)}" if held else "")
             + (f"; arclength in kappa in {', '.join(cur.arclength_phases)}" if cur.arclength_phases else ""))
         if crit <= opt.gtol:
-            return cur, 0, "converged: the projected gradient is below gtol"
+            return cur, 0, ("converged: the projected gradient is below gtol"
+                            + (f", {len(held)} posture condition(s) active" if held else ""))
         if it >= opt.max_iterations:
             return cur, 1, f"iteration limit ({opt.max_iterations}) reached"
+        C, d = linearized_rows(cur.margins, cur.margin_jac)
         trial = None
         while delta >= MIN_STEP:
-            step = _box_step(g, B, np.maximum(-delta, -z), np.minimum(delta, 1.0 - z))
-            predicted = -float(g @ step + 0.5 * step @ B @ step)
+            lo, hi = np.maximum(-delta, -z), np.minimum(delta, 1.0 - z)
+            try:
+                step = _box_step(g, B, lo, hi, C, d)
+            except BipOptError:  # the restoration does not fit in the region: do not get worse
+                step = _box_step(g, B, lo, hi, *linearized_rows(cur.margins, cur.margin_jac, restore=False))
+            if np.abs(step).max() < 1e-3 * MIN_STEP:
+                return cur, 2, (f"the posture conditions leave no step (max |dJ*/dz| / J* = {crit:.2e}, "
+                                f"gtol {opt.gtol:g})")
             z_new = np.clip(z + step, 0.0, 1.0)
+            if len(cur.margins):
+                z_new = onto_conditions(problem, z_new)
+                step = z_new - z
+            predicted = -float(g @ step + 0.5 * step @ B @ step)
             trial = problem.evaluate(problem.from_z(z_new), hessian=True)
             if trial.success and cur.cost - trial.cost >= ARMIJO * predicted - noise:
                 break
@@ -446,25 +605,60 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
 
 
 def _scaled_derivatives(problem, point):
-    """dJ*/dz and the positive definite model Hessian in z: the Hessian's eigenvalues
+    """dJ*/dz and the positive definite model Hessian in z: the Hessian of the Lagrangian
+    J* - mu^T c of the active posture conditions (their multipliers from
+    :func:`stationarity`, their curvature from ``problem.margin_hessian``: a condition
+    that bends, as a leg's reach does, shapes the steps along it), its eigenvalues
     taken by their magnitude, floored at 1e-8 of the largest."""
     g = point.grad * problem.span
     Hz = point.hess * np.outer(problem.span, problem.span)
-    lam, V = np.linalg.eigh(Hz)  # symmetric (TransitionProblem.hessian symmetrizes it)
+    if len(point.margins):
+        _, active, mu = stationarity(problem.to_z(point.values), g, point.margins, point.margin_jac)
+        for i, m in zip(active, mu):
+            if m > 0.0:
+                Hz = Hz - m * problem.margin_hessian(point.values, point.margin_names[i])
+    lam, V = np.linalg.eigh(0.5 * (Hz + Hz.T))
     big = max(float(np.abs(lam).max()), 1e-300)
     return g, (V * np.maximum(np.abs(lam), 1e-8 * big)) @ V.T
 
 
-def _box_step(g, B, lo, hi) -> np.ndarray:
-    """argmin g^T s + 1/2 s^T B s over lo <= s <= hi (B positive definite): a bounded
-    linear least-squares problem in the Cholesky factor, B = L L^T,
-    |L^T s + L^-1 g|^2 / 2 (scipy's lsq_linear, bounded-variable least squares)."""
+def onto_conditions(problem, z, max_iter: int = 20) -> np.ndarray:
+    """The scaled values ``z`` moved back onto the posture conditions they violate
+    (margins c < 0, the linearization error of a step along a curved condition):
+    Gauss-Newton on the violated rows, the least change c + C dz = 0 each time, kept in
+    [0, 1].  The margins are algebraic and cheap, so every trial point meets them and
+    the decrease test compares feasible points.  Returns ``z`` unchanged where a
+    posture cannot be built (the evaluation then reports it)."""
+    z = np.asarray(z, dtype=float).copy()
+    for _ in range(max_iter):
+        try:
+            names, c, C = problem.margin_jacobian(problem.from_z(z))
+        except BipOptError:
+            return z
+        bad = np.flatnonzero(c < 0.0)
+        if bad.size == 0:
+            return z
+        dz = np.linalg.lstsq(C[bad], -c[bad] * (1.0 + 1e-9), rcond=None)[0]
+        z = np.clip(z + dz, 0.0, 1.0)
+    return z
+
+
+def _box_step(g, B, lo, hi, C=None, d=None) -> np.ndarray:
+    """argmin g^T s + 1/2 s^T B s over lo <= s <= hi and C s >= d (B positive definite).
+
+    Without the rows, or where the box's minimizer meets them, a bounded linear
+    least-squares problem in the Cholesky factor, B = L L^T, |L^T s + L^-1 g|^2 / 2
+    (scipy's lsq_linear, bounded-variable least squares); else the QP with the rows
+    (:func:`_qp`)."""
     from scipy.optimize import lsq_linear
 
     L = np.linalg.cholesky(B)
     rhs = -np.linalg.solve(L, g)
     res = lsq_linear(L.T, rhs, bounds=(lo, hi), method="bvls", tol=1e-12)
-    return np.clip(res.x, lo, hi)
+    step = np.clip(res.x, lo, hi)
+    if C is None or len(d) == 0 or np.all(C @ step >= d - 1e-12):
+        return step
+    return np.clip(_qp(B, g, lo, hi, C, d)[0], lo, hi)
 
 
 def optimize_transitions(bip, cfg, sections, build_specs, progress=None, workers: int = 1) -> OptimizationResult:
@@ -493,8 +687,9 @@ def optimize_transitions(bip, cfg, sections, build_specs, progress=None, workers
 
 
 def _criterion(problem, point) -> float:
-    pg = projected_gradient(problem.to_z(point.values), point.grad * problem.span)
-    return float(np.abs(pg).max() / abs(point.cost))
+    """max |P_T(-dJ*/dz)| / J* at ``point`` (:func:`stationarity`)."""
+    s = stationarity(problem.to_z(point.values), point.grad * problem.span, point.margins, point.margin_jac)[0]
+    return float(np.abs(s).max() / abs(point.cost))
 
 
 def _central_differences(problem: TransitionProblem, point: Evaluation, count: int, say, out: dict) -> None:
@@ -535,8 +730,9 @@ def optimality_checks(problem: TransitionProblem, point: Evaluation, opt, say) -
       change from one solve to the next), for the values with the largest
       |dJ*/dz| there (``opt.central_differences`` of them), step 1e-3 of the range.
     * ``opt.perturbations`` random feasible perturbations of every free value by
-      +-``opt.perturbation_size`` of its range (inwards at a bound), error-controlled:
-      none should lower J*.
+      +-``opt.perturbation_size`` of its range (inwards at a bound; where one would
+      break a linearized posture condition, the nearest that does not),
+      error-controlled: none should lower J*.
     """
     z = problem.to_z(point.values)
     out = {"mesh_nodes_per_piece": problem.nodes, "central_difference": [], "perturbations": []}
@@ -547,8 +743,13 @@ def optimality_checks(problem: TransitionProblem, point: Evaluation, opt, say) -
     for _ in range(opt.perturbations):
         dz = s * rng.choice([-1.0, 1.0], size=z.size)
         dz = np.where(z + dz > 1.0, -np.abs(dz), np.where(z + dz < 0.0, np.abs(dz), dz))  # stay feasible
+        projected = False
+        C, d = linearized_rows(point.margins, point.margin_jac, restore=False)
+        if C is not None:  # the nearest that keeps the linearized posture conditions met
+            if not np.all(C @ dz >= d):
+                dz, projected = _qp(np.eye(z.size), -dz, -z, 1.0 - z, C, d)[0], True
         e = problem.evaluate(problem.from_z(z + dz))
-        row = {"dz": dz.tolist(), "success": bool(e.success)}
+        row = {"dz": dz.tolist(), "projected_on_posture_conditions": projected, "success": bool(e.success)}
         if e.success:
             row["delta_cost"] = float(e.cost - point.cost)
         else:
@@ -599,6 +800,19 @@ def optimized_step(bip, cfg, progress=None, workers: int = 1):
     }
 
 
+def decel_toe_off_from_cyclic(cfg):
+    """The configuration with every value of ``decel_toe_off`` that has a range set to
+    the cyclic ``toe_off``'s, clipped to its ``decel_toe_off_bounds`` (optimize.ends_start
+    = "cyclic"): where none is clipped, the decelerating double support is then the
+    cyclic one, whose solution exists at the cyclic optimum (docs/ocp.md)."""
+    bounds = cfg.table("decel_toe_off_bounds")
+    values = {}
+    for key in FREE_KEYS["decel_toe_off"]:
+        lo, hi = getattr(bounds, key)
+        values[f"decel_toe_off.{key}"] = float(np.clip(getattr(cfg.toe_off, key), lo, hi))
+    return config_with_values(cfg, values)
+
+
 def optimized_walk(bip, cfg, progress=None, workers: int = 1):
     """The walk at optimized transitions: the cyclic step's first (``toe_off``,
     ``heel_touch``), then, the cyclic transitions held there, the start, the
@@ -612,7 +826,11 @@ def optimized_walk(bip, cfg, progress=None, workers: int = 1):
     if cyc.point.cfg is None or not cyc.point.success:
         raise BipOptError(f"the cyclic step could not be solved at its configured transitions: {cyc.message}")
     say("optimize: the start, the decelerated toe-off and the stop, at the optimized cyclic transitions")
-    ends = optimize_transitions(bip, cyc.cfg, END_SECTIONS, _end_specs, progress, workers)
+    ends_cfg = cyc.cfg
+    if cfg.optimize.ends_start == "cyclic":
+        ends_cfg = decel_toe_off_from_cyclic(cyc.cfg)
+        say("optimize: the decelerated toe-off starts at the optimized cyclic toe-off (optimize.ends_start)")
+    ends = optimize_transitions(bip, ends_cfg, END_SECTIONS, _end_specs, progress, workers)
     ends.label = "start, deceleration and stop"
     runs.append(ends)
     if not ends.point.results:

@@ -142,12 +142,13 @@ def bip_len(bip: BipModel, joint: str) -> float:
 
 
 def _single_support_state(bip: BipModel, cfg: dict, section: str, c: dict, theta6: float, foot: str,
-                          foot_pos: np.ndarray, ankle: np.ndarray, foot_rate: float) -> TransitionState:
+                          foot_pos: np.ndarray, ankle: np.ndarray, foot_rate: float,
+                          check_torques: bool = True) -> TransitionState:
     """Stance foot flat; hip, trunk, swing-foot angle and one swing-foot point given (eqs 23-24).
 
     Checked here, before any solving: both legs reach (:func:`_swing_leg_guess`), and
-    the torques that hold the posture against gravity are within ``limits.torque_Nm``
-    (:func:`check_holding_torques`).
+    (``check_torques``) the torques that hold the posture against gravity are within
+    ``limits.torque_Nm`` (:func:`check_holding_torques`).
     """
     hip = np.array([c["hip_x_m"], c["hip_y_m"]])
     _check_feet_apart(bip, cfg, section, ankle)
@@ -169,8 +170,90 @@ def _single_support_state(bip: BipModel, cfg: dict, section: str, c: dict, theta
     rates = ps.rates(theta, np.array([c["hip_vx_m_s"], c["hip_vy_m_s"]]), c["trunk_rate_rad_s"],
                      foot_rate, foot, section)
     state = TransitionState(section, theta, rates)
-    check_holding_torques(bip, state, cfg, section)
+    if check_torques:
+        check_holding_torques(bip, state, cfg, section)
     return state
+
+
+#: the kind of posture of each transition table: a toe-off, a heel-touch, or standing still
+SECTION_KINDS = {"toe_off": "toe_off", "decel_toe_off": "toe_off", "heel_touch": "heel_touch",
+                 "start": "standing", "stop": "standing"}
+
+
+def _section_geometry(bip: BipModel, cfg, section: str):
+    """The given quantities of the posture of table ``section`` (:data:`SECTION_KINDS`):
+    (values, swing-foot angle theta_6, swing-foot point's frame, its position, the swing
+    ankle's position, the swing foot's rate), eqs (15)-(16), (23)-(24)."""
+    f = bip.foot
+    kind = SECTION_KINDS[section]
+    if kind == "standing":  # feet together and flat, the swing foot on the stance foot's sole
+        c = dict(asdict(cfg.table(section)), hip_vx_m_s=0.0, hip_vy_m_s=0.0, trunk_rate_rad_s=0.0)
+        tip = np.zeros(2)
+        return c, bip.theta6_flat, "B6", tip, tip + f.tip_to_ankle * _e(bip.theta1_flat), 0.0
+    c = asdict(cfg.table(section))
+    if kind == "toe_off":
+        lift = _angle_param(c, section, "rear_heel_lift_deg")
+        delta6 = bip.theta1_flat - lift  # tip -> ankle direction of the rear foot (eq. 24)
+        tip = np.array([-cfg.gait.step_length_m, 0.0])
+        return c, delta6 - f.gamma - math.pi, "B6", tip, tip + f.tip_to_ankle * _e(delta6), c["rear_foot_rate_rad_s"]
+    theta6 = bip.theta6_flat + _angle_param(c, section, "front_toe_up_deg")
+    heel = np.array([cfg.gait.step_length_m - f.sole_length, 0.0])
+    return c, theta6, "A6", heel, heel - f.heel_to_ankle * _e(theta6), c["front_foot_rate_rad_s"]
+
+
+def _section_state(bip: BipModel, cfg, section: str, check_torques: bool = True) -> TransitionState:
+    """The posture of table ``section`` (:func:`_section_geometry`), balance not checked."""
+    return _single_support_state(bip, cfg, section, *_section_geometry(bip, cfg, section),
+                                 check_torques=check_torques)
+
+
+#: reach (m) that the optimizer's linearized posture constraints keep in reserve
+#: (:func:`posture_margins`): a knee bent by about 3 degrees; at a straight knee the
+#: posture is singular and the rates at toe-off are not determined (docs/ocp.md)
+REACH_RESERVE_M = 1e-3
+
+
+def posture_margins(bip: BipModel, cfg, section: str) -> dict:
+    """Scaled margins of the posture conditions of table ``section``, >= 0 where met.
+
+    * ``<section>.stance_leg_reach``, ``<section>.swing_leg_reach``: (reach -
+      REACH_RESERVE_M - hip-to-ankle distance) / reach, the legs' reach of
+      :func:`_two_link` (a margin below -REACH_RESERVE_M / reach: no posture);
+    * ``<section>.holding_torque.<joint>``: (limit - |tau_j|) / limit with tau the
+      torques that hold the posture at rest (:func:`check_holding_torques`);
+    * standing postures, ``<section>.heel_force``, ``<section>.tip_force``:
+      (N - gait.min_normal_force_N) / (m g) of the sole's ends at rest
+      (:func:`check_static_balance`).
+
+    The torques and forces are left out where a leg does not reach (no posture).
+    These are what :mod:`bip_opt.gait.optimize` linearizes in its steps; every one
+    of them is a continuous function of the table's values.
+    """
+    c, theta6, foot, foot_pos, ankle, foot_rate = _section_geometry(bip, cfg, section)
+    hip = np.array([c["hip_x_m"], c["hip_y_m"]])
+    stance_ankle = bip.foot.tip_to_ankle * _e(bip.theta1_flat)
+    out = {}
+    reached = True
+    for leg, a, joints in (("stance", stance_ankle, ("j3_knee_rear", "j7_hip_rear")),
+                           ("swing", ankle, ("j5_knee_front", "j6_ankle_front"))):
+        reach = sum(bip_len(bip, j) for j in joints)
+        dist = float(np.linalg.norm(hip - a))
+        out[f"{section}.{leg}_leg_reach"] = (reach - REACH_RESERVE_M - dist) / reach
+        reached = reached and dist < reach - 1e-9
+    if not reached:
+        return out
+    state = _single_support_state(bip, cfg, section, c, theta6, foot, foot_pos, ankle, foot_rate,
+                                  check_torques=False)
+    limit = cfg.limits.torque_Nm
+    for name, t in zip(bip.ssp.joint_names, static_torques(bip, state)):
+        out[f"{section}.holding_torque.{name}"] = (limit - abs(float(t))) / limit
+    if SECTION_KINDS[section] == "standing":
+        r = static_reactions(bip, state)
+        weight = bip.total_mass * bip.gravity
+        nmin = cfg.gait.min_normal_force_N
+        out[f"{section}.heel_force"] = (float(r[1]) - nmin) / weight
+        out[f"{section}.tip_force"] = (float(r[2]) - nmin) / weight
+    return out
 
 
 def _swing_leg_guess(bip: BipModel, cfg: dict, section: str, hip: np.ndarray, ankle: np.ndarray):
@@ -211,25 +294,14 @@ def _angle_param(c: dict, section: str, key: str) -> float:
 def toe_off_state(bip: BipModel, cfg: dict, section: str = "toe_off") -> TransitionState:
     """x^i of the cyclic step (start of the single support); ``section`` names the table
     of the configuration ("decel_toe_off" for the end of the decelerating DSP)."""
-    c = asdict(cfg.table(section))
-    f = bip.foot
-    lift = _angle_param(c, section, "rear_heel_lift_deg")
-    delta6 = bip.theta1_flat - lift  # tip -> ankle direction of the rear foot (eq. 24)
-    tip = np.array([-cfg.gait.step_length_m, 0.0])
-    ankle = tip + f.tip_to_ankle * _e(delta6)
     check_clearance_height(bip, cfg)  # the swing that starts here must clear the curve (27)
-    return _single_support_state(bip, cfg, section, c, delta6 - f.gamma - math.pi, "B6", tip, ankle,
-                                 c["rear_foot_rate_rad_s"])
+    return _section_state(bip, cfg, section)
 
 
 def standing_state(bip: BipModel, cfg: dict, section: str) -> TransitionState:
     """Standing still, feet together and flat (the swing foot on the stance foot's sole),
     checked for static balance (``section``: "start" or "stop")."""
-    c = dict(asdict(cfg.table(section)), hip_vx_m_s=0.0, hip_vy_m_s=0.0, trunk_rate_rad_s=0.0)
-    f = bip.foot
-    tip = np.zeros(2)
-    ankle = tip + f.tip_to_ankle * _e(bip.theta1_flat)
-    state = _single_support_state(bip, cfg, section, c, bip.theta6_flat, "B6", tip, ankle, 0.0)
+    state = _section_state(bip, cfg, section)
     check_static_balance(bip, state, cfg, section)
     return state
 
@@ -322,12 +394,7 @@ def check_static_balance(bip: BipModel, state: TransitionState, cfg: dict, secti
 
 def heel_touch_state(bip: BipModel, cfg: dict) -> TransitionState:
     """x^t of the cyclic step (end of the single support, start of the double support)."""
-    c = asdict(cfg.heel_touch)
-    f = bip.foot
-    theta6 = bip.theta6_flat + _angle_param(c, "heel_touch", "front_toe_up_deg")
-    heel = np.array([cfg.gait.step_length_m - f.sole_length, 0.0])
-    ankle = heel - f.heel_to_ankle * _e(theta6)
-    return _single_support_state(bip, cfg, "heel_touch", c, theta6, "A6", heel, ankle, c["front_foot_rate_rad_s"])
+    return _section_state(bip, cfg, "heel_touch")
 
 
 def swap_legs(bip: BipModel, state: TransitionState, name: str = "end_dsp") -> TransitionState:
