@@ -304,6 +304,13 @@ def test_a_posture_condition_is_followed_to_a_kkt_point():
     assert g @ r < 0 and abs(g[0] * r[1] - g[1] * r[0]) <= 1e-5 * np.linalg.norm(g) * R  # g = -mu * 2 r
     mu = history[-1]["active_posture_conditions"]["t.disc"]["multiplier"]
     assert mu == pytest.approx(np.linalg.norm(g) / (2 * R), rel=1e-4)
+    # a minimum beyond both the disc and a bound: the value held at its bound stays exactly
+    # there while the trial points are moved back onto the disc
+    held = _Quadratic([1.0, 30.0], (0.9, 1.5), disc=((0.5, 0.9), R))
+    point, status, message = O._minimize(held, held.evaluate(np.array([0.5, 0.8]), hessian=True),
+                                         _options(max_iterations=100), lambda m: None, [])
+    assert status == 0, message
+    assert point.values[1] == 1.0 and point.values[0] == pytest.approx(0.5 + np.sqrt(R ** 2 - 0.01), abs=1e-6)
     # the same problem with the condition known only as unsolvable points
     blind = _Quadratic([1.0, 30.0], (0.9, 0.8), disc=(o, R))
     blind_start = dataclasses.replace(blind.evaluate(np.array([0.2, 0.1]), hessian=True), margin_names=(),

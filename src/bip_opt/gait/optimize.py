@@ -111,7 +111,13 @@ def bounds_arrays(params) -> tuple:
 def scaled_values(params, values) -> np.ndarray:
     """z = (value - low) / (high - low), within 1e-12 of a bound taken on it."""
     lo, span = bounds_arrays(params)
-    z = (np.asarray(values, dtype=float) - lo) / span
+    return on_bounds((np.asarray(values, dtype=float) - lo) / span)
+
+
+def on_bounds(z) -> np.ndarray:
+    """``z`` with the entries within 1e-12 of 0 or 1 set to the bound (round-off of a step
+    that ends on a bound must not free the value)."""
+    z = np.asarray(z, dtype=float)
     return np.where(np.isclose(z, 0.0, atol=1e-12), 0.0, np.where(np.isclose(z, 1.0, atol=1e-12), 1.0, z))
 
 
@@ -577,7 +583,7 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
             if np.abs(step).max() < 1e-3 * MIN_STEP:
                 return cur, 2, (f"the posture conditions leave no step (max |dJ*/dz| / J* = {crit:.2e}, "
                                 f"gtol {opt.gtol:g})")
-            z_new = np.clip(z + step, 0.0, 1.0)
+            z_new = on_bounds(np.clip(z + step, 0.0, 1.0))
             if len(cur.margins):
                 z_new = onto_conditions(problem, z_new)
                 step = z_new - z
@@ -625,20 +631,24 @@ def _scaled_derivatives(problem, point):
 def onto_conditions(problem, z, max_iter: int = 20) -> np.ndarray:
     """The scaled values ``z`` moved back onto the posture conditions they violate
     (margins c < 0, the linearization error of a step along a curved condition):
-    Gauss-Newton on the violated rows, the least change c + C dz = 0 each time, kept in
-    [0, 1].  The margins are algebraic and cheap, so every trial point meets them and
-    the decrease test compares feasible points.  Returns ``z`` unchanged where a
-    posture cannot be built (the evaluation then reports it)."""
+    Gauss-Newton on the violated rows, the least change c + C dz = 0 each time, in the
+    values not held at a bound (a value at a bound stays exactly there: moved off it by
+    round-off, it would count as free in the stopping test and leave the step no room),
+    kept in [0, 1].  The margins are algebraic and cheap, so every trial point meets
+    them and the decrease test compares feasible points.  Returns ``z`` unchanged where
+    a posture cannot be built (the evaluation then reports it)."""
     z = np.asarray(z, dtype=float).copy()
+    free = (z > 0.0) & (z < 1.0)
     for _ in range(max_iter):
         try:
             names, c, C = problem.margin_jacobian(problem.from_z(z))
         except BipOptError:
             return z
         bad = np.flatnonzero(c < 0.0)
-        if bad.size == 0:
+        if bad.size == 0 or not free.any():
             return z
-        dz = np.linalg.lstsq(C[bad], -c[bad] * (1.0 + 1e-9), rcond=None)[0]
+        dz = np.zeros_like(z)
+        dz[free] = np.linalg.lstsq(C[np.ix_(bad, np.flatnonzero(free))], -c[bad] * (1.0 + 1e-9), rcond=None)[0]
         z = np.clip(z + dz, 0.0, 1.0)
     return z
 
