@@ -102,6 +102,15 @@ def test_optimized_cycle_is_periodic_and_its_toml_loads_back(bip, tmp_path):
     assert len(names) == 15 and "heel_touch.front_toe_up_deg" in names
     for p in block["parameters"]:
         assert p["low"] <= p["value"] <= p["high"]
+    # the posture conditions at the point reached, as margins (both postures, both legs)
+    cond = {c["name"]: c for c in block["posture_conditions"]}
+    for section in ("toe_off", "heel_touch"):
+        assert {f"{section}.stance_leg_reach", f"{section}.swing_leg_reach"} <= set(cond)
+    opt_at = load_config(out / "optimized_gait.toml")
+    from bip_opt.gait.transitions import posture_margins
+    assert cond["toe_off.stance_leg_reach"]["margin"] == pytest.approx(
+        posture_margins(bip, opt_at, "toe_off")["toe_off.stance_leg_reach"], abs=1e-12)
+    assert all(c["active"] == (c["multiplier"] is not None) for c in cond.values())
     dsp, ssp = s["phases"]
     # periodic: the double support ends in the single support's start with the legs swapped,
     # and starts where the single support ends (heel-touch)
@@ -203,6 +212,19 @@ def test_optimized_walk_assembles_both_optimizations(bip, monkeypatch):
     assert set(extra["summary"]["transition_optimization"]) == {"cyclic", "ends"}
     toml = extra["files"]["optimized_gait.toml"]
     assert tomllib.loads(toml)["start"]["hip_y_m"] == pytest.approx(final.start.hip_y_m)
+
+
+def test_the_ends_search_starts_at_the_cyclic_toe_off_within_its_own_bounds():
+    """optimize.ends_start = "cyclic": every decelerated toe-off value with a range takes the
+    cyclic toe-off's value, clipped to decel_toe_off_bounds (the cyclic hip speed 1.05 m/s
+    is above the decelerated bound 1.0); the other tables are unchanged."""
+    cfg = with_values(load_config(), {"toe_off.hip_vx_m_s": 1.05, "toe_off.hip_y_m": 0.85})
+    out = O.decel_toe_off_from_cyclic(cfg)
+    assert out.decel_toe_off.hip_vx_m_s == 1.0 and out.decel_toe_off.hip_y_m == 0.85
+    for key in O.FREE_KEYS["decel_toe_off"]:
+        lo, hi = getattr(cfg.decel_toe_off_bounds, key)
+        assert getattr(out.decel_toe_off, key) == min(max(getattr(cfg.toe_off, key), lo), hi)
+    assert out.toe_off == cfg.toe_off and out.start == cfg.start and out.stop == cfg.stop
 
 
 class _Quadratic:
