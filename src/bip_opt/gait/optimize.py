@@ -23,6 +23,13 @@ accepted solution fails at the penalties' switches (docs/ocp.md, "What was tried
 why the evaluations start from scratch").  Its Hessian comes from the costates'
 sensitivities to the end states (:meth:`TransitionProblem.hessian`): the Newton
 Jacobian of each converged phase, factorized once more.
+
+The posture conditions (legs' reach, holding torques, static balance:
+:func:`bip_opt.gait.transitions.posture_margins`) are constraints c(pi) >= 0 of the
+search: linearized in each step, trial points moved back onto them
+(:func:`onto_conditions`), their curvature in the model's Lagrangian, and the stopping
+test the first-order (KKT) one, the gradient projected on the feasible cone
+(:func:`stationarity`; docs/ocp.md, "Posture conditions in the steps").
 """
 
 from __future__ import annotations
