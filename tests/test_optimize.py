@@ -110,7 +110,7 @@ def test_optimized_cycle_is_periodic_and_its_toml_loads_back(bip, tmp_path):
     from bip_opt.gait.transitions import posture_margins
     assert cond["toe_off.stance_leg_reach"]["margin"] == pytest.approx(
         posture_margins(bip, opt_at, "toe_off")["toe_off.stance_leg_reach"], abs=1e-12)
-    assert all(c["active"] == (c["multiplier"] is not None) for c in cond.values())
+    assert all(c["active"] == (c["margin"] <= block["active_margin"]) for c in cond.values())
     dsp, ssp = s["phases"]
     # periodic: the double support ends in the single support's start with the legs swapped,
     # and starts where the single support ends (heel-touch)
@@ -359,7 +359,7 @@ def test_stationarity_is_the_projection_on_the_feasible_cone():
     assert np.allclose(s, [1.0, -1.0, 0.0], atol=1e-10) and mu[0] == pytest.approx(0.0, abs=1e-10)
     # -g = (2, 0, -1): z_2 at its low bound keeps s_2 >= 0; the condition s_0 + s_1 <= 0
     # leaves the projection of (2, 0) on the half-plane: (1, -1)
-    s, _, mu = O.stationarity(z, np.array([-2.0, 0.0, 1.0]), np.array([5e-4]), C)
+    s, _, mu = O.stationarity(z, np.array([-2.0, 0.0, 1.0]), np.array([0.5 * O.ACTIVE_MARGIN]), C)
     assert np.allclose(s, [1.0, -1.0, 0.0], atol=1e-9) and mu[0] == pytest.approx(1.0)
     # an inactive condition (margin above ACTIVE_MARGIN) is not part of the cone
     s, active, _ = O.stationarity(z, np.array([-1.0, -1.0, 0.0]), np.array([10 * O.ACTIVE_MARGIN]), C)
@@ -377,6 +377,34 @@ def test_box_step_with_rows_solves_the_constrained_model_problem():
     s_box = O._box_step(g, B, -np.ones(2), np.ones(2))
     s_rows = O._box_step(g, B, -np.ones(2), np.ones(2), np.array([[-1.0, -1.0]]), np.array([-5.0]))
     assert np.array_equal(s_box, s_rows) and np.allclose(s_box, [1.0, 0.25])
+
+
+def test_the_step_qp_falls_back_where_proxsuite_reports_a_feasible_problem_infeasible():
+    """A step problem (B from a search, one linearized row, s = 0 feasible) that ProxSuite
+    0.8 reports PRIMAL_INFEASIBLE: O._qp still solves it (SciPy's SLSQP), and the answer
+    meets the KKT conditions: the row and the box hold, the free components' model
+    gradient is the row's multiple, with a non-negative multiplier."""
+    H = np.array([[0.09851044, 0.00152684, -0.01864835, -0.05079464],
+                  [0.00152684, 0.10938838, -0.02826852, 0.00229205],
+                  [-0.01864835, -0.02826852, 0.09887036, 0.04279954],
+                  [-0.05079464, 0.00229205, 0.04279954, 0.10523218]])
+    g = np.array([-4.80325629, -3.7915511, -7.4245725, -2.68106553])
+    lo = np.array([-2.82859744e-03, -3.39811155e-02, -2.21699710e-05, -np.inf])
+    hi = np.array([0.06080007, 0.00929905, 0.02420944, 0.08039918])
+    C, d = np.array([[1.11894406, 0.76126376, -1.57687561, -0.47243416]]), np.array([-0.00066953])
+    s, mu = O._qp(H, g, lo, hi, C, d)
+    assert np.all(s >= lo - 1e-12) and np.all(s <= hi + 1e-12) and C[0] @ s >= d[0] - 1e-9
+    r = g + H @ s - C[0] * mu[0]  # zero where a component is free, outward at its bound
+    free = (s > lo + 1e-8) & (s < hi - 1e-8)
+    assert mu[0] >= 0.0 and np.allclose(r[free], 0.0, atol=1e-6)
+    assert np.all(r[np.isclose(s, lo, atol=1e-8)] >= -1e-6) and np.all(r[np.isclose(s, hi, atol=1e-8)] <= 1e-6)
+    # the same minimizer as an independent check: SLSQP from another start
+    from scipy.optimize import minimize
+    ref = minimize(lambda x: g @ x + 0.5 * x @ H @ x, np.clip(hi, lo, hi), jac=lambda x: g + H @ x,
+                   bounds=[(a if np.isfinite(a) else None, b) for a, b in zip(lo, hi)],
+                   constraints=[{"type": "ineq", "fun": lambda x: C @ x - d}], method="SLSQP",
+                   options={"ftol": 1e-15})
+    assert np.allclose(s, ref.x, atol=1e-6)
 
 
 def test_optimality_checks_on_a_stand_in():

@@ -98,3 +98,12 @@ def test_the_searchs_margin_derivatives_match_the_analytic_ones(bip):
     H = prob.margin_hessian(values, "toe_off.stance_leg_reach")
     exact = -(np.eye(2) - np.outer(u, u)) / (D * reach) * np.outer(span, span)
     np.testing.assert_allclose(H[np.ix_([ix, iy], [ix, iy])], exact, rtol=1e-3)  # nested differences: 1e-7 absolute
+
+
+def test_the_lift_angle_is_checked_before_the_clearance_height(bip):
+    """The order of the toe-off's checks: an angle out of [0, 90) is reported on its own
+    key even where the clearance curve is also too high."""
+    bad = load_config(overrides={"toe_off": {"rear_heel_lift_deg": 95.0}, "clearance": {"height_m": 5.0}})
+    with pytest.raises(ConfigError) as err:
+        toe_off_state(bip, bad)
+    assert err.value.key == "toe_off.rear_heel_lift_deg"

@@ -63,9 +63,14 @@ MIN_STEP = 1e-4
 #: Jacobians that give the posture maps' curvature in the Hessian
 CURVATURE_FD_STEP = 1e-4
 #: scaled posture margin (:func:`bip_opt.gait.transitions.posture_margins`) at or below
-#: which a posture condition is taken as active in the stopping test (about 0.8 mm of a
-#: leg's reach, 0.25 N m of a 250 N m torque bound, 1 N of a sole's force)
-ACTIVE_MARGIN = 1e-3
+#: which a posture condition is taken as active in the stopping test: the steps end on a
+#: condition they follow to round-off (after :func:`onto_conditions`), and a condition
+#: held this close can lower J* by at most its multiplier times 1e-6 (0.8 micrometre of a
+#: leg's reach, 2.5e-4 N m of a 250 N m bound, 1e-3 N of a sole's force)
+ACTIVE_MARGIN = 1e-6
+#: the most negative posture margin at a point the search may call converged (a point
+#: within the reach reserve, left by a step's linearization error, is restored first)
+FEASIBILITY_TOL = 1e-9
 
 
 @dataclass(frozen=True)
@@ -403,10 +408,50 @@ def _qp(H, g, lo, hi, C=None, d=None) -> tuple:
             np.full(len(d), np.inf) if len(d) else None, np.asarray(lo, dtype=float), np.asarray(hi, dtype=float))
     qp.solve()
     res = qp.results
-    if res.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
-        raise BipOptError(f"the step's subproblem: ProxSuite reports {res.info.status}")
-    # ProxSuite's multipliers of l <= C s are <= 0 in its sign convention
-    return np.array(res.x, dtype=float), np.maximum(-np.array(res.z[:len(d)], dtype=float), 0.0) * scale
+    if res.info.status == proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
+        # ProxSuite's multipliers of l <= C s are <= 0 in its sign convention
+        return np.array(res.x, dtype=float), np.maximum(-np.array(res.z[:len(d)], dtype=float), 0.0) * scale
+    # ProxSuite 0.8 reports some of these small feasible problems PRIMAL_INFEASIBLE (about 1 %
+    # of random step problems with s = 0 feasible): solve them with SciPy's SLSQP instead
+    return _qp_slsqp(H, g, lo, hi, C, d, f"ProxSuite reports {res.info.status}")
+
+
+def _qp_slsqp(H, g, lo, hi, C, d, why: str) -> tuple:
+    """:func:`_qp` by SciPy's SLSQP from the feasible point nearest 0 in the box; its
+    solution checked against the rows and the box (BipOptError otherwise, with ``why``)."""
+    from scipy.optimize import minimize
+
+    n = len(g)
+    # in units of the box (s = w u) and of the objective's size: SLSQP is not scale-invariant
+    w = np.where(np.isfinite(lo) & np.isfinite(hi), np.maximum(np.abs(lo), np.abs(hi)), 1.0)
+    w = np.where(w > 0.0, w, 1.0)
+    Hu, gu = H * np.outer(w, w), g * w
+    f = max(float(np.abs(Hu).max()), float(np.abs(gu).max()), 1e-300)
+    Hu, gu = Hu / f, gu / f
+    Cu = C * w if len(d) else C
+    x0 = np.clip(np.zeros(n), lo, hi) / w
+    bounds = [(None if not np.isfinite(a) else a / wi, None if not np.isfinite(b) else b / wi)
+              for a, b, wi in zip(lo, hi, w)]
+    cons = [{"type": "ineq", "fun": lambda u: Cu @ u - d, "jac": lambda u: Cu}] if len(d) else []
+    r = minimize(lambda u: gu @ u + 0.5 * u @ Hu @ u, x0, jac=lambda u: gu + Hu @ u, bounds=bounds,
+                 constraints=cons, method="SLSQP", options={"ftol": 1e-14, "maxiter": 1000})
+    s = np.clip(r.x * w, lo, hi)
+    mu = np.zeros(len(d))
+    free = (s > lo + 1e-10) & (s < hi - 1e-10)
+    if len(d):  # the rows' multipliers from the stationarity of the free components
+        act = np.flatnonzero(C @ s - d <= 1e-9)
+        if act.size and free.any():
+            from scipy.optimize import nnls
+
+            mu[act] = nnls(C[np.ix_(act, np.flatnonzero(free))].T, (g + H @ s)[free])[0]
+    # accepted on its KKT conditions (SLSQP's own flag also fails at round-off)
+    res = g + H @ s - (C.T @ mu if len(d) else 0.0)
+    tol = 1e-6 * max(float(np.abs(g).max()), 1.0)
+    kkt = (np.all(np.abs(res[free]) <= tol) and np.all(res[s <= lo + 1e-10] >= -tol)
+           and np.all(res[s >= hi - 1e-10] <= tol) and (not len(d) or np.all(C @ s >= d - 1e-9)))
+    if not kkt:
+        raise BipOptError(f"the step's subproblem: {why}; SLSQP: {r.message}")
+    return s, mu
 
 
 def linearized_rows(c, C, restore: bool = True) -> tuple:
@@ -434,10 +479,16 @@ def stationarity(z, g, c=None, C=None) -> tuple:
     active = np.zeros(0, dtype=int) if c is None or C is None else np.flatnonzero(np.asarray(c) <= ACTIVE_MARGIN)
     if active.size == 0:
         return -projected_gradient(z, g), active, np.zeros(0)
-    lo = np.where(z <= 0.0, 0.0, -np.inf)
-    hi = np.where(z >= 1.0, 0.0, np.inf)
-    s, mu = _qp(np.eye(len(g)), g, lo, hi, np.asarray(C)[active], np.zeros(active.size))
-    return s, active, mu
+    from scipy.optimize import nnls
+
+    # T = {s : a^T s <= 0 for each row a of A}; P_T(x) = x - A^T mu with mu = argmin_{mu >= 0}
+    # |A^T mu - x| (Moreau: the projection on the polar cone, a non-negative least-squares problem)
+    n = len(g)
+    eye = np.eye(n)
+    A = np.vstack([-np.asarray(C, dtype=float)[active], -eye[z <= 0.0], eye[z >= 1.0]])
+    x = -g
+    mu = nnls(A.T, x, maxiter=50 * A.shape[0])[0]
+    return x - A.T @ mu, active, mu[:active.size]
 
 
 @dataclass
@@ -574,7 +625,8 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
             + ", ".join(f"{problem.params[i].name} {cur.values[i]:.4g}" for i in moved if z[i] != z_start[i])
             + (f"; posture conditions held: {', '.join(held)}" if held else "")
             + (f"; arclength in kappa in {', '.join(cur.arclength_phases)}" if cur.arclength_phases else ""))
-        if crit <= opt.gtol:
+        feasible = not len(cur.margins) or float(np.min(cur.margins)) >= -FEASIBILITY_TOL
+        if crit <= opt.gtol and feasible:
             return cur, 0, ("converged: the projected gradient is below gtol"
                             + (f", {len(held)} posture condition(s) active" if held else ""))
         if it >= opt.max_iterations:
@@ -584,17 +636,23 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
         while delta >= MIN_STEP:
             lo, hi = np.maximum(-delta, -z), np.minimum(delta, 1.0 - z)
             try:
-                step = _box_step(g, B, lo, hi, C, d)
-            except BipOptError:  # the restoration does not fit in the region: do not get worse
-                step = _box_step(g, B, lo, hi, *linearized_rows(cur.margins, cur.margin_jac, restore=False))
+                try:
+                    step = _box_step(g, B, lo, hi, C, d)
+                except BipOptError:  # the restoration does not fit in the region: do not get worse
+                    step = _box_step(g, B, lo, hi, *linearized_rows(cur.margins, cur.margin_jac, restore=False))
+            except BipOptError as exc:
+                say(f"optimize:   no step of {delta:.3g} ({exc})")
+                delta *= 0.25
+                continue
             if np.abs(step).max() < 1e-3 * MIN_STEP:
-                return cur, 2, (f"the posture conditions leave no step (max |dJ*/dz| / J* = {crit:.2e}, "
+                return cur, 2, (f"the step's subproblem gives no step (max |dJ*/dz| / J* = {crit:.2e}, "
                                 f"gtol {opt.gtol:g})")
+            # the model's decrease at the QP step; the move back onto curved conditions is a
+            # second-order correction whose cost the Lagrangian's curvature in B already models
+            predicted = -float(g @ step + 0.5 * step @ B @ step)
             z_new = on_bounds(np.clip(z + step, 0.0, 1.0))
             if len(cur.margins):
                 z_new = onto_conditions(problem, z_new)
-                step = z_new - z
-            predicted = -float(g @ step + 0.5 * step @ B @ step)
             trial = problem.evaluate(problem.from_z(z_new), hessian=True)
             if trial.success and cur.cost - trial.cost >= ARMIJO * predicted - noise:
                 break
@@ -644,19 +702,19 @@ def onto_conditions(problem, z, max_iter: int = 20) -> np.ndarray:
     kept in [0, 1].  The margins are algebraic and cheap, so every trial point meets
     them and the decrease test compares feasible points.  Returns ``z`` unchanged where
     a posture cannot be built (the evaluation then reports it)."""
-    z = np.asarray(z, dtype=float).copy()
-    free = (z > 0.0) & (z < 1.0)
+    z = on_bounds(np.asarray(z, dtype=float).copy())
     for _ in range(max_iter):
         try:
             names, c, C = problem.margin_jacobian(problem.from_z(z))
         except BipOptError:
             return z
         bad = np.flatnonzero(c < 0.0)
+        free = (z > 0.0) & (z < 1.0)  # a value clipped onto a bound stays there
         if bad.size == 0 or not free.any():
             return z
         dz = np.zeros_like(z)
         dz[free] = np.linalg.lstsq(C[np.ix_(bad, np.flatnonzero(free))], -c[bad] * (1.0 + 1e-9), rcond=None)[0]
-        z = np.clip(z + dz, 0.0, 1.0)
+        z = on_bounds(np.clip(z + dz, 0.0, 1.0))
     return z
 
 
@@ -765,6 +823,7 @@ def optimality_checks(problem: TransitionProblem, point: Evaluation, opt, say) -
         if C is not None:  # the nearest that keeps the linearized posture conditions met
             if not np.all(C @ dz >= d):
                 dz, projected = _qp(np.eye(z.size), -dz, -z, 1.0 - z, C, d)[0], True
+            dz = onto_conditions(problem, z + dz) - z  # on a curved condition, back onto it
         e = problem.evaluate(problem.from_z(z + dz))
         row = {"dz": dz.tolist(), "projected_on_posture_conditions": projected, "success": bool(e.success)}
         if e.success:
@@ -826,7 +885,8 @@ def decel_toe_off_from_cyclic(cfg):
     values = {}
     for key in FREE_KEYS["decel_toe_off"]:
         lo, hi = getattr(bounds, key)
-        values[f"decel_toe_off.{key}"] = float(np.clip(getattr(cfg.toe_off, key), lo, hi))
+        if hi > lo:
+            values[f"decel_toe_off.{key}"] = float(np.clip(getattr(cfg.toe_off, key), lo, hi))
     return config_with_values(cfg, values)
 
 

@@ -294,8 +294,9 @@ def _angle_param(c: dict, section: str, key: str) -> float:
 def toe_off_state(bip: BipModel, cfg: dict, section: str = "toe_off") -> TransitionState:
     """x^i of the cyclic step (start of the single support); ``section`` names the table
     of the configuration ("decel_toe_off" for the end of the decelerating DSP)."""
+    geometry = _section_geometry(bip, cfg, section)  # the lift angle checked first
     check_clearance_height(bip, cfg)  # the swing that starts here must clear the curve (27)
-    return _section_state(bip, cfg, section)
+    return _single_support_state(bip, cfg, section, *geometry)
 
 
 def standing_state(bip: BipModel, cfg: dict, section: str) -> TransitionState:
