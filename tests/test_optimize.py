@@ -244,13 +244,18 @@ class _Quadratic:
     def to_z(self, v):
         return np.asarray(v, float)
 
+    def margins(self, v):
+        """{name: margin} of the disc."""
+        o, R = np.asarray(self.disc[0], float), self.disc[1]
+        return {"t.disc": R ** 2 - float((np.asarray(v) - o) @ (np.asarray(v) - o))}
+
     def margin_jacobian(self, v):
         """(names, margins, d margins / dz) of the disc: exact."""
-        o, R = np.asarray(self.disc[0], float), self.disc[1]
-        return ("t.disc",), np.array([R ** 2 - float((v - o) @ (v - o))]), -2.0 * (np.asarray(v) - o)[None, :]
+        o = np.asarray(self.disc[0], float)
+        return ("t.disc",), np.array(list(self.margins(v).values())), -2.0 * (np.asarray(v) - o)[None, :]
 
-    def margin_hessian(self, v, name):
-        return -2.0 * np.eye(len(self.a))
+    def margin_hessians(self, v, names):
+        return [-2.0 * np.eye(len(self.a)) for _ in names]
 
     def from_z(self, z):
         return np.asarray(z, float)

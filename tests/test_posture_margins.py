@@ -76,7 +76,7 @@ def test_torque_and_balance_margins_are_the_statics_and_change_sign_with_the_che
 
 
 def test_the_searchs_margin_derivatives_match_the_analytic_ones(bip):
-    """TransitionProblem.margin_jacobian and margin_hessian (central differences in the
+    """TransitionProblem.margin_jacobian and margin_hessians (central differences in the
     scaled values z) against the hand derivatives of the stance leg's reach at toe-off in
     the hip position: dc/dhip = -u / reach with u the unit vector from the ankle, and
     d2c/dhip2 = -(I - u u^T) / (D reach), times the ranges."""
@@ -95,7 +95,7 @@ def test_the_searchs_margin_derivatives_match_the_analytic_ones(bip):
     np.testing.assert_allclose(C[row, [ix, iy]], -u / reach * span, rtol=1e-6)
     others = [i for i in range(len(params)) if params[i].section == "heel_touch"]
     assert np.all(C[row, others] == 0.0)  # another posture's values do not move it
-    H = prob.margin_hessian(values, "toe_off.stance_leg_reach")
+    H, = prob.margin_hessians(values, ["toe_off.stance_leg_reach"])
     exact = -(np.eye(2) - np.outer(u, u)) / (D * reach) * np.outer(span, span)
     np.testing.assert_allclose(H[np.ix_([ix, iy], [ix, iy])], exact, rtol=1e-3)  # nested differences: 1e-7 absolute
 

@@ -253,36 +253,34 @@ class TransitionProblem:
             raise BipOptError("the posture conditions cannot be evaluated at an accepted point")
         names = tuple(mid)
         c = np.array([mid[k] for k in names])
+
+        def at(v):  # the same conditions, or None
+            m = self.margins(v)
+            return None if m is None or set(m) != set(names) else np.array([m[k] for k in names])
+
         C = np.zeros((len(names), len(self.params)))
         h = STATE_FD_STEP
         for i, p in enumerate(self.params):
             step = h * p.span * np.eye(len(self.params))[i]
-            a, b = self.margins(values + step), self.margins(values - step)
-            a = None if a is None or set(a) != set(names) else np.array([a[k] for k in names])
-            b = None if b is None or set(b) != set(names) else np.array([b[k] for k in names])
-            if a is not None and b is not None:
-                C[:, i] = (a - b) / (2 * h)
-            elif a is not None or b is not None:
-                C[:, i] = (a - c) / h if a is not None else (c - b) / h
-            else:
-                raise BipOptError(f"{p.name}: the posture conditions change within {h * p.span:.1e} of "
+            C[:, i] = _difference(at(values + step), at(values - step), lambda: c, h,
+                                  f"{p.name}: the posture conditions change within {h * p.span:.1e} of "
                                   f"{values[i]:g}")
         return names, c, C
 
-    def margin_hessian(self, values, name: str) -> np.ndarray:
-        """d^2 c / dz^2 (n, n) of the posture condition ``name``: central differences of
-        :meth:`margin_jacobian` (step CURVATURE_FD_STEP in z), symmetrized."""
+    def margin_hessians(self, values, names) -> list:
+        """d^2 c / dz^2 (n, n) of each posture condition of ``names``: central differences
+        of :meth:`margin_jacobian` (step CURVATURE_FD_STEP in z), symmetrized."""
         values = np.asarray(values, dtype=float)
         n = len(self.params)
-        H = np.zeros((n, n))
+        H = np.zeros((len(names), n, n))
         h = CURVATURE_FD_STEP
         for k, p in enumerate(self.params):
-            cols = []
+            rows = []
             for sign in (1.0, -1.0):
-                names, _, C = self.margin_jacobian(values + sign * h * p.span * np.eye(n)[k])
-                cols.append(C[names.index(name)])
-            H[:, k] = (cols[0] - cols[1]) / (2 * h)
-        return 0.5 * (H + H.T)
+                have, _, C = self.margin_jacobian(values + sign * h * p.span * np.eye(n)[k])
+                rows.append(C[[have.index(name) for name in names]])
+            H[:, :, k] = (rows[0] - rows[1]) / (2 * h)
+        return [0.5 * (Hi + Hi.T) for Hi in H]
 
     # -- J* and its gradient ---------------------------------------------------------
     def evaluate(self, values, error_control: bool = True, fail_fast: bool = True,
@@ -358,13 +356,8 @@ class TransitionProblem:
         for k, p in enumerate(self.params):
             h = CURVATURE_FD_STEP * p.span
             a, b = grad_fixed_w(values + h * np.eye(n)[k]), grad_fixed_w(values - h * np.eye(n)[k])
-            if a is not None and b is not None:
-                H[:, k] += (a - b) / (2 * h)
-            elif a is not None or b is not None:
-                mid = _gradient(results, jac)
-                H[:, k] += (a - mid) / h if a is not None else (mid - b) / h
-            else:
-                raise BipOptError(f"{p.name}: no feasible posture within {h:.1e} of {values[k]:g}")
+            H[:, k] += _difference(a, b, lambda: _gradient(results, jac), h,
+                                   f"{p.name}: no feasible posture within {h:.1e} of {values[k]:g}")
         return 0.5 * (H + H.T)
 
     # -- scaled coordinates z = (pi - lo) / span in [0, 1] -----------------------------
@@ -373,6 +366,18 @@ class TransitionProblem:
 
     def from_z(self, z):
         return self.lo + self.span * np.clip(z, 0.0, 1.0)
+
+
+def _difference(a, b, mid, h: float, what: str) -> np.ndarray:
+    """(a - b) / 2h, a central difference of values a, b at +-h; one-sided against
+    ``mid()`` where one side is None (no posture there); BipOptError ``what`` where both are."""
+    if a is not None and b is not None:
+        return (a - b) / (2 * h)
+    if a is not None:
+        return (a - mid()) / h
+    if b is not None:
+        return (mid() - b) / h
+    raise BipOptError(what)
 
 
 def _gradient(results, jac) -> np.ndarray:
@@ -678,16 +683,17 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
 def _scaled_derivatives(problem, point):
     """dJ*/dz and the positive definite model Hessian in z: the Hessian of the Lagrangian
     J* - mu^T c of the active posture conditions (their multipliers from
-    :func:`stationarity`, their curvature from ``problem.margin_hessian``: a condition
+    :func:`stationarity`, their curvature from ``problem.margin_hessians``: a condition
     that bends, as a leg's reach does, shapes the steps along it), its eigenvalues
     taken by their magnitude, floored at 1e-8 of the largest."""
     g = point.grad * problem.span
     Hz = point.hess * np.outer(problem.span, problem.span)
     if len(point.margins):
         _, active, mu = stationarity(problem.to_z(point.values), g, point.margins, point.margin_jac)
-        for i, m in zip(active, mu):
-            if m > 0.0:
-                Hz = Hz - m * problem.margin_hessian(point.values, point.margin_names[i])
+        held = [(point.margin_names[i], m) for i, m in zip(active, mu) if m > 0.0]
+        if held:
+            curvature = problem.margin_hessians(point.values, [name for name, _ in held])
+            Hz = Hz - sum(m * Hc for (_, m), Hc in zip(held, curvature))
     lam, V = np.linalg.eigh(0.5 * (Hz + Hz.T))
     big = max(float(np.abs(lam).max()), 1e-300)
     return g, (V * np.maximum(np.abs(lam), 1e-8 * big)) @ V.T
@@ -704,14 +710,15 @@ def onto_conditions(problem, z, max_iter: int = 20) -> np.ndarray:
     a posture cannot be built (the evaluation then reports it)."""
     z = on_bounds(np.asarray(z, dtype=float).copy())
     for _ in range(max_iter):
+        m = problem.margins(problem.from_z(z))  # their derivatives only where one is violated
+        free = (z > 0.0) & (z < 1.0)  # a value clipped onto a bound stays there
+        if m is None or min(m.values(), default=0.0) >= 0.0 or not free.any():
+            return z
         try:
             names, c, C = problem.margin_jacobian(problem.from_z(z))
         except BipOptError:
             return z
         bad = np.flatnonzero(c < 0.0)
-        free = (z > 0.0) & (z < 1.0)  # a value clipped onto a bound stays there
-        if bad.size == 0 or not free.any():
-            return z
         dz = np.zeros_like(z)
         dz[free] = np.linalg.lstsq(C[np.ix_(bad, np.flatnonzero(free))], -c[bad] * (1.0 + 1e-9), rcond=None)[0]
         z = on_bounds(np.clip(z + dz, 0.0, 1.0))

@@ -128,11 +128,25 @@ class _Posture:
 
 
 def _stance_leg_guess(bip, hip, where, key, value=None):
-    th1 = bip.theta1_flat
-    ankle = bip.foot.tip_to_ankle * _e(th1)
-    r2, r3 = bip_len(bip, "j3_knee_rear"), bip_len(bip, "j7_hip_rear")
+    r2, r3 = (bip_len(bip, j) for j in STANCE_LEG)
     # knee ahead of the ankle-hip line: phi_3 = theta_3 - theta_2 >= 0 (eq. 25)
-    return _two_link(ankle, hip, r2, r3, -1.0, where, key, float(hip[1]) if value is None else value)
+    return _two_link(stance_ankle(bip), hip, r2, r3, -1.0, where, key, float(hip[1]) if value is None else value)
+
+
+#: the joints whose distances to their parents are each leg's two link lengths: the stance
+#: leg's shank and thigh (knee, hip), the swing leg's thigh and shank (knee, ankle)
+STANCE_LEG = ("j3_knee_rear", "j7_hip_rear")
+SWING_LEG = ("j5_knee_front", "j6_ankle_front")
+
+
+def leg_reach(bip: BipModel, joints) -> float:
+    """The reach (m) of the links ending at ``joints`` (:data:`STANCE_LEG`, :data:`SWING_LEG`)."""
+    return sum(bip_len(bip, j) for j in joints)
+
+
+def stance_ankle(bip: BipModel) -> np.ndarray:
+    """Position (m) of the stance ankle, the stance foot flat with its tip at the origin."""
+    return bip.foot.tip_to_ankle * _e(bip.theta1_flat)
 
 
 def bip_len(bip: BipModel, joint: str) -> float:
@@ -154,9 +168,7 @@ def _single_support_state(bip: BipModel, cfg: dict, section: str, c: dict, theta
     _check_feet_apart(bip, cfg, section, ankle)
     # a hip out of the stance leg's reach: too high (hip_y_m), else too far ahead or behind
     # (hip_x_m, or the step length when hip_x_m = "auto" follows it)
-    stance_ankle = bip.foot.tip_to_ankle * _e(bip.theta1_flat)
-    leg = bip_len(bip, "j3_knee_rear") + bip_len(bip, "j7_hip_rear")
-    if hip[1] - stance_ankle[1] >= leg or f"{section}.hip_x_m" not in cfg.auto:
+    if hip[1] - stance_ankle(bip)[1] >= leg_reach(bip, STANCE_LEG) or f"{section}.hip_x_m" not in cfg.auto:
         key, where, value = f"{section}.hip_y_m", f"{section} (stance leg)", None
     else:
         key, where = "gait.step_length_m", f'{section} (stance leg; hip_x_m = "auto" follows the step)'
@@ -201,10 +213,9 @@ def _section_geometry(bip: BipModel, cfg, section: str):
     return c, theta6, "A6", heel, heel - f.heel_to_ankle * _e(theta6), c["front_foot_rate_rad_s"]
 
 
-def _section_state(bip: BipModel, cfg, section: str, check_torques: bool = True) -> TransitionState:
+def _section_state(bip: BipModel, cfg, section: str) -> TransitionState:
     """The posture of table ``section`` (:func:`_section_geometry`), balance not checked."""
-    return _single_support_state(bip, cfg, section, *_section_geometry(bip, cfg, section),
-                                 check_torques=check_torques)
+    return _single_support_state(bip, cfg, section, *_section_geometry(bip, cfg, section))
 
 
 #: reach (m) that the optimizer's linearized posture constraints keep in reserve
@@ -231,12 +242,10 @@ def posture_margins(bip: BipModel, cfg, section: str) -> dict:
     """
     c, theta6, foot, foot_pos, ankle, foot_rate = _section_geometry(bip, cfg, section)
     hip = np.array([c["hip_x_m"], c["hip_y_m"]])
-    stance_ankle = bip.foot.tip_to_ankle * _e(bip.theta1_flat)
     out = {}
     reached = True
-    for leg, a, joints in (("stance", stance_ankle, ("j3_knee_rear", "j7_hip_rear")),
-                           ("swing", ankle, ("j5_knee_front", "j6_ankle_front"))):
-        reach = sum(bip_len(bip, j) for j in joints)
+    for leg, a, joints in (("stance", stance_ankle(bip), STANCE_LEG), ("swing", ankle, SWING_LEG)):
+        reach = leg_reach(bip, joints)
         dist = float(np.linalg.norm(hip - a))
         out[f"{section}.{leg}_leg_reach"] = (reach - REACH_RESERVE_M - dist) / reach
         reached = reached and dist < reach - 1e-9
@@ -264,7 +273,7 @@ def _swing_leg_guess(bip: BipModel, cfg: dict, section: str, hip: np.ndarray, an
     it (and the stance leg reaches it): an ankle out of reach is reported against
     ``gait.step_length_m``, with the hip's keys named in the message.
     """
-    r4, r5 = bip_len(bip, "j5_knee_front"), bip_len(bip, "j6_ankle_front")
+    r4, r5 = (bip_len(bip, j) for j in SWING_LEG)
     L = cfg.gait.step_length_m
     hint = (f"; shorten the step or move the hip ({section}.hip_x_m, {section}.hip_y_m) = "
             f"({hip[0]:.3f}, {hip[1]:.3f}) m")
@@ -273,9 +282,8 @@ def _swing_leg_guess(bip: BipModel, cfg: dict, section: str, hip: np.ndarray, an
 
 def _check_feet_apart(bip: BipModel, cfg, section: str, ankle: np.ndarray) -> None:
     """Both ankles within the two legs' reach of one hip, else ConfigError on the step length."""
-    stance_ankle = bip.foot.tip_to_ankle * _e(bip.theta1_flat)
-    apart = float(np.linalg.norm(ankle - stance_ankle))
-    reach = sum(bip_len(bip, j) for j in ("j3_knee_rear", "j7_hip_rear", "j5_knee_front", "j6_ankle_front"))
+    apart = float(np.linalg.norm(ankle - stance_ankle(bip)))
+    reach = leg_reach(bip, STANCE_LEG + SWING_LEG)
     if apart > reach - 1e-9:
         raise ConfigError(
             "gait.step_length_m", cfg.gait.step_length_m,
@@ -362,7 +370,7 @@ def clearance_height_limit(bip: BipModel) -> float:
     a necessary condition only, which catches the clearly impossible heights.
     """
     f = bip.foot
-    legs = sum(bip_len(bip, j) for j in ("j3_knee_rear", "j7_hip_rear", "j5_knee_front", "j6_ankle_front"))
+    legs = leg_reach(bip, STANCE_LEG + SWING_LEG)
     return f.ankle_height + legs + max(f.tip_to_ankle, f.heel_to_ankle)
 
 
