@@ -39,17 +39,22 @@ def test_costate_gradient_and_hessian_match_central_differences_on_a_short_mesh(
     g = base.grad * problem.span
     Hz = base.hess * np.outer(problem.span, problem.span)
     h = 1e-3
-    for name in ("toe_off.hip_x_m", "heel_touch.trunk_angle_deg"):
-        i = [p.name for p in params].index(name)
-        z = problem.to_z(v0)
-        costs, grads = [], []
+    names = ("toe_off.hip_x_m", "heel_touch.trunk_angle_deg")
+    z = problem.to_z(v0)
+    points = [v0]
+    for name in names:
         for sign in (1.0, -1.0):
             zz = z.copy()
-            zz[i] += sign * h
-            e = problem.evaluate(problem.from_z(zz), error_control=False)
-            assert e.success, e.message
-            costs.append(e.cost)
-            grads.append(e.grad * problem.span)
+            zz[[p.name for p in params].index(name)] += sign * h
+            points.append(problem.from_z(zz))
+    # all in one batch of the two workers (the checks' way): the same solutions as one at a time
+    batch = problem.evaluate_many(points, error_control=False)
+    assert all(e.success for e in batch), [e.message for e in batch]
+    assert batch[0].cost == base.cost and np.array_equal(batch[0].grad, base.grad)
+    for k, name in enumerate(names):
+        i = [p.name for p in params].index(name)
+        pair = batch[1 + 2 * k:3 + 2 * k]
+        costs, grads = [e.cost for e in pair], [e.grad * problem.span for e in pair]
         fd = (costs[0] - costs[1]) / (2 * h)
         assert abs(g[i]) > 100.0  # a gradient far from zero: the check is not 0 = 0
         assert abs(fd - g[i]) <= REL_TOL * abs(fd), (name, g[i], fd)
@@ -84,8 +89,10 @@ def test_optimized_cycle_is_periodic_and_its_toml_loads_back(bip, tmp_path):
     not met in one iteration), and the printed TOML giving the same cyclic step through the
     fixed-transition command."""
     cfg_file = tmp_path / "short.toml"
+    # no presolve (it is tested on the stand-in, test_the_presolve_...): the error-controlled
+    # level alone, to keep the test short
     cfg_file.write_text("[solver]\nnodes = 21\n[optimize]\nmax_iterations = 1\nmax_step = 0.005\n"
-                        "central_differences = 0\nperturbations = 0\n")
+                        "central_differences = 0\nperturbations = 0\npresolve = \"none\"\n")
     out = tmp_path / "opt"
     r = subprocess.run(CLI + ["step", "cyclic", "--optimize-transitions", "--config", str(cfg_file),
                               "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=900)
@@ -137,6 +144,7 @@ def test_optimized_cycle_is_periodic_and_its_toml_loads_back(bip, tmp_path):
     # the checks are off here (they are tested on a stand-in, and against the phases in the
     # gradient test above); the block still says what was run
     assert block["checks"]["central_difference"] == [] and block["checks"]["perturbations"] == []
+    assert block["presolve"] is None and [h["level"] for h in block["history"]] == ["error_control"] * 2
     assert block["history"][0]["cost"] == block["initial_total_cost"]
 
 
@@ -230,10 +238,14 @@ def test_the_ends_search_starts_at_the_cyclic_toe_off_within_its_own_bounds():
 class _Quadratic:
     """A stand-in TransitionProblem in z itself (span 1): J = 1 + sum a_i (z_i - c_i)^2 +
     b (z_0 - c_0)^3 / 3, its exact gradient and Hessian, and trial points beyond
-    z_1 > ``wall`` that "cannot be solved"."""
+    z_1 > ``wall`` that "cannot be solved".  Its "fixed meshes" (``error_control``
+    False) have their minimizer at c + ``coarse_shift``, as a discretization moves it;
+    ``fine_gap`` (low, high): error-controlled points with z_0 in it cannot be solved."""
 
-    def __init__(self, a, c, wall=np.inf, b=0.0, disc=None):
+    def __init__(self, a, c, wall=np.inf, b=0.0, disc=None, coarse_shift=0.0, fine_gap=(np.inf, np.inf)):
         self.a, self.c, self.wall, self.b = np.asarray(a, float), np.asarray(c, float), wall, b
+        self.coarse_shift, self.fine_gap = coarse_shift, fine_gap
+        self.levels = []
         #: (centre, radius): a "posture condition" R^2 - |z - o|^2 >= 0 beyond which no
         #: point can be solved, given as a margin with its exact derivative
         self.disc = disc
@@ -262,9 +274,14 @@ class _Quadratic:
 
     nodes = 0  # the fixed meshes of the checks: the stand-in has none
 
+    def evaluate_many(self, points, error_control=True, fail_fast=True, hessian=False):
+        ec = [error_control] * len(points) if isinstance(error_control, bool) else error_control
+        return [self.evaluate(v, e, fail_fast, hessian) for v, e in zip(points, ec)]
+
     def evaluate(self, v, error_control=True, fail_fast=True, hessian=False):
         self.evaluations += 1
-        if v[1] > self.wall:
+        self.levels.append(error_control)
+        if v[1] > self.wall or (error_control and self.fine_gap[0] < v[0] < self.fine_gap[1]):
             return O.Evaluation(v, False, "phase x: the stand-in cannot be solved here")
         margin = {}
         if self.disc is not None:
@@ -272,7 +289,7 @@ class _Quadratic:
             if m[0] < -2e-3:  # a reserve, as the legs' reach has (transitions.REACH_RESERVE_M)
                 return O.Evaluation(v, False, "infeasible transition: outside the stand-in's disc")
             margin = dict(margin_names=names, margins=m, margin_jac=C)
-        r = v - self.c
+        r = v - self.c - (0.0 if error_control else self.coarse_shift)
         cubic = np.zeros_like(r)
         cubic[0] = self.b * r[0]
         hess = np.diag(2.0 * self.a + 2.0 * cubic) if hessian else None
@@ -282,7 +299,7 @@ class _Quadratic:
 
 def _options(**kw):
     base = dict(max_iterations=60, gtol=1e-6, max_step=0.05, central_differences=0, perturbations=0,
-                perturbation_size=0.01, seed=0, closure="penalty", ends_start="cyclic")
+                perturbation_size=0.01, seed=0, closure="penalty", ends_start="cyclic", presolve="none")
     return Optimize(**{**base, **kw})
 
 
@@ -298,6 +315,40 @@ def test_trust_region_newton_reaches_the_minimum_or_the_active_bound(c):
     assert status == 0, message
     assert np.allclose(point.values, np.clip(c, 0.0, 1.0), atol=1e-4)
     assert history[-1]["max_scaled_projected_gradient"] <= 1e-6
+
+
+def test_the_presolve_leaves_convergence_to_the_error_controlled_search():
+    """O._search with the presolve: the fixed-mesh level converges to its own minimizer (c +
+    shift), the error-controlled level goes on from there to the true one (c), which alone
+    decides the status; it needs fewer error-controlled evaluations than the search without
+    the presolve.  The start is the error-controlled point at the configured values.  Where
+    the presolve's optimum cannot be solved with the error control, the search starts at
+    the configured values instead and says so."""
+    c, shift, v0 = np.array([0.3, 0.7, 0.45]), np.array([0.02, -0.01, 0.015]), np.array([0.9, 0.1, 0.1])
+    runs = {}
+    for presolve in ("fixed_mesh", "none"):
+        prob = _Quadratic([1.0, 300.0, 4.0], c, b=0.5, coarse_shift=shift)
+        history = []
+        start, point, status, message, info = O._search(prob, v0, _options(presolve=presolve), lambda m: None,
+                                                         history)
+        assert status == 0, message
+        assert np.allclose(point.values, c, atol=1e-4) and start.values is v0 and start.cost == prob.evaluate(v0).cost
+        assert history[-1]["level"] == "error_control" and history[-1]["max_scaled_projected_gradient"] <= 1e-6
+        runs[presolve] = (prob.levels, history, info)
+    levels, history, info = runs["fixed_mesh"]
+    assert info["status"] == 0 and info["max_scaled_projected_gradient"] <= 1e-6
+    coarse_end = [h for h in history if h["level"] == "fixed_mesh"][-1]
+    assert coarse_end["cost"] == pytest.approx(1.0, abs=1e-9)  # the fixed meshes' own minimum
+    assert sum(levels) < sum(runs["none"][0])  # fewer error-controlled evaluations
+    assert info["evaluations"] == sum(not x for x in levels)
+    # the presolve's optimum (z_0 = 0.32) cannot be solved with the error control
+    prob = _Quadratic([1.0, 300.0, 4.0], c, b=0.5, coarse_shift=shift, fine_gap=(0.31, 0.33))
+    history = []
+    start, point, status, message, info = O._search(prob, v0, _options(presolve="fixed_mesh"), lambda m: None,
+                                                     history)
+    assert info["status"] == 0 and "the search starts at the configured values" in info["message"]
+    fine = [h for h in history if h["level"] == "error_control"]
+    assert fine[0]["cost"] == start.cost and point.cost < start.cost
 
 
 def test_a_minimum_behind_unsolvable_points_ends_in_status_2():

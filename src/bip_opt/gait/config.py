@@ -204,6 +204,8 @@ def _validate_bounds(cfg: dict) -> None:
         raise ConfigError("optimize.closure", o["closure"], 'must be "exact" or "penalty"')
     if o["ends_start"] not in ("cyclic", "configured"):
         raise ConfigError("optimize.ends_start", o["ends_start"], 'must be "cyclic" or "configured"')
+    if o["presolve"] not in ("fixed_mesh", "none"):
+        raise ConfigError("optimize.presolve", o["presolve"], 'must be "fixed_mesh" or "none"')
     for key in ("gtol", "max_step", "perturbation_size"):
         _positive(cfg, "optimize", key)
     if not o["max_step"] <= 1.0:
@@ -370,6 +372,7 @@ class Optimize:
     seed: int
     closure: str
     ends_start: str
+    presolve: str
 
 
 @dataclass(frozen=True)

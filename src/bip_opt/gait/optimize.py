@@ -44,7 +44,7 @@ from ..errors import BipOptError, ConfigError
 from .config import _TABLES, BOUND_TABLES
 from .config import with_values as config_with_values
 from .phase import _dynamics
-from .sequence import solve_phases
+from .sequence import solve_jobs
 from .transitions import posture_margins
 
 #: the free values of each transition table: the keys of its ``<table>_bounds`` table
@@ -285,22 +285,44 @@ class TransitionProblem:
     # -- J* and its gradient ---------------------------------------------------------
     def evaluate(self, values, error_control: bool = True, fail_fast: bool = True,
                  hessian: bool = False) -> Evaluation:
-        """Solve every phase at ``values`` (:func:`bip_opt.gait.sequence.solve_phases`, from
+        """Solve every phase at ``values`` (:func:`bip_opt.gait.sequence.solve_jobs`, from
         the direct stage, ``self.workers`` processes), then J* and its gradient from the
         costates.  Infeasible transition values, a phase that does not converge, or a
         double support whose closure treatment differs from the starting point's (the
-        exact closure's fallback to the penalty is another problem) fail the evaluation."""
-        values = np.asarray(values, dtype=float)
-        self.evaluations += 1
-        try:
-            cfg = with_values(self.cfg, self.params, values)
-            specs = self.build_specs(self.bip, cfg)
-            solve_cfg = cfg if error_control else replace(cfg, solver=replace(cfg.solver, nodes=self.nodes))
-            options = {"error_control": error_control, "fail_fast": fail_fast, "end_state_hessian": hessian}
-        except ConfigError as exc:
-            return Evaluation(values, False, f"infeasible transition: {exc}")
-        self.phase_solves += len(specs)
-        results = solve_phases(self.bip, solve_cfg, specs, None, self.workers, options=options)
+        exact closure's fallback to the penalty is another problem) fail the evaluation.
+        ``error_control`` False: the discrete problem on the fixed meshes of
+        ``solver.nodes`` per piece (the presolve and the central differences)."""
+        return self.evaluate_many([values], error_control, fail_fast, hessian)[0]
+
+    def evaluate_many(self, points, error_control=True, fail_fast: bool = True,
+                      hessian: bool = False) -> list:
+        """:meth:`evaluate` at each of ``points`` (a sequence of value arrays), all their
+        phases solved in one batch of ``self.workers`` processes (independent problems:
+        the same results as one at a time).  ``error_control``: one bool, or one per
+        point."""
+        points = [np.asarray(v, dtype=float) for v in points]
+        ec = [error_control] * len(points) if isinstance(error_control, bool) else list(error_control)
+        out, prepared, jobs = [None] * len(points), [], []
+        for k, (values, ec_k) in enumerate(zip(points, ec)):
+            self.evaluations += 1
+            try:
+                cfg = with_values(self.cfg, self.params, values)
+                specs = self.build_specs(self.bip, cfg)
+            except ConfigError as exc:
+                out[k] = Evaluation(values, False, f"infeasible transition: {exc}")
+                continue
+            solve_cfg = cfg if ec_k else replace(cfg, solver=replace(cfg.solver, nodes=self.nodes))
+            options = {"error_control": ec_k, "fail_fast": fail_fast, "end_state_hessian": hessian}
+            prepared.append((k, cfg, specs, len(jobs)))
+            jobs.extend((solve_cfg, spec, options) for spec in specs)
+        self.phase_solves += len(jobs)
+        solved = solve_jobs(self.bip, jobs, None, self.workers)
+        for k, cfg, specs, first in prepared:
+            out[k] = self._assemble(points[k], cfg, specs, solved[first:first + len(specs)], hessian)
+        return out
+
+    def _assemble(self, values, cfg, specs, results, hessian: bool) -> Evaluation:
+        """The Evaluation at ``values`` from its solved phases ``results``."""
         # the end-state Hessians are the optimizer's, not arrays of the phase files (a failed
         # evaluation's converged phases are written too, when the start fails)
         phase_hess = [a.pop("end_state_hessian", None) for _, a in results]
@@ -531,6 +553,8 @@ class OptimizationResult:
     seconds: float
     gtol: float
     checks: dict = field(default_factory=dict)
+    #: the presolve on the fixed meshes (:func:`_search`), None when off
+    presolve: dict | None = None
     label: str = ""
 
     cfg = property(lambda self: self.point.cfg, doc="The configuration with the optimized values.")
@@ -590,13 +614,14 @@ class OptimizationResult:
                 {"name": name, "margin": float(m), "active": i in mult, "multiplier": mult.get(i)}
                 for i, (name, m) in enumerate(zip(self.point.margin_names, self.point.margins))],
             "active_margin": ACTIVE_MARGIN,
-            "iterations": max((h["iteration"] for h in self.history), default=0),
+            "iterations": max((h["iteration"] for h in self.history if h["level"] == "error_control"), default=0),
+            "presolve": self.presolve,
             "evaluations": self.evaluations, "phase_solves": self.phase_solves,
             "seconds": self.seconds, "history": self.history, "checks": self.checks,
         }
 
 
-def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: list):
+def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: list, error_control: bool = True):
     """Trust-region Newton in z from the evaluated point ``cur`` (docs/ocp.md, "The outer
     method").  The model is J* + g^T s + 1/2 s^T B s with g and the Hessian from the
     costates (:meth:`TransitionProblem.hessian`), its negative eigenvalues taken by their
@@ -607,7 +632,10 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
     error control's noise allowance; delta is halved when it does not, quartered when a
     phase fails there, doubled (up to ``opt.max_step``) after a step that the region
     limited and the model predicted well (ratio > 3/4).  Status 2 when no step longer
-    than MIN_STEP is accepted.  Returns (point, status, message)."""
+    than MIN_STEP is accepted.  ``error_control`` False: every evaluation on the fixed
+    meshes (the presolve, :func:`_search`).  Returns (point, status, message)."""
+    level = "error_control" if error_control else "fixed_mesh"
+    tag = "optimize" if error_control else "presolve"
     z = problem.to_z(cur.values)
     z_start = z.copy()
     g, B = _scaled_derivatives(problem, cur)
@@ -618,14 +646,14 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
         s_kkt, active, mu = stationarity(z, g, cur.margins, cur.margin_jac)
         crit = float(np.abs(s_kkt).max() / abs(cur.cost))
         held = {cur.margin_names[i]: float(m) for i, m in zip(active, mu)}
-        history.append({"iteration": it, "cost": cur.cost, "max_scaled_projected_gradient": crit,
+        history.append({"level": level, "iteration": it, "cost": cur.cost, "max_scaled_projected_gradient": crit,
                         "step_bound": delta, "evaluations": problem.evaluations,
                         "arclength_phases": list(cur.arclength_phases),
                         "active_posture_conditions": {cur.margin_names[i]: {"margin": float(cur.margins[i]),
                                                                             "multiplier": float(m)}
                                                       for i, m in zip(active, mu)}})
         moved = np.argsort(-np.abs(z - z_start))[:3]
-        say(f"optimize: iteration {it}: J* = {cur.cost:.3f}, max |dJ*/dz| / J* = {crit:.2e} (gtol {opt.gtol:g}), "
+        say(f"{tag}: iteration {it}: J* = {cur.cost:.3f}, max |dJ*/dz| / J* = {crit:.2e} (gtol {opt.gtol:g}), "
             f"step bound {delta:.3g}, {problem.evaluations} evaluations; moved most: "
             + ", ".join(f"{problem.params[i].name} {cur.values[i]:.4g}" for i in moved if z[i] != z_start[i])
             + (f"; posture conditions held: {', '.join(held)}" if held else "")
@@ -646,7 +674,7 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
                 except BipOptError:  # the restoration does not fit in the region: do not get worse
                     step = _box_step(g, B, lo, hi, *linearized_rows(cur.margins, cur.margin_jac, restore=False))
             except BipOptError as exc:
-                say(f"optimize:   no step of {delta:.3g} ({exc})")
+                say(f"{tag}:   no step of {delta:.3g} ({exc})")
                 delta *= 0.25
                 continue
             if np.abs(step).max() < 1e-3 * MIN_STEP:
@@ -658,13 +686,13 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
             z_new = on_bounds(np.clip(z + step, 0.0, 1.0))
             if len(cur.margins):
                 z_new = onto_conditions(problem, z_new)
-            trial = problem.evaluate(problem.from_z(z_new), hessian=True)
+            trial = problem.evaluate(problem.from_z(z_new), error_control=error_control, hessian=True)
             if trial.success and cur.cost - trial.cost >= ARMIJO * predicted - noise:
                 break
             why = trial.message if not trial.success else f"J* = {trial.cost:.3f}, not lower enough"
             if trial.arclength_phases:
                 why = f"arclength in {', '.join(trial.arclength_phases)}; " + why
-            say(f"optimize:   step of {np.abs(step).max():.3g} rejected ({why[:200]})")
+            say(f"{tag}:   step of {np.abs(step).max():.3g} rejected ({why[:200]})")
             delta = min(delta, np.abs(step).max()) * (0.25 if not trial.success else 0.5)
             trial = None
         if trial is None:
@@ -745,9 +773,9 @@ def _box_step(g, B, lo, hi, C=None, d=None) -> np.ndarray:
 
 def optimize_transitions(bip, cfg, sections, build_specs, progress=None, workers: int = 1) -> OptimizationResult:
     """Minimize the total J* of the phases ``build_specs(bip, cfg)`` over the free values of
-    the transition tables ``sections`` (module docstring).  Every evaluation is a
-    solve of each phase with the error control; the checks of
-    :func:`optimality_checks` follow at the optimum."""
+    the transition tables ``sections`` (module docstring): the presolve on the fixed
+    meshes, then the search with every evaluation error-controlled (:func:`_search`);
+    the checks of :func:`optimality_checks` follow at the optimum."""
     t_start = time.perf_counter()
     say = progress or (lambda msg: None)
     params = free_parameters(cfg, sections)
@@ -757,15 +785,59 @@ def optimize_transitions(bip, cfg, sections, build_specs, progress=None, workers
     problem = TransitionProblem(bip, cfg, params, build_specs, workers)
     say(f"optimize: {len(params)} free transition values ({', '.join(p.name for p in params)})")
     history = []
-    start = problem.evaluate(v0, fail_fast=False, hessian=True)
-    if not start.success:
-        return OptimizationResult(False, 3, f"at the configured transition values: {start.message}", params, start,
-                                  start, history, problem.evaluations, problem.phase_solves,
-                                  time.perf_counter() - t_start, opt.gtol)
-    point, status, message = _minimize(problem, start, opt, say, history)
+    start, point, status, message, presolve = _search(problem, v0, opt, say, history)
+    if status == 3:
+        return OptimizationResult(False, 3, message, params, start, start, history, problem.evaluations,
+                                  problem.phase_solves, time.perf_counter() - t_start, opt.gtol, presolve=presolve)
     checks = optimality_checks(problem, point, opt, say)
     return OptimizationResult(status == 0, status, message, params, point, start, history, problem.evaluations,
-                              problem.phase_solves, time.perf_counter() - t_start, opt.gtol, checks)
+                              problem.phase_solves, time.perf_counter() - t_start, opt.gtol, checks,
+                              presolve=presolve)
+
+
+def _search(problem, v0, opt, say, history: list) -> tuple:
+    """(start, point, status, message, presolve) of the search from the configured values
+    ``v0`` (docs/ocp.md, "The presolve").
+
+    With ``opt.presolve == "fixed_mesh"``, :func:`_minimize` first runs with every
+    evaluation on the fixed meshes of ``solver.nodes`` per piece (no refinement: the
+    discrete J*, smooth in the values), from ``v0`` to its own optimum; then the
+    error-controlled search starts there.  Only the error-controlled level decides
+    ``status``: converged means the projected gradient of the continuous problem's J*
+    (every phase refined to its tolerance) is below gtol.  ``start`` is the
+    error-controlled solution at ``v0`` (solved in the same batch as the presolve's
+    optimum); where the presolve fails, or its optimum cannot be solved with the error
+    control, the search starts from ``start`` instead, as without the presolve (the
+    reason in ``presolve["message"]``).  Status 3 when ``v0`` itself cannot be solved."""
+    presolve = None
+    coarse = None
+    if opt.presolve == "fixed_mesh":
+        t0 = time.perf_counter()
+        n0 = problem.evaluations
+        say(f"presolve: on the fixed meshes of {problem.nodes} nodes per piece (docs/ocp.md)")
+        first = problem.evaluate(v0, error_control=False, fail_fast=False, hessian=True)
+        if first.success:
+            coarse, c_status, c_message = _minimize(problem, first, opt, say, history, error_control=False)
+            presolve = {"status": c_status, "message": c_message, "initial_total_cost": first.cost,
+                        "total_cost": coarse.cost, "max_scaled_projected_gradient": _criterion(problem, coarse)}
+        else:
+            presolve = {"status": 3, "message": f"at the configured transition values: {first.message}"}
+        presolve.update(mesh_nodes_per_piece=problem.nodes, evaluations=problem.evaluations - n0,
+                        iterations=sum(h["level"] == "fixed_mesh" for h in history) - (coarse is not None))
+    if coarse is None:
+        start = problem.evaluate(v0, fail_fast=False, hessian=True)
+        begin = start
+    else:
+        begin, start = problem.evaluate_many([coarse.values, v0], fail_fast=False, hessian=True)
+        if not begin.success:
+            presolve["message"] += (f"; its optimum with the error control: {begin.message[:200]} "
+                                    "(the search starts at the configured values)")
+            begin = start
+        presolve["seconds"] = time.perf_counter() - t0
+    if not start.success:
+        return start, start, 3, f"at the configured transition values: {start.message}", presolve
+    point, status, message = _minimize(problem, begin, opt, say, history)
+    return start, point, status, message, presolve
 
 
 def _criterion(problem, point) -> float:
@@ -774,43 +846,15 @@ def _criterion(problem, point) -> float:
     return float(np.abs(s).max() / abs(point.cost))
 
 
-def _central_differences(problem: TransitionProblem, point: Evaluation, count: int, say, out: dict) -> None:
-    """The first check of :func:`optimality_checks`, into ``out``."""
-    base = problem.evaluate(point.values, error_control=False)
-    if not base.success:
-        out["message"] = f"the optimum on the fixed meshes: {base.message}"
-        return
-    z = problem.to_z(point.values)
-    g = base.grad * problem.span
-    out["fixed_mesh_cost"] = base.cost
-    out["fixed_mesh_max_scaled_projected_gradient"] = _criterion(problem, base)
-    h = 1e-3
-    for i in np.argsort(-np.abs(g))[:count]:
-        zp, zm = z.copy(), z.copy()
-        zp[i] = min(z[i] + h, 1.0)
-        zm[i] = max(z[i] - h, 0.0)
-        ep = problem.evaluate(problem.from_z(zp), error_control=False)
-        em = problem.evaluate(problem.from_z(zm), error_control=False)
-        p = problem.params[i]
-        row = {"name": p.name, "costate_dJ_dz": float(g[i])}
-        if ep.success and em.success:
-            fd = (ep.cost - em.cost) / (zp[i] - zm[i])
-            row.update(central_difference_dJ_dz=float(fd), step_z=float(zp[i] - zm[i]),
-                       relative_difference=float(abs(fd - g[i]) / max(abs(fd), abs(g[i]), 1e-300)))
-        else:
-            row["message"] = (ep.message if not ep.success else em.message)[:300]
-        out["central_difference"].append(row)
-        say(f"optimize: check {p.name} (fixed meshes): dJ*/dz from the costates {g[i]:.6g}, central "
-            f"difference {row.get('central_difference_dJ_dz', float('nan')):.6g}")
-
-
 def optimality_checks(problem: TransitionProblem, point: Evaluation, opt, say) -> dict:
-    """Checks at the optimum ``point`` (error-controlled).
+    """Checks at the optimum ``point`` (error-controlled), all their evaluations solved in
+    one batch (:meth:`TransitionProblem.evaluate_many`).
 
     * The costate gradient against a central difference of J*, on the fixed uniform
       meshes of ``solver.nodes`` per piece (J* smooth there; the error control's meshes
-      change from one solve to the next), for the values with the largest
-      |dJ*/dz| there (``opt.central_differences`` of them), step 1e-3 of the range.
+      change from one solve to the next), for the values with the largest |dJ*/dz| at
+      the optimum (``opt.central_differences`` of them), step 1e-3 of the range; the
+      costate gradient compared is the fixed meshes' own, at the optimum.
     * ``opt.perturbations`` random feasible perturbations of every free value by
       +-``opt.perturbation_size`` of its range (inwards at a bound; where one would
       break a linearized posture condition, the nearest that does not),
@@ -818,8 +862,19 @@ def optimality_checks(problem: TransitionProblem, point: Evaluation, opt, say) -
     """
     z = problem.to_z(point.values)
     out = {"mesh_nodes_per_piece": problem.nodes, "central_difference": [], "perturbations": []}
+    points, fine, roles = [], [], []
     if opt.central_differences:
-        _central_differences(problem, point, opt.central_differences, say, out)
+        points.append(point.values)
+        fine.append(False)
+        roles.append(("base", None))
+        h = 1e-3
+        for i in np.argsort(-np.abs(point.grad * problem.span))[:opt.central_differences]:
+            zp, zm = z.copy(), z.copy()
+            zp[i] = min(z[i] + h, 1.0)
+            zm[i] = max(z[i] - h, 0.0)
+            points += [problem.from_z(zp), problem.from_z(zm)]
+            fine += [False, False]
+            roles += [("plus", (i, zp[i] - zm[i])), ("minus", None)]
     rng = np.random.default_rng(opt.seed)
     s = opt.perturbation_size
     for _ in range(opt.perturbations):
@@ -831,13 +886,45 @@ def optimality_checks(problem: TransitionProblem, point: Evaluation, opt, say) -
             if not np.all(C @ dz >= d):
                 dz, projected = _qp(np.eye(z.size), -dz, -z, 1.0 - z, C, d)[0], True
             dz = onto_conditions(problem, z + dz) - z  # on a curved condition, back onto it
-        e = problem.evaluate(problem.from_z(z + dz))
-        row = {"dz": dz.tolist(), "projected_on_posture_conditions": projected, "success": bool(e.success)}
-        if e.success:
-            row["delta_cost"] = float(e.cost - point.cost)
-        else:
-            row["message"] = e.message[:300]
-        out["perturbations"].append(row)
+        points.append(problem.from_z(z + dz))
+        fine.append(True)
+        roles.append(("perturbation", (dz, projected)))
+    if not points:
+        return dict(out, min_delta_cost=None, lowered=0)
+    say(f"optimize: checks at the optimum, {len(points)} evaluations in one batch")
+    evals = problem.evaluate_many(points, fine)
+    base = None
+    for k, ((role, data), e) in enumerate(zip(roles, evals)):
+        if role == "base":
+            base = e
+            if e.success:
+                out["fixed_mesh_cost"] = e.cost
+                out["fixed_mesh_max_scaled_projected_gradient"] = _criterion(problem, e)
+            else:
+                out["message"] = f"the optimum on the fixed meshes: {e.message}"
+        elif role == "plus":
+            (i, step), ep, em = data, e, evals[k + 1]
+            p = problem.params[i]
+            row = {"name": p.name}
+            if base.success and ep.success and em.success:
+                g = float(base.grad[i] * p.span)
+                fd = (ep.cost - em.cost) / step
+                row.update(costate_dJ_dz=g, central_difference_dJ_dz=float(fd), step_z=float(step),
+                           relative_difference=float(abs(fd - g) / max(abs(fd), abs(g), 1e-300)))
+            else:
+                row["message"] = next(x.message for x in (base, ep, em) if not x.success)[:300]
+            out["central_difference"].append(row)
+            say(f"optimize: check {p.name} (fixed meshes): dJ*/dz from the costates "
+                f"{row.get('costate_dJ_dz', float('nan')):.6g}, central difference "
+                f"{row.get('central_difference_dJ_dz', float('nan')):.6g}")
+        elif role == "perturbation":
+            dz, projected = data
+            row = {"dz": dz.tolist(), "projected_on_posture_conditions": projected, "success": bool(e.success)}
+            if e.success:
+                row["delta_cost"] = float(e.cost - point.cost)
+            else:
+                row["message"] = e.message[:300]
+            out["perturbations"].append(row)
     d = [r["delta_cost"] for r in out["perturbations"] if r["success"]]
     out["min_delta_cost"] = float(min(d)) if d else None
     out["lowered"] = int(sum(x < 0 for x in d))

@@ -107,8 +107,10 @@ def _die_with_parent(parent_pid: int):
         os._exit(1)
 
 
-def _solve_parallel(bip, cfg, specs, workers: int, quiet: bool, blas_threads=1, options=None):
-    """Solve the phases in at most ``workers`` forked processes; results in ``specs`` order.
+def _solve_parallel(bip, jobs, workers: int, quiet: bool, blas_threads=1):
+    """Solve the jobs (cfg, spec, options) in at most ``workers`` forked processes;
+    results in ``jobs`` order.  The double supports start first (the longest solves:
+    the workers then finish closer together).
 
     A phase that does not converge is a result like any other.  An exception in a
     worker, Ctrl-C or SIGTERM stops everything at once: the queued phases are dropped
@@ -121,13 +123,13 @@ def _solve_parallel(bip, cfg, specs, workers: int, quiet: bool, blas_threads=1, 
     from ..io import signals_deferred
 
     ctx = mp.get_context("fork")
-    queue = list(enumerate(specs))
+    queue = sorted(enumerate(jobs), key=lambda job: job[1][1].kind != "dsp")
     running = {}  # connection -> (process, index)
-    results = [None] * len(specs)
+    results = [None] * len(jobs)
     try:
         while queue or running:
             while queue and len(running) < workers:
-                i, spec = queue.pop(0)
+                i, (cfg, spec, options) = queue.pop(0)
                 recv, send = ctx.Pipe(duplex=False)
                 proc = ctx.Process(target=_worker, args=(send, os.getpid(), bip, cfg, spec, quiet, blas_threads,
                                                          options), daemon=True,
@@ -146,9 +148,10 @@ def _solve_parallel(bip, cfg, specs, workers: int, quiet: bool, blas_threads=1, 
                 proc.join()
                 if msg[0] == "error":
                     _, user_error, kind, text, tb = msg
+                    name = jobs[i][1].name
                     if user_error:
-                        raise BipOptError(f"{specs[i].name}: {text}")
-                    raise RuntimeError(f"phase {specs[i].name} failed in its worker process: {kind}: {text}\n{tb}")
+                        raise BipOptError(f"{name}: {text}")
+                    raise RuntimeError(f"phase {name} failed in its worker process: {kind}: {text}\n{tb}")
                 results[i] = msg[1]
     finally:
         with signals_deferred():
@@ -166,11 +169,19 @@ def solve_phases(bip: BipModel, cfg, specs, progress=None, workers: int = 1, bla
     (the phases are independent two-point problems; same results either way).
     ``options``: more keywords of :func:`bip_opt.gait.phase.solve_phase`
     (``error_control``, ``fail_fast``)."""
+    return solve_jobs(bip, [(cfg, spec, options) for spec in specs], progress, workers, blas_threads)
+
+
+def solve_jobs(bip: BipModel, jobs, progress=None, workers: int = 1, blas_threads: int | None = 1) -> list:
+    """(summary entry, phase arrays) of each job ``(cfg, spec, options)``: phases of
+    possibly different configurations (several transition points at once,
+    :meth:`bip_opt.gait.optimize.TransitionProblem.evaluate_many`), in ``workers``
+    processes if > 1; results in ``jobs`` order, the same either way."""
     say = progress or (lambda m: None)
-    if workers > 1 and len(specs) > 1:
-        return _solve_parallel(bip, cfg, specs, workers, quiet=progress is None, blas_threads=blas_threads,
-                               options=options)
-    return [_solve_one(bip, cfg, spec, say, blas_threads, options) for spec in specs]
+    jobs = list(jobs)
+    if workers > 1 and len(jobs) > 1:
+        return _solve_parallel(bip, jobs, workers, quiet=progress is None, blas_threads=blas_threads)
+    return [_solve_one(bip, cfg, spec, say, blas_threads, options) for cfg, spec, options in jobs]
 
 
 def run(specs, bip: BipModel, cfg, out_dir, progress=None, workers: int = 1, before_commit=None,
