@@ -4,10 +4,11 @@
     python benchmarks/bench_optimize.py [--runs 3] [--workers 2] [--out FILE]
 
 Each run is the library call the command makes (bip_opt.gait.optimize.optimized_step):
-the start at the configured transitions, the outer iterations, the checks at the
-optimum.  Reported per run: seconds, outer iterations, evaluations (each: both phases
-solved from the direct stage with the error control), phase solves, J* at the start
-and at the optimum, the largest scaled projected gradient, status and message; and the
+the presolve on the fixed meshes, the error-controlled search from its optimum (and the
+solve at the configured transitions), the checks at the optimum.  Reported per run:
+seconds, outer iterations, evaluations (each: both phases solved from the direct stage,
+with the error control or on the fixed meshes), phase solves, the presolve's share and
+the checks', J* at the start and at the optimum, the largest scaled projected gradient, status and message; and the
 ratio of the median to the median fixed-transition cyclic step with as many
 workers (benchmarks/results/cyclic_two_workers.json or cyclic.json) (the issue's target: <= 10).
 """
@@ -21,6 +22,13 @@ from pathlib import Path
 from bip_opt.gait.config import load_config
 from bip_opt.gait.optimize import optimized_step
 from bip_opt.model import BipModel
+
+
+def _check_evaluations(checks) -> int:
+    """Evaluations of the checks: the fixed-mesh optimum and two per central difference,
+    one per perturbation."""
+    cd = len(checks["central_difference"])
+    return (1 + 2 * cd if cd else 0) + len(checks["perturbations"])
 
 
 def main():
@@ -43,6 +51,14 @@ def main():
             "phase_solves": block["phase_solves"], "initial_total_cost": block["initial_total_cost"],
             "total_cost": block["total_cost"], "max_scaled_projected_gradient": block["max_scaled_projected_gradient"],
             "energy_J": [e["energy_J"] for e, _ in results],
+            # where the time goes: the presolve on the fixed meshes (its iterations and
+            # evaluations, and the error-controlled solves at its optimum and at the
+            # configured values), and the checks at the optimum (one batch)
+            "presolve": {k: block["presolve"][k] for k in ("status", "iterations", "evaluations", "seconds",
+                                                           "total_cost") if k in block["presolve"]}
+            if block["presolve"] else None,
+            "checks_seconds": block["checks"].get("seconds"),
+            "checks_evaluations": _check_evaluations(block["checks"]),
         })
         print(f"run {k}: {seconds:.1f} s, {block['iterations']} iterations, {block['evaluations']} evaluations, "
               f"J* {block['initial_total_cost']:.1f} -> {block['total_cost']:.1f}, status {block['status']}",

@@ -808,7 +808,8 @@ def _search(problem, v0, opt, say, history: list) -> tuple:
     error-controlled solution at ``v0`` (solved in the same batch as the presolve's
     optimum); where the presolve fails, or its optimum cannot be solved with the error
     control, the search starts from ``start`` instead, as without the presolve (the
-    reason in ``presolve["message"]``).  Status 3 when ``v0`` itself cannot be solved."""
+    reason in ``presolve["message"]``; its ``seconds`` include that batch).  Status 3 when
+    ``v0`` itself cannot be solved."""
     presolve = None
     coarse = None
     if opt.presolve == "fixed_mesh":
@@ -860,6 +861,7 @@ def optimality_checks(problem: TransitionProblem, point: Evaluation, opt, say) -
       break a linearized posture condition, the nearest that does not),
       error-controlled: none should lower J*.
     """
+    t_start = time.perf_counter()
     z = problem.to_z(point.values)
     out = {"mesh_nodes_per_piece": problem.nodes, "central_difference": [], "perturbations": []}
     points, fine, roles = [], [], []
@@ -890,7 +892,7 @@ def optimality_checks(problem: TransitionProblem, point: Evaluation, opt, say) -
         fine.append(True)
         roles.append(("perturbation", (dz, projected)))
     if not points:
-        return dict(out, min_delta_cost=None, lowered=0)
+        return dict(out, min_delta_cost=None, lowered=0, seconds=0.0)
     say(f"optimize: checks at the optimum, {len(points)} evaluations in one batch")
     evals = problem.evaluate_many(points, fine)
     base = None
@@ -928,6 +930,7 @@ def optimality_checks(problem: TransitionProblem, point: Evaluation, opt, say) -
     d = [r["delta_cost"] for r in out["perturbations"] if r["success"]]
     out["min_delta_cost"] = float(min(d)) if d else None
     out["lowered"] = int(sum(x < 0 for x in d))
+    out["seconds"] = time.perf_counter() - t_start
     if opt.perturbations:
         say(f"optimize: {len(d)} random perturbations of {s:g} of each range: J* rises by at least "
             f"{out['min_delta_cost'] if d else float('nan'):.4g}, lowered {out['lowered']} times")
