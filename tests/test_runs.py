@@ -280,3 +280,38 @@ def test_result_files_have_the_mode_of_the_umask(tmp_path, umask, file_mode, dir
     assert {str(f.relative_to(res)): f.stat().st_mode & 0o777 for f in files} == \
         {str(f.relative_to(res)): file_mode for f in files}
     assert (res.stat().st_mode & 0o777, (res / "plots").stat().st_mode & 0o777) == (dir_mode, dir_mode)
+
+
+def test_solve_jobs_starts_the_longest_first_and_runs_meanwhile_once(monkeypatch):
+    """sequence.solve_jobs on two workers (the solves replaced by sleeps, inherited by the
+    forked workers): results in the jobs' order; the double supports start first, the
+    error-controlled ones before the fixed-mesh ones; ``meanwhile`` runs once, in this
+    process, while a worker is still solving; in one process it runs before the solves."""
+    import types
+
+    from bip_opt.gait import sequence
+
+    def fake_solve(bip, cfg, spec, say, blas_threads, options):
+        started = time.time()
+        time.sleep({"dsp_refined": 1.2, "dsp_fixed": 1.0, "ssp_refined": 0.8, "ssp_fixed": 0.2}[spec.name])
+        return {"name": spec.name, "started": started, "finished": time.time()}, {}
+
+    monkeypatch.setattr(sequence, "_solve_one", fake_solve)
+    spec = lambda kind, name: types.SimpleNamespace(kind=kind, name=name)  # noqa: E731
+    jobs = [(None, spec("ssp", "ssp_fixed"), {"error_control": False}),
+            (None, spec("dsp", "dsp_fixed"), {"error_control": False}),
+            (None, spec("ssp", "ssp_refined"), {"error_control": True}),
+            (None, spec("dsp", "dsp_refined"), None)]
+    calls = []
+    out = sequence.solve_jobs(None, jobs, workers=2, meanwhile=lambda: calls.append((time.time(), os.getpid())))
+    entries = [e for e, _ in out]
+    assert [e["name"] for e in entries] == ["ssp_fixed", "dsp_fixed", "ssp_refined", "dsp_refined"]
+    order = [e["name"] for e in sorted(entries, key=lambda e: e["started"])]
+    # the two double supports together, then the single supports as the workers free up
+    assert set(order[:2]) == {"dsp_refined", "dsp_fixed"} and order[2:] == ["ssp_refined", "ssp_fixed"]
+    assert len(calls) == 1 and calls[0][1] == os.getpid()
+    # called once nothing is left to start, while the last solves still run
+    assert max(e["started"] for e in entries) <= calls[0][0] < max(e["finished"] for e in entries)
+    calls.clear()
+    out = sequence.solve_jobs(None, jobs[:2], workers=1, meanwhile=lambda: calls.append(time.time()))
+    assert len(calls) == 1 and calls[0] < min(e["started"] for e, _ in out)

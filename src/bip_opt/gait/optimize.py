@@ -316,13 +316,52 @@ class TransitionProblem:
             prepared.append((k, cfg, specs, len(jobs)))
             jobs.extend((solve_cfg, spec, options) for spec in specs)
         self.phase_solves += len(jobs)
-        solved = solve_jobs(self.bip, jobs, None, self.workers)
+        sides = {}
+
+        def meanwhile():  # the posture side, on a core the solves leave idle
+            sides.update({k: self.posture_derivatives(points[k], hessian) for k, *_ in prepared})
+
+        solved = solve_jobs(self.bip, jobs, None, self.workers, meanwhile=meanwhile)
         for k, cfg, specs, first in prepared:
-            out[k] = self._assemble(points[k], cfg, specs, solved[first:first + len(specs)], hessian)
+            out[k] = self._assemble(points[k], cfg, specs, solved[first:first + len(specs)], sides[k])
         return out
 
-    def _assemble(self, values, cfg, specs, results, hessian: bool) -> Evaluation:
-        """The Evaluation at ``values`` from its solved phases ``results``."""
+    def posture_derivatives(self, values, hessian: bool) -> dict:
+        """The part of an evaluation at ``values`` that needs no phase solved (algebraic
+        postures only): ``jac``, the end states' Jacobians (:meth:`state_jacobians`);
+        ``margins``, (names, c, dc/dz) of :meth:`margin_jacobian`; with ``hessian``,
+        ``shifted``, the end states' Jacobians at values +- CURVATURE_FD_STEP of each
+        range (None where that is no posture), for :meth:`hessian`.  An error is kept
+        in place of its value, raised where the value is used (an evaluation whose
+        phases failed never uses it)."""
+        values = np.asarray(values, dtype=float)
+        out = {}
+        for key, fn in (("jac", self.state_jacobians), ("margins", self.margin_jacobian)):
+            try:
+                out[key] = fn(values)
+            except BipOptError as exc:
+                out[key] = exc
+        if hessian:
+            out["shifted"] = self.shifted_jacobians(values)
+        return out
+
+    def shifted_jacobians(self, values) -> list:
+        """[(X(values + h_k e_k), X(values - h_k e_k)) for each value k], X the end states'
+        Jacobians (:meth:`state_jacobians`), h_k = CURVATURE_FD_STEP of its range; None
+        where that is no posture."""
+        def jac_or_none(v):
+            try:
+                return self.state_jacobians(v)
+            except BipOptError:
+                return None
+
+        n = len(self.params)
+        return [tuple(jac_or_none(values + sign * CURVATURE_FD_STEP * p.span * np.eye(n)[k]) for sign in (1.0, -1.0))
+                for k, p in enumerate(self.params)]
+
+    def _assemble(self, values, cfg, specs, results, side: dict) -> Evaluation:
+        """The Evaluation at ``values`` from its solved phases ``results`` and its
+        :meth:`posture_derivatives` ``side``."""
         # the end-state Hessians are the optimizer's, not arrays of the phase files (a failed
         # evaluation's converged phases are written too, when the start fails)
         phase_hess = [a.pop("end_state_hessian", None) for _, a in results]
@@ -338,14 +377,17 @@ class TransitionProblem:
             return Evaluation(values, False, f"closure treatment {treatment} differs from {self.closure_treatment} "
                               "at the start", results=results, cfg=cfg, specs=specs)
         costs = [float(e["augmented_cost"]) for e in entries]
-        jac = self.state_jacobians(values)
+        for key in ("jac", "margins"):
+            if isinstance(side[key], BipOptError):
+                raise side[key]
+        jac = side["jac"]
         grad = _gradient(results, jac)
-        hess = self.hessian(values, results, phase_hess, jac) if hessian else None
-        names, c, C = self.margin_jacobian(values)
+        hess = self.hessian(values, results, phase_hess, jac, side["shifted"]) if "shifted" in side else None
+        names, c, C = side["margins"]
         return Evaluation(values, True, "converged", float(sum(costs)), costs, grad, results, cfg, specs, hess,
                           phase_hess, names, c, C)
 
-    def hessian(self, values, results, end_state_hessians, jac=None) -> np.ndarray:
+    def hessian(self, values, results, end_state_hessians, jac=None, shifted=None) -> np.ndarray:
         """d^2 J* / dpi^2 (n, n) at ``values`` from its solved phases ``results`` and their
         ``end_state_hessians``.
 
@@ -357,7 +399,8 @@ class TransitionProblem:
         where dG/dx is the phase's end-state Hessian (the costates' sensitivity to
         its boundary conditions, :func:`bip_opt.gait.phase.end_state_hessian`) and the
         posture maps' curvature is a central difference of X at fixed costates (step
-        CURVATURE_FD_STEP of each range; one-sided where one side is no posture).
+        CURVATURE_FD_STEP of each range; one-sided where one side is no posture;
+        ``shifted``: those X, from :meth:`posture_derivatives`, computed here if None).
         Symmetrized; tests/test_optimize.py checks it against a central difference of
         the costate gradient on fixed meshes.
         """
@@ -369,15 +412,10 @@ class TransitionProblem:
             X = np.vstack([dx0, dx1])
             H += X.T @ Hx @ X
 
-        def grad_fixed_w(v):
-            try:
-                return _gradient(results, self.state_jacobians(v))
-            except (ConfigError, BipOptError):
-                return None
-
+        shifted = self.shifted_jacobians(values) if shifted is None else shifted
         for k, p in enumerate(self.params):
             h = CURVATURE_FD_STEP * p.span
-            a, b = grad_fixed_w(values + h * np.eye(n)[k]), grad_fixed_w(values - h * np.eye(n)[k])
+            a, b = (None if X is None else _gradient(results, X) for X in shifted[k])
             H[:, k] += _difference(a, b, lambda: _gradient(results, jac), h,
                                    f"{p.name}: no feasible posture within {h:.1e} of {values[k]:g}")
         return 0.5 * (H + H.T)

@@ -107,10 +107,20 @@ def _die_with_parent(parent_pid: int):
         os._exit(1)
 
 
-def _solve_parallel(bip, jobs, workers: int, quiet: bool, blas_threads=1):
+def _expected_longest_first(job) -> tuple:
+    """Sort key of a job (index, (cfg, spec, options)): double supports before single
+    supports, error-controlled solves before fixed-mesh ones (measured 2026-12-18 on the
+    cyclic step: a double support takes 1.3-3 times its single support, and the error
+    control adds 1-3 times the fixed-mesh solve's time)."""
+    _, (_, spec, options) = job
+    return spec.kind != "dsp", not (options or {}).get("error_control", True)
+
+
+def _solve_parallel(bip, jobs, workers: int, quiet: bool, blas_threads=1, meanwhile=None):
     """Solve the jobs (cfg, spec, options) in at most ``workers`` forked processes;
-    results in ``jobs`` order.  The double supports start first (the longest solves:
-    the workers then finish closer together).
+    results in ``jobs`` order.  The longest solves start first (the double supports, and
+    within each kind the error-controlled ones: the workers then finish closer together).  ``meanwhile()`` is called once in this
+    process, as soon as a worker is idle with nothing left to start (or at the end).
 
     A phase that does not converge is a result like any other.  An exception in a
     worker, Ctrl-C or SIGTERM stops everything at once: the queued phases are dropped
@@ -123,11 +133,14 @@ def _solve_parallel(bip, jobs, workers: int, quiet: bool, blas_threads=1):
     from ..io import signals_deferred
 
     ctx = mp.get_context("fork")
-    queue = sorted(enumerate(jobs), key=lambda job: job[1][1].kind != "dsp")
+    queue = sorted(enumerate(jobs), key=_expected_longest_first)
     running = {}  # connection -> (process, index)
     results = [None] * len(jobs)
     try:
         while queue or running:
+            if meanwhile is not None and not queue and len(running) < workers:
+                meanwhile()
+                meanwhile = None
             while queue and len(running) < workers:
                 i, (cfg, spec, options) = queue.pop(0)
                 recv, send = ctx.Pipe(duplex=False)
@@ -153,6 +166,8 @@ def _solve_parallel(bip, jobs, workers: int, quiet: bool, blas_threads=1):
                         raise BipOptError(f"{name}: {text}")
                     raise RuntimeError(f"phase {name} failed in its worker process: {kind}: {text}\n{tb}")
                 results[i] = msg[1]
+        if meanwhile is not None:
+            meanwhile()
     finally:
         with signals_deferred():
             for proc, _ in running.values():
@@ -172,15 +187,23 @@ def solve_phases(bip: BipModel, cfg, specs, progress=None, workers: int = 1, bla
     return solve_jobs(bip, [(cfg, spec, options) for spec in specs], progress, workers, blas_threads)
 
 
-def solve_jobs(bip: BipModel, jobs, progress=None, workers: int = 1, blas_threads: int | None = 1) -> list:
+def solve_jobs(bip: BipModel, jobs, progress=None, workers: int = 1, blas_threads: int | None = 1,
+               meanwhile=None) -> list:
     """(summary entry, phase arrays) of each job ``(cfg, spec, options)``: phases of
     possibly different configurations (several transition points at once,
     :meth:`bip_opt.gait.optimize.TransitionProblem.evaluate_many`), in ``workers``
-    processes if > 1; results in ``jobs`` order, the same either way."""
+    processes if > 1; results in ``jobs`` order, the same either way.
+
+    ``meanwhile``: a callable run once in this process, with the workers, when one of
+    them is idle (the caller's own work that does not need the results: it then uses
+    a core the last solves leave free); before the solves in one process."""
     say = progress or (lambda m: None)
     jobs = list(jobs)
     if workers > 1 and len(jobs) > 1:
-        return _solve_parallel(bip, jobs, workers, quiet=progress is None, blas_threads=blas_threads)
+        return _solve_parallel(bip, jobs, workers, quiet=progress is None, blas_threads=blas_threads,
+                               meanwhile=meanwhile)
+    if meanwhile is not None:
+        meanwhile()
     return [_solve_one(bip, cfg, spec, say, blas_threads, options) for cfg, spec, options in jobs]
 
 
