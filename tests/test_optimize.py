@@ -157,6 +157,9 @@ def test_bounds_are_checked_with_the_key_the_value_and_the_limit():
         load_config(overrides={"start_bounds": {"hip_y_m": [0.8]}})
     with pytest.raises(ConfigError, match=r"optimize\.max_step"):
         load_config(overrides={"optimize": {"max_step": 2.0}})
+    with pytest.raises(ConfigError, match=r"optimize\.presolve.*'coarse'.*\"fixed_mesh\" or \"none\""):
+        load_config(overrides={"optimize": {"presolve": "coarse"}})
+    assert load_config().optimize.presolve == "fixed_mesh"
     cfg = load_config(overrides={"toe_off": {"hip_y_m": 0.9}})
     with pytest.raises(ConfigError, match=r"toe_off\.hip_y_m.*outside its range toe_off_bounds\.hip_y_m"):
         O.current_values(cfg, O.free_parameters(cfg, O.CYCLIC_SECTIONS))
