@@ -8,9 +8,10 @@ the presolve on the fixed meshes, the error-controlled search from its optimum (
 solve at the configured transitions), the checks at the optimum.  Reported per run:
 seconds, outer iterations, evaluations (each: both phases solved from the direct stage,
 with the error control or on the fixed meshes), phase solves, the presolve's share and
-the checks', J* at the start and at the optimum, the largest scaled projected gradient, status and message; and the
-ratio of the median to the median fixed-transition cyclic step with as many
-workers (benchmarks/results/cyclic_two_workers.json or cyclic.json) (the issue's target: <= 10).
+the checks', J* at the start and at the optimum, the largest scaled projected gradient,
+status and message; and the ratio of the median to the median fixed-transition cyclic
+step with as many workers (benchmarks/results/cyclic_two_workers.json or cyclic.json)
+(the issue's target: <= 10).
 """
 
 import argparse

@@ -652,7 +652,7 @@ class OptimizationResult:
                 {"name": name, "margin": float(m), "active": i in mult, "multiplier": mult.get(i)}
                 for i, (name, m) in enumerate(zip(self.point.margin_names, self.point.margins))],
             "active_margin": ACTIVE_MARGIN,
-            "iterations": max((h["iteration"] for h in self.history if h["level"] == "error_control"), default=0),
+            "iterations": _iterations(self.history, "error_control"),
             "presolve": self.presolve,
             "evaluations": self.evaluations, "phase_solves": self.phase_solves,
             "seconds": self.seconds, "history": self.history, "checks": self.checks,
@@ -862,7 +862,7 @@ def _search(problem, v0, opt, say, history: list) -> tuple:
         else:
             presolve = {"status": 3, "message": f"at the configured transition values: {first.message}"}
         presolve.update(mesh_nodes_per_piece=problem.nodes, evaluations=problem.evaluations - n0,
-                        iterations=sum(h["level"] == "fixed_mesh" for h in history) - (coarse is not None))
+                        iterations=_iterations(history, "fixed_mesh"))
     if coarse is None:
         start = problem.evaluate(v0, fail_fast=False, hessian=True)
         begin = start
@@ -872,11 +872,17 @@ def _search(problem, v0, opt, say, history: list) -> tuple:
             presolve["message"] += (f"; its optimum with the error control: {begin.message[:200]} "
                                     "(the search starts at the configured values)")
             begin = start
+    if presolve is not None:
         presolve["seconds"] = time.perf_counter() - t0
     if not start.success:
         return start, start, 3, f"at the configured transition values: {start.message}", presolve
     point, status, message = _minimize(problem, begin, opt, say, history)
     return start, point, status, message, presolve
+
+
+def _iterations(history: list, level: str) -> int:
+    """The last iteration number of the search ``level`` in ``history`` (0 if none)."""
+    return max((h["iteration"] for h in history if h["level"] == level), default=0)
 
 
 def _criterion(problem, point) -> float:

@@ -119,8 +119,9 @@ def _expected_longest_first(job) -> tuple:
 def _solve_parallel(bip, jobs, workers: int, quiet: bool, blas_threads=1, meanwhile=None):
     """Solve the jobs (cfg, spec, options) in at most ``workers`` forked processes;
     results in ``jobs`` order.  The longest solves start first (the double supports, and
-    within each kind the error-controlled ones: the workers then finish closer together).  ``meanwhile()`` is called once in this
-    process, as soon as a worker is idle with nothing left to start (or at the end).
+    within each kind the error-controlled ones: the workers then finish closer together).
+    ``meanwhile()`` is called once in this process, as soon as a worker is idle with
+    nothing left to start (or at the end).
 
     A phase that does not converge is a result like any other.  An exception in a
     worker, Ctrl-C or SIGTERM stops everything at once: the queued phases are dropped
