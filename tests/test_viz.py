@@ -227,3 +227,68 @@ def test_meshcat_page_of_a_non_converged_run_says_so(failed, html, tmp_path):
     run_id = json.loads((failed / "summary.json").read_text())["run_id"]
     assert f'<meta name="bip-opt-run-id" content="{run_id}">' in page
     assert "NOT CONVERGED" not in html.read_text()  # the converged run's page
+
+
+_SIGNAL_IN_SERVER_CALLS = textwrap.dedent("""
+    import os, signal, subprocess, sys, threading, time
+    from bip_opt.viz.meshcat_view import MeshcatAnimation, _block_until_interrupted
+
+    class SlowProc:
+        # a server process whose poll and wait take 50 ms each, and record an exception
+        # raised inside them (CPython's Popen holds its waitpid lock there)
+        returncode = None
+        def __init__(self):
+            self.inside, self.terminated = [], False
+        def _slow(self, name):
+            try:
+                time.sleep(0.05)
+            except BaseException as exc:
+                self.inside.append(f"{name}: {type(exc).__name__}")
+                raise
+        def poll(self):
+            self._slow("poll")
+            return 0 if self.terminated else None
+        def wait(self, timeout=None):
+            self._slow("wait")
+            return 0
+        def terminate(self):
+            self.terminated = True
+
+    def signal_in(seconds, signum):
+        threading.Timer(seconds, os.kill, (os.getpid(), signum)).start()
+
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    proc = SlowProc()
+    signal_in(0.3, signal.SIGTERM)
+    t0 = time.perf_counter()
+    _block_until_interrupted(proc)
+    waited = time.perf_counter() - t0
+    # a second signal while the server is stopped: raised after it, not inside its calls
+    signal_in(0.02, signal.SIGINT)
+    window = type("W", (), {"server_proc": proc})()
+    try:
+        MeshcatAnimation(type("V", (), {"window": window})(), None, 1.0, 0, 0.0, True).stop_server()
+        after = "returned"
+    except KeyboardInterrupt:
+        after = "KeyboardInterrupt"
+    left = {s: signal.getsignal(s) is h for s, h in handlers.items()}
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, [])
+    print(proc.inside, proc.terminated, after, all(left.values()), sorted(blocked), round(waited, 2))
+""")
+
+
+def test_a_stop_signal_never_lands_inside_the_server_process_calls():
+    """Regression (CI, about 1 run in 20 under load): SIGTERM raised KeyboardInterrupt inside
+    ``Popen.wait``, the Popen's waitpid lock stayed held and the cleanup's ``wait()`` hung.
+    Now the signals are only recorded while the server is waited for and stopped.  A stand-in
+    server makes both calls slow, so the old code's exception fell inside them in every run."""
+    out = subprocess.run([sys.executable, "-c", _SIGNAL_IN_SERVER_CALLS], capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    stopped, last = out.stdout.strip().splitlines()
+    assert stopped == "meshcat: stopped", out.stdout
+    inside, terminated, after, restored, blocked, waited = last.rsplit(" ", 5)
+    assert inside == "[]" and terminated == "True", out.stdout  # no exception inside poll/wait
+    assert after == "KeyboardInterrupt", out.stdout  # the second signal is not lost
+    assert restored == "True" and blocked == "[]", out.stdout  # handlers and mask as before
+    assert float(waited) < 1.0, out.stdout  # the first signal ended the wait at once

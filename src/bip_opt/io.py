@@ -291,26 +291,49 @@ def check_file_target(path, what: str) -> Path:
     return path
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
 @contextlib.contextmanager
-def signals_deferred():
+def signals_deferred(reraise: bool = True):
     """Hold SIGINT and SIGTERM back while a few renames or a clean-up run.
 
-    A signal that arrives meanwhile is raised again when the block ends, so Ctrl-C
-    still stops the program, but never between two renames of :class:`StagedDirectory`.
-    Outside the main thread (where handlers cannot be set) this does nothing.
+    Inside the block both signals are blocked in this thread and their handlers only
+    record them, so neither is ever raised as an exception in the block.  The block
+    may take one with ``signal.sigtimedwait(STOP_SIGNALS, timeout)`` and consume it.
+
+    Parameters
+    ----------
+    reraise : bool
+        Raise the first signal received again when the block ends, so Ctrl-C still stops
+        the program, but never between two renames of :class:`StagedDirectory`.
+
+    Yields
+    ------
+    list of int
+        The signal numbers received by the handlers so far.
+
+    Notes
+    -----
+    A KeyboardInterrupt raised inside ``subprocess.Popen.wait`` or ``poll`` can leave
+    the Popen's private waitpid lock held.  Every later ``wait()`` on that process then
+    blocks for ever (seen in CI as a viewer that printed "stopped" and hung).  Code that
+    waits for a child until Ctrl-C therefore waits inside this block.  Outside the main
+    thread (where handlers cannot be set and signals do not arrive) this does nothing.
     """
     if threading.current_thread() is not threading.main_thread():
-        yield
+        yield []
         return
-    received = []
-    previous = {s: signal.signal(s, lambda signum, frame: received.append(signum))
-                for s in (signal.SIGINT, signal.SIGTERM)}
+    received: list[int] = []
+    previous = {s: signal.signal(s, lambda signum, frame: received.append(signum)) for s in STOP_SIGNALS}
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
     try:
-        yield
+        yield received
     finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # one still pending lands in received
         for s, handler in previous.items():
             signal.signal(s, handler)
-        if received:
+        if reraise and received:
             signal.raise_signal(received[0])
 
 

@@ -28,7 +28,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..errors import BipOptError
-from ..io import atomic_write, check_file_target
+from ..io import STOP_SIGNALS, atomic_write, check_file_target, signals_deferred
 from ..model import BipModel
 from ._data import Results, load
 
@@ -73,15 +73,22 @@ class MeshcatAnimation:
         self.vis.set_animation(self.animation, play=True, repetitions=repetitions)
 
     def stop_server(self):
-        """Terminate the server process this module started (meshcat 0.3.2 lacks close)."""
+        """Terminate the server process this module started (meshcat 0.3.2 lacks close).
+
+        SIGINT and SIGTERM are held back while the process is stopped and waited for, and
+        raised after it (:func:`bip_opt.io.signals_deferred`).
+        """
         proc = getattr(self.vis.window, "server_proc", None) if self.started_server else None
-        if proc is not None and proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(timeout=5)
-            except Exception:  # still alive after 5 s: force it, it is ours
-                proc.kill()
-                proc.wait()
+        if proc is None:
+            return
+        with signals_deferred():
+            if proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(timeout=5)
+                except subprocess.TimeoutExpired:  # still alive after 5 s: force it, it is ours
+                    proc.kill()
+                    proc.wait()
 
 
 def _rgb_int(rgba) -> int:
@@ -276,33 +283,33 @@ def build_animation(directory, fps: float = 50, vis=None) -> MeshcatAnimation:
     return MeshcatAnimation(vis, anim, float(fps), len(frames), float(times[-1] - times[0]), started, res)
 
 
-def _block_until_interrupted(proc):
-    """Wait for Ctrl-C (or SIGTERM, turned into the same) while the server lives.
+def _block_until_interrupted(proc, poll_s: float = 0.25):
+    """Wait for Ctrl-C or SIGTERM while the server lives; print "meshcat: stopped" on one.
 
-    Without the SIGTERM handler a ``kill`` would skip the cleanup and orphan the server,
-    which runs in its own session.
+    The signals are taken with ``signal.sigtimedwait`` inside
+    :func:`bip_opt.io.signals_deferred` and never raised inside ``proc``'s methods.  So
+    ``proc`` can still be stopped after.  A kill without a handler would skip the cleanup
+    and orphan the server, which runs in its own session.
+
+    Raises
+    ------
+    BipOptError
+        The server exited by itself.
     """
     import signal
     import threading
+    import time
 
-    def on_term(signum, frame):
-        raise KeyboardInterrupt
-
-    previous = None
-    if threading.current_thread() is threading.main_thread():
-        previous = signal.signal(signal.SIGTERM, on_term)
-    try:
-        while proc.poll() is None:
-            try:
-                proc.wait(timeout=1.0)
-            except subprocess.TimeoutExpired:
-                pass
+    main = threading.current_thread() is threading.main_thread()
+    with signals_deferred(reraise=False) as received:
+        while not received and proc.poll() is None:
+            if not main:
+                time.sleep(poll_s)
+            elif (info := signal.sigtimedwait(STOP_SIGNALS, poll_s)) is not None:
+                received.append(info.si_signo)
+    if not received:
         raise BipOptError(f"the meshcat server exited unexpectedly with code {proc.returncode}")
-    except KeyboardInterrupt:
-        print("meshcat: stopped", flush=True)
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+    print("meshcat: stopped", flush=True)
 
 
 def view_results(directory, static_html=None, open_browser: bool = False, fps: float = 50):
