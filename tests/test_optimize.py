@@ -238,6 +238,48 @@ def test_the_ends_search_starts_at_the_cyclic_toe_off_within_its_own_bounds():
     assert out.toe_off == cfg.toe_off and out.start == cfg.start and out.stop == cfg.stop
 
 
+def test_spare_solves_are_taken_only_for_the_same_values_phase_and_options(bip, monkeypatch):
+    """TransitionProblem.evaluate_many with ``spare``: the spare points' phases go to
+    solve_jobs as SpareJobs with the checks' options (fail_fast, no Hessian), and a later
+    batch takes a finished one instead of solving it only when the values, the phase
+    and the options are equal; each is taken once.  solve_jobs is replaced by a
+    recorder whose "solves" are tokens."""
+    cfg = load_config()
+    params = O.free_parameters(cfg, O.CYCLIC_SECTIONS)
+    problem = O.TransitionProblem(bip, cfg, params, cyclic_step_specs, workers=2)
+    batches = []
+
+    def fake_solve_jobs(bip_, jobs, progress=None, workers=1, blas_threads=1, meanwhile=None, spare=None):
+        token = lambda job: ("solved", job[1].name, tuple(sorted(job[2].items())), len(batches) - 1)  # noqa: E731
+        batches.append({"jobs": [(j[1].name, j[2]) for j in jobs], "spare": []})
+        meanwhile()
+        if spare is not None:
+            for k, job in enumerate(spare.make()):
+                batches[-1]["spare"].append((job[1].name, job[2]))
+                spare.done(k, token(job))
+        return [token(j) for j in jobs]
+
+    monkeypatch.setattr(O, "solve_jobs", fake_solve_jobs)
+    monkeypatch.setattr(O.TransitionProblem, "_assemble", lambda self, values, cfg, specs, results, side: results)
+    v0 = O.current_values(cfg, params)
+    vp = problem.from_z(problem.to_z(v0) + 1e-3)
+    vq = problem.from_z(problem.to_z(v0) - 1e-3)
+    checks = {"fail_fast": True, "end_state_hessian": False}
+    trial = problem.evaluate(v0, hessian=True, spare=lambda: [(v0, False), (vp, True)])
+    assert [name for name, _ in batches[0]["jobs"]] == ["cyclic_dsp", "cyclic_ssp"]
+    assert batches[0]["spare"] == [(n, dict(checks, error_control=e)) for e in (False, True)
+                                   for n in ("cyclic_dsp", "cyclic_ssp")]
+    assert all(r[3] == 0 for r in trial)
+    later = problem.evaluate_many([v0, vp, vq], [False, True, True])
+    assert [name for name, _ in batches[1]["jobs"]] == ["cyclic_dsp", "cyclic_ssp"]  # vq's only
+    assert [r[3] for e in later for r in e] == [0, 0, 0, 0, 1, 1]  # v0's and vp's from batch 0's spares
+    assert problem.spare == {"offered": 4, "finished": 4, "used": 4} and problem.phase_solves == 8
+    # taken once; and other options (a Hessian) are another solve
+    again = problem.evaluate_many([v0, vp], [False, True], hessian=True)
+    assert len(batches[2]["jobs"]) == 4 and [r[3] for e in again for r in e] == [2, 2, 2, 2]
+    assert problem.spare["used"] == 4
+
+
 class _Quadratic:
     """A stand-in TransitionProblem in z itself (span 1): J = 1 + sum a_i (z_i - c_i)^2 +
     b (z_0 - c_0)^3 / 3, its exact gradient and Hessian, and trial points beyond
@@ -255,6 +297,8 @@ class _Quadratic:
         self.params = tuple(O.FreeParameter("t", f"v{i}", 0.0, 1.0) for i in range(len(a)))
         self.span = np.ones(len(a))
         self.evaluations = 0
+        #: spare points offered (values bytes, error control), and those a later call took
+        self.offered, self.spare = set(), {"offered": 0, "finished": 0, "used": 0}
 
     def to_z(self, v):
         return np.asarray(v, float)
@@ -265,7 +309,9 @@ class _Quadratic:
         return {"t.disc": R ** 2 - float((np.asarray(v) - o) @ (np.asarray(v) - o))}
 
     def margin_jacobian(self, v):
-        """(names, margins, d margins / dz) of the disc: exact."""
+        """(names, margins, d margins / dz) of the disc: exact; none without it."""
+        if self.disc is None:
+            return (), np.zeros(0), None
         o = np.asarray(self.disc[0], float)
         return ("t.disc",), np.array(list(self.margins(v).values())), -2.0 * (np.asarray(v) - o)[None, :]
 
@@ -277,11 +323,22 @@ class _Quadratic:
 
     nodes = 0  # the fixed meshes of the checks: the stand-in has none
 
-    def evaluate_many(self, points, error_control=True, fail_fast=True, hessian=False):
+    def evaluate_many(self, points, error_control=True, fail_fast=True, hessian=False, spare=None):
         ec = [error_control] * len(points) if isinstance(error_control, bool) else error_control
-        return [self.evaluate(v, e, fail_fast, hessian) for v, e in zip(points, ec)]
+        keys = [(np.asarray(v, float).tobytes(), bool(e)) for v, e in zip(points, ec)]
+        if fail_fast and not hessian:  # the options of the spare points
+            self.spare["used"] += sum(k in self.offered for k in keys)
+        out = [self._evaluate(v, e, hessian) for v, e in zip(points, ec)]
+        if spare is not None:
+            more = {(np.asarray(v, float).tobytes(), bool(e)) for v, e in spare()}
+            self.spare["offered"] += len(more)
+            self.offered |= more
+        return out
 
-    def evaluate(self, v, error_control=True, fail_fast=True, hessian=False):
+    def evaluate(self, v, error_control=True, fail_fast=True, hessian=False, spare=None):
+        return self.evaluate_many([v], error_control, fail_fast, hessian, spare)[0]
+
+    def _evaluate(self, v, error_control, hessian):
         self.evaluations += 1
         self.levels.append(error_control)
         if v[1] > self.wall or (error_control and self.fine_gap[0] < v[0] < self.fine_gap[1]):
@@ -400,6 +457,26 @@ def test_a_posture_condition_is_followed_to_a_kkt_point():
         _e(v, **kw), margin_names=(), margins=np.zeros(0), margin_jac=None)
     _, status_blind, _ = O._minimize(blind, blind_start, _options(max_iterations=100), lambda m: None, [])
     assert status_blind != 0
+
+
+def test_the_checks_take_the_spare_points_of_the_optimum_s_own_evaluation():
+    """The error-controlled evaluations offer the checks' points as spare work for idle
+    workers (optimize._check_spares).  A later batch takes a spare solve only for equal
+    values, so those points must be the checks' own, bit for bit, but for the central
+    differences' (picked by the gradient, not known yet).  At an optimum on a curved
+    posture condition (perturbations moved back onto it) the checks take exactly the base
+    point and every perturbation from the offered ones."""
+    o, R = np.array([0.2, 0.2]), 0.25
+    prob = _Quadratic([1.0, 30.0], (0.9, 0.8), disc=(o, R))
+    opt = _options(max_iterations=100, central_differences=2, perturbations=3)
+    _, point, status, message, _ = O._search(prob, np.array([0.2, 0.1]), opt, lambda m: None, [])
+    assert status == 0 and "posture condition" in message, message
+    out = O.optimality_checks(prob, point, opt, lambda m: None)
+    assert len(out["central_difference"]) == 2 and len(out["perturbations"]) == 3
+    assert any(np.abs(r["dz"]).max() < 0.01 for r in out["perturbations"])  # some moved onto the disc
+    assert out["phase_solves_done_earlier"] == 1 + 3
+    # the stand-in counts points; the offered ones of the rejected trials were never taken
+    assert prob.spare["used"] == 4 and prob.spare["offered"] > 4
 
 
 def test_stationarity_is_the_projection_on_the_feasible_cone():

@@ -315,3 +315,51 @@ def test_solve_jobs_starts_the_longest_first_and_runs_meanwhile_once(monkeypatch
     calls.clear()
     out = sequence.solve_jobs(None, jobs[:2], workers=1, meanwhile=lambda: calls.append(time.time()))
     assert len(calls) == 1 and calls[0] < min(e["started"] for e, _ in out)
+
+
+def test_spare_jobs_fill_idle_workers_and_stop_with_the_batch(monkeypatch, tmp_path):
+    """sequence.solve_jobs(spare=SpareJobs(make, done)) on two workers, the solves replaced
+    by sleeps: ``make`` is called once, after ``meanwhile``, once a worker is idle; the
+    spare jobs run shortest first on that worker, those finished before the batch's own
+    jobs reach ``done`` (an error in one is dropped), the one still running is stopped
+    with the batch: the batch does not wait for it and leaves no process behind."""
+    import types
+
+    from bip_opt.gait import sequence
+
+    naps = {"main_dsp": 1.5, "main_ssp": 0.2, "spare_ssp_fixed": 0.3, "spare_error": 0.1, "spare_dsp": 30.0}
+
+    def fake_solve(bip, cfg, spec, say, blas_threads, options):
+        started = time.time()
+        (tmp_path / spec.name).write_text(str(os.getpid()))
+        time.sleep(naps[spec.name])
+        if spec.name == "spare_error":
+            raise RuntimeError("a spare job's error")
+        return {"name": spec.name, "started": started, "finished": time.time()}, {}
+
+    monkeypatch.setattr(sequence, "_solve_one", fake_solve)
+    spec = lambda kind, name: types.SimpleNamespace(kind=kind, name=name)  # noqa: E731
+    jobs = [(None, spec("ssp", "main_ssp"), None), (None, spec("dsp", "main_dsp"), None)]
+    spares = [(None, spec("dsp", "spare_dsp"), None),
+              (None, spec("ssp", "spare_ssp_fixed"), {"error_control": False}),
+              (None, spec("ssp", "spare_error"), {"error_control": False})]
+    calls, done = [], {}
+
+    def make():
+        calls.append(("make", time.time()))
+        return spares
+
+    t0 = time.time()
+    out = sequence.solve_jobs(None, jobs, workers=2, meanwhile=lambda: calls.append(("meanwhile", time.time())),
+                              spare=sequence.SpareJobs(make, lambda k, r: done.update({k: r})))
+    elapsed = time.time() - t0
+    assert [e["name"] for e, _ in out] == ["main_ssp", "main_dsp"]
+    assert [c[0] for c in calls] == ["meanwhile", "make"]
+    main_ssp, main_dsp = (e for e, _ in out)
+    assert main_ssp["finished"] <= calls[1][1] < main_dsp["finished"]  # once a worker was idle
+    assert list(done) == [1]  # the short one; the error dropped; the long one stopped
+    assert done[1][0]["started"] >= main_ssp["finished"] and done[1][0]["finished"] <= main_dsp["finished"]
+    assert elapsed < 5.0, elapsed  # not the 30 s of the spare still running
+    from helpers import start_time
+
+    assert start_time(int((tmp_path / "spare_dsp").read_text())) is None  # stopped and reaped

@@ -196,6 +196,10 @@ class TransitionProblem:
         self._dyn = {kind: _dynamics(bip, kind) for kind in ("ssp", "dsp")}
         self.evaluations = 0
         self.phase_solves = 0
+        #: phase solves of spare jobs (:class:`bip_opt.gait.sequence.SpareJobs`):
+        #: ``offered``, ``finished`` before their batch ended, ``used`` by a later batch
+        self.spare = {"offered": 0, "finished": 0, "used": 0}
+        self._spare_results = {}  # job key (values, phase, options) -> solved phase
 
     # -- end states ------------------------------------------------------------------
     def end_states(self, specs) -> list:
@@ -284,47 +288,88 @@ class TransitionProblem:
 
     # -- J* and its gradient ---------------------------------------------------------
     def evaluate(self, values, error_control: bool = True, fail_fast: bool = True,
-                 hessian: bool = False) -> Evaluation:
+                 hessian: bool = False, spare=None) -> Evaluation:
         """Solve every phase at ``values`` (:func:`bip_opt.gait.sequence.solve_jobs`, from
         the direct stage, ``self.workers`` processes), then J* and its gradient from the
         costates.  Infeasible transition values, a phase that does not converge, or a
         double support whose closure treatment differs from the starting point's (the
         exact closure's fallback to the penalty is another problem) fail the evaluation.
         ``error_control`` False: the discrete problem on the fixed meshes of
-        ``solver.nodes`` per piece (the presolve and the central differences)."""
-        return self.evaluate_many([values], error_control, fail_fast, hessian)[0]
+        ``solver.nodes`` per piece (the presolve and the central differences).
+        ``spare``: as in :meth:`evaluate_many`."""
+        return self.evaluate_many([values], error_control, fail_fast, hessian, spare)[0]
 
     def evaluate_many(self, points, error_control=True, fail_fast: bool = True,
-                      hessian: bool = False) -> list:
+                      hessian: bool = False, spare=None) -> list:
         """:meth:`evaluate` at each of ``points`` (a sequence of value arrays), all their
         phases solved in one batch of ``self.workers`` processes (independent problems:
         the same results as one at a time).  ``error_control``: one bool, or one per
-        point."""
+        point.
+
+        ``spare``: a callable giving points ``(values, error_control)`` that a later call
+        may ask for with ``fail_fast`` True and ``hessian`` False.  Their phases are solved
+        by the workers this batch leaves idle (:class:`bip_opt.gait.sequence.SpareJobs`).
+        A later call takes a phase solved that way instead of solving it again, if the
+        values, the phase and the options are the same.  A solve is a function of those
+        alone, so the results are the same as without ``spare``, to the bit.
+        """
+        from .sequence import SpareJobs
+
         points = [np.asarray(v, dtype=float) for v in points]
         ec = [error_control] * len(points) if isinstance(error_control, bool) else list(error_control)
-        out, prepared, jobs = [None] * len(points), [], []
+        out, prepared, keyed = [None] * len(points), [], []
         for k, (values, ec_k) in enumerate(zip(points, ec)):
             self.evaluations += 1
+            options = {"error_control": ec_k, "fail_fast": fail_fast, "end_state_hessian": hessian}
             try:
-                cfg = with_values(self.cfg, self.params, values)
-                specs = self.build_specs(self.bip, cfg)
+                cfg, specs, jobs = self._jobs(values, options)
             except ConfigError as exc:
                 out[k] = Evaluation(values, False, f"infeasible transition: {exc}")
                 continue
-            solve_cfg = cfg if ec_k else replace(cfg, solver=replace(cfg.solver, nodes=self.nodes))
-            options = {"error_control": ec_k, "fail_fast": fail_fast, "end_state_hessian": hessian}
-            prepared.append((k, cfg, specs, len(jobs)))
-            jobs.extend((solve_cfg, spec, options) for spec in specs)
-        self.phase_solves += len(jobs)
-        sides = {}
+            prepared.append((k, cfg, specs, len(keyed)))
+            keyed.extend(jobs)
+        self.phase_solves += len(keyed)
+        hits = {i: self._spare_results.pop(key) for i, (key, _) in enumerate(keyed) if key in self._spare_results}
+        self.spare["used"] += len(hits)
+        todo = [i for i in range(len(keyed)) if i not in hits]
+        sides, offered = {}, []
 
         def meanwhile():  # the posture side, on a core the solves leave idle
             sides.update({k: self.posture_derivatives(points[k], hessian) for k, *_ in prepared})
 
-        solved = solve_jobs(self.bip, jobs, None, self.workers, meanwhile=meanwhile)
+        def make():
+            options = {"error_control": None, "fail_fast": True, "end_state_hessian": False}
+            for values, ec_k in spare():
+                try:
+                    offered.extend(job for job in self._jobs(values, dict(options, error_control=ec_k))[2]
+                                   if job[0] not in self._spare_results)
+                except ConfigError:
+                    continue
+            self.spare["offered"] += len(offered)
+            return [job for _, job in offered]
+
+        def done(i, result):
+            self.spare["finished"] += 1
+            self._spare_results[offered[i][0]] = result
+
+        solved = solve_jobs(self.bip, [keyed[i][1] for i in todo], None, self.workers, meanwhile=meanwhile,
+                            spare=SpareJobs(make, done) if spare is not None else None)
+        results = [hits.get(i) for i in range(len(keyed))]
+        for i, r in zip(todo, solved):
+            results[i] = r
         for k, cfg, specs, first in prepared:
-            out[k] = self._assemble(points[k], cfg, specs, solved[first:first + len(specs)], sides[k])
+            out[k] = self._assemble(points[k], cfg, specs, results[first:first + len(specs)], sides[k])
         return out
+
+    def _jobs(self, values, options: dict) -> tuple:
+        """(cfg, specs, [(key, (solve_cfg, spec, options)) per phase]) at ``values``; the
+        key, (values, phase, options), names the solve.  Raises ConfigError where the
+        values give no feasible posture."""
+        cfg = with_values(self.cfg, self.params, values)
+        specs = self.build_specs(self.bip, cfg)
+        solve_cfg = cfg if options["error_control"] else replace(cfg, solver=replace(cfg.solver, nodes=self.nodes))
+        tag = (np.asarray(values, dtype=float).tobytes(), tuple(sorted(options.items())))
+        return cfg, specs, [((tag, spec.name), (solve_cfg, spec, options)) for spec in specs]
 
     def posture_derivatives(self, values, hessian: bool) -> dict:
         """The part of an evaluation at ``values`` that needs no phase solved (algebraic
@@ -594,6 +639,8 @@ class OptimizationResult:
     #: the presolve on the fixed meshes (:func:`_search`), None when off
     presolve: dict | None = None
     label: str = ""
+    #: phase solves of the idle workers (:attr:`TransitionProblem.spare`)
+    spare_solves: dict = field(default_factory=dict)
 
     cfg = property(lambda self: self.point.cfg, doc="The configuration with the optimized values.")
     values = property(lambda self: self.point.values)
@@ -655,6 +702,7 @@ class OptimizationResult:
             "iterations": _iterations(self.history, "error_control"),
             "presolve": self.presolve,
             "evaluations": self.evaluations, "phase_solves": self.phase_solves,
+            "spare_phase_solves": self.spare_solves,
             "seconds": self.seconds, "history": self.history, "checks": self.checks,
         }
 
@@ -724,7 +772,10 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
             z_new = on_bounds(np.clip(z + step, 0.0, 1.0))
             if len(cur.margins):
                 z_new = onto_conditions(problem, z_new)
-            trial = problem.evaluate(problem.from_z(z_new), error_control=error_control, hessian=True)
+            v_new = problem.from_z(z_new)
+            # at the error-controlled level, the idle workers start the checks of v_new
+            trial = problem.evaluate(v_new, error_control=error_control, hessian=True,
+                                     spare=_check_spares(problem, opt, v_new) if error_control else None)
             if trial.success and cur.cost - trial.cost >= ARMIJO * predicted - noise:
                 break
             why = trial.message if not trial.success else f"J* = {trial.cost:.3f}, not lower enough"
@@ -826,11 +877,12 @@ def optimize_transitions(bip, cfg, sections, build_specs, progress=None, workers
     start, point, status, message, presolve = _search(problem, v0, opt, say, history)
     if status == 3:
         return OptimizationResult(False, 3, message, params, start, start, history, problem.evaluations,
-                                  problem.phase_solves, time.perf_counter() - t_start, opt.gtol, presolve=presolve)
+                                  problem.phase_solves, time.perf_counter() - t_start, opt.gtol, presolve=presolve,
+                                  spare_solves=dict(problem.spare))
     checks = optimality_checks(problem, point, opt, say)
     return OptimizationResult(status == 0, status, message, params, point, start, history, problem.evaluations,
                               problem.phase_solves, time.perf_counter() - t_start, opt.gtol, checks,
-                              presolve=presolve)
+                              presolve=presolve, spare_solves=dict(problem.spare))
 
 
 def _search(problem, v0, opt, say, history: list) -> tuple:
@@ -864,10 +916,11 @@ def _search(problem, v0, opt, say, history: list) -> tuple:
         presolve.update(mesh_nodes_per_piece=problem.nodes, evaluations=problem.evaluations - n0,
                         iterations=_iterations(history, "fixed_mesh"))
     if coarse is None:
-        start = problem.evaluate(v0, fail_fast=False, hessian=True)
+        start = problem.evaluate(v0, fail_fast=False, hessian=True, spare=_check_spares(problem, opt, v0))
         begin = start
     else:
-        begin, start = problem.evaluate_many([coarse.values, v0], fail_fast=False, hessian=True)
+        begin, start = problem.evaluate_many([coarse.values, v0], fail_fast=False, hessian=True,
+                                             spare=_check_spares(problem, opt, coarse.values))
         if not begin.success:
             presolve["message"] += (f"; its optimum with the error control: {begin.message[:200]} "
                                     "(the search starts at the configured values)")
@@ -891,6 +944,54 @@ def _criterion(problem, point) -> float:
     return float(np.abs(s).max() / abs(point.cost))
 
 
+def _check_points(problem, opt, values, grad, margins, margin_jac) -> tuple:
+    """(points, error control per point, roles) of :func:`optimality_checks` at
+    ``values``.  ``grad`` None: without the central differences' points (they are picked
+    by the gradient), the others as they will be (:func:`_check_spares`)."""
+    z = problem.to_z(values)
+    points, fine, roles = [], [], []
+    if opt.central_differences:
+        points.append(np.asarray(values, dtype=float))
+        fine.append(False)
+        roles.append(("base", None))
+        h = 1e-3
+        for i in (np.argsort(-np.abs(grad * problem.span))[:opt.central_differences] if grad is not None else ()):
+            zp, zm = z.copy(), z.copy()
+            zp[i] = min(z[i] + h, 1.0)
+            zm[i] = max(z[i] - h, 0.0)
+            points += [problem.from_z(zp), problem.from_z(zm)]
+            fine += [False, False]
+            roles += [("plus", (i, zp[i] - zm[i])), ("minus", None)]
+    rng = np.random.default_rng(opt.seed)
+    s = opt.perturbation_size
+    for _ in range(opt.perturbations):
+        dz = s * rng.choice([-1.0, 1.0], size=z.size)
+        dz = np.where(z + dz > 1.0, -np.abs(dz), np.where(z + dz < 0.0, np.abs(dz), dz))  # stay feasible
+        projected = False
+        C, d = linearized_rows(margins, margin_jac, restore=False)
+        if C is not None:  # the nearest that keeps the linearized posture conditions met
+            if not np.all(C @ dz >= d):
+                dz, projected = _qp(np.eye(z.size), -dz, -z, 1.0 - z, C, d)[0], True
+            dz = onto_conditions(problem, z + dz) - z  # on a curved condition, back onto it
+        points.append(problem.from_z(z + dz))
+        fine.append(True)
+        roles.append(("perturbation", (dz, projected)))
+    return points, fine, roles
+
+
+def _check_spares(problem, opt, values):
+    """The points :func:`optimality_checks` would solve if ``values`` were the optimum, but
+    those of the central differences: a ``spare`` of :meth:`TransitionProblem.evaluate`
+    (their phases solved by the idle workers of the batch that evaluates ``values``)."""
+    def points():
+        try:
+            _, margins, margin_jac = problem.margin_jacobian(values)
+        except BipOptError:  # no posture there: that evaluation fails, no checks follow
+            return []
+        return list(zip(*_check_points(problem, opt, values, None, margins, margin_jac)[:2]))
+    return points
+
+
 def optimality_checks(problem: TransitionProblem, point: Evaluation, opt, say) -> dict:
     """Checks at the optimum ``point`` (error-controlled), all their evaluations solved in
     one batch (:meth:`TransitionProblem.evaluate_many`).
@@ -906,39 +1007,15 @@ def optimality_checks(problem: TransitionProblem, point: Evaluation, opt, say) -
       error-controlled: none should lower J*.
     """
     t_start = time.perf_counter()
-    z = problem.to_z(point.values)
     out = {"mesh_nodes_per_piece": problem.nodes, "central_difference": [], "perturbations": []}
-    points, fine, roles = [], [], []
-    if opt.central_differences:
-        points.append(point.values)
-        fine.append(False)
-        roles.append(("base", None))
-        h = 1e-3
-        for i in np.argsort(-np.abs(point.grad * problem.span))[:opt.central_differences]:
-            zp, zm = z.copy(), z.copy()
-            zp[i] = min(z[i] + h, 1.0)
-            zm[i] = max(z[i] - h, 0.0)
-            points += [problem.from_z(zp), problem.from_z(zm)]
-            fine += [False, False]
-            roles += [("plus", (i, zp[i] - zm[i])), ("minus", None)]
-    rng = np.random.default_rng(opt.seed)
+    points, fine, roles = _check_points(problem, opt, point.values, point.grad, point.margins, point.margin_jac)
     s = opt.perturbation_size
-    for _ in range(opt.perturbations):
-        dz = s * rng.choice([-1.0, 1.0], size=z.size)
-        dz = np.where(z + dz > 1.0, -np.abs(dz), np.where(z + dz < 0.0, np.abs(dz), dz))  # stay feasible
-        projected = False
-        C, d = linearized_rows(point.margins, point.margin_jac, restore=False)
-        if C is not None:  # the nearest that keeps the linearized posture conditions met
-            if not np.all(C @ dz >= d):
-                dz, projected = _qp(np.eye(z.size), -dz, -z, 1.0 - z, C, d)[0], True
-            dz = onto_conditions(problem, z + dz) - z  # on a curved condition, back onto it
-        points.append(problem.from_z(z + dz))
-        fine.append(True)
-        roles.append(("perturbation", (dz, projected)))
     if not points:
         return dict(out, min_delta_cost=None, lowered=0, seconds=0.0)
     say(f"optimize: checks at the optimum, {len(points)} evaluations in one batch")
+    used = problem.spare["used"]
     evals = problem.evaluate_many(points, fine)
+    out["phase_solves_done_earlier"] = problem.spare["used"] - used  # by idle workers (_check_spares)
     base = None
     for k, ((role, data), e) in enumerate(zip(roles, evals)):
         if role == "base":

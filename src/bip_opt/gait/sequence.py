@@ -4,6 +4,8 @@ write ``DIR/<phase>.npz`` and ``DIR/summary.json``."""
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 
 from ..errors import BipOptError
 from ..io import StagedDirectory, write_summary
@@ -116,12 +118,32 @@ def _expected_longest_first(job) -> tuple:
     return spec.kind != "dsp", not (options or {}).get("error_control", True)
 
 
-def _solve_parallel(bip, jobs, workers: int, quiet: bool, blas_threads=1, meanwhile=None):
+@dataclass(frozen=True)
+class SpareJobs:
+    """Jobs for workers that a batch would leave idle (:func:`solve_jobs`).
+
+    ``make()`` gives the jobs ``(cfg, spec, options)``.  It is called once, in this
+    process, when a worker is first idle with the batch's own queue empty (after
+    ``meanwhile``).  The spare jobs then start, shortest first, whenever a worker is idle
+    and none of the batch's own jobs is waiting.  Each one that finishes before the
+    batch's own jobs is passed to ``done(k, result)``, ``k`` its index in ``make()``'s
+    list.  An error in a spare job is dropped: whoever needs that solve later meets it
+    in its own batch.  The spare jobs still running when the batch's own jobs are done
+    are stopped.  So they never delay the batch by more than the time a worker takes to
+    be stopped.
+    """
+
+    make: Callable[[], list]
+    done: Callable[[int, object], None]
+
+
+def _solve_parallel(bip, jobs, workers: int, quiet: bool, blas_threads=1, meanwhile=None, spare=None):
     """Solve the jobs (cfg, spec, options) in at most ``workers`` forked processes;
     results in ``jobs`` order.  The longest solves start first (the double supports, and
     within each kind the error-controlled ones: the workers then finish closer together).
     ``meanwhile()`` is called once in this process, as soon as a worker is idle with
-    nothing left to start (or at the end).
+    nothing left to start (or at the end).  ``spare``: :class:`SpareJobs` for the idle
+    workers after that.
 
     A phase that does not converge is a result like any other.  An exception in a
     worker, Ctrl-C or SIGTERM stops everything at once: the queued phases are dropped
@@ -135,24 +157,33 @@ def _solve_parallel(bip, jobs, workers: int, quiet: bool, blas_threads=1, meanwh
 
     ctx = mp.get_context("fork")
     queue = sorted(enumerate(jobs), key=_expected_longest_first)
-    running = {}  # connection -> (process, index)
+    spare_queue = None if spare is not None else []
+    running = {}  # connection -> (process, index, spare)
     results = [None] * len(jobs)
+
+    def start(i, job, is_spare):
+        cfg, spec, options = job
+        recv, send = ctx.Pipe(duplex=False)
+        proc = ctx.Process(target=_worker, args=(send, os.getpid(), bip, cfg, spec, quiet, blas_threads, options),
+                           daemon=True, name=f"bip-opt {spec.name}")
+        proc.start()
+        send.close()
+        running[recv] = (proc, i, is_spare)
+
     try:
-        while queue or running:
-            if meanwhile is not None and not queue and len(running) < workers:
-                meanwhile()
-                meanwhile = None
+        while queue or any(not is_spare for *_, is_spare in running.values()):
+            if not queue and len(running) < workers:
+                if meanwhile is not None:
+                    meanwhile()
+                    meanwhile = None
+                if spare_queue is None:  # shortest first: the most of them done in an unknown time
+                    spare_queue = sorted(enumerate(spare.make()), key=_expected_longest_first, reverse=True)
             while queue and len(running) < workers:
-                i, (cfg, spec, options) = queue.pop(0)
-                recv, send = ctx.Pipe(duplex=False)
-                proc = ctx.Process(target=_worker, args=(send, os.getpid(), bip, cfg, spec, quiet, blas_threads,
-                                                         options), daemon=True,
-                                   name=f"bip-opt {spec.name}")
-                proc.start()
-                send.close()
-                running[recv] = (proc, i)
+                start(*queue.pop(0), False)
+            while not queue and spare_queue and len(running) < workers:
+                start(*spare_queue.pop(0), True)
             for conn in wait(list(running)):
-                proc, i = running.pop(conn)
+                proc, i, is_spare = running.pop(conn)
                 try:
                     msg = conn.recv()
                 except EOFError:
@@ -160,6 +191,10 @@ def _solve_parallel(bip, jobs, workers: int, quiet: bool, blas_threads=1, meanwh
                     msg = ("error", False, "died", f"exit code {proc.exitcode}", "")
                 conn.close()
                 proc.join()
+                if is_spare:
+                    if msg[0] == "ok":
+                        spare.done(i, msg[1])
+                    continue
                 if msg[0] == "error":
                     _, user_error, kind, text, tb = msg
                     name = jobs[i][1].name
@@ -171,9 +206,9 @@ def _solve_parallel(bip, jobs, workers: int, quiet: bool, blas_threads=1, meanwh
             meanwhile()
     finally:
         with signals_deferred():
-            for proc, _ in running.values():
+            for proc, *_ in running.values():
                 proc.terminate()
-            for conn, (proc, _) in running.items():
+            for conn, (proc, *_) in running.items():
                 proc.join()
                 conn.close()
     return results
@@ -189,7 +224,7 @@ def solve_phases(bip: BipModel, cfg, specs, progress=None, workers: int = 1, bla
 
 
 def solve_jobs(bip: BipModel, jobs, progress=None, workers: int = 1, blas_threads: int | None = 1,
-               meanwhile=None) -> list:
+               meanwhile=None, spare: SpareJobs | None = None) -> list:
     """(summary entry, phase arrays) of each job ``(cfg, spec, options)``: phases of
     possibly different configurations (several transition points at once,
     :meth:`bip_opt.gait.optimize.TransitionProblem.evaluate_many`), in ``workers``
@@ -197,12 +232,15 @@ def solve_jobs(bip: BipModel, jobs, progress=None, workers: int = 1, blas_thread
 
     ``meanwhile``: a callable run once in this process, with the workers, when one of
     them is idle (the caller's own work that does not need the results: it then uses
-    a core the last solves leave free); before the solves in one process."""
+    a core the last solves leave free); before the solves in one process.
+
+    ``spare``: :class:`SpareJobs` solved by the workers the batch leaves idle (none in
+    one process: no worker is idle there)."""
     say = progress or (lambda m: None)
     jobs = list(jobs)
-    if workers > 1 and len(jobs) > 1:
+    if workers > 1 and (len(jobs) > 1 or spare is not None):
         return _solve_parallel(bip, jobs, workers, quiet=progress is None, blas_threads=blas_threads,
-                               meanwhile=meanwhile)
+                               meanwhile=meanwhile, spare=spare)
     if meanwhile is not None:
         meanwhile()
     return [_solve_one(bip, cfg, spec, say, blas_threads, options) for cfg, spec, options in jobs]
