@@ -311,7 +311,7 @@ class TransitionProblem:
         by the workers this batch leaves idle (:class:`bip_opt.gait.sequence.SpareJobs`).
         A later call takes a phase solved that way instead of solving it again, if the
         values, the phase and the options are the same.  A solve is a function of those
-        alone, so the results are the same as without ``spare``, to the bit.
+        alone, so it is the solve the later call would make (docs/ocp.md, "Spare work").
         """
         from .sequence import SpareJobs
 
