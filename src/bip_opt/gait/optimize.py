@@ -170,6 +170,13 @@ class Evaluation:
                 if any(st["label"] == "arclength" for st in e["stages"])]
 
 
+def _solve_options(error_control: bool, fail_fast: bool, hessian: bool) -> dict:
+    """The keywords of :func:`bip_opt.gait.phase.solve_phase` of an evaluation's phase
+    solves; part of the key under which :meth:`TransitionProblem.evaluate_many` keeps a
+    spare solve, so built here only."""
+    return {"error_control": bool(error_control), "fail_fast": bool(fail_fast), "end_state_hessian": bool(hessian)}
+
+
 class TransitionProblem:
     """J*(pi), the sum of the optimal criteria of the phases ``build_specs(cfg(pi))``.
 
@@ -320,9 +327,8 @@ class TransitionProblem:
         out, prepared, keyed = [None] * len(points), [], []
         for k, (values, ec_k) in enumerate(zip(points, ec)):
             self.evaluations += 1
-            options = {"error_control": ec_k, "fail_fast": fail_fast, "end_state_hessian": hessian}
             try:
-                cfg, specs, jobs = self._jobs(values, options)
+                cfg, specs, jobs = self._jobs(values, _solve_options(ec_k, fail_fast, hessian))
             except ConfigError as exc:
                 out[k] = Evaluation(values, False, f"infeasible transition: {exc}")
                 continue
@@ -337,11 +343,10 @@ class TransitionProblem:
         def meanwhile():  # the posture side, on a core the solves leave idle
             sides.update({k: self.posture_derivatives(points[k], hessian) for k, *_ in prepared})
 
-        def make():
-            options = {"error_control": None, "fail_fast": True, "end_state_hessian": False}
+        def make():  # with the options of a later call's defaults (fail_fast, no Hessian)
             for values, ec_k in spare():
                 try:
-                    offered.extend(job for job in self._jobs(values, dict(options, error_control=ec_k))[2]
+                    offered.extend(job for job in self._jobs(values, _solve_options(ec_k, True, False))[2]
                                    if job[0] not in self._spare_results)
                 except ConfigError:
                     continue
