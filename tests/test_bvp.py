@@ -560,16 +560,20 @@ def _bratu_with_round_off(amp):
 def test_round_off_floor_converges_only_within_ten_tolerances():
     """A residual stuck at its evaluation's round-off: without ``xtol`` the line search
     fails; with it the pass converges when the floor is within ROUND_OFF_TOL_FACTOR of
-    tol (the solution as accurate as without the error), and still fails when the floor
-    is a thousand tolerances up."""
+    tol (the solution as accurate as without the error), at the first iterate whose whole
+    correction is below xtol (no steps that only shuffle the round-off: 3 Newton steps,
+    as without the error, where the test after a failed line search took 7 and 9), and
+    still fails when the floor is a thousand tolerances up."""
     t = np.linspace(0.0, 1.0, 41)
     clean = solve_bvp_newton(*bratu(1.0), t, np.zeros((2, 41)), tol=1e-12)
     assert clean.success
     off = solve_bvp_newton(*_bratu_with_round_off(1e-9), t, np.zeros((2, 41)), tol=3e-10)
     assert off.status == 4 and off.round_off_passes == 0
-    on = solve_bvp_newton(*_bratu_with_round_off(1e-9), t, np.zeros((2, 41)), tol=3e-10, xtol=1e-9)
-    assert on.success and on.round_off_passes == 1 and "round-off floor" in on.message
-    assert np.abs(on.y - clean.y).max() < 1e-8
+    for amp, tol in ((1e-9, 3e-10), (3e-10, 1e-10)):
+        on = solve_bvp_newton(*_bratu_with_round_off(amp), t, np.zeros((2, 41)), tol=tol, xtol=1e-9)
+        assert on.success and on.round_off_passes == 1 and "round-off floor" in on.message
+        assert on.niter == clean.niter
+        assert np.abs(on.y - clean.y).max() < 1e-8
     far = solve_bvp_newton(*_bratu_with_round_off(1e-9), t, np.zeros((2, 41)), tol=1e-12, xtol=1e-9)
     assert not far.success and far.status == 4
 

@@ -101,6 +101,45 @@ def test_continuation_from_a_neighbouring_gait(solved, bip):
     assert a["energy_J"] == pytest.approx(b["energy_J"], rel=1e-3)
 
 
+def test_a_kept_plan_goes_on_as_the_solve_from_scratch(solved, bip):
+    """``keep_plan`` keeps the converged plan (direct stage and homotopy) before the error
+    control; ``resume`` goes on from it.  The error control from a fixed-mesh solve's plan
+    gives the error-controlled solve from scratch to the bit, and a fixed-mesh solve from
+    an error-controlled solve's plan the fixed-mesh solve (no stage solved again).  A plan
+    serves only the same spec and configuration, and a continuation that reached another
+    cap of smaller steps; one that does not serve is ignored."""
+    from dataclasses import replace
+
+    from bip_opt.gait import phase
+
+    cfg, spec, scratch = solved
+    fixed = solve_phase(bip, cfg, spec, error_control=False, end_state_hessian=True, keep_plan=True)
+    assert fixed.success and fixed.plan is not None and not fixed.resumed
+    assert solve_phase(bip, cfg, spec, error_control=False).plan is None  # kept only when asked
+    fine = solve_phase(bip, cfg, spec, resume=fixed.plan)
+    assert fine.resumed and fine.success and fine.message == scratch.message
+    assert np.array_equal(fine.t, scratch.t) and np.array_equal(fine.y, scratch.y)
+    assert [s.label for s in fine.stages] == [s.label for s in scratch.stages]
+    assert fine.accuracy["nodes_per_piece"] == scratch.accuracy["nodes_per_piece"]
+
+    kept = solve_phase(bip, cfg, spec, keep_plan=True, end_state_hessian=True)
+    back = solve_phase(bip, cfg, spec, error_control=False, end_state_hessian=True, resume=kept.plan)
+    assert back.resumed and back.message == fixed.message
+    assert np.array_equal(back.y, fixed.y) and np.array_equal(back.end_state_hessian, fixed.end_state_hessian)
+    assert len(back.stages) == len(fixed.stages)  # the plan's own, none solved again
+
+    plan = fixed.plan
+    assert plan.serves(spec, cfg, phase.MAX_INSERTED_STAGES) and plan.inserted == 0 and not plan.limited
+    assert plan.serves(spec, cfg, phase.FAIL_FAST_INSERTED_STAGES)  # a cap it did not reach
+    capped = replace(plan, limited=True)
+    assert capped.serves(spec, cfg, plan.adapt) and not capped.serves(spec, cfg, plan.adapt + 1)
+    other = load_config(overrides={"weights": {"joint_unit_deg": cfg.weights.joint_unit_deg * 1.001}})
+    assert not plan.serves(spec, other, plan.adapt)
+    assert not plan.serves(replace(spec, duration=spec.duration * 1.001), cfg, plan.adapt)
+    ignored = solve_phase(bip, cfg, spec, error_control=False, resume=replace(plan, fingerprint="another"))
+    assert not ignored.resumed and np.array_equal(ignored.y, fixed.y)
+
+
 def test_exact_closure_failure_falls_back_to_the_penalty(bip, monkeypatch):
     """A double support whose exact-closure plan fails is solved again with the paper's
     penalty, and the result says so; a single support is never re-solved."""
@@ -112,7 +151,7 @@ def test_exact_closure_failure_falls_back_to_the_penalty(bip, monkeypatch):
     calls, adapts = [], []
 
     def fake(bip_, cfg_, spec, progress, chain, initial=None, error_control=True, adapt=phase.MAX_INSERTED_STAGES,
-             hessian=False):
+             hessian=False, keep_plan=False, resume=None):
         calls.append(cfg_.solver.closure)
         adapts.append(adapt)
         ok = cfg_.solver.closure == "penalty" or spec.kind == "ssp"

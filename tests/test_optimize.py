@@ -250,7 +250,8 @@ def test_spare_solves_are_taken_only_for_the_same_values_phase_and_options(bip, 
     batches = []
 
     def fake_solve_jobs(bip_, jobs, progress=None, workers=1, blas_threads=1, meanwhile=None, spare=None):
-        token = lambda job: ("solved", job[1].name, tuple(sorted(job[2].items())), len(batches) - 1)  # noqa: E731
+        # (name, arrays, options, batch): arrays without a kept plan
+        token = lambda job: (job[1].name, {}, tuple(sorted(job[2].items())), len(batches) - 1)  # noqa: E731
         batches.append({"jobs": [(j[1].name, j[2]) for j in jobs], "spare": []})
         meanwhile()
         if spare is not None:
@@ -264,7 +265,7 @@ def test_spare_solves_are_taken_only_for_the_same_values_phase_and_options(bip, 
     v0 = O.current_values(cfg, params)
     vp = problem.from_z(problem.to_z(v0) + 1e-3)
     vq = problem.from_z(problem.to_z(v0) - 1e-3)
-    checks = {"fail_fast": True, "end_state_hessian": False}
+    checks = {"fail_fast": True, "end_state_hessian": False, "keep_plan": True}
     trial = problem.evaluate(v0, hessian=True, spare=lambda: [(v0, False), (vp, True)])
     assert [name for name, _ in batches[0]["jobs"]] == ["cyclic_dsp", "cyclic_ssp"]
     assert batches[0]["spare"] == [(n, dict(checks, error_control=e)) for e in (False, True)
@@ -278,6 +279,38 @@ def test_spare_solves_are_taken_only_for_the_same_values_phase_and_options(bip, 
     again = problem.evaluate_many([v0, vp], [False, True], hessian=True)
     assert len(batches[2]["jobs"]) == 4 and [r[3] for e in again for r in e] == [2, 2, 2, 2]
     assert problem.spare["used"] == 4
+
+
+def test_a_later_solve_at_the_same_values_goes_on_from_the_kept_plan(bip, monkeypatch):
+    """Every evaluation's solve keeps its plan (keep_plan); a later job for the same values
+    and phase, with any options, gets that plan as ``resume`` (outside the spare key),
+    one at other values does not, and the plan leaves the arrays (not a phase file's).
+    solve_jobs is replaced by a recorder whose plans are tokens."""
+    cfg = load_config()
+    params = O.free_parameters(cfg, O.CYCLIC_SECTIONS)
+    problem = O.TransitionProblem(bip, cfg, params, cyclic_step_specs, workers=2)
+    batches = []
+
+    def fake_solve_jobs(bip_, jobs, progress=None, workers=1, blas_threads=1, meanwhile=None, spare=None):
+        batches.append([(j[1].name, j[2]) for j in jobs])
+        meanwhile()
+        return [({}, {"plan_state": ("plan", j[1].name, len(batches) - 1)}) for j in jobs]
+
+    monkeypatch.setattr(O, "solve_jobs", fake_solve_jobs)
+    monkeypatch.setattr(O.TransitionProblem, "_assemble", lambda self, values, cfg, specs, results, side: results)
+    v0 = O.current_values(cfg, params)
+    vp = problem.from_z(problem.to_z(v0) + 1e-3)
+    first = problem.evaluate(v0, error_control=False, hessian=True)
+    assert all(o["keep_plan"] and "resume" not in o for _, o in batches[0])
+    assert all("plan_state" not in arrays for _, arrays in first)
+    problem.evaluate_many([v0, vp], fail_fast=False)
+    resumed = {(name, o.get("resume")) for name, o in batches[1]}
+    assert resumed == {("cyclic_dsp", ("plan", "cyclic_dsp", 0)), ("cyclic_ssp", ("plan", "cyclic_ssp", 0)),
+                       ("cyclic_dsp", None), ("cyclic_ssp", None)}
+    assert problem.resumed == 2
+    # the first plan kept at a point stays its plan; vp's is now kept too
+    problem.evaluate_many([v0, vp], error_control=False)
+    assert sorted(o["resume"][2] for _, o in batches[2]) == [0, 0, 1, 1] and problem.resumed == 6
 
 
 class _Quadratic:
@@ -378,10 +411,12 @@ def test_trust_region_newton_reaches_the_minimum_or_the_active_bound(c):
 
 
 def test_the_presolve_leaves_convergence_to_the_error_controlled_search():
-    """O._search with the presolve: the fixed-mesh level converges to its own minimizer (c +
-    shift), the error-controlled level goes on from there to the true one (c), which alone
-    decides the status; it needs fewer error-controlled evaluations than the search without
-    the presolve.  The start is the error-controlled point at the configured values.  Where
+    """O._search with the presolve: the fixed-mesh level goes to its own minimizer (c +
+    shift) until its next step's predicted decrease is within the decrease test's
+    allowance (NOISE of the start's J*; status 4), the error-controlled level goes on from
+    there to the true one (c), which alone decides the status; it needs fewer
+    error-controlled evaluations than the search without the presolve (4 against 14).
+    The start is the error-controlled point at the configured values.  Where
     the presolve's optimum cannot be solved with the error control, the search starts at
     the configured values instead and says so."""
     c, shift, v0 = np.array([0.3, 0.7, 0.45]), np.array([0.02, -0.01, 0.015]), np.array([0.9, 0.1, 0.1])
@@ -396,9 +431,11 @@ def test_the_presolve_leaves_convergence_to_the_error_controlled_search():
         assert history[-1]["level"] == "error_control" and history[-1]["max_scaled_projected_gradient"] <= 1e-6
         runs[presolve] = (prob.levels, history, info)
     levels, history, info = runs["fixed_mesh"]
-    assert info["status"] == 0 and info["max_scaled_projected_gradient"] <= 1e-6
+    assert info["status"] == 4 and "within the decrease test's allowance" in info["message"]
+    assert 1e-6 < info["max_scaled_projected_gradient"] < 1e-3  # stopped short of gtol, near the minimum
     coarse_end = [h for h in history if h["level"] == "fixed_mesh"][-1]
-    assert coarse_end["cost"] == pytest.approx(1.0, abs=1e-9)  # the fixed meshes' own minimum
+    allowance = O.NOISE * info["initial_total_cost"]
+    assert 1.0 <= coarse_end["cost"] <= 1.0 + 1e-3 * allowance  # the fixed meshes' own minimum
     assert sum(levels) < sum(runs["none"][0])  # fewer error-controlled evaluations
     assert info["evaluations"] == sum(not x for x in levels)
     # the presolve's optimum (z_0 = 0.32) cannot be solved with the error control
@@ -406,7 +443,7 @@ def test_the_presolve_leaves_convergence_to_the_error_controlled_search():
     history = []
     start, point, status, message, info = O._search(prob, v0, _options(presolve="fixed_mesh"), lambda m: None,
                                                      history)
-    assert info["status"] == 0 and "the search starts at the configured values" in info["message"]
+    assert info["status"] == 4 and "the search starts at the configured values" in info["message"]
     fine = [h for h in history if h["level"] == "error_control"]
     assert fine[0]["cost"] == start.cost and point.cost < start.cost
 

@@ -584,9 +584,9 @@ def _interval_defect(problem, t_left, h, pp, groups):
     return np.array([r[g].max(axis=0) for g in groups])
 
 
-#: a mesh pass whose line search fails is converged at the round-off floor when its
-#: residual is within this factor of ``tol`` (and |bc| <= bc_tol) and the Newton
-#: correction it cannot take is below ``xtol`` (:func:`solve_collocation`)
+#: a mesh pass is converged at the round-off floor when its residual is within this
+#: factor of ``tol`` (and |bc| <= bc_tol) and the whole Newton correction is below
+#: ``xtol`` (:func:`solve_collocation`)
 ROUND_OFF_TOL_FACTOR = 10.0
 
 
@@ -629,6 +629,15 @@ def _newton(problem, sys, y, p, tol, bc_tol, max_iter, sigma, min_step, history,
         timing["linear_solve"] += time.perf_counter() - t_lu
         if not np.all(np.isfinite(dZ)):
             return out(2)
+        # at the round-off floor: the whole correction is below xtol of the iterate
+        correction = float(np.max(np.abs(dZ) / (1.0 + np.abs(Z))))
+        floor = (xtol is not None and correction <= xtol and rel.max() <= ROUND_OFF_TOL_FACTOR * tol
+                 and np.max(np.abs(b)) <= bc_tol)
+        if floor:
+            timing["round_off_passes"] += 1
+            if verbose >= 2:
+                print(f"  newton: at the round-off floor (correction {correction:.1e} <= xtol {xtol:.0e})")
+            return out(0)
         # Armijo backtracking on the 2-norm of the residual: the Newton direction
         # is a descent direction of |R|^2 with slope -2|R|^2.
         r2 = np.linalg.norm(R)
@@ -640,13 +649,6 @@ def _newton(problem, sys, y, p, tol, bc_tol, max_iter, sigma, min_step, history,
                 break
             alpha *= 0.5
             if alpha < min_step:
-                correction = float(np.max(np.abs(dZ) / (1.0 + np.abs(Z))))
-                if (xtol is not None and correction <= xtol and rel.max() <= ROUND_OFF_TOL_FACTOR * tol
-                        and np.max(np.abs(b)) <= bc_tol):
-                    timing["round_off_passes"] += 1
-                    if verbose >= 2:
-                        print(f"  newton: at the round-off floor (correction {correction:.1e} <= xtol {xtol:.0e})")
-                    return out(0)
                 return out(4)
         Z, R, rel, b = Zn, Rn, reln, bn
         niter += 1
@@ -1004,14 +1006,16 @@ def solve_collocation(
     p0 : ndarray, optional
         Initial parameters of the problem's junctions (default zeros).
     xtol : float, optional
-        Round-off floor: a mesh pass whose line search finds no decrease is converged
-        anyway when the Newton correction it could not take is at most ``xtol``
-        relative (max |dZ| / (1 + |Z|)), the relative collocation residual at most
-        ROUND_OFF_TOL_FACTOR * tol and |bc| <= bc_tol.  The iterate then cannot move
-        by more than ``xtol`` of itself: the residual left is the round-off of its own
-        evaluation (stiff penalties make the costate slopes sums of terms ~10^5 times
-        larger).  Such passes are counted in ``round_off_passes`` and named in the
-        message.  None (default): off, such a pass fails (status 4).
+        Round-off floor: a mesh pass whose residual is above ``tol`` is converged
+        anyway when the whole Newton correction is at most ``xtol`` relative
+        (max |dZ| / (1 + |Z|)), the relative collocation residual at most
+        ROUND_OFF_TOL_FACTOR * tol and |bc| <= bc_tol; the iterate is kept, the
+        correction not taken.  The iterate then cannot move by more than ``xtol`` of
+        itself: the residual left is the round-off of its own evaluation (stiff
+        penalties make the costate slopes sums of terms ~10^5 times larger), which
+        further steps only shuffle.  Such passes are counted in ``round_off_passes``
+        and named in the message.  None (default): off, Newton goes on until the
+        residual is below ``tol`` or its line search fails (status 4).
 
     Notes
     -----

@@ -173,8 +173,10 @@ class Evaluation:
 def _solve_options(error_control: bool, fail_fast: bool, hessian: bool) -> dict:
     """The keywords of :func:`bip_opt.gait.phase.solve_phase` of an evaluation's phase
     solves; part of the key under which :meth:`TransitionProblem.evaluate_many` keeps a
-    spare solve, so built here only."""
-    return {"error_control": bool(error_control), "fail_fast": bool(fail_fast), "end_state_hessian": bool(hessian)}
+    spare solve, so built here only (every solve keeps its plan; ``resume`` is added
+    per job, outside the key: it does not change the solve)."""
+    return {"error_control": bool(error_control), "fail_fast": bool(fail_fast), "end_state_hessian": bool(hessian),
+            "keep_plan": True}
 
 
 class TransitionProblem:
@@ -207,6 +209,10 @@ class TransitionProblem:
         #: ``offered``, ``finished`` before their batch ended, ``used`` by a later batch
         self.spare = {"offered": 0, "finished": 0, "used": 0}
         self._spare_results = {}  # job key (values, phase, options) -> solved phase
+        #: phase solves that went on from the kept plan of an earlier solve at the same
+        #: values (:func:`bip_opt.gait.phase.solve_phase`'s ``resume``)
+        self.resumed = 0
+        self._plans = {}  # (values, phase) -> the PlanState of a converged plan there
 
     # -- end states ------------------------------------------------------------------
     def end_states(self, specs) -> list:
@@ -355,12 +361,15 @@ class TransitionProblem:
 
         def done(i, result):
             self.spare["finished"] += 1
+            self._keep_plan(offered[i][0], result)
             self._spare_results[offered[i][0]] = result
 
+        self.resumed += sum("resume" in keyed[i][1][2] for i in todo)
         solved = solve_jobs(self.bip, [keyed[i][1] for i in todo], None, self.workers, meanwhile=meanwhile,
                             spare=SpareJobs(make, done) if spare is not None else None)
         results = [hits.get(i) for i in range(len(keyed))]
         for i, r in zip(todo, solved):
+            self._keep_plan(keyed[i][0], r)
             results[i] = r
         for k, cfg, specs, first in prepared:
             out[k] = self._assemble(points[k], cfg, specs, results[first:first + len(specs)], sides[k])
@@ -368,13 +377,28 @@ class TransitionProblem:
 
     def _jobs(self, values, options: dict) -> tuple:
         """(cfg, specs, [(key, (solve_cfg, spec, options)) per phase]) at ``values``; the
-        key, (values, phase, options), names the solve.  Raises ConfigError where the
-        values give no feasible posture."""
+        key, (values, phase, options), names the solve.  A phase whose plan an earlier
+        solve at the same values kept goes on from it (``resume`` in its options; the
+        phase checks that the plan serves it).  Raises ConfigError where the values give
+        no feasible posture."""
         cfg = with_values(self.cfg, self.params, values)
         specs = self.build_specs(self.bip, cfg)
         solve_cfg = cfg if options["error_control"] else replace(cfg, solver=replace(cfg.solver, nodes=self.nodes))
-        tag = (np.asarray(values, dtype=float).tobytes(), tuple(sorted(options.items())))
-        return cfg, specs, [((tag, spec.name), (solve_cfg, spec, options)) for spec in specs]
+        v = np.asarray(values, dtype=float).tobytes()
+        tag = (v, tuple(sorted(options.items())))
+        jobs = []
+        for spec in specs:
+            plan = self._plans.get((v, spec.name))
+            jobs.append(((tag, spec.name), (solve_cfg, spec, options if plan is None else dict(options, resume=plan))))
+        return cfg, specs, jobs
+
+    def _keep_plan(self, key, result):
+        """Keep the plan of the solved phase ``result`` (its arrays' ``plan_state``, taken
+        out: it is not a phase file's) under its values and phase, ``key`` its job's."""
+        plan = result[1].pop("plan_state", None)
+        (v, _), name = key
+        if plan is not None:
+            self._plans.setdefault((v, name), plan)
 
     def posture_derivatives(self, values, hessian: bool) -> dict:
         """The part of an evaluation at ``values`` that needs no phase solved (algebraic
@@ -646,6 +670,8 @@ class OptimizationResult:
     label: str = ""
     #: phase solves of the idle workers (:attr:`TransitionProblem.spare`)
     spare_solves: dict = field(default_factory=dict)
+    #: phase solves that went on from an earlier solve's plan (:attr:`TransitionProblem.resumed`)
+    resumed_solves: int = 0
 
     cfg = property(lambda self: self.point.cfg, doc="The configuration with the optimized values.")
     values = property(lambda self: self.point.values)
@@ -708,6 +734,7 @@ class OptimizationResult:
             "presolve": self.presolve,
             "evaluations": self.evaluations, "phase_solves": self.phase_solves,
             "spare_phase_solves": self.spare_solves,
+            "phase_solves_from_kept_plans": self.resumed_solves,
             "seconds": self.seconds, "history": self.history, "checks": self.checks,
         }
 
@@ -724,7 +751,10 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
     phase fails there, doubled (up to ``opt.max_step``) after a step that the region
     limited and the model predicted well (ratio > 3/4).  Status 2 when no step longer
     than MIN_STEP is accepted.  ``error_control`` False: every evaluation on the fixed
-    meshes (the presolve, :func:`_search`).  Returns (point, status, message)."""
+    meshes (the presolve, :func:`_search`), and status 4 where the next step's predicted
+    decrease is within the decrease test's noise allowance (the test could not tell it
+    from none; the error-controlled search takes over).  Returns (point, status,
+    message)."""
     level = "error_control" if error_control else "fixed_mesh"
     tag = "optimize" if error_control else "presolve"
     z = problem.to_z(cur.values)
@@ -774,6 +804,9 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
             # the model's decrease at the QP step; the move back onto curved conditions is a
             # second-order correction whose cost the Lagrangian's curvature in B already models
             predicted = -float(g @ step + 0.5 * step @ B @ step)
+            if not error_control and predicted <= noise:
+                return cur, 4, (f"the next step would lower J* by {predicted:.3g}, within the decrease test's "
+                                f"allowance {noise:.3g} (max |dJ*/dz| / J* = {crit:.2e}, gtol {opt.gtol:g})")
             z_new = on_bounds(np.clip(z + step, 0.0, 1.0))
             if len(cur.margins):
                 z_new = onto_conditions(problem, z_new)
@@ -883,11 +916,11 @@ def optimize_transitions(bip, cfg, sections, build_specs, progress=None, workers
     if status == 3:
         return OptimizationResult(False, 3, message, params, start, start, history, problem.evaluations,
                                   problem.phase_solves, time.perf_counter() - t_start, opt.gtol, presolve=presolve,
-                                  spare_solves=dict(problem.spare))
+                                  spare_solves=dict(problem.spare), resumed_solves=problem.resumed)
     checks = optimality_checks(problem, point, opt, say)
     return OptimizationResult(status == 0, status, message, params, point, start, history, problem.evaluations,
                               problem.phase_solves, time.perf_counter() - t_start, opt.gtol, checks,
-                              presolve=presolve, spare_solves=dict(problem.spare))
+                              presolve=presolve, spare_solves=dict(problem.spare), resumed_solves=problem.resumed)
 
 
 def _search(problem, v0, opt, say, history: list) -> tuple:

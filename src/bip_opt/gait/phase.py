@@ -21,7 +21,10 @@ then reported as not converged, with the last converged stage kept for inspectio
 
 from __future__ import annotations
 
+import copy
+import hashlib
 import math
+import pickle
 import time
 from dataclasses import dataclass, field, replace
 
@@ -184,6 +187,11 @@ class PhaseResult:
     end_state_hessian: np.ndarray | None = None
     warm_converged: bool | None = None
     warm_evaluations: int = 0
+    #: the converged plan before the error control (``keep_plan`` of :func:`solve_phase`),
+    #: for a later solve of the same problem (``resume``); None when not kept
+    plan: "PlanState | None" = None
+    #: the plan was not solved here but taken from an earlier solve (``resume``)
+    resumed: bool = False
 
     @property
     def r_S(self) -> float:
@@ -192,6 +200,49 @@ class PhaseResult:
     @property
     def r_h(self) -> float:
         return self.params.r_h
+
+
+def plan_fingerprint(spec: PhaseSpec, cfg) -> str:
+    """What a phase's plan is a function of: its spec and the whole configuration
+    (sha-256 of the spec's pickle and the configuration's repr, both exact in every
+    float; the configuration's tables are classes made at run time, which pickle
+    cannot name)."""
+    return hashlib.sha256(pickle.dumps(spec, protocol=4) + repr(cfg).encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class PlanState:
+    """A phase solve's converged plan (direct stage and homotopy), taken before its error
+    control: what :func:`solve_phase` needs (``resume``) to go on from there as the solve
+    that made it did, without solving the plan again (docs/ocp.md, "A plan solved once").
+
+    ``fingerprint``: :func:`plan_fingerprint` of the spec and configuration it solved;
+    ``adapt``, ``inserted``, ``limited``: the continuation's cap on smaller steps, the
+    steps it inserted, and whether it was refused one at the cap; ``cache``: the
+    problem's active-set guesses at the plan's end (:class:`bip_opt.pmp.PhaseProblem`);
+    ``warm``: (J, objective, seconds, converged, evaluations) of the direct stage;
+    ``seconds``: the plan's, direct stage included.
+    """
+
+    fingerprint: str
+    adapt: int
+    inserted: int
+    limited: bool
+    stages: tuple
+    t: np.ndarray
+    Y: np.ndarray
+    p: np.ndarray | None
+    params: StageParams
+    cache: dict
+    warm: tuple
+    seconds: float
+
+    def serves(self, spec: PhaseSpec, cfg, adapt: int) -> bool:
+        """Whether solving ``spec`` under ``cfg`` with at most ``adapt`` smaller steps makes
+        this plan: the same problem, and the same continuation (the cap the plan was
+        made with, or any cap it did not reach)."""
+        same_steps = adapt == self.adapt or (not self.limited and self.inserted <= adapt)
+        return same_steps and self.fingerprint == plan_fingerprint(spec, cfg)
 
 
 def piece_spec(bip: BipModel, cfg: dict, kind: str, nh: int = 0, heel_x: float = 0.0, curve=None) -> PieceSpec:
@@ -270,7 +321,8 @@ def intermediate_stage(prev: StageParams | None, failed: StageParams) -> StagePa
 def solve_phase(bip: BipModel, cfg, spec: PhaseSpec, progress=None, chain=None,
                 blas_threads: int | None = 1, initial: PhaseResult | None = None,
                 error_control: bool = True, fail_fast: bool = False,
-                end_state_hessian: bool = False) -> PhaseResult:
+                end_state_hessian: bool = False, keep_plan: bool = False,
+                resume: PlanState | None = None) -> PhaseResult:
     """Solve one phase by the homotopy plan of the module docstring.
 
     Parameters
@@ -306,13 +358,20 @@ def solve_phase(bip: BipModel, cfg, spec: PhaseSpec, progress=None, chain=None,
     end_state_hessian : bool
         Also the Hessian of J* with respect to the end states of a converged solution
         (:func:`end_state_hessian`, into ``PhaseResult.end_state_hessian``).
+    keep_plan : bool
+        Keep the converged plan, before the error control, in ``PhaseResult.plan``.
+    resume : PlanState, optional
+        The kept plan of an earlier solve of this phase: where it :meth:`~PlanState.serves`
+        this solve (the same spec, configuration and continuation), the solve goes on
+        from it (the error control, or none, and the Hessian) instead of solving the
+        direct stage and the homotopy again; otherwise it is ignored.  Not with
+        ``initial``.
     """
+    args = (bip, cfg, spec, progress, chain, initial, error_control, fail_fast, end_state_hessian, keep_plan, resume)
     if blas_threads is None:
-        return _solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control, fail_fast,
-                                    end_state_hessian)
+        return _solve_with_fallback(*args)
     with threadpool_limits(limits=blas_threads):
-        return _solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control, fail_fast,
-                                    end_state_hessian)
+        return _solve_with_fallback(*args)
 
 
 def end_state_hessian(problem: PhaseProblem, t, Y, p, scheme) -> np.ndarray:
@@ -343,7 +402,7 @@ def end_state_hessian(problem: PhaseProblem, t, Y, p, scheme) -> np.ndarray:
 
 
 def _solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control=True,
-                         fail_fast=False, hessian=False) -> PhaseResult:
+                         fail_fast=False, hessian=False, keep_plan=False, resume=None) -> PhaseResult:
     """The phase with the configured closure; a double support whose exact closure fails
     is solved again with the paper's penalty (``closure_fallback`` says why).
 
@@ -353,7 +412,8 @@ def _solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control
     problem's, with its closure residual reported (mm, not 0.01 mm).
     """
     res = _solve_phase(bip, cfg, spec, progress, chain, initial, error_control,
-                       adapt=FAIL_FAST_INSERTED_STAGES if fail_fast else MAX_INSERTED_STAGES, hessian=hessian)
+                       adapt=FAIL_FAST_INSERTED_STAGES if fail_fast else MAX_INSERTED_STAGES, hessian=hessian,
+                       keep_plan=keep_plan, resume=resume)
     if spec.kind != "dsp":
         return res
     res.closure = cfg.solver.closure
@@ -363,7 +423,7 @@ def _solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control
     say(f"{spec.name}: the exact closure failed ({res.message[:120]}); solving with the paper's penalty")
     pen = replace(cfg, solver=replace(cfg.solver, closure="penalty"))
     again = _solve_phase(bip, pen, spec, progress, chain, initial if initial and initial.closure == "penalty" else None,
-                         error_control, hessian=hessian)
+                         error_control, hessian=hessian, keep_plan=keep_plan)
     again.closure, again.closure_fallback = "penalty", res.message
     again.seconds += res.seconds
     return again
@@ -380,6 +440,8 @@ class _PlanOutcome:
     params: StageParams | None
     failed: tuple | None  # (problem, BVPResult) of the stage that ended the plan
     p: np.ndarray | None = None  # the junctions' parameters
+    inserted: int = 0  # smaller continuation steps inserted
+    limited: bool = False  # a smaller step was refused at the cap ``adapt``
 
 
 def _run_plan(problem: PhaseProblem, todo: list, t, Y, solver, name: str, say, adapt: int = MAX_INSERTED_STAGES,
@@ -399,9 +461,12 @@ def _run_plan(problem: PhaseProblem, todo: list, t, Y, solver, name: str, say, a
                                 scheme=scheme, p0=out.p, xtol=NEWTON_XTOL)
         _record_stage(out, problem, stage_problem, params, res, name, say)
         if not res.success:
-            between = intermediate_stage(out.params, params) if inserted < adapt else None
+            between = intermediate_stage(out.params, params)
+            if between is not None and inserted >= adapt:
+                out.limited, between = True, None
             if between is not None:
                 inserted += 1
+                out.inserted = inserted
                 say(f"{name}: smaller continuation step: kappa={between.kappa:g}, r_h={between.r_h:g}")
                 todo[:0] = [between, params]
                 continue
@@ -533,10 +598,25 @@ def resolve_phase(bip, cfg, spec: PhaseSpec, initial: PhaseResult, progress=None
 
 
 def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=True,
-                 adapt: int = MAX_INSERTED_STAGES, hessian: bool = False) -> PhaseResult:
+                 adapt: int = MAX_INSERTED_STAGES, hessian: bool = False, keep_plan: bool = False,
+                 resume: PlanState | None = None) -> PhaseResult:
     t_start = time.perf_counter()
     say = progress or (lambda msg: None)
     solver = cfg.solver
+    if resume is not None and initial is None and resume.serves(spec, cfg, adapt):
+        say(f"{spec.name}: the plan of an earlier solve of this phase ({resume.seconds:.1f} s), "
+            + ("then the error control" if error_control else "on its mesh"))
+        pieces, breaks = make_pieces(bip, cfg, spec, chain)
+        x0 = spec.start.phase_x(_dynamics(bip, spec.kind))
+        x1 = spec.end.phase_x(_dynamics(bip, spec.kind))
+        problem = PhaseProblem(pieces, breaks, x0, x1, resume.params, cache=copy.deepcopy(resume.cache),
+                               landing=_landing(cfg, spec))
+        out = _PlanOutcome(list(resume.stages), True, True, "converged", resume.t, resume.Y, resume.params, None,
+                           p=resume.p, inserted=resume.inserted, limited=resume.limited)
+        res = _finish_phase(bip, cfg, spec, say, problem, out, resume.warm, error_control, hessian, None,
+                            resume.seconds + time.perf_counter() - t_start, resume if keep_plan else None)
+        res.resumed = True
+        return res
     paper = solver.paper_level
     if initial is not None:
         say(f"{spec.name}: from the solution of a neighbouring gait")
@@ -565,10 +645,28 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=Tr
     todo = homotopy_plan(spec.kind, solver, tracking)
     problem = PhaseProblem(pieces, breaks, x0, x1, todo[0], landing=_landing(cfg, spec))
     out = _run_plan(problem, todo, t, Y, solver, spec.name, say, adapt)
+    warm = (ws.cost, ws.objective, ws.seconds, ws.success, ws.nfev)
+    plan = None
+    if out.success and out.paper_ok and keep_plan:  # before the error control changes out and the cache
+        plan = PlanState(plan_fingerprint(spec, cfg), adapt, out.inserted, out.limited, tuple(out.stages), out.t,
+                         out.Y, out.p, out.params, copy.deepcopy(problem.cache), warm, time.perf_counter() - t_start)
+    if not out.success:
+        out.message += _binding_note(*out.failed, ws)
+    return _finish_phase(bip, cfg, spec, say, problem, out, warm, error_control, hessian,
+                         replace(todo[-1], kappa=0.0, tracking=None), time.perf_counter() - t_start, plan)
+
+
+def _finish_phase(bip, cfg, spec, say, problem: PhaseProblem, out: _PlanOutcome, warm: tuple, error_control: bool,
+                  hessian: bool, last_params, seconds_before: float, plan: PlanState | None = None) -> PhaseResult:
+    """The PhaseResult of a solved plan ``out`` of ``problem``: the error control (or
+    none), the end-state Hessian; ``last_params`` stand for the stage of a plan that
+    converged none; ``seconds_before``: the plan's seconds."""
+    t_start = time.perf_counter()
+    solver = cfg.solver
     success, message = out.success, out.message
     acc = None
     if not success:
-        message += _binding_note(*out.failed, ws)
+        pass
     elif not out.paper_ok:
         success = False
         message = "the plan ended below the paper's penalty level"
@@ -576,14 +674,16 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=Tr
         message = "converged on the initial mesh (no error control)"
     else:
         success, message, acc = _accuracy(bip, problem, out, solver, spec.name, say)
-    params = out.params if out.params is not None else replace(todo[-1], kappa=0.0, tracking=None)
+    params = out.params if out.params is not None else last_params
     hess = None
     if hessian and success:
         hess = end_state_hessian(problem.with_params(params), out.t, out.Y, out.p, SCHEMES[solver.scheme])
-    t_abs, Yn, idx = _unstack(spec, breaks, out.t, out.Y)
-    return PhaseResult(spec, success, out.paper_ok, message, out.stages, t_abs, Yn, idx, pieces, breaks, params,
-                       ws.cost, ws.objective, ws.seconds, time.perf_counter() - t_start, acc, junction_params=out.p,
-                       end_state_hessian=hess, warm_converged=ws.success, warm_evaluations=ws.nfev)
+    t_abs, Yn, idx = _unstack(spec, problem.breaks, out.t, out.Y)
+    w_cost, w_objective, w_seconds, w_converged, w_evaluations = warm
+    return PhaseResult(spec, success, out.paper_ok, message, out.stages, t_abs, Yn, idx, problem.pieces,
+                       problem.breaks, params, w_cost, w_objective, w_seconds,
+                       seconds_before + time.perf_counter() - t_start, acc, junction_params=out.p,
+                       end_state_hessian=hess, warm_converged=w_converged, warm_evaluations=w_evaluations, plan=plan)
 
 
 def project_to_closure(pieces, breaks, t, X, iterations: int = 4):

@@ -207,6 +207,9 @@ def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
         "warm_start_seconds": float(res.warm_seconds),
         "warm_start_converged": res.warm_converged,
         "warm_start_evaluations": int(res.warm_evaluations),
+        # the direct stage and the homotopy were an earlier solve's (solve_phase's resume;
+        # solve_seconds include theirs)
+        "plan_resumed": bool(res.resumed),
     }
     arrays = dict(
         t=t, theta=theta, theta_dot=theta_dot, q=X[:, :n], qdot=qdot, p=X[:, n:], w=W,
@@ -215,6 +218,8 @@ def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
     )
     if res.end_state_hessian is not None:  # for the transition optimization, not a phase file's
         arrays["end_state_hessian"] = res.end_state_hessian
+    if res.plan is not None:  # likewise (solve_phase's keep_plan)
+        arrays["plan_state"] = res.plan
     return entry, arrays
 
 

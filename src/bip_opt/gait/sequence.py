@@ -113,9 +113,13 @@ def _expected_longest_first(job) -> tuple:
     """Sort key of a job (index, (cfg, spec, options)): double supports before single
     supports, error-controlled solves before fixed-mesh ones (measured 2026-12-18 on the
     cyclic step: a double support takes 1.3-3 times its single support, and the error
-    control adds 1-3 times the fixed-mesh solve's time)."""
+    control adds 1-3 times the fixed-mesh solve's time), and a solve from scratch before
+    one that goes on from a kept plan (``resume``, which skips the direct stage and the
+    homotopy); a fixed-mesh solve from a kept plan, which then solves nothing, last."""
     _, (_, spec, options) = job
-    return spec.kind != "dsp", not (options or {}).get("error_control", True)
+    options = options or {}
+    fine, resumed = options.get("error_control", True), options.get("resume") is not None
+    return resumed and not fine, spec.kind != "dsp", not fine, resumed
 
 
 @dataclass(frozen=True)
