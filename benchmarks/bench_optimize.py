@@ -6,13 +6,14 @@
 Each run is the library call the command makes (bip_opt.gait.optimize.optimized_step):
 the presolve on the fixed meshes, the error-controlled search from its optimum (and the
 solve at the configured transitions), the checks at the optimum.  Reported per run:
-seconds, outer iterations, evaluations (each: both phases solved from the direct stage,
-with the error control or on the fixed meshes), phase solves, the presolve's share and
-the checks' (and how many of the checks' phase solves idle workers did in earlier
-batches), J* at the start and at the optimum, the largest scaled projected gradient,
-status and message; and the ratio of the median to the median fixed-transition cyclic
-step with as many workers (benchmarks/results/cyclic_two_workers.json or cyclic.json)
-(the issue's target: <= 10).
+seconds, outer iterations, evaluations (each: both phases solved, with the error control
+or on the fixed meshes), phase solves, the presolve's share and the checks' (and how many
+of the checks' phase solves idle workers did in earlier batches), the phase solves that
+went on from an earlier solve's plan at the same values instead of the direct stage, J*
+at the start and at the optimum, the largest scaled projected gradient, status and
+message; and the ratio of the median to the median fixed-transition cyclic step with as
+many workers (benchmarks/results/cyclic_two_workers.json or cyclic.json) (the issue's
+target: <= 10).
 """
 
 import argparse
@@ -64,6 +65,8 @@ def main():
             # the checks' phase solves the idle workers of earlier batches did (spare jobs)
             "spare_phase_solves": block.get("spare_phase_solves"),
             "checks_phase_solves_done_earlier": block["checks"].get("phase_solves_done_earlier"),
+            # phase solves that went on from an earlier solve's plan at the same values
+            "phase_solves_from_kept_plans": block.get("phase_solves_from_kept_plans"),
         })
         print(f"run {k}: {seconds:.1f} s, {block['iterations']} iterations, {block['evaluations']} evaluations, "
               f"J* {block['initial_total_cost']:.1f} -> {block['total_cost']:.1f}, status {block['status']}",

@@ -250,8 +250,8 @@ def test_spare_solves_are_taken_only_for_the_same_values_phase_and_options(bip, 
     batches = []
 
     def fake_solve_jobs(bip_, jobs, progress=None, workers=1, blas_threads=1, meanwhile=None, spare=None):
-        # (name, arrays, options, batch): arrays without a kept plan
-        token = lambda job: (job[1].name, {}, tuple(sorted(job[2].items())), len(batches) - 1)  # noqa: E731
+        # (entry, arrays, options, batch): arrays without a kept plan
+        token = lambda job: ({"phase": job[1].name}, {}, tuple(sorted(job[2].items())), len(batches) - 1)  # noqa: E731
         batches.append({"jobs": [(j[1].name, j[2]) for j in jobs], "spare": []})
         meanwhile()
         if spare is not None:
@@ -294,7 +294,8 @@ def test_a_later_solve_at_the_same_values_goes_on_from_the_kept_plan(bip, monkey
     def fake_solve_jobs(bip_, jobs, progress=None, workers=1, blas_threads=1, meanwhile=None, spare=None):
         batches.append([(j[1].name, j[2]) for j in jobs])
         meanwhile()
-        return [({}, {"plan_state": ("plan", j[1].name, len(batches) - 1)}) for j in jobs]
+        return [({"plan_resumed": "resume" in j[2]}, {"plan_state": ("plan", j[1].name, len(batches) - 1)})
+                for j in jobs]
 
     monkeypatch.setattr(O, "solve_jobs", fake_solve_jobs)
     monkeypatch.setattr(O.TransitionProblem, "_assemble", lambda self, values, cfg, specs, results, side: results)

@@ -364,12 +364,12 @@ class TransitionProblem:
             self._keep_plan(offered[i][0], result)
             self._spare_results[offered[i][0]] = result
 
-        self.resumed += sum("resume" in keyed[i][1][2] for i in todo)
         solved = solve_jobs(self.bip, [keyed[i][1] for i in todo], None, self.workers, meanwhile=meanwhile,
                             spare=SpareJobs(make, done) if spare is not None else None)
         results = [hits.get(i) for i in range(len(keyed))]
         for i, r in zip(todo, solved):
             self._keep_plan(keyed[i][0], r)
+            self.resumed += bool(r[0].get("plan_resumed"))
             results[i] = r
         for k, cfg, specs, first in prepared:
             out[k] = self._assemble(points[k], cfg, specs, results[first:first + len(specs)], sides[k])
@@ -929,8 +929,9 @@ def _search(problem, v0, opt, say, history: list) -> tuple:
 
     With ``opt.presolve == "fixed_mesh"``, :func:`_minimize` first runs with every
     evaluation on the fixed meshes of ``solver.nodes`` per piece (no refinement: the
-    discrete J*, smooth in the values), from ``v0`` to its own optimum; then the
-    error-controlled search starts there.  Only the error-controlled level decides
+    discrete J*, smooth in the values), from ``v0`` to its own optimum, or to where its
+    next step's predicted decrease is within the decrease test's allowance (status 4);
+    then the error-controlled search starts there.  Only the error-controlled level decides
     ``status``: converged means the projected gradient of the continuous problem's J*
     (every phase refined to its tolerance) is below gtol.  ``start`` is the
     error-controlled solution at ``v0`` (solved in the same batch as the presolve's
@@ -947,6 +948,7 @@ def _search(problem, v0, opt, say, history: list) -> tuple:
         first = problem.evaluate(v0, error_control=False, fail_fast=False, hessian=True)
         if first.success:
             coarse, c_status, c_message = _minimize(problem, first, opt, say, history, error_control=False)
+            say(f"presolve: {c_message}")
             presolve = {"status": c_status, "message": c_message, "initial_total_cost": first.cost,
                         "total_cost": coarse.cost, "max_scaled_projected_gradient": _criterion(problem, coarse)}
         else:

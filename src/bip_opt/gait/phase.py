@@ -611,8 +611,10 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=Tr
         x1 = spec.end.phase_x(_dynamics(bip, spec.kind))
         problem = PhaseProblem(pieces, breaks, x0, x1, resume.params, cache=copy.deepcopy(resume.cache),
                                landing=_landing(cfg, spec))
-        out = _PlanOutcome(list(resume.stages), True, True, "converged", resume.t, resume.Y, resume.params, None,
-                           p=resume.p, inserted=resume.inserted, limited=resume.limited)
+        # copies: the plan may serve again (in this process, with one worker)
+        out = _PlanOutcome(list(resume.stages), True, True, "converged", resume.t.copy(), resume.Y.copy(),
+                           resume.params, None, p=None if resume.p is None else np.array(resume.p),
+                           inserted=resume.inserted, limited=resume.limited)
         res = _finish_phase(bip, cfg, spec, say, problem, out, resume.warm, error_control, hessian, None,
                             resume.seconds + time.perf_counter() - t_start, resume if keep_plan else None)
         res.resumed = True
@@ -648,8 +650,9 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=Tr
     warm = (ws.cost, ws.objective, ws.seconds, ws.success, ws.nfev)
     plan = None
     if out.success and out.paper_ok and keep_plan:  # before the error control changes out and the cache
-        plan = PlanState(plan_fingerprint(spec, cfg), adapt, out.inserted, out.limited, tuple(out.stages), out.t,
-                         out.Y, out.p, out.params, copy.deepcopy(problem.cache), warm, time.perf_counter() - t_start)
+        plan = PlanState(plan_fingerprint(spec, cfg), adapt, out.inserted, out.limited, tuple(out.stages),
+                         out.t.copy(), out.Y.copy(), None if out.p is None else np.array(out.p), out.params,
+                         copy.deepcopy(problem.cache), warm, time.perf_counter() - t_start)
     if not out.success:
         out.message += _binding_note(*out.failed, ws)
     return _finish_phase(bip, cfg, spec, say, problem, out, warm, error_control, hessian,
@@ -665,14 +668,12 @@ def _finish_phase(bip, cfg, spec, say, problem: PhaseProblem, out: _PlanOutcome,
     solver = cfg.solver
     success, message = out.success, out.message
     acc = None
-    if not success:
-        pass
-    elif not out.paper_ok:
+    if success and not out.paper_ok:
         success = False
         message = "the plan ended below the paper's penalty level"
-    elif not error_control:
+    elif success and not error_control:
         message = "converged on the initial mesh (no error control)"
-    else:
+    elif success:
         success, message, acc = _accuracy(bip, problem, out, solver, spec.name, say)
     params = out.params if out.params is not None else last_params
     hess = None
