@@ -9,6 +9,7 @@ from bip_opt.bvp import solve_collocation
 from bip_opt.gait.config import load_config
 from bip_opt.gait.phase import solve_phase
 from bip_opt.gait.sequence import cyclic_step_specs
+from bip_opt.model import BipModel
 from bip_opt.pmp import PhaseProblem
 
 
@@ -101,13 +102,14 @@ def test_continuation_from_a_neighbouring_gait(solved, bip):
     assert a["energy_J"] == pytest.approx(b["energy_J"], rel=1e-3)
 
 
-def test_a_kept_plan_goes_on_as_the_solve_from_scratch(solved, bip):
+def test_a_kept_plan_goes_on_as_the_solve_from_scratch(solved, bip, tmp_path):
     """``keep_plan`` keeps the converged plan (direct stage and homotopy) before the error
     control; ``resume`` goes on from it.  The error control from a fixed-mesh solve's plan
     gives the error-controlled solve from scratch to the bit, and a fixed-mesh solve from
     an error-controlled solve's plan the fixed-mesh solve (no stage solved again).  A plan
-    serves only the same spec and configuration, and a continuation that reached another
-    cap of smaller steps; one that does not serve is ignored."""
+    serves only the same robot file, spec and configuration, and the same continuation
+    (the same cap of smaller steps, or one the plan did not reach); one that does not
+    serve is ignored."""
     from dataclasses import replace
 
     from bip_opt.gait import phase
@@ -129,13 +131,16 @@ def test_a_kept_plan_goes_on_as_the_solve_from_scratch(solved, bip):
     assert len(back.stages) == len(fixed.stages)  # the plan's own, none solved again
 
     plan = fixed.plan
-    assert plan.serves(spec, cfg, phase.MAX_INSERTED_STAGES) and plan.inserted == 0 and not plan.limited
-    assert plan.serves(spec, cfg, phase.FAIL_FAST_INSERTED_STAGES)  # a cap it did not reach
+    assert plan.serves(bip, spec, cfg, phase.MAX_INSERTED_STAGES) and plan.inserted == 0 and not plan.limited
+    assert plan.serves(bip, spec, cfg, phase.FAIL_FAST_INSERTED_STAGES)  # a cap it did not reach
     capped = replace(plan, limited=True)
-    assert capped.serves(spec, cfg, plan.adapt) and not capped.serves(spec, cfg, plan.adapt + 1)
+    assert capped.serves(bip, spec, cfg, plan.adapt) and not capped.serves(bip, spec, cfg, plan.adapt + 1)
     other = load_config(overrides={"weights": {"joint_unit_deg": cfg.weights.joint_unit_deg * 1.001}})
-    assert not plan.serves(spec, other, plan.adapt)
-    assert not plan.serves(replace(spec, duration=spec.duration * 1.001), cfg, plan.adapt)
+    assert not plan.serves(bip, spec, other, plan.adapt)
+    assert not plan.serves(bip, replace(spec, duration=spec.duration * 1.001), cfg, plan.adapt)
+    robot = tmp_path / "robot.urdf"  # another robot file, even with the same bytes
+    robot.write_bytes(bip.urdf_path.read_bytes())
+    assert not plan.serves(BipModel(robot), spec, cfg, plan.adapt)
     ignored = solve_phase(bip, cfg, spec, error_control=False, resume=replace(plan, fingerprint="another"))
     assert not ignored.resumed and np.array_equal(ignored.y, fixed.y)
 

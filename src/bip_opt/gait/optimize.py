@@ -303,10 +303,11 @@ class TransitionProblem:
     def evaluate(self, values, error_control: bool = True, fail_fast: bool = True,
                  hessian: bool = False, spare=None) -> Evaluation:
         """Solve every phase at ``values`` (:func:`bip_opt.gait.sequence.solve_jobs`, from
-        the direct stage, ``self.workers`` processes), then J* and its gradient from the
-        costates.  Infeasible transition values, a phase that does not converge, or a
-        double support whose closure treatment differs from the starting point's (the
-        exact closure's fallback to the penalty is another problem) fail the evaluation.
+        the direct stage or from the plan an earlier solve at ``values`` kept,
+        ``self.workers`` processes), then J* and its gradient from the costates.
+        Infeasible transition values, a phase that does not converge, or a double support
+        whose closure treatment differs from the starting point's (the exact closure's
+        fallback to the penalty is another problem) fail the evaluation.
         ``error_control`` False: the discrete problem on the fixed meshes of
         ``solver.nodes`` per piece (the presolve and the central differences).
         ``spare``: as in :meth:`evaluate_many`."""
@@ -369,8 +370,8 @@ class TransitionProblem:
         results = [hits.get(i) for i in range(len(keyed))]
         for i, r in zip(todo, solved):
             self._keep_plan(keyed[i][0], r)
-            self.resumed += bool(r[0].get("plan_resumed"))
             results[i] = r
+        self.resumed += sum(bool(r[0].get("plan_resumed")) for r in results)  # a spare's too
         for k, cfg, specs, first in prepared:
             out[k] = self._assemble(points[k], cfg, specs, results[first:first + len(specs)], sides[k])
         return out
@@ -751,10 +752,10 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
     phase fails there, doubled (up to ``opt.max_step``) after a step that the region
     limited and the model predicted well (ratio > 3/4).  Status 2 when no step longer
     than MIN_STEP is accepted.  ``error_control`` False: every evaluation on the fixed
-    meshes (the presolve, :func:`_search`), and status 4 where the next step's predicted
-    decrease is within the decrease test's noise allowance (the test could not tell it
-    from none; the error-controlled search takes over).  Returns (point, status,
-    message)."""
+    meshes (the presolve, :func:`_search`), and status 4 where the model's next step,
+    inside the region (not cut by delta), predicts a decrease within the decrease test's
+    noise allowance (the test could not tell it from none; the error-controlled search
+    takes over).  Returns (point, status, message)."""
     level = "error_control" if error_control else "fixed_mesh"
     tag = "optimize" if error_control else "presolve"
     z = problem.to_z(cur.values)
@@ -804,7 +805,8 @@ def _minimize(problem: TransitionProblem, cur: Evaluation, opt, say, history: li
             # the model's decrease at the QP step; the move back onto curved conditions is a
             # second-order correction whose cost the Lagrangian's curvature in B already models
             predicted = -float(g @ step + 0.5 * step @ B @ step)
-            if not error_control and predicted <= noise:
+            if not error_control and predicted <= noise and np.abs(step).max() < 0.99 * delta:
+                # the model's own step (the trust region does not cut it) gains nothing the test resolves
                 return cur, 4, (f"the next step would lower J* by {predicted:.3g}, within the decrease test's "
                                 f"allowance {noise:.3g} (max |dJ*/dz| / J* = {crit:.2e}, gtol {opt.gtol:g})")
             z_new = on_bounds(np.clip(z + step, 0.0, 1.0))

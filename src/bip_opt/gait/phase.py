@@ -27,6 +27,7 @@ import math
 import pickle
 import time
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 from scipy.interpolate import CubicSpline
@@ -47,9 +48,8 @@ TRACK_KAPPAS_DOWN = (0.3, 0.1, 0.03, 0.01, 1e-3, 0.0)
 NEWTON_MAX_ITER = 25
 FIRST_STAGE_MAX_ITER = 25
 #: Newton's round-off floor (bvp.solve_collocation ``xtol``): a stage or mesh pass whose
-#: line search fails with the correction it cannot take <= 1e-8 of the iterate and the
-#: residual within 10 Newton tolerances is converged (docs/ocp.md, "Newton's round-off
-#: floor").  1e-8 is 1e-5 of the defect tolerance (1e-3) and of the replay's (1e-3 rad):
+#: whole Newton correction is <= 1e-8 of the iterate, with the residual within 10 Newton
+#: tolerances, is converged (docs/ocp.md, "Newton's round-off floor").  1e-8 is 1e-5 of the defect tolerance (1e-3) and of the replay's (1e-3 rad):
 #: a correction that small changes neither check.  Measured at such stalls of refined
 #: double supports: rel 2e-5 against 1e-5 with corrections 1.6e-11, 2.3e-10 and 1.9e-9
 #: (the last at a trial point of the transition search, 2026-12-17, which the first
@@ -202,12 +202,15 @@ class PhaseResult:
         return self.params.r_h
 
 
-def plan_fingerprint(spec: PhaseSpec, cfg) -> str:
-    """What a phase's plan is a function of: its spec and the whole configuration
-    (sha-256 of the spec's pickle and the configuration's repr, both exact in every
-    float; the configuration's tables are classes made at run time, which pickle
-    cannot name)."""
-    return hashlib.sha256(pickle.dumps(spec, protocol=4) + repr(cfg).encode()).hexdigest()
+def plan_fingerprint(bip: BipModel, spec: PhaseSpec, cfg) -> str:
+    """What a phase's plan is a function of: the robot (its URDF file's path and bytes),
+    the spec and the whole configuration (sha-256 of the spec's pickle and the
+    configuration's repr, both exact in every float; the configuration's tables are
+    classes made at run time, which pickle cannot name).  The planar chain is taken to
+    be the one :func:`make_pieces` builds from the robot."""
+    path = Path(bip.urdf_path)
+    return hashlib.sha256(str(path).encode() + path.read_bytes() + pickle.dumps(spec, protocol=4)
+                          + repr(cfg).encode()).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -237,12 +240,12 @@ class PlanState:
     warm: tuple
     seconds: float
 
-    def serves(self, spec: PhaseSpec, cfg, adapt: int) -> bool:
-        """Whether solving ``spec`` under ``cfg`` with at most ``adapt`` smaller steps makes
-        this plan: the same problem, and the same continuation (the cap the plan was
-        made with, or any cap it did not reach)."""
+    def serves(self, bip: BipModel, spec: PhaseSpec, cfg, adapt: int) -> bool:
+        """Whether solving ``spec`` of ``bip`` under ``cfg`` with at most ``adapt`` smaller
+        steps makes this plan: the same problem, and the same continuation (the cap the
+        plan was made with, or any cap it did not reach)."""
         same_steps = adapt == self.adapt or (not self.limited and self.inserted <= adapt)
-        return same_steps and self.fingerprint == plan_fingerprint(spec, cfg)
+        return same_steps and self.fingerprint == plan_fingerprint(bip, spec, cfg)
 
 
 def piece_spec(bip: BipModel, cfg: dict, kind: str, nh: int = 0, heel_x: float = 0.0, curve=None) -> PieceSpec:
@@ -603,7 +606,7 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=Tr
     t_start = time.perf_counter()
     say = progress or (lambda msg: None)
     solver = cfg.solver
-    if resume is not None and initial is None and resume.serves(spec, cfg, adapt):
+    if resume is not None and initial is None and resume.serves(bip, spec, cfg, adapt):
         say(f"{spec.name}: the plan of an earlier solve of this phase ({resume.seconds:.1f} s), "
             + ("then the error control" if error_control else "on its mesh"))
         pieces, breaks = make_pieces(bip, cfg, spec, chain)
@@ -650,7 +653,7 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=Tr
     warm = (ws.cost, ws.objective, ws.seconds, ws.success, ws.nfev)
     plan = None
     if out.success and out.paper_ok and keep_plan:  # before the error control changes out and the cache
-        plan = PlanState(plan_fingerprint(spec, cfg), adapt, out.inserted, out.limited, tuple(out.stages),
+        plan = PlanState(plan_fingerprint(bip, spec, cfg), adapt, out.inserted, out.limited, tuple(out.stages),
                          out.t.copy(), out.Y.copy(), None if out.p is None else np.array(out.p), out.params,
                          copy.deepcopy(problem.cache), warm, time.perf_counter() - t_start)
     if not out.success:

@@ -144,7 +144,8 @@ class SpareJobs:
 def _solve_parallel(bip, jobs, workers: int, quiet: bool, blas_threads=1, meanwhile=None, spare=None):
     """Solve the jobs (cfg, spec, options) in at most ``workers`` forked processes;
     results in ``jobs`` order.  The longest solves start first (the double supports, and
-    within each kind the error-controlled ones: the workers then finish closer together).
+    within each kind the error-controlled ones, and among those the solves from scratch:
+    the workers then finish closer together; :func:`_expected_longest_first`).
     ``meanwhile()`` is called once in this process, as soon as a worker is idle with
     nothing left to start (or at the end).  ``spare``: :class:`SpareJobs` for the idle
     workers after that.
