@@ -275,6 +275,13 @@ def make_pieces(bip: BipModel, cfg: dict, spec: PhaseSpec, chain: PlanarChain | 
     return pieces, np.array([0.0, spec.heel_rocker, spec.duration])
 
 
+def _pieces_and_ends(bip: BipModel, cfg, spec: PhaseSpec, chain: PlanarChain | None = None) -> tuple:
+    """(pieces, breaks, x0, x1) of a phase: :func:`make_pieces` and its end states (q, p)."""
+    pieces, breaks = make_pieces(bip, cfg, spec, chain)
+    dyn = _dynamics(bip, spec.kind)
+    return pieces, breaks, spec.start.phase_x(dyn), spec.end.phase_x(dyn)
+
+
 def homotopy_plan(kind: str, solver: dict, tracking: Tracking) -> list:
     """The stages of :func:`solve_phase` (module docstring), as immutable StageParams.
 
@@ -572,9 +579,7 @@ def resolve_phase(bip, cfg, spec: PhaseSpec, initial: PhaseResult, progress=None
     solver = cfg.solver
     if initial.spec.kind != spec.kind:
         raise ValueError(f"initial guess of a {initial.spec.kind} phase for a {spec.kind} phase")
-    pieces, breaks = make_pieces(bip, cfg, spec, chain)
-    x0 = spec.start.phase_x(_dynamics(bip, spec.kind))
-    x1 = spec.end.phase_x(_dynamics(bip, spec.kind))
+    pieces, breaks, x0, x1 = _pieces_and_ends(bip, cfg, spec, chain)
     final = homotopy_plan(spec.kind, cfg.solver, None)[-1]
     t0, Y0 = neighbour_guess(initial, breaks)
     problem = PhaseProblem(pieces, breaks, x0, x1, final, landing=_landing(cfg, spec))
@@ -609,9 +614,7 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=Tr
     if resume is not None and initial is None and resume.serves(bip, spec, cfg, adapt):
         say(f"{spec.name}: the plan of an earlier solve of this phase ({resume.seconds:.1f} s), "
             + ("then the error control" if error_control else "on its mesh"))
-        pieces, breaks = make_pieces(bip, cfg, spec, chain)
-        x0 = spec.start.phase_x(_dynamics(bip, spec.kind))
-        x1 = spec.end.phase_x(_dynamics(bip, spec.kind))
+        pieces, breaks, x0, x1 = _pieces_and_ends(bip, cfg, spec, chain)
         problem = PhaseProblem(pieces, breaks, x0, x1, resume.params, cache=copy.deepcopy(resume.cache),
                                landing=_landing(cfg, spec))
         # copies: the plan may serve again (in this process, with one worker)
@@ -631,9 +634,7 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=Tr
             res.message = "converged (from a neighbouring gait)"
             return res
         say(f"{spec.name}: the neighbour's solution did not converge; solving from the direct stage")
-    pieces, breaks = make_pieces(bip, cfg, spec, chain)
-    x0 = spec.start.phase_x(_dynamics(bip, spec.kind))
-    x1 = spec.end.phase_x(_dynamics(bip, spec.kind))
+    pieces, breaks, x0, x1 = _pieces_and_ends(bip, cfg, spec, chain)
     nq = pieces[0].n
     t, switch = phase_mesh(breaks, solver.nodes)
     say(f"{spec.name}: direct warm start")
