@@ -14,7 +14,7 @@ import numpy as np
 
 from bip_opt.gait.config import load_config
 from bip_opt.gait.transitions import heel_touch_state, swap_legs, toe_off_state
-from bip_opt.io import new_run_id, write_phase, write_summary
+from bip_opt.io import new_run_id, write_manifest, write_phase, write_summary
 from bip_opt.model import BipModel
 
 T_SSP = 0.5  # s, single support of the default gait (T = L / V = 0.667 s, k = 0.25)
@@ -70,7 +70,8 @@ def make_fake_results(directory, n: int = 40, not_converged=()) -> Path:
     ----------
     directory : path-like
         Created if needed; receives ``summary.json``, ``cyclic_ssp.npz``,
-        ``cyclic_dsp.npz``.
+        ``cyclic_dsp.npz`` and the file list ``.bip-opt-files.json`` (so that a run may
+        replace it, as one it wrote).
     n : int
         Samples per phase.
     not_converged : sequence of str
@@ -123,6 +124,7 @@ def make_fake_results(directory, n: int = 40, not_converged=()) -> Path:
         "fake": "test data from tests/fake_results.py, not a solution",
     }
     write_summary(d / "summary.json", summary)
+    write_manifest(d, "results directory", run_id)  # as a run's commit writes it
     return d
 
 

@@ -7,7 +7,7 @@ import os
 import pytest
 
 from bip_opt.errors import BipOptError
-from bip_opt.io import StagedDirectory, read_results, write_summary
+from bip_opt.io import MANIFEST, StagedDirectory, read_results, write_manifest, write_summary
 
 from fake_results import make_fake_results
 
@@ -19,12 +19,14 @@ def listing(d):
 def test_commit_replaces_the_old_directory_as_a_whole(tmp_path):
     old = make_fake_results(tmp_path / "res", n=10)
     (old / "plots").mkdir()  # stale plots of the old run go with it
+    (old / "plots" / "torques.png").write_bytes(b"png")
+    write_manifest(old, "results directory", "old-run")
     with StagedDirectory(old) as stage:
         assert stage.path.parent == tmp_path and stage.path.name.startswith(".res.staging-")
         write_summary(stage.path / "summary.json", {"run_id": stage.run_id, "sequence": []})
-        assert listing(old) == ["cyclic_dsp.npz", "cyclic_ssp.npz", "plots", "summary.json"]
+        assert listing(old) == [MANIFEST, "cyclic_dsp.npz", "cyclic_ssp.npz", "plots", "summary.json"]
         stage.commit()
-    assert listing(old) == ["summary.json"]
+    assert listing(old) == [MANIFEST, "summary.json"]
     assert read_results(old)[0]["run_id"] == stage.run_id
     assert listing(tmp_path) == ["res"]  # no staging, old copy or lock left
 

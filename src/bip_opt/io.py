@@ -40,6 +40,7 @@ import json
 import os
 import shutil
 import signal
+import stat
 import tempfile
 import threading
 import uuid
@@ -81,26 +82,71 @@ def publish(tmp, path) -> Path:
     return Path(path)
 
 
+def _kind(mode: int) -> str:
+    """What a file of this ``st_mode`` is, in words."""
+    for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def replaceable_file(path, what: str = "") -> Path:
+    """The path a file may be written at: ``path`` with its symbolic links resolved (a link
+    stays a link; the file it points to is replaced), which either does not exist yet or
+    is a regular file.
+
+    Raises
+    ------
+    BipOptError
+        ``path`` is a directory, a device, a FIFO, a socket (bip-opt replaces only regular
+        files: renaming over a device would turn it into a file), or cannot be looked at
+        (a symbolic link loop, no permission).  The message names ``what`` and the path.
+    """
+    name = f"{what} {path}".strip()
+    real = Path(os.path.realpath(path))
+    try:
+        st = os.stat(real)
+    except FileNotFoundError:
+        return real
+    except OSError as exc:  # ELOOP, EACCES, ENOTDIR
+        raise BipOptError(f"cannot write {name}: {_reason(exc)}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise BipOptError(f"cannot write {name}: it exists and is {_kind(st.st_mode)}; "
+                          f"bip-opt replaces only regular files")
+    return real
+
+
 def atomic_write(path, write, durable: bool = False) -> Path:
     """Write ``path`` through ``write(binary file)`` atomically, with :data:`FILE_MODE`.
 
     A process killed at any moment leaves either the previous file or the new one.
     With ``durable``, the data and the rename are also flushed to the disk (fsync of the
-    file, then of its folder), so that a power cut leaves one of the two as well.
+    file, then of its folder), so that a power cut leaves one of the two as well.  Only a
+    regular file (or a path that does not exist) is replaced, through its symbolic links
+    (:func:`replaceable_file`); parent folders made for it are removed again if the
+    write fails or is interrupted.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    path = replaceable_file(path)
+    created = make_dirs(path.parent, str(path))
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except BaseException:
+        remove_dirs(created)
+        raise
     try:
         with os.fdopen(fd, "wb") as fh:
             write(fh)
             if durable:
                 fh.flush()
                 os.fsync(fh.fileno())
+        replaceable_file(path)  # still a regular file or nothing: checked again just before the rename
         publish(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        remove_dirs(created)
         raise
     if durable:
         dir_fd = os.open(path.parent, os.O_RDONLY)
@@ -270,25 +316,71 @@ def remove_dirs(created) -> None:
 def check_file_target(path, what: str) -> Path:
     """Check, before any long work, that a file can be written at ``path``.
 
-    Creates the missing parent directories and tries a temporary file there.  Returns
-    the absolute path.
+    The path must be a regular file or not exist (:func:`replaceable_file`; symbolic
+    links are followed).  The missing parent directories are made, a temporary file is
+    tried there, and the directories made are removed again (the write makes them when it
+    comes), so a run that is refused or interrupted later leaves no folder behind.
+    Returns the absolute path with its links resolved.
 
     Raises
     ------
     BipOptError
         One line naming ``what``, the path and the reason.
     """
-    path = Path(os.path.abspath(path))
-    if path.is_dir():
-        raise BipOptError(f"cannot write {what} {path}: it is a directory, expected a file name")
-    make_dirs(path.parent, f"{what} {path}")
+    real = replaceable_file(os.path.abspath(path), what)
+    created = make_dirs(real.parent, f"{what} {path}")
     try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        fd, tmp = tempfile.mkstemp(dir=real.parent, prefix=f".{real.name}.", suffix=".tmp")
         os.close(fd)
         os.unlink(tmp)
     except OSError as exc:
         raise BipOptError(f"cannot write {what} {path}: {_reason(exc)}") from None
-    return path
+    finally:
+        remove_dirs(created)
+    return real
+
+
+#: the largest input text file read (a configuration, a sweep file, a URDF): the full default
+#: configuration is 7 kB and the shipped URDF 15 kB, so 4 MiB is far above any real one
+MAX_INPUT_BYTES = 4 << 20
+
+
+def read_input_file(path, key: str, limit: int = MAX_INPUT_BYTES) -> bytes:
+    """The bytes of a small input file given by the user (``--config``, ``--sweep``, ``--urdf``).
+
+    Refused before reading: a path that does not exist, a directory, anything that is
+    not a regular file (``/dev/zero``, a FIFO: either would be read for ever or block),
+    a file larger than ``limit`` bytes.  At most ``limit + 1`` bytes are ever read.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``key``, the path and the reason (the size and the limit).
+    """
+    from .errors import ConfigError
+
+    p = Path(path)
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:
+        raise ConfigError(key, str(p), "file not found") from None
+    except OSError as exc:
+        raise ConfigError(key, str(p), f"cannot read: {_reason(exc)}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise ConfigError(key, str(p), "is a directory, expected a file")
+    if not stat.S_ISREG(st.st_mode):
+        raise ConfigError(key, str(p), f"is {_kind(st.st_mode)}, expected a regular file")
+    too_big = f"is larger than {limit} bytes ({limit >> 20} MiB), the most an input file may hold"
+    if st.st_size > limit:
+        raise ConfigError(key, str(p), f"{too_big} ({st.st_size} bytes)")
+    try:
+        with open(p, "rb") as fh:
+            data = fh.read(limit + 1)
+    except OSError as exc:
+        raise ConfigError(key, str(p), f"cannot read: {_reason(exc)}") from None
+    if len(data) > limit:  # grew since the stat
+        raise ConfigError(key, str(p), too_big)
+    return data
 
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -338,9 +430,103 @@ def signals_deferred(reraise: bool = True):
 
 
 # --- whole directories, all-or-nothing -------------------------------------------------
-def is_results_directory(path: Path) -> bool:
-    """Whether ``path`` holds a results directory (a summary.json): one that a run may replace."""
-    return (Path(path) / "summary.json").is_file()
+#: the file list of a directory that bip-opt wrote, in that directory (docs/runs.md)
+MANIFEST = ".bip-opt-files.json"
+MANIFEST_FORMAT = "bip-opt-files/1"
+#: how many foreign entries an error message lists
+LISTED = 5
+
+
+def write_manifest(directory, what: str, run_id: str) -> Path:
+    """Write ``directory/.bip-opt-files.json``: what the directory is, the run id and every
+    file and folder in it (relative paths, sorted), the manifest itself excepted.
+
+    A directory is bip-opt's to replace only while it holds nothing but what this list
+    names (:func:`foreign_entries`).  A sub-folder with a manifest of its own (the plots
+    that ``bip-opt plot`` redraws inside a results directory) answers for itself.
+    """
+    d = Path(directory)
+    files, dirs = [], []
+    for root, subdirs, names in os.walk(d):
+        rel = Path(root).relative_to(d)
+        dirs += [str(rel / n) for n in subdirs]
+        files += [str(rel / n) for n in names if not (rel == Path(".") and n == MANIFEST)]
+    info = {"format": MANIFEST_FORMAT, "what": what, "run_id": run_id,
+            "files": sorted(files), "directories": sorted(dirs)}
+    text = json.dumps(info, indent=1) + "\n"
+    return atomic_write(d / MANIFEST, lambda fh: fh.write(text.encode()))
+
+
+def read_manifest(directory) -> dict | None:
+    """The manifest of ``directory`` (:func:`write_manifest`), or None where there is
+    none or it is not one (unreadable, another format)."""
+    f = Path(directory) / MANIFEST
+    try:
+        if not stat.S_ISREG(os.lstat(f).st_mode) or os.lstat(f).st_size > 16 << 20:
+            return None
+        info = json.loads(f.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    ok = (isinstance(info, dict) and info.get("format") == MANIFEST_FORMAT and isinstance(info.get("what"), str)
+          and all(isinstance(info.get(k), list) for k in ("files", "directories")))
+    return info if ok else None
+
+
+def foreign_entries(directory, what: str) -> list[str] | None:
+    """What in ``directory`` bip-opt did not write, for replacing it as a whole.
+
+    Returns
+    -------
+    list of str or None
+        None if the directory has no manifest of a ``what`` (it was not written by
+        bip-opt, or by a version without manifests); else the relative paths of the
+        entries its manifest does not name (empty: the directory is ours).  A listed
+        name must still be what it was: a file a regular file, a folder a folder (a
+        symbolic link is never ours).  A sub-folder with its own manifest is judged by it.
+    """
+    d = Path(directory)
+    info = read_manifest(d)
+    if info is None or info["what"] != what:
+        return None
+    files, dirs = set(info["files"]), set(info["directories"])
+    foreign = []
+
+    def visit(folder: Path, rel: Path):
+        for entry in sorted(os.scandir(folder), key=lambda e: e.name):
+            r = rel / entry.name
+            if r == Path(MANIFEST):
+                continue
+            if entry.is_dir(follow_symlinks=False):
+                own = read_manifest(entry.path)
+                if own is not None:
+                    sub = foreign_entries(entry.path, own["what"])
+                    foreign.extend(str(r / x) for x in sub)
+                elif str(r) in dirs:
+                    visit(Path(entry.path), r)
+                else:
+                    foreign.append(str(r) + "/")
+            elif not (entry.is_file(follow_symlinks=False) and str(r) in files):
+                foreign.append(str(r))
+
+    visit(d, Path("."))
+    return foreign
+
+
+def _not_ours(t: Path, what: str) -> str | None:
+    """Why an existing, non-empty ``t`` may not be replaced by a run writing a ``what``
+    (None: it may)."""
+    foreign = foreign_entries(t, what)
+    if foreign is None:
+        other = read_manifest(t)
+        kind = f"is a bip-opt {other['what']}, not a {what}" if other else f"has no {MANIFEST} file list"
+        return (f"{what} {t} exists and was not written by bip-opt as a {what} (it {kind}); it would be "
+                f"replaced as a whole: choose a new or empty directory (a directory written by an older "
+                f"bip-opt, without a file list, is not replaced either: remove it yourself)")
+    if foreign:
+        more = f" and {len(foreign) - LISTED} more" if len(foreign) > LISTED else ""
+        return (f"{what} {t} holds files that bip-opt did not write ({', '.join(foreign[:LISTED])}{more}); "
+                f"it would be replaced as a whole and they would be lost: move them, or choose another directory")
+    return None
 
 
 class DirectoryLock:
@@ -434,10 +620,13 @@ class StagedDirectory:
         The directory to write.  A symbolic link is followed (the link stays).
     what : str
         What it is, in error messages ("results directory", "plot directory").
-    replaceable : callable(Path) -> bool
-        Whether an existing, non-empty ``target`` may be replaced as a whole; if not,
-        entering raises :class:`BipOptError` (a run never deletes a folder it did not
-        write).
+    An existing, non-empty ``target`` is replaced only if it holds nothing but what
+    its file list (:data:`MANIFEST`, written by :meth:`commit`) names and is of the
+    same ``what``; otherwise entering raises :class:`BipOptError` naming the foreign
+    entries (a run never deletes a file it did not write).  Entering also tries every
+    operation the commit needs (a file in the staging directory, renaming ``target``
+    away and back), so a directory that cannot be written or swapped is refused before
+    any work.
 
     Attributes
     ----------
@@ -447,10 +636,10 @@ class StagedDirectory:
         See :func:`new_run_id`.
     """
 
-    def __init__(self, target, what: str = "results directory", replaceable=is_results_directory):
+    def __init__(self, target, what: str = "results directory"):
+        self.given = target
         self.target = Path(os.path.realpath(target))
         self.what = what
-        self.replaceable = replaceable
         self.run_id = new_run_id()
         parent, name = self.target.parent, self.target.name
         self._lock = DirectoryLock(self.target, what, self.run_id)
@@ -465,26 +654,49 @@ class StagedDirectory:
         t = self.target
         if t == t.parent:
             raise BipOptError(f"cannot write {self.what} {t}: a root directory cannot be replaced")
-        if t.exists() and not t.is_dir():
-            raise BipOptError(f"cannot write {self.what} {t}: it exists and is not a directory")
+        try:
+            st = os.stat(t)
+        except FileNotFoundError:
+            st = None
+        except OSError as exc:  # a symbolic link loop, a path through a file, no permission
+            raise BipOptError(f"cannot write {self.what} {self.given}: {_reason(exc)}") from None
+        if st is not None and not stat.S_ISDIR(st.st_mode):
+            raise BipOptError(f"cannot write {self.what} {t}: it exists and is {_kind(st.st_mode)}, not a directory")
         self._created = make_dirs(t.parent, f"{self.what} {t}")
         try:
             with signals_deferred():
                 self._lock.acquire()
                 self._clean_leftovers()
-                if t.is_dir() and any(t.iterdir()) and not self.replaceable(t):
-                    raise BipOptError(
-                        f"{self.what} {t} exists and was not written by bip-opt (no summary.json); "
-                        f"it would be replaced as a whole: choose a new or empty directory"
-                    )
+                if t.is_dir() and any(t.iterdir()):
+                    why = _not_ours(t, self.what)
+                    if why:
+                        raise BipOptError(why)
                 os.mkdir(self.path)
                 os.chmod(self.path, DIR_MODE)
+                self._try_commit()
         except BaseException as exc:
             self._abandon()
             if isinstance(exc, OSError):
                 raise BipOptError(f"cannot write {self.what} {t}: {_reason(exc)}") from None
             raise
         return self
+
+    def _try_commit(self):
+        """Every operation of :meth:`commit`, tried before any work and undone: a file in
+        the staging directory, ``target`` renamed away and back (an immutable directory,
+        a mount point, a read-only file system refuse it), or the staging directory
+        renamed to ``target`` and back where there is none.  Signals are held back."""
+        fd, tmp = tempfile.mkstemp(dir=self.path, prefix=".probe.", suffix=".tmp")
+        os.write(fd, b"bip-opt")
+        os.close(fd)
+        os.unlink(tmp)
+        moved = (self.target, self._old) if self.target.exists() else (self.path, self.target)
+        try:
+            os.rename(*moved)
+        except OSError as exc:
+            raise BipOptError(f"cannot write {self.what} {self.given}: it could not be swapped in at the end "
+                              f"(renaming {moved[0]} failed: {_reason(exc)})") from None
+        os.rename(moved[1], moved[0])
 
     def _clean_leftovers(self):
         """Staging and old directories of runs that were killed (we hold the lock)."""
@@ -502,6 +714,7 @@ class StagedDirectory:
     # -- exit -----------------------------------------------------------------------
     def commit(self) -> Path:
         """Swap the staging directory in; returns ``target``."""
+        write_manifest(self.path, self.what, self.run_id)
         with signals_deferred():
             had_old = self.target.exists()
             if had_old:

@@ -26,13 +26,15 @@ Phases
 from __future__ import annotations
 
 import math
+import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 
-from .errors import FrameNotFound, ModelError, check_shape
+from .errors import BipOptError, FrameNotFound, ModelError, check_shape
 from .urdf import ACTUATED_JOINTS, CHAIN, default_urdf_path
 
 #: Paper index (0-based: theta_1 -> 0) of each URDF joint's child link.
@@ -178,6 +180,55 @@ class PhaseModel:
             raise FrameNotFound(name, self.frame_ids) from None
 
 
+def _load_urdf(path: Path):
+    """(model, visual model) of a URDF file, every failure a :class:`ModelError` naming it.
+
+    The file is checked first (a regular file of at most 4 MiB, well-formed XML whose
+    root element is ``<robot>``), so that urdfdom's C++ parser never sees an empty or
+    foreign file: it prints its own error lines on the process's stderr before failing.
+    What it prints while loading is captured and, if it fails, put in the message.
+    """
+    import tempfile
+    import xml.etree.ElementTree as ET
+
+    from .io import read_input_file
+
+    if not path.exists():
+        raise ModelError(f"URDF file not found: {path}")
+    try:
+        data = read_input_file(path, "--urdf")
+    except BipOptError as exc:
+        raise ModelError(f"cannot load URDF {path}: {exc.limit}") from None
+    if not data.strip():
+        raise ModelError(f"cannot load URDF {path}: the file is empty")
+    try:
+        root = ET.fromstring(data)
+    except ET.ParseError as exc:
+        raise ModelError(f"cannot load URDF {path}: not well-formed XML ({exc})") from None
+    if root.tag != "robot":
+        raise ModelError(f"cannot load URDF {path}: its root element is <{root.tag}>, a URDF's is <robot>")
+    with tempfile.TemporaryFile() as captured:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        os.dup2(captured.fileno(), 2)
+        try:
+            model, _, visual = pin.buildModelsFromUrdf(str(path))
+            error = None
+        except Exception as exc:  # pinocchio raises ValueError/RuntimeError
+            error = exc
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        captured.seek(0)
+        said = captured.read().decode("utf-8", "replace").strip()
+    if error is not None:
+        detail = " ".join(line.strip() for line in said.splitlines()[:2])
+        raise ModelError(f"cannot load URDF {path}: {error}" + (f" ({detail})" if detail else "")) from None
+    if said:  # warnings of a model that loads: shown, as the parser would have
+        print(said, file=sys.stderr)
+    return model, visual
+
+
 class BipModel:
     """The planar BIP, built once from its URDF.
 
@@ -202,12 +253,7 @@ class BipModel:
 
     def __init__(self, urdf_path=None):
         path = Path(urdf_path) if urdf_path is not None else default_urdf_path()
-        if not path.exists():
-            raise ModelError(f"URDF file not found: {path}")
-        try:
-            model, _, visual = pin.buildModelsFromUrdf(str(path))
-        except Exception as exc:  # pinocchio raises ValueError/RuntimeError
-            raise ModelError(f"cannot load URDF {path}: {exc}") from exc
+        model, visual = _load_urdf(path)
         self.urdf_path = path
         frames = [f.name for f in model.frames]
         for link in REQUIRED_LINKS:

@@ -77,6 +77,65 @@ def _merge(base: dict, over: dict, prefix: str = "") -> dict:
     return out
 
 
+def given_keys(over: dict, prefix: str = "") -> frozenset:
+    """The "table.key" names of the values a user dict sets (tables recursed into)."""
+    out = set()
+    for key, val in over.items():
+        name = f"{prefix}{key}"
+        out |= given_keys(val, name + ".") if isinstance(val, dict) else {name}
+    return frozenset(out)
+
+
+#: what an "auto" value follows (module docstring), for messages that name it
+AUTO_RULES = {
+    "toe_off.hip_x_m": ("gait.hip_travel_centre_m - (1 - k) L / 2",
+                        ("gait.hip_travel_centre_m", "gait.dsp_fraction", "gait.step_length_m")),
+    "heel_touch.hip_x_m": ("gait.hip_travel_centre_m + (1 - k) L / 2",
+                           ("gait.hip_travel_centre_m", "gait.dsp_fraction", "gait.step_length_m")),
+    "toe_off.hip_vx_m_s": ("gait.speed_m_s", ("gait.speed_m_s",)),
+    "heel_touch.hip_vx_m_s": ("gait.speed_m_s", ("gait.speed_m_s",)),
+    "decel_toe_off.hip_x_m": ("heel_touch.hip_x_m + (V + decel_toe_off.hip_vx_m_s) k L / (2 V) - L",
+                              ("heel_touch.hip_x_m", "gait.dsp_fraction", "gait.step_length_m",
+                               "gait.speed_m_s", "decel_toe_off.hip_vx_m_s")),
+}
+
+
+def _value(cfg, name: str):
+    table, key = name.split(".")
+    d = cfg.table(table) if hasattr(cfg, "table") else cfg[table]
+    return getattr(d, key) if hasattr(cfg, "table") else d[key]
+
+
+def blame(cfg, keys, given=None, auto=None) -> tuple[str, object, str]:
+    """Which key to name for a rule that the values of ``keys`` break together.
+
+    The rule is reported against a key the user set (``given``: the configuration's
+    :attr:`GaitConfig.given`), not one they left at its default: the first of ``keys``
+    that was set, else the first.  A key whose value is "auto" stands for the keys it
+    follows (:data:`AUTO_RULES`), which are then candidates too.
+
+    Returns
+    -------
+    (key, value, note) : (str, object, str)
+        ``note`` names the other keys set among ``keys`` with their values, and how an
+        "auto" value among them was derived ("" if there is nothing to add).
+    """
+    given = cfg.given if given is None else given
+    auto = cfg.auto if auto is None else auto
+    order, notes = [], []
+    for k in keys:
+        if k in auto:
+            formula, follows = AUTO_RULES[k]
+            notes.append(f'{k} = "auto" = {formula} = {_value(cfg, k):.4g}')
+            order += [f for f in follows if f not in order]
+        elif k not in order:
+            order.append(k)
+    chosen = next((k for k in order if k in given), order[0])
+    others = [f"{k} = {_value(cfg, k)!r}" for k in order if k in given and k != chosen]
+    note = "; ".join(([f"with {', '.join(others)}"] if others else []) + notes)
+    return chosen, _value(cfg, chosen), note
+
+
 def _positive(cfg, section, key):
     v = cfg[section][key]
     if not (v > 0 and math.isfinite(v)):
@@ -128,8 +187,9 @@ def _check_finite(cfg: dict) -> None:
                     raise ConfigError(f"{section}.{key}", v, f"{where}must be finite")
 
 
-def validate(cfg: dict) -> dict:
-    """Range checks; returns ``cfg``. Raises :class:`ConfigError`."""
+def validate(cfg: dict, given=frozenset(), auto=frozenset()) -> dict:
+    """Range checks; returns ``cfg``. Raises :class:`ConfigError`, naming the key the user
+    set where a rule ties several (``given``, ``auto``: :func:`blame`)."""
     _check_finite(cfg)
     g = cfg["gait"]
     for key in ("speed_m_s", "step_length_m", "friction_coefficient"):
@@ -140,10 +200,16 @@ def validate(cfg: dict) -> dict:
         raise ConfigError("gait.dsp_fraction", g["dsp_fraction"], "must lie in (0, 1)")
     T = g["step_length_m"] / g["speed_m_s"]
     T_ds = g["dsp_fraction"] * T
-    if not 0.0 < g["heel_rocker_s"] < T_ds:
+    if not g["heel_rocker_s"] > 0.0:
+        raise ConfigError("gait.heel_rocker_s", g["heel_rocker_s"], "must be > 0")
+    if not g["heel_rocker_s"] < T_ds:
+        key, value, note = blame(cfg, ("gait.speed_m_s", "gait.step_length_m", "gait.dsp_fraction",
+                                       "gait.heel_rocker_s"), given, auto)
         raise ConfigError(
-            "gait.heel_rocker_s", g["heel_rocker_s"],
-            f"must lie in (0, T_DS) = (0, {T_ds:.4f}) s (T_DS = dsp_fraction * step_length / speed)",
+            key, value,
+            f"{note + ': ' if note else ''}the double support lasts T_DS = dsp_fraction * step_length_m / speed_m_s "
+            f"= {g['dsp_fraction']:g} * {g['step_length_m']:g} / {g['speed_m_s']:g} = {T_ds:.4g} s, which must exceed "
+            f"gait.heel_rocker_s = {g['heel_rocker_s']:g} s (the heel rocker lies inside the double support)",
         )
     _positive(cfg, "limits", "torque_Nm")
     lim = cfg["limits"]
@@ -218,14 +284,11 @@ def _validate_bounds(cfg: dict) -> None:
 
 
 def _read_toml(path: Path) -> dict:
-    if not path.exists():
-        raise ConfigError("--config", str(path), "file not found")
-    if path.is_dir():
-        raise ConfigError("--config", str(path), "is a directory, expected a TOML file")
+    from ..io import read_input_file
+
+    data = read_input_file(path, "--config")  # a regular file of at most 4 MiB
     try:
-        text = path.read_bytes().decode("utf-8")
-    except OSError as exc:
-        raise ConfigError("--config", str(path), f"cannot read: {exc.strerror or exc}") from None
+        text = data.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise ConfigError("--config", str(path), f"not UTF-8 text (byte {exc.start}), TOML must be") from None
     try:
@@ -245,12 +308,16 @@ def load_config(path=None, overrides: dict | None = None) -> dict:
         directory, unreadable, not UTF-8 or not TOML (key ``--config``).
     """
     cfg = defaults()
+    given = frozenset()
     if path is not None:
-        cfg = _merge(cfg, _read_toml(Path(path)))
+        user = _read_toml(Path(path))
+        cfg = _merge(cfg, user)
+        given |= given_keys(user)
     if overrides:
         cfg = _merge(cfg, overrides)
+        given |= given_keys(overrides)
     resolved, auto = _resolve_auto(cfg)
-    return GaitConfig.from_dict(validate(resolved), auto)
+    return GaitConfig.from_dict(validate(resolved, given, auto), auto, given)
 
 
 # --------------------------------------------------------------------------------------
@@ -397,13 +464,17 @@ class GaitConfig:
     optimize: Optimize
     #: "table.key" of the values given as "auto" (resolved to numbers, docs/gait.md)
     auto: frozenset = frozenset()
+    #: "table.key" of the values the user set (a file, overrides, a trial point of the
+    #: optimization): the keys that messages about rules tying several keys name (:func:`blame`)
+    #: (not part of the configuration: two configurations of the same values are equal)
+    given: frozenset = dataclasses.field(default=frozenset(), compare=False)
 
     @classmethod
-    def from_dict(cls, d: dict, auto=frozenset()) -> "GaitConfig":
+    def from_dict(cls, d: dict, auto=frozenset(), given=frozenset()) -> "GaitConfig":
         """From the validated nested dict (every table and key present)."""
-        tables = {"auto": frozenset(auto)}
+        tables = {"auto": frozenset(auto), "given": frozenset(given)}
         for f in dataclasses.fields(cls):
-            if f.name == "auto":
+            if f.name in ("auto", "given"):
                 continue
             sub = _TABLES[f.name]
             values = dict(d[f.name])
@@ -417,7 +488,7 @@ class GaitConfig:
         """Nested plain dict (lists for tuples), e.g. for summary.json."""
         out = {}
         for f in dataclasses.fields(self):
-            if f.name == "auto":
+            if f.name in ("auto", "given"):
                 continue
             table = dataclasses.asdict(getattr(self, f.name))
             out[f.name] = {k: list(v) if isinstance(v, tuple) else v for k, v in table.items()}
@@ -447,7 +518,8 @@ def with_values(cfg: GaitConfig, values: dict) -> GaitConfig:
         table, key = name.split(".")
         d[table][key] = AUTO
     resolved, auto = _resolve_auto(d)
-    return GaitConfig.from_dict(validate(resolved), auto)
+    given = cfg.given | frozenset(values)
+    return GaitConfig.from_dict(validate(resolved, given, auto), auto, given)
 
 
 def to_toml(cfg: GaitConfig, header: str = "") -> str:

@@ -179,13 +179,12 @@ def load_sweep_file(path) -> dict:
         Missing, unreadable or invalid file (key ``--sweep``), another table, an unknown
         key or a bad value (key ``sweep.<name>``).
     """
+    from ..io import read_input_file
+
     p = Path(path)
-    if not p.is_file():
-        raise ConfigError("--sweep", str(p), "file not found" if not p.exists() else "not a file")
+    raw = read_input_file(p, "--sweep")  # a regular file of at most 4 MiB
     try:
-        data = tomllib.loads(p.read_bytes().decode("utf-8"))
-    except OSError as exc:
-        raise ConfigError("--sweep", str(p), f"cannot read: {exc.strerror or exc}") from None
+        data = tomllib.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise ConfigError("--sweep", str(p), f"not valid UTF-8 TOML: {exc}") from None
     other = sorted(set(data) - {"sweep"})
@@ -662,7 +661,7 @@ class SweepDirectory:
         """``points/<id>/``: phase files, summary.json (the ``bip-opt step`` format, with a
         ``sweep_point`` entry) and continuation.npz, or error.txt; all-or-nothing."""
         target = self.points / p.id
-        with StagedDirectory(target, what="point directory", replaceable=_is_point_directory) as stage:
+        with StagedDirectory(target, what="point directory") as stage:
             if "error" in out:
                 text = f"{out['error']}\n\n{out.get('traceback', '')}".encode()
                 atomic_write(stage.path / "error.txt", lambda fh: fh.write(text))
@@ -722,10 +721,6 @@ def seed_from_arrays(spec, z) -> PhaseResult:
     return PhaseResult(spec, True, True, "converged", [], np.asarray(z[f"{n}.t"]), np.asarray(z[f"{n}.y"]),
                        np.asarray(z[f"{n}.piece_index"]), [], np.asarray(z[f"{n}.breaks"]), None, math.nan, math.nan,
                        0.0, 0.0, junction_params=np.asarray(z[jp]) if jp in z else None)
-
-
-def _is_point_directory(path: Path) -> bool:
-    return (path / "summary.json").is_file() or (path / "error.txt").is_file()
 
 
 # --------------------------------------------------------------------------------------
@@ -1035,6 +1030,8 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
         raise BipOptError(f"--workers = {workers}: must be an integer >= 1")
     if not (connect_timeout_s > 0):
         raise BipOptError(f"--connect-timeout = {connect_timeout_s}: must be > 0 s")
+    if scheduler is not None:
+        check_scheduler_address(scheduler)
     t0 = time.perf_counter()
     bip = bip or BipModel()
     settings = user_settings(cfg)
@@ -1117,6 +1114,37 @@ def _finish_manifest(sd, manifest, result: SweepResult, state: str) -> None:
 
 def _nworkers(client) -> int:
     return len(client.nthreads())
+
+
+#: address schemes of a Dask scheduler whose location is host:port
+_HOST_PORT_SCHEMES = ("tcp", "tls", "ws", "wss")
+
+
+def check_scheduler_address(address: str) -> None:
+    """Refuse at once a ``--scheduler`` address that no scheduler can have.
+
+    Dask's form is ``scheme://host:port`` (``tcp://`` when no scheme is given); a
+    malformed one would otherwise be found out only after the connect timeout.
+
+    Raises
+    ------
+    BipOptError
+        Naming the address and what is wrong with it.
+    """
+    from distributed.comm import registry
+    from distributed.comm.addressing import parse_address
+
+    form = "expected tcp://HOST:PORT (or tls://, ws://, wss://; a port in 1-65535)"
+    try:
+        scheme, loc = parse_address(address, strict=False)
+        registry.get_backend(scheme)
+    except ValueError as exc:
+        raise BipOptError(f"--scheduler = {address!r}: not a Dask scheduler address ({exc}); {form}") from None
+    if scheme not in _HOST_PORT_SCHEMES:
+        return  # inproc://, ucx://: their own location formats
+    host, sep, port = loc.rpartition(":")
+    if not sep or not host.strip("[]") or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise BipOptError(f"--scheduler = {address!r}: not a Dask scheduler address (location {loc!r}); {form}")
 
 
 def _connect(workers, scheduler, timeout_s):

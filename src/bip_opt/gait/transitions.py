@@ -25,6 +25,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..errors import BipOptError, ConfigError
+from .config import blame
 from ..model import BipModel
 
 
@@ -168,11 +169,9 @@ def _single_support_state(bip: BipModel, cfg: dict, section: str, c: dict, theta
     _check_feet_apart(bip, cfg, section, ankle)
     # a hip out of the stance leg's reach: too high (hip_y_m), else too far ahead or behind
     # (hip_x_m, or the step length when hip_x_m = "auto" follows it)
-    if hip[1] - stance_ankle(bip)[1] >= leg_reach(bip, STANCE_LEG) or f"{section}.hip_x_m" not in cfg.auto:
-        key, where, value = f"{section}.hip_y_m", f"{section} (stance leg)", None
-    else:
-        key, where = "gait.step_length_m", f'{section} (stance leg; hip_x_m = "auto" follows the step)'
-        value = cfg.gait.step_length_m
+    too_high = hip[1] - stance_ankle(bip)[1] >= leg_reach(bip, STANCE_LEG)
+    key, value, note = blame(cfg, (f"{section}.hip_y_m",) if too_high else (f"{section}.hip_x_m", f"{section}.hip_y_m"))
+    where = f"{section} (stance leg{'; ' + note if note else ''})"
     a2, a3 = _stance_leg_guess(bip, hip, where, key, value)
     a4, a5 = _swing_leg_guess(bip, cfg, section, hip, ankle)
     trunk = math.radians(c["trunk_angle_deg"])
@@ -274,10 +273,10 @@ def _swing_leg_guess(bip: BipModel, cfg: dict, section: str, hip: np.ndarray, an
     ``gait.step_length_m``, with the hip's keys named in the message.
     """
     r4, r5 = (bip_len(bip, j) for j in SWING_LEG)
-    L = cfg.gait.step_length_m
-    hint = (f"; shorten the step or move the hip ({section}.hip_x_m, {section}.hip_y_m) = "
+    key, value, note = blame(cfg, ("gait.step_length_m", f"{section}.hip_x_m", f"{section}.hip_y_m"))
+    hint = (f"; {note + '; ' if note else ''}shorten the step or move the hip ({section}.hip_x_m, {section}.hip_y_m) = "
             f"({hip[0]:.3f}, {hip[1]:.3f}) m")
-    return _two_link(hip, ankle, r4, r5, +1.0, f"{section} (swing leg)", "gait.step_length_m", L, hint)
+    return _two_link(hip, ankle, r4, r5, +1.0, f"{section} (swing leg)", key, value, hint)
 
 
 def _check_feet_apart(bip: BipModel, cfg, section: str, ankle: np.ndarray) -> None:
@@ -285,10 +284,12 @@ def _check_feet_apart(bip: BipModel, cfg, section: str, ankle: np.ndarray) -> No
     apart = float(np.linalg.norm(ankle - stance_ankle(bip)))
     reach = leg_reach(bip, STANCE_LEG + SWING_LEG)
     if apart > reach - 1e-9:
+        angle = {"toe_off": "rear_heel_lift_deg", "heel_touch": "front_toe_up_deg"}.get(SECTION_KINDS[section])
+        key, value, note = blame(cfg, ("gait.step_length_m",) + ((f"{section}.{angle}",) if angle else ()))
         raise ConfigError(
-            "gait.step_length_m", cfg.gait.step_length_m,
-            f"{section}: the ankles are {apart:.4f} m apart but the legs reach {reach:.3f} m together: "
-            f"no hip position can stand on both feet (shorten the step)",
+            key, value,
+            f"{section}: {note + ': ' if note else ''}the ankles are {apart:.4f} m apart but the legs reach "
+            f"{reach:.3f} m together: no hip position can stand on both feet (shorten the step)",
         )
 
 

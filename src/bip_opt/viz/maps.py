@@ -177,7 +177,7 @@ def plot_sweep(directory, out_dir=None, formats=("png", "svg")) -> list[Path]:
     ks = sorted({r["dsp_fraction"] for r in rows})
     out = Path(out_dir) if out_dir is not None else Path(directory) / "plots"
     names = []
-    with StagedDirectory(out, what="plot directory", replaceable=_is_map_directory) as stage:
+    with StagedDirectory(out, what="plot directory") as stage:
         for k in ks:
             sel = [r for r in rows if r["dsp_fraction"] == k]
             suffix = f"_k{k:g}" if len(ks) > 1 else ""
@@ -186,7 +186,3 @@ def plot_sweep(directory, out_dir=None, formats=("png", "svg")) -> list[Path]:
                                                     stem + suffix, formats)]
         stage.commit()
     return [out / n for n in names]
-
-
-def _is_map_directory(path: Path) -> bool:
-    return all(p.is_file() and p.name.startswith("map_") for p in path.iterdir())

@@ -356,7 +356,7 @@ def plot_results(directory, out_dir=None, formats=("png", "svg"), gif: bool = Tr
     res = load(directory)
     out = Path(out_dir) if out_dir is not None else res.directory / "plots"
     # the plot directory is replaced as a whole, or not at all (Ctrl-C, an error)
-    with StagedDirectory(out, what="plot directory", replaceable=_is_plot_directory) as stage:
+    with StagedDirectory(out, what="plot directory") as stage:
         names = [p.name for p in _draw_all(res, stage.path, formats, gif)]
         stage.commit()
     return [out / n for n in names]
@@ -377,14 +377,3 @@ def _draw_all(res: Results, out: Path, formats, gif: bool) -> list[Path]:
     if gif:
         written.append(_gif(res, bip, out / "stick.gif"))
     return written
-
-
-def _is_plot_directory(path: Path) -> bool:
-    """Whether every entry of ``path`` is a file that :func:`plot_results` writes (so that
-    replacing the directory loses nothing else)."""
-    for p in path.iterdir():
-        stem, _, ext = p.name.rpartition(".")
-        ours = stem in ("torques", "contact_forces", "joint_velocities", "stick") or stem.startswith("stick_")
-        if not (p.is_file() and ours and ext in FORMATS + ("gif",)):
-            return False
-    return True
