@@ -40,6 +40,7 @@ import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -90,7 +91,6 @@ def capture_scheme_args(problem, t, y, scheme):
 
 def child_step(phase: str, m: int) -> dict:
     rec = {"phase": phase, "m_requested": m, "rss": {}}
-    rec["rss"]["after_imports"] = maxrss_bytes()
     import numpy as np
     from scipy.interpolate import interp1d
     from scipy.sparse.linalg import splu
@@ -185,7 +185,7 @@ def child_step(phase: str, m: int) -> dict:
 # --------------------------------------------------------------------------------------
 # child: one real solve
 # --------------------------------------------------------------------------------------
-def child_real(phase: str, nodes: int, max_nodes: int) -> dict:
+def child_real(phase: str, nodes: int, max_nodes: int, log: str | None = None) -> dict:
     from bip_opt.gait.config import load_config
     from bip_opt.gait.phase import solve_phase
     from bip_opt.gait.sequence import cyclic_step_specs
@@ -196,7 +196,14 @@ def child_real(phase: str, nodes: int, max_nodes: int) -> dict:
     spec = {s.name: s for s in cyclic_step_specs(bip, cfg)}[phase]
     base = maxrss_bytes()
     c = time.perf_counter()
-    res = solve_phase(bip, cfg, spec)
+    say = None
+    if log:  # one JSON line per progress message: the peak so far, should the solve be given up
+        fh = open(log, "a", buffering=1)
+
+        def say(msg):
+            fh.write(json.dumps({"s": time.perf_counter() - c, "rss": maxrss_bytes(), "msg": msg}) + "\n")
+
+    res = solve_phase(bip, cfg, spec, progress=say)
     seconds = time.perf_counter() - c
     acc = res.accuracy or {}
     return {
@@ -207,7 +214,6 @@ def child_real(phase: str, nodes: int, max_nodes: int) -> dict:
         "final_nodes": int(res.stages[-1].nodes) if res.stages else None,
         "max_stage_nodes": max((int(st.nodes) for st in res.stages), default=None),
         "nodes_per_piece": acc.get("nodes_per_piece"),
-        "cache_entries": None,
     }
 
 
@@ -222,11 +228,30 @@ def child_env() -> dict:
     return {**os.environ, **THREAD_ENV}
 
 
-def run_child(args, timeout):
-    r = subprocess.run(child_command(*args), env=child_env(), capture_output=True, text=True, timeout=timeout)
-    if r.returncode != 0:
-        raise RuntimeError(f"child {args} failed ({r.returncode}): {r.stderr[-2000:]}")
-    return json.loads(r.stdout.strip().splitlines()[-1])
+def run_child(args, timeout, tries=4, wait=30.0):
+    """The JSON line of a child; a failed child is run again after ``wait`` s (src/ may be
+    mid-edit by someone else when the child imports it), at most ``tries`` times."""
+    for k in range(tries):
+        r = subprocess.run(child_command(*args), env=child_env(), capture_output=True, text=True, timeout=timeout)
+        if r.returncode == 0:
+            out = json.loads(r.stdout.strip().splitlines()[-1])
+            out["tries"] = k + 1
+            return out
+        print(f"child {args} failed (exit {r.returncode}), try {k + 1}/{tries}: "
+              f"{r.stderr.strip().splitlines()[-1] if r.stderr.strip() else ''}", flush=True)
+        if k + 1 < tries:
+            time.sleep(wait)
+    raise RuntimeError(f"child {args} failed {tries} times ({r.returncode}): {r.stderr[-2000:]}")
+
+
+def git_head() -> str | None:
+    """The checked-out commit (read only; the work tree may hold others' edits)."""
+    try:
+        r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
+                           text=True, timeout=10)
+        return r.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
 
 
 def machine() -> dict:
@@ -307,16 +332,28 @@ def main():
     phases = a.phases.split(",")
     t_start = time.perf_counter()
 
-    real_proc = None
+    real_log = Path(tempfile.gettempdir()) / f"bench_memory_real_{os.getpid()}.log"
+    real_log.unlink(missing_ok=True)
+    real_cmd = child_command("--child-real", "cyclic_dsp", a.real_nodes, a.real_max_nodes, real_log)
+    real_proc, real_tries = None, 0
+
+    def start_real():
+        return subprocess.Popen(real_cmd, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
     if not a.no_real:  # on the second core, alongside the sweep
-        real_proc = subprocess.Popen(child_command("--child-real", "cyclic_dsp", a.real_nodes, a.real_max_nodes),
-                                     env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        real_proc, real_tries = start_real(), 1
         real_started = time.perf_counter()
 
     rows = []
     for rep in range(a.reps):  # repetitions outermost: a drift of the machine spreads over all sizes
         for phase in phases:
             for m in m_values:
+                if real_proc is not None and real_tries < 3 and real_proc.poll() not in (None, 0):
+                    # it failed (src/ mid-edit?): start it again, the time limit from now
+                    print(f"real solve failed (exit {real_proc.returncode}); starting it again", flush=True)
+                    real_proc.communicate()
+                    real_proc, real_tries = start_real(), real_tries + 1
+                    real_started = time.perf_counter()
                 r = run_child(("--child-step", phase, m), a.child_timeout)
                 r["rep"] = rep
                 rows.append(r)
@@ -338,7 +375,13 @@ def main():
             real_proc.communicate()
             real = {"error": f"given up after {a.real_timeout:.0f} s (--real-timeout)", "nodes": a.real_nodes,
                     "max_nodes": a.real_max_nodes}
+        if real_log.exists():  # the progress: peak so far at each message
+            lines = [json.loads(x) for x in real_log.read_text().splitlines() if x.strip()]
+            real["progress"] = lines
+            real["peak_at_last_message"] = lines[-1]["rss"] if lines else None
+            real_log.unlink()
         real["wall_seconds"] = time.perf_counter() - real_started
+        real["tries"] = real_tries
 
     fits = {ph: summarize(rows, ph, m_values) for ph in phases}
     if real is not None and "peak" in real and real["phase"] in fits:
@@ -353,7 +396,7 @@ def main():
         "what": "peak RSS (ru_maxrss) of one phase's collocation system: scheme pattern, residual, linearize, "
                 "splu + solve, a line-search residual, a second linearize + splu with the first factor alive, "
                 "interpolant + defect; fresh interpreter per point, medians of the repetitions; fit peak = a + b m",
-        "machine": machine(), "reps": a.reps, "nodes": m_values,
+        "machine": machine(), "git_head": git_head(), "reps": a.reps, "nodes": m_values,
         "raw": rows, "phases": fits, "real_solve": real,
         "wall_seconds": time.perf_counter() - t_start,
     }
@@ -386,6 +429,7 @@ if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "--child-step":
         print(json.dumps(child_step(sys.argv[2], int(sys.argv[3]))))
     elif len(sys.argv) > 1 and sys.argv[1] == "--child-real":
-        print(json.dumps(child_real(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))))
+        print(json.dumps(child_real(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]),
+                                    sys.argv[5] if len(sys.argv) > 5 else None)))
     else:
         main()

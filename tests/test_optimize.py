@@ -102,6 +102,7 @@ def test_optimized_cycle_is_periodic_and_its_toml_loads_back(bip, tmp_path):
     block = s["transition_optimization"]["cyclic"]
     assert s["success"] is False and block["success"] is False and block["status"] == 1
     assert block["iterations"] == 1 and block["evaluations"] >= 2
+    assert "in 1 iterations," in r.stdout  # no presolve: the search's own iteration counted
     assert all(ph["converged"] for ph in s["phases"])  # the phases themselves are solved
     assert block["total_cost"] < block["initial_total_cost"]
     assert abs(sum(ph["augmented_cost"] for ph in s["phases"]) - block["total_cost"]) < 1e-9 * block["total_cost"]

@@ -97,6 +97,20 @@ def _check_jobs(args):
         raise BipOptError(f"--jobs = {args.jobs}: must be >= 1")
 
 
+def warn(message: str) -> None:
+    """A warning on stderr (the command goes on)."""
+    print(f"bip-opt: warning: {message}", file=sys.stderr, flush=True)
+
+
+def _check_machine(args, cfg) -> None:
+    """The processes capped at what the machine holds, and the mesh limit checked against
+    its memory (bip_opt.resources), before any solving."""
+    from .resources import cap_processes, check_mesh_fits
+
+    check_mesh_fits(cfg.solver.max_nodes, cfg.solver.nodes)  # one solve must fit; then as many as fit
+    args.jobs = cap_processes(args.jobs, "--jobs", cfg.solver.max_nodes, warn)
+
+
 def _print_config(args) -> int:
     """The shipped defaults with their comments, or the effective configuration of --config."""
     from .gait.config import default_text, load_config, to_toml
@@ -117,6 +131,7 @@ def _solve(args, build_specs) -> int:
     if args.print_config:
         return _print_config(args)
     cfg = load_config(args.config)
+    _check_machine(args, cfg)
     from .gait.sequence import run
     from .io import check_file_target
     from .model import BipModel
@@ -156,10 +171,7 @@ def _solve(args, build_specs) -> int:
     summary = run(specs, bip, cfg, args.out, progress=progress, workers=args.jobs,
                   before_commit=before_commit, solve=solve)
     for name, block in summary.get("transition_optimization", {}).items():
-        state = "converged" if block["success"] else "NOT CONVERGED"
-        print(f"optimized transitions ({name}): {state}, J* {block['initial_total_cost']:.1f} -> "
-              f"{block['total_cost']:.1f} in {block['iterations']} iterations, {block['evaluations']} evaluations, "
-              f"max |dJ*/dz| / J* = {block['max_scaled_projected_gradient']:.1e} (gtol {block['gtol']:g})")
+        print(optimization_line(name, block))
         held = [c["name"] for c in block.get("posture_conditions", []) if c["active"]]
         if held:
             print(f"  posture conditions held at the optimum: {', '.join(held)}")
@@ -168,6 +180,20 @@ def _solve(args, build_specs) -> int:
     if summary.get("steady_power_W") is not None:
         print(f"steady walking power {summary['steady_power_W']:.0f} W (cyclic step)")
     return _finish(args, summary, printed)
+
+
+def optimization_line(name: str, block: dict) -> str:
+    """The line that sums up a transition optimization's block of summary.json: what it did,
+    the presolve's iterations on the fixed meshes counted beside the error-controlled ones
+    (a presolve may do all the work, and the search none)."""
+    state = "converged" if block["success"] else "NOT CONVERGED"
+    pre = block.get("presolve") or {}
+    steps = f"{block['iterations']} iterations"
+    if pre.get("iterations") is not None:
+        steps = f"{pre['iterations']} presolve iterations (fixed meshes) + {steps} with the error control"
+    return (f"optimized transitions ({name}): {state}, J* {block['initial_total_cost']:.1f} -> "
+            f"{block['total_cost']:.1f} in {steps}, {block['evaluations']} evaluations, "
+            f"max |dJ*/dz| / J* = {block['max_scaled_projected_gradient']:.1e} (gtol {block['gtol']:g})")
 
 
 def _cmd_step(args) -> int:
@@ -225,7 +251,7 @@ def _cmd_sweep(args) -> int:
     try:
         result = run_sweep(grid, cfg, args.out, workers=args.workers, scheduler=args.scheduler,
                            continuation=not args.no_continuation, retry=args.retry, progress=display,
-                           connect_timeout_s=args.connect_timeout)
+                           connect_timeout_s=args.connect_timeout, warn=warn)
     except SweepInterrupted as exc:
         if display is not None:
             display.close()

@@ -12,7 +12,7 @@ from ..io import StagedDirectory, write_summary
 from ..model import BipModel
 from .phase import PhaseSpec, solve_phase
 from .report import analyse, write_phase_file
-from .transitions import heel_touch_state, standing_state, swap_legs, toe_off_state
+from .transitions import check_contact_momentum, heel_touch_state, standing_state, swap_legs, toe_off_state
 
 
 def cyclic_step_specs(bip: BipModel, cfg: dict, t0: float = 0.0, origin_x: float = 0.0):
@@ -31,6 +31,7 @@ def cyclic_step_specs(bip: BipModel, cfg: dict, t0: float = 0.0, origin_x: float
     dsp = PhaseSpec("cyclic_dsp", "dsp", t0, T_ds, x_t, x_f, heel_x=L - bip.foot.sole_length,
                     heel_rocker=g.heel_rocker_s, origin_x=origin_x)
     ssp = PhaseSpec("cyclic_ssp", "ssp", t0 + T_ds, T - T_ds, x_i, x_t, origin_x=origin_x + L)
+    check_contact_momentum(bip, cfg, [dsp, ssp])  # margins no motion between these ends can meet
     return [dsp, ssp]
 
 
@@ -57,6 +58,7 @@ def walk_specs(bip: BipModel, cfg: dict):
     t0 += T_ds
     stop = PhaseSpec("stop_ssp", "ssp", t0, cfg.stop.duration_s, x_d, stand1,
                      origin_x=2 * L, curve=(-L, -ell))
+    check_contact_momentum(bip, cfg, [start, decel, stop])  # the cyclic phases were checked above
     return [start, dsp, ssp, decel, stop]
 
 

@@ -978,7 +978,7 @@ class _Tally:
 
 def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None = None, scheduler: str | None = None,
               continuation: bool = True, retry: bool = False, progress=None,
-              connect_timeout_s: float = CONNECT_TIMEOUT_S, bip=None) -> SweepResult:
+              connect_timeout_s: float = CONNECT_TIMEOUT_S, bip=None, warn=None) -> SweepResult:
     """Solve the cyclic step at every point of ``grid`` and write ``out_dir`` (module docstring).
 
     Everything that can be checked is checked before any solving: the grid, each
@@ -995,7 +995,8 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
         The sweep directory; re-running into it skips the points already in sweep.csv.
     workers : int, optional
         Worker processes of the local Dask cluster (one thread each; default: the
-        number of cores).  Not with ``scheduler``.
+        number of cores), capped at the usable cores and at what the memory holds
+        (:func:`bip_opt.resources.cap_processes`, with a warning).  Not with ``scheduler``.
     scheduler : str, optional
         Address of a running Dask scheduler (``tcp://host:port``) to use instead of a
         local cluster; it is left running.
@@ -1007,6 +1008,8 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
         Called at every finished point and about twice a second.
     connect_timeout_s : float
         How long to wait for ``scheduler`` (s).
+    warn : callable(str), optional
+        Where a warning goes (the cap of ``workers``); default: a line on stderr.
     bip : BipModel, optional
 
     Returns
@@ -1032,6 +1035,12 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
         raise BipOptError(f"--connect-timeout = {connect_timeout_s}: must be > 0 s")
     if scheduler is not None:
         check_scheduler_address(scheduler)
+    else:  # our own cluster: as many workers as the cores and the memory hold, each mesh within its share
+        from ..resources import cap_processes, check_mesh_fits, usable_cores
+
+        check_mesh_fits(cfg.solver.max_nodes, cfg.solver.nodes)  # one solve must fit; then as many as fit
+        workers = cap_processes(workers or usable_cores(), "--workers", cfg.solver.max_nodes,
+                                warn or (lambda m: print(f"bip-opt: warning: {m}", file=sys.stderr, flush=True)))
     t0 = time.perf_counter()
     bip = bip or BipModel()
     settings = user_settings(cfg)

@@ -387,6 +387,71 @@ def check_clearance_height(bip: BipModel, cfg: dict) -> None:
         )
 
 
+def com_velocity(bip: BipModel, state: TransitionState) -> np.ndarray:
+    """Velocity (m/s) of the robot's centre of mass in the sagittal plane (X, Y)."""
+    m = bip.full
+    d = m.createData()
+    pin.centerOfMass(m, d, bip.dsp.phi_from_theta(state.theta), bip.dsp.S_inv @ state.theta_dot)
+    return np.array(d.vcom[0])[[0, 2]]
+
+
+def loaded_point_seconds(spec) -> tuple[float, str]:
+    """(sum over the contact points that must carry at least ``gait.min_normal_force_N``
+    of the time each must, in s; their names) in a phase: the stance heel and tip in a
+    single support; the rear tip and the front heel over the heel rocker, and the front
+    tip too once the front foot lies flat (the rows of :class:`bip_opt.pmp.Piece`)."""
+    if spec.kind == "ssp":
+        return 2.0 * spec.duration, "stance heel and tip"
+    eps = spec.heel_rocker
+    return 2.0 * eps + 3.0 * (spec.duration - eps), "rear tip, front heel, and front tip once the foot is flat"
+
+
+def check_contact_momentum(bip: BipModel, cfg, specs) -> None:
+    """Refuse, before any solving, a normal-force margin or a friction coefficient that no
+    motion between a phase's fixed end states can meet (docs/runs.md).
+
+    Over a phase of duration T the ground's normal forces (all vertical: the ground is
+    flat) give the impulse m (g T + dv_y), dv the change of the centre of mass's velocity
+    between the end states, which are fixed; their tangential forces give m dv_x.  Hence
+    two necessary conditions, exact consequences of the momentum balance:
+
+    * ``gait.min_normal_force_N`` times the loaded points' seconds
+      (:func:`loaded_point_seconds`) at most m (g T + dv_y): a margin above the weight
+      that the points share cannot be met by any gait;
+    * m |dv_x| at most ``gait.friction_coefficient`` m (g T + dv_y), since
+      |sum T_i| <= f sum N_i at every instant.
+
+    Raises
+    ------
+    ConfigError
+        Naming the key, the phase, the impulse needed and the one the ground can give.
+    """
+    m, g = bip.total_mass, bip.gravity
+    nmin, f = cfg.gait.min_normal_force_N, cfg.gait.friction_coefficient
+    for spec in specs:
+        T = spec.duration
+        dv = com_velocity(bip, spec.end) - com_velocity(bip, spec.start)
+        normal = m * (g * T + dv[1])  # N s, the integral of the total normal force
+        seconds, points = loaded_point_seconds(spec)
+        if nmin * seconds > normal:
+            raise ConfigError(
+                "gait.min_normal_force_N", nmin,
+                f"{spec.name}: its loaded contact points ({points}) must each carry at least this, "
+                f"{seconds:.4g} point-seconds over the phase's {T:.4g} s, an impulse of {nmin * seconds:.4g} N s, "
+                f"but the ground gives only "
+                f"m (g T + dv_y) = {normal:.4g} N s over the phase (vertical momentum, dv_y = {dv[1]:+.3f} m/s "
+                f"between its fixed end states): at most {normal / seconds:.4g} N per point on average",
+            )
+        if m * abs(dv[0]) > f * normal:
+            raise ConfigError(
+                "gait.friction_coefficient", f,
+                f"{spec.name}: the centre of mass's forward velocity changes by {dv[0]:+.3f} m/s over {T:.4g} s "
+                f"between the phase's fixed end states, a horizontal impulse of {m * abs(dv[0]):.4g} N s, but "
+                f"friction gives at most f m (g T + dv_y) = {f * normal:.4g} N s: f must be at least "
+                f"{abs(dv[0]) / (g * T + dv[1]):.4g}",
+            )
+
+
 def check_static_balance(bip: BipModel, state: TransitionState, cfg: dict, section: str) -> None:
     """Both sole-end forces at least the contact margin, else ConfigError on hip_x_m."""
     r = static_reactions(bip, state)
@@ -394,9 +459,17 @@ def check_static_balance(bip: BipModel, state: TransitionState, cfg: dict, secti
     if min(r[1], r[2]) < nmin:
         ell = bip.foot.sole_length
         x_cop = -ell * r[1] / (r[1] + r[2])
+        weight = bip.total_mass * bip.gravity
+        if 2.0 * nmin > weight:  # no posture: the two ends share the weight
+            raise ConfigError(
+                "gait.min_normal_force_N", nmin,
+                f"standing still ({section}), the heel and the tip of the sole share the weight m g = {weight:.1f} N: "
+                f"both cannot carry {nmin:g} N, whatever the posture (at most {weight / 2:.1f} N each)",
+            )
+        key, value, note = blame(cfg, (f"{section}.hip_x_m", "gait.min_normal_force_N"))
         raise ConfigError(
-            f"{section}.hip_x_m", cfg.table(section).hip_x_m,
-            f"statically unbalanced standing posture: centre of pressure at X = {x_cop:.4f} m, "
+            key, value,
+            f"{note + ': ' if note else ''}statically unbalanced standing posture: centre of pressure at X = {x_cop:.4f} m, "
             f"heel force {r[1]:.1f} N, tip force {r[2]:.1f} N; both must be >= {nmin} N "
             f"(sole from X = {-ell:.3f} to 0)",
         )
