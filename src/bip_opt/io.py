@@ -108,9 +108,9 @@ def replaceable_file(path, what: str = "") -> Path:
     real = Path(os.path.realpath(path))
     try:
         st = os.stat(real)
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):  # a path through a file: make_dirs names the file
         return real
-    except OSError as exc:  # ELOOP, EACCES, ENOTDIR
+    except OSError as exc:  # ELOOP, EACCES
         raise BipOptError(f"cannot write {name}: {_reason(exc)}") from None
     if not stat.S_ISREG(st.st_mode):
         raise BipOptError(f"cannot write {name}: it exists and is {_kind(st.st_mode)}; "
@@ -512,7 +512,7 @@ def foreign_entries(directory, what: str) -> list[str] | None:
     return foreign
 
 
-def _not_ours(t: Path, what: str) -> str | None:
+def not_ours(t: Path, what: str) -> str | None:
     """Why an existing, non-empty ``t`` may not be replaced by a run writing a ``what``
     (None: it may)."""
     foreign = foreign_entries(t, what)
@@ -656,9 +656,9 @@ class StagedDirectory:
             raise BipOptError(f"cannot write {self.what} {t}: a root directory cannot be replaced")
         try:
             st = os.stat(t)
-        except FileNotFoundError:
+        except (FileNotFoundError, NotADirectoryError):  # a path through a file: make_dirs names the file
             st = None
-        except OSError as exc:  # a symbolic link loop, a path through a file, no permission
+        except OSError as exc:  # a symbolic link loop, no permission
             raise BipOptError(f"cannot write {self.what} {self.given}: {_reason(exc)}") from None
         if st is not None and not stat.S_ISDIR(st.st_mode):
             raise BipOptError(f"cannot write {self.what} {t}: it exists and is {_kind(st.st_mode)}, not a directory")
@@ -668,7 +668,7 @@ class StagedDirectory:
                 self._lock.acquire()
                 self._clean_leftovers()
                 if t.is_dir() and any(t.iterdir()):
-                    why = _not_ours(t, self.what)
+                    why = not_ours(t, self.what)
                     if why:
                         raise BipOptError(why)
                 os.mkdir(self.path)

@@ -49,7 +49,8 @@ import numpy as np
 from distributed.diagnostics.plugin import WorkerPlugin
 
 from ..errors import BipOptError, ConfigError
-from ..io import DirectoryLock, StagedDirectory, atomic_write, make_dirs, new_run_id, remove_dirs, write_summary
+from ..io import (DirectoryLock, StagedDirectory, atomic_write, make_dirs, new_run_id, not_ours, remove_dirs,
+                  write_summary)
 from .config import GaitConfig, load_config
 from .phase import PhaseResult, solve_phase
 from .report import analyse, write_phase_file
@@ -1066,6 +1067,11 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
         todo = [p for p in points if p.id not in rows or rows[p.id]["status"] in redo]
         skipped = len(points) - len(todo)
         feasible = [p for p in todo if p.infeasible is None]
+        for p in feasible:  # a point's folder is replaced when it is solved again: refuse now, not after the solve
+            folder = sd.points / p.id
+            why = not_ours(folder, "point directory") if folder.is_dir() and any(folder.iterdir()) else None
+            if why:
+                raise BipOptError(why)
         if feasible:
             try:
                 client, cluster = _connect(workers, scheduler, connect_timeout_s)
