@@ -240,6 +240,10 @@ def validate(cfg: dict, given=frozenset(), auto=frozenset()) -> dict:
     if not (isinstance(s["nodes"], int) and 5 <= s["nodes"] <= s["max_nodes"]):
         raise ConfigError("solver.nodes", s["nodes"], f"must be an integer in [5, max_nodes = {s['max_nodes']}]")
     _positive(cfg, "solver", "tol")
+    if s["direct"] not in ("polynomial", "nlp"):
+        raise ConfigError("solver.direct", s["direct"], 'must be "polynomial" or "nlp"')
+    if not 2 <= s["nlp_intervals"] <= 2000:
+        raise ConfigError("solver.nlp_intervals", s["nlp_intervals"], "must be an integer in [2, 2000]")
     for section in ("start", "stop"):
         _positive(cfg, section, "duration_s")
     _validate_bounds(cfg)
@@ -409,6 +413,8 @@ class Solver:
     newton_tol: float
     drift_tol_rad: float
     max_nodes: int
+    direct: str
+    nlp_intervals: int
 
 
 def _bounds_class(name: str, keys: tuple, doc: str):

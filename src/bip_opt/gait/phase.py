@@ -190,6 +190,8 @@ class PhaseResult:
     #: the converged plan before the error control (``keep_plan`` of :func:`solve_phase`),
     #: for a later solve of the same problem (``resume``); None when not kept
     plan: "PlanState | None" = None
+    #: solver.direct = "nlp": the direct collocation NLP's figures (status, iterations, seconds, cost), or None
+    direct_nlp: dict | None = None
     #: the plan was not solved here but taken from an earlier solve (``resume``)
     resumed: bool = False
 
@@ -634,6 +636,13 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=Tr
             res.message = "converged (from a neighbouring gait)"
             return res
         say(f"{spec.name}: the neighbour's solution did not converge; solving from the direct stage")
+    nlp = None
+    if solver.direct == "nlp" and spec.kind == "ssp":
+        res, nlp = _solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start)
+        if res is not None and res.success:
+            return res
+        say(f"{spec.name}: the NLP start did not converge ({nlp['message']}); the polynomial direct stage "
+            "and the homotopy")
     pieces, breaks, x0, x1 = _pieces_and_ends(bip, cfg, spec, chain)
     nq = pieces[0].n
     t, switch = phase_mesh(breaks, solver.nodes)
@@ -659,8 +668,40 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=Tr
                          copy.deepcopy(problem.cache), warm, time.perf_counter() - t_start)
     if not out.success:
         out.message += _binding_note(*out.failed, ws)
-    return _finish_phase(bip, cfg, spec, say, problem, out, warm, error_control, hessian,
-                         replace(todo[-1], kappa=0.0, tracking=None), time.perf_counter() - t_start, plan)
+    res = _finish_phase(bip, cfg, spec, say, problem, out, warm, error_control, hessian,
+                        replace(todo[-1], kappa=0.0, tracking=None), time.perf_counter() - t_start, plan)
+    res.direct_nlp = nlp
+    return res
+
+
+def _solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start):
+    """(result or None, the NLP's figures) of a single support started from the direct
+    collocation NLP (:mod:`bip_opt.gait.nlp`): its states and mapped costates, then the
+    final stage and the error control as :func:`resolve_phase` does (no homotopy)."""
+    from .nlp import nlp_seed, solve_ssp_nlp
+
+    pieces, _, _, _ = _pieces_and_ends(bip, cfg, spec, chain)
+    piece = pieces[0]
+    ends = [(s.phase_q("ssp"), s.phase_qdot("ssp")) for s in (spec.start, spec.end)]
+    nlp = solve_ssp_nlp(piece, spec.duration, *ends, cfg.solver.paper_level, intervals=cfg.solver.nlp_intervals)
+    info = {"solver": "IPOPT (CasADi), Hermite-Simpson", "intervals": cfg.solver.nlp_intervals,
+            "success": nlp.success, "status": nlp.status, "iterations": nlp.iterations, "seconds": nlp.seconds,
+            "cost": nlp.cost, "max_constraint_violation": nlp.max_constraint_violation, "message": nlp.status}
+    say(f"{spec.name}: direct NLP {nlp.status}, J = {nlp.cost:.1f} in {nlp.iterations} IPOPT iterations, "
+        f"{nlp.seconds:.1f} s")
+    if not nlp.success:
+        return None, info
+    res = resolve_phase(bip, cfg, spec, nlp_seed(spec, piece, nlp), say, chain, error_control,
+                        label="from the NLP", hessian=hessian)
+    res.warm_cost, res.warm_objective, res.warm_seconds = nlp.cost, nlp.cost, nlp.seconds
+    res.warm_converged = nlp.success
+    res.seconds = time.perf_counter() - t_start
+    res.direct_nlp = info
+    if res.success:
+        res.message = "converged (from the direct NLP, no homotopy)"
+    else:
+        info["message"] = f"the final stage from its solution: {res.message[:200]}"
+    return res, info
 
 
 def _finish_phase(bip, cfg, spec, say, problem: PhaseProblem, out: _PlanOutcome, warm: tuple, error_control: bool,

@@ -207,6 +207,7 @@ def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
         "warm_start_seconds": float(res.warm_seconds),
         "warm_start_converged": res.warm_converged,
         "warm_start_evaluations": int(res.warm_evaluations),
+        "direct_nlp": res.direct_nlp,
         # the direct stage and the homotopy were an earlier solve's (solve_phase's resume;
         # solve_seconds include theirs)
         "plan_resumed": bool(res.resumed),

@@ -1,0 +1,114 @@
+"""The direct collocation NLP (bip_opt.gait.nlp): its expressions against the numpy
+kernels of the indirect stage, its costate mapping, and the single support solved from it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bip_opt.errors import ConfigError
+from bip_opt.gait.config import load_config
+from bip_opt.gait.nlp import PieceExpressions, costates_from_multipliers, hamiltonian_costates, nlp_seed, solve_ssp_nlp
+from bip_opt.gait.phase import make_pieces, resolve_phase
+from bip_opt.gait.sequence import cyclic_step_specs
+
+
+@pytest.fixture(scope="module")
+def ssp(bip):
+    cfg = load_config()
+    spec = cyclic_step_specs(bip, cfg)[1]
+    return cfg, spec, make_pieces(bip, cfg, spec)[0][0]
+
+
+def test_the_expressions_are_the_kernels_of_the_indirect_stage(ssp, rng):
+    """Dynamics (Lagrange form) and the stance foot's reactions, CasADi against pmp.Piece,
+    at random states, rates and accelerations."""
+    cfg, spec, piece = ssp
+    ex = PieceExpressions(piece, cfg.solver.paper_level)
+    K = 6
+    q = spec.start.phase_q("ssp") + 0.3 * rng.standard_normal((K, piece.n))
+    v, a = rng.standard_normal((K, piece.n)), 3.0 * rng.standard_normal((K, piece.n))
+    tau = 50.0 * rng.standard_normal((K, 6))
+    kin = piece.kinematics(q)
+    Q = piece.generalized_force(kin, v, a) - tau @ piece.B_act.T
+    assert np.abs(np.array(ex.dynamics.map(K)(q.T, v.T, a.T, tau.T)).T - Q).max() <= 1e-10 * np.abs(Q).max()
+    r0, dr_da, _ = piece.reaction_terms(kin, v)
+    r = r0 + np.einsum("kri,ki->kr", dr_da, a)
+    assert np.abs(np.array(ex.reactions.map(K)(q.T, v.T, a.T)).T - r).max() <= 1e-10 * np.abs(r).max()
+
+
+def test_the_costates_transform_as_covectors(ssp, rng):
+    """w = (w_q, w_p) is the gradient of a function phi(q, p); the gradient of
+    phi(q, M(q) v) in (q, v), by central differences, maps back to w."""
+    _, spec, piece = ssp
+    n = piece.n
+    q = spec.start.phase_q("ssp")[None] + 0.2 * rng.standard_normal((1, n))
+    v = rng.standard_normal((1, n))
+    w = rng.standard_normal(2 * n)
+
+    def phi(qq, vv):  # linear in (q, p): its gradient is w
+        p = piece.kinematics(qq[None])["M"][0] @ vv
+        return w[:n] @ qq + w[n:] @ p
+
+    h = 1e-6
+    lam = np.zeros(2 * n)
+    for i in range(2 * n):
+        e = np.zeros(2 * n)
+        e[i] = h
+        x = np.concatenate([q[0], v[0]])
+        lam[i] = (phi(*np.split(x + e, 2)) - phi(*np.split(x - e, 2))) / (2 * h)
+    back = hamiltonian_costates(piece, q, v, lam[None, :n], lam[None, n:])[0]
+    assert np.abs(back - w).max() < 1e-7 * np.abs(w).max()
+
+
+def test_the_single_support_from_the_nlp_needs_no_homotopy(bip, ssp):
+    """The default cyclic single support: IPOPT converges on 20 intervals; from its states
+    and mapped costates the final stage converges at once (no tracking stage), to the
+    indirect solution, which the NLP's J and costates approach."""
+    cfg, spec, piece = ssp
+    ends = [(s.phase_q("ssp"), s.phase_qdot("ssp")) for s in (spec.start, spec.end)]
+    res = solve_ssp_nlp(piece, spec.duration, *ends, cfg.solver.paper_level, intervals=20)
+    assert res.success and res.status == "Solve_Succeeded", res.status
+    assert res.max_constraint_violation < 1e-6
+    assert np.all(np.abs(res.tau) <= cfg.limits.torque_Nm + 1e-6)
+    assert np.all(res.reactions[:, 1:] >= cfg.gait.min_normal_force_N - 1e-6)  # both sole ends loaded
+    out = resolve_phase(bip, cfg, spec, nlp_seed(spec, piece, res), label="from the NLP")
+    assert out.success, out.message
+    assert out.stages[0].label == "from the NLP" and out.stages[0].niter <= 5
+    assert not any(s.label.startswith("track") for s in out.stages)
+    from bip_opt.gait.report import analyse
+
+    J = analyse(bip, cfg, out)[0]["augmented_cost"]
+    print(f"J: NLP {res.cost:.3f}, indirect {J:.3f} ({(res.cost - J) / J:+.2e})")
+    assert abs(res.cost - J) <= 1e-3 * J  # the discretization error of 20 intervals
+    t_mid, w_mid = costates_from_multipliers(piece, res)
+    ti = out.t - spec.t0
+    n2 = 2 * piece.n
+    w_ind = np.stack([np.interp(t_mid, ti, out.y[:, n2 + j]) for j in range(n2)], axis=1)
+    err = np.abs(w_mid - w_ind) / np.abs(out.y[:, n2:]).max(axis=0)
+    print(f"costates: max {err.max():.3f}, median {np.median(err):.1e} of each component's largest value")
+    assert np.median(err) < 2e-3 and err.max() < 0.2
+
+
+def test_the_direct_key_is_validated():
+    assert load_config().solver.direct == "polynomial"
+    with pytest.raises(ConfigError, match="solver.direct"):
+        load_config(overrides={"solver": {"direct": "ipopt"}})
+    with pytest.raises(ConfigError, match="solver.nlp_intervals"):
+        load_config(overrides={"solver": {"nlp_intervals": 1}})
+
+
+def test_solve_phase_with_the_nlp_start_records_it(bip, ssp):
+    """solver.direct = "nlp": the phase solver starts from the NLP and says so in its
+    result and in the summary entry."""
+    from bip_opt.gait.phase import solve_phase
+    from bip_opt.gait.report import analyse
+
+    _, spec, _ = ssp
+    cfg = load_config(overrides={"solver": {"direct": "nlp"}})
+    res = solve_phase(bip, cfg, spec)
+    assert res.success and "from the direct NLP" in res.message, res.message
+    entry = analyse(bip, cfg, res)[0]
+    nlp = entry["direct_nlp"]
+    assert nlp["status"] == "Solve_Succeeded" and nlp["intervals"] == 20 and nlp["iterations"] > 0
+    assert entry["converged"] and entry["warm_start_cost"] == nlp["cost"]
