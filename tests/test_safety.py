@@ -80,6 +80,62 @@ def test_a_sub_folder_with_its_own_list_answers_for_itself(tmp_path):
     assert foreign_entries(res, "results directory") == ["plots/mine.png"]
 
 
+def test_a_file_put_into_the_directory_during_the_run_is_kept(tmp_path):
+    """The list is checked again at the commit: a file written into DIR while the run
+    solved stops the swap; DIR stays as it was and the new results are kept beside it."""
+    res = make_fake_results(tmp_path / "res", n=10)
+    with pytest.raises(BipOptError, match=r"holds files that bip-opt did not write \(notes.txt\).*results are in"):
+        with StagedDirectory(res) as stage:
+            write_summary(stage.path / "summary.json", {"run_id": stage.run_id})
+            (res / "notes.txt").write_text("written meanwhile\n")
+            stage.commit()
+    assert (res / "notes.txt").read_text() == "written meanwhile\n" and (res / "cyclic_ssp.npz").is_file()
+    kept = tmp_path / f"res.new-{stage.run_id}"
+    assert (kept / "summary.json").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["res", kept.name]  # no staging, old copy or lock
+
+
+def test_a_results_directory_inside_another_is_not_ours(tmp_path):
+    """A folder with a list of its own counts only where the enclosing list names it, or
+    for plots (drawn again from the results): a run written inside another is foreign."""
+    runs = make_fake_results(tmp_path / "runs", n=10)
+    make_fake_results(runs / "cyclic", n=10)
+    assert foreign_entries(runs, "results directory") == ["cyclic/"]
+    before = snapshot(tmp_path)
+    with pytest.raises(BipOptError, match=r"\(cyclic/\)"):
+        StagedDirectory(runs).__enter__()
+    assert snapshot(tmp_path) == before
+
+
+def test_a_page_the_run_wrote_into_its_plots_is_ours(tmp_path):
+    """--html DIR/plots/page.html: the page is on the results' list, not on the plots'."""
+    with StagedDirectory(tmp_path / "res") as stage:
+        with StagedDirectory(stage.path / "plots", what="plot directory") as plots:
+            (plots.path / "torques.png").write_bytes(b"png")
+            plots.commit()
+        (stage.path / "plots" / "page.html").write_text("<html/>")
+        stage.commit()
+    assert foreign_entries(tmp_path / "res", "results directory") == []
+    assert foreign_entries(tmp_path / "res" / "plots", "plot directory") == ["page.html"]
+
+
+def test_the_leftovers_of_a_killed_plot_run_are_ours_unless_it_runs(tmp_path):
+    from bip_opt.io import DirectoryLock
+
+    res = make_fake_results(tmp_path / "res", n=10)
+    (res / ".plots.staging-dead").mkdir()
+    (res / ".plots.lock").write_text("{}")
+    (res / "plots").mkdir()
+    write_manifest(res / "plots", "plot directory", "x")
+    assert foreign_entries(res, "results directory") == []
+    lock = DirectoryLock(res / "plots", "plot directory", "live")
+    lock.acquire()  # a plot run that is writing now
+    try:
+        assert foreign_entries(res, "results directory") == [".plots.lock"]
+    finally:
+        lock.release()
+
+
 def test_a_directory_of_another_kind_is_not_replaced(tmp_path):
     plots = tmp_path / "plots"
     with StagedDirectory(plots, what="plot directory") as stage:
@@ -212,17 +268,18 @@ def test_a_target_that_cannot_be_renamed_is_refused_on_entry(tmp_path, monkeypat
 
 # --- limits -----------------------------------------------------------------------------------
 def test_a_mesh_larger_than_the_memory_is_refused_in_a_second(tmp_path):
-    from bip_opt.resources import available_memory, largest_mesh, solve_bytes
+    from bip_opt.resources import largest_mesh, solve_bytes, total_memory
 
     cfg = tmp_path / "huge.toml"
     cfg.write_text("[solver]\nnodes = 100000\nmax_nodes = 200000\n")
     out, dt = timed("step", "--config", cfg, "--out", tmp_path / "res")
-    line = one_line_error(out, "solver.max_nodes", "solver.nodes = 100000", "largest mesh that fits", "GiB")
+    line = one_line_error(out, "solver.max_nodes", "solver.nodes = 100000", "largest mesh that fits", "GiB of the machine")
     assert dt < 5.0, dt
     assert not (tmp_path / "res").exists()
-    # what the message says: the limit and the need follow from the model and the memory
-    limit = largest_mesh(available_memory(), 1)
-    assert solve_bytes(limit) < available_memory() < solve_bytes(200000)
+    # what the message says: the limit and the need follow from the model and the machine's memory
+    limit = largest_mesh(total_memory(), 1)
+    assert f"the largest mesh that fits is {limit} nodes" in line
+    assert solve_bytes(limit) < total_memory() < solve_bytes(200000)
     print(line)
 
 
@@ -260,19 +317,27 @@ def test_an_input_file_that_is_not_a_small_regular_file_is_refused_at_once(tmp_p
     assert not (tmp_path / "res").exists()
 
 
-def test_more_workers_than_cores_warn_and_are_capped(tmp_path):
-    from bip_opt.resources import cap_processes, usable_cores
+def test_more_workers_than_cores_warn_and_are_capped(tmp_path, monkeypatch):
+    from bip_opt import resources
+    from bip_opt.resources import cap_processes, solve_bytes, usable_cores
 
+    monkeypatch.setattr(resources, "available_memory", lambda: 64 << 30)  # the cores decide
     said = []
     assert cap_processes(64, "--workers", 3000, said.append) == usable_cores()
     assert len(said) == 1 and "--workers 64" in said[0] and f"{usable_cores()} usable cores" in said[0]
     said.clear()
     assert cap_processes(1, "--workers", 3000, said.append) == 1 and said == []
+    # the memory decides: room for two solves at max_nodes = 3000
+    monkeypatch.setattr(resources, "usable_cores", lambda: 16)
+    monkeypatch.setattr(resources, "available_memory", lambda: int(2.2 * solve_bytes(3000) / 0.8))
+    assert cap_processes(8, "--workers", 3000, said.append, default=True) == 2
+    assert "the default --workers (8, one per core)" in said[0] and "of memory available" in said[0]
+    monkeypatch.undo()
     # the command: an infeasible point needs no cluster, the warning comes before
     out = run("sweep", "--workers", "64", "--speed", "5", "--step-length", "0.05", "--out", tmp_path / "s",
               "--quiet")
     assert out.returncode == 0, out.stderr
-    assert f"--workers 64 is more than the machine holds ({usable_cores()} usable cores): using" in out.stderr
+    assert "--workers 64 is more than the machine holds (" in out.stderr
 
 
 def test_a_malformed_scheduler_address_is_refused_at_once(tmp_path):
@@ -303,6 +368,17 @@ def test_settings_no_gait_can_meet_are_refused_naming_the_key_set(tmp_path, toml
     print(line)
 
 
+def test_a_file_from_print_config_names_the_key_changed_in_it(tmp_path):
+    """--print-config writes every key: only the one changed counts as set."""
+    full = run("walk", "--print-config").stdout
+    assert "\nheel_rocker_s = 0.05 " in full
+    cfg = tmp_path / "full.toml"
+    cfg.write_text(full.replace("\nheel_rocker_s = 0.05 ", "\nheel_rocker_s = 0.2 "))
+    one_line_error(run("walk", "--config", cfg, "--out", tmp_path / "res"), "'gait.heel_rocker_s' = 0.2", "T_DS")
+    cfg.write_text(full.replace("\ndsp_fraction = 0.25 ", "\ndsp_fraction = 0.999 "))
+    one_line_error(run("walk", "--config", cfg, "--out", tmp_path / "res"), "'gait.dsp_fraction' = 0.999")
+
+
 def test_the_momentum_bounds_against_the_phase_end_states(bip):
     """The bounds of check_contact_momentum are the momentum balance: at the bound itself the
     margin passes, just above it is refused (cyclic single support)."""
@@ -316,9 +392,9 @@ def test_the_momentum_bounds_against_the_phase_end_states(bip):
     bound = min(m * (g * s.duration + (com_velocity(bip, s.end) - com_velocity(bip, s.start))[1])
                 / loaded_point_seconds(s)[0] for s in specs)
     assert 300.0 < bound < m * g / 2  # shared by 2 or 3 points, below half the weight
-    check_contact_momentum(bip, load_config(overrides={"gait": {"min_normal_force_N": 0.999 * bound}}), specs)
+    check_contact_momentum(bip, load_config(overrides={"gait": {"min_normal_force_N": 1.0009 * bound}}), specs)
     with pytest.raises(ConfigError, match="vertical momentum"):
-        check_contact_momentum(bip, load_config(overrides={"gait": {"min_normal_force_N": 1.001 * bound}}), specs)
+        check_contact_momentum(bip, load_config(overrides={"gait": {"min_normal_force_N": 1.0011 * bound}}), specs)
 
 
 # --- messages ---------------------------------------------------------------------------------

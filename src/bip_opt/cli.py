@@ -242,6 +242,13 @@ def _cmd_sweep(args) -> int:
 
     cfg = load_config(args.config)
     axes = load_sweep_file(args.sweep) if args.sweep else {}
+    if args.plot:  # the maps replace DIR/plots at the end: refuse now what could not be replaced then
+        from .io import not_ours
+
+        plots = Path(os.path.realpath(args.out)) / "plots"
+        why = not_ours(plots, "plot directory") if plots.is_dir() and any(plots.iterdir()) else None
+        if why:
+            raise BipOptError(why)
     for opt, name in (("speed", "speed_m_s"), ("step_length", "step_length_m"), ("dsp_fraction", "dsp_fraction")):
         text = getattr(args, opt)
         if text is not None:
@@ -311,7 +318,9 @@ def _solve_options(p: argparse.ArgumentParser, default_out: str) -> None:
     p.add_argument("--plot", action="store_true", help="write the plots into DIR/plots after solving")
     p.add_argument("--html", default=None, metavar="FILE", help="write a self-contained Meshcat HTML animation")
     p.add_argument("--quiet", action="store_true", help="no progress display")
-    p.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1),
+    from .resources import usable_cores
+
+    p.add_argument("--jobs", type=int, default=min(2, usable_cores()),
                    help="phases solved in parallel processes (default: min(2, cores))")
     p.add_argument("--optimize-transitions", action="store_true",
                    help="make the transition states outputs: minimize the total criterion over the values with a "

@@ -472,36 +472,91 @@ def read_manifest(directory) -> dict | None:
     return info if ok else None
 
 
-def foreign_entries(directory, what: str) -> list[str] | None:
+#: the kind of folder that may sit inside a directory without that directory's list naming it:
+#: the plots that ``bip-opt plot DIR`` draws into a results directory after its run (derived
+#: data, drawn again from the results); any other folder with a list of its own (a results
+#: directory written inside another) is foreign unless the directory's list names it
+NESTED_KINDS = ("plot directory",)
+
+
+def _is_locked(path: str) -> bool:
+    """Whether a lock file is held by a running process (flock, as :class:`DirectoryLock`)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        return False
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)
+
+
+def _leftover(entry, names: set) -> bool:
+    """Whether ``entry`` is a lock file, staging or old directory of a sub-folder in
+    ``names`` (``.<name>.lock``, ``.<name>.staging-<id>``, ``.<name>.old-<id>``) left by
+    a killed run: bip-opt's own, which the next run into that sub-folder cleans up.  A
+    lock still held is not (a run is writing there)."""
+    n = entry.name
+    for sub in names:
+        if n == f".{sub}.lock" and entry.is_file(follow_symlinks=False):
+            return not _is_locked(entry.path)
+        if n.startswith((f".{sub}.staging-", f".{sub}.old-")) and entry.is_dir(follow_symlinks=False):
+            return True
+    return False
+
+
+def foreign_entries(directory, what: str, listed=frozenset()) -> list[str] | None:
     """What in ``directory`` bip-opt did not write, for replacing it as a whole.
+
+    Parameters
+    ----------
+    directory : path-like
+    what : str
+        The kind of directory the run writes ("results directory", ...).
+    listed : set of str
+        Paths (relative to ``directory``) that an enclosing directory's list names:
+        they are ours too (a page written into a results directory's ``plots/``).
 
     Returns
     -------
     list of str or None
         None if the directory has no manifest of a ``what`` (it was not written by
         bip-opt, or by a version without manifests); else the relative paths of the
-        entries its manifest does not name (empty: the directory is ours).  A listed
-        name must still be what it was: a file a regular file, a folder a folder (a
-        symbolic link is never ours).  A sub-folder with its own manifest is judged by it.
+        entries no list names (empty: the directory is ours).  A listed name must still
+        be what it was: a file a regular file, a folder a folder (a symbolic link is
+        never ours).  A sub-folder with a list of its own is judged by it, and by the
+        names the enclosing lists give it, if those lists name it or it is of a kind of
+        :data:`NESTED_KINDS`; otherwise it is foreign as a whole.  The leftovers of a
+        killed run into a sub-folder (its lock, its staging directory) are ours.
     """
     d = Path(directory)
     info = read_manifest(d)
     if info is None or info["what"] != what:
         return None
-    files, dirs = set(info["files"]), set(info["directories"])
+    files = set(info["files"]) | {x for x in listed if not x.endswith("/")}
+    dirs = set(info["directories"]) | {x.rstrip("/") for x in listed if x.endswith("/")}
     foreign = []
 
     def visit(folder: Path, rel: Path):
-        for entry in sorted(os.scandir(folder), key=lambda e: e.name):
+        entries = sorted(os.scandir(folder), key=lambda e: e.name)
+        subdirs = {e.name for e in entries if e.is_dir(follow_symlinks=False)}
+        for entry in entries:
             r = rel / entry.name
-            if r == Path(MANIFEST):
+            if r == Path(MANIFEST) or _leftover(entry, subdirs):
                 continue
             if entry.is_dir(follow_symlinks=False):
                 own = read_manifest(entry.path)
-                if own is not None:
-                    sub = foreign_entries(entry.path, own["what"])
+                named = str(r) in dirs
+                if own is not None and (named or own["what"] in NESTED_KINDS):
+                    prefix = str(r) + "/"
+                    inner = {x[len(prefix):] for x in files if x.startswith(prefix)}
+                    inner |= {x[len(prefix):] + "/" for x in dirs if x.startswith(prefix)}
+                    sub = foreign_entries(entry.path, own["what"], frozenset(inner))
                     foreign.extend(str(r / x) for x in sub)
-                elif str(r) in dirs:
+                elif named and own is None:
                     visit(Path(entry.path), r)
                 else:
                     foreign.append(str(r) + "/")
@@ -518,10 +573,12 @@ def not_ours(t: Path, what: str) -> str | None:
     foreign = foreign_entries(t, what)
     if foreign is None:
         other = read_manifest(t)
-        kind = f"is a bip-opt {other['what']}, not a {what}" if other else f"has no {MANIFEST} file list"
-        return (f"{what} {t} exists and was not written by bip-opt as a {what} (it {kind}); it would be "
-                f"replaced as a whole: choose a new or empty directory (a directory written by an older "
-                f"bip-opt, without a file list, is not replaced either: remove it yourself)")
+        if other is not None:
+            return (f"{what} {t} is a bip-opt {other['what']}, not a {what}; it would be replaced as a whole: "
+                    f"choose another directory")
+        return (f"{what} {t} exists and was not written by bip-opt as a {what} (it has no {MANIFEST} file "
+                f"list); it would be replaced as a whole: choose a new or empty directory (a directory written "
+                f"by an older bip-opt, without a file list, is not replaced either: remove it yourself)")
     if foreign:
         more = f" and {len(foreign) - LISTED} more" if len(foreign) > LISTED else ""
         return (f"{what} {t} holds files that bip-opt did not write ({', '.join(foreign[:LISTED])}{more}); "
@@ -717,6 +774,13 @@ class StagedDirectory:
         write_manifest(self.path, self.what, self.run_id)
         with signals_deferred():
             had_old = self.target.exists()
+            # checked again: a file put into the directory while the run worked is not ours either
+            why = not_ours(self.target, self.what) if had_old and any(self.target.iterdir()) else None
+            if why:
+                kept = self.target.parent / f"{self.target.name}.new-{self.run_id}"
+                os.rename(self.path, kept)
+                self.committed = True  # nothing of ours left to clean: the new directory is kept
+                raise BipOptError(f"{why}. It was left as it was; this run's results are in {kept}")
             if had_old:
                 os.rename(self.target, self._old)
             os.rename(self.path, self.target)

@@ -43,6 +43,30 @@ def usable_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def total_memory() -> int:
+    """Bytes of memory this process can ever have: MemTotal, or the cgroup's limit
+    (``memory.max``, v2; ``memory.limit_in_bytes``, v1) where it is lower (a container)."""
+    total = None
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemTotal:"):
+                    total = int(line.split()[1]) * 1024
+    except OSError:  # pragma: no cover - not Linux
+        pass
+    if total is None:  # pragma: no cover
+        total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    for f in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            with open(f) as fh:
+                text = fh.read().strip()
+        except OSError:
+            continue
+        if text.isdigit():
+            total = min(total, int(text))
+    return total
+
+
 def available_memory() -> int:
     """Bytes of memory available to new work: ``MemAvailable`` of /proc/meminfo (Linux), else
     the free physical pages."""
@@ -74,7 +98,9 @@ def _size(n: float) -> str:
 def check_mesh_fits(max_nodes: int, nodes: int, processes: int = 1, memory: int | None = None) -> None:
     """Refuse a mesh that cannot fit: the refinement may grow a phase's mesh up to
     ``solver.max_nodes`` nodes (its first mesh has ``solver.nodes`` per piece, two pieces in
-    a double support), in each of ``processes`` solves at once.
+    a double support), in each of ``processes`` solves at once.  ``memory`` defaults to
+    the machine's (:func:`total_memory`): what is free now changes with what else runs,
+    and only caps the processes (:func:`cap_processes`).
 
     Raises
     ------
@@ -82,7 +108,7 @@ def check_mesh_fits(max_nodes: int, nodes: int, processes: int = 1, memory: int 
         Naming ``solver.max_nodes`` (and ``solver.nodes`` when it alone is too large), the
         largest mesh that fits, what the refused one would need and the memory available.
     """
-    memory = available_memory() if memory is None else memory
+    memory = total_memory() if memory is None else memory
     limit = largest_mesh(memory, processes)
     who = f"{processes} solves at once" if processes > 1 else "one solve"
     first = 2 * nodes  # a double support's first mesh: two pieces of solver.nodes
@@ -94,19 +120,19 @@ def check_mesh_fits(max_nodes: int, nodes: int, processes: int = 1, memory: int 
         key, value,
         f"a phase's mesh may grow to {m} nodes (solver.max_nodes = {max_nodes}, solver.nodes = {nodes} per "
         f"piece), which would need about {_size(solve_bytes(m))} per solve; with {who} in the "
-        f"{_size(memory)} available, the largest mesh that fits is {limit} nodes "
+        f"{_size(memory)} of the machine, the largest mesh that fits is {limit} nodes "
         f"(about {BYTES_PER_NODE // 1000} kB per node, docs/runs.md)",
     )
 
 
-def cap_processes(requested: int, option: str, max_nodes: int, warn) -> int:
+def cap_processes(requested: int, option: str, max_nodes: int, warn, default: bool = False) -> int:
     """``requested`` worker processes, capped at the usable cores and at the memory.
 
     Each worker solves one phase at a time, single-threaded and CPU-bound: more of them
     than cores only share the cores (no solve ends sooner; measured in issue 31: 64
     workers on 2 cores finished no point in 10 minutes) while each holds its own memory
     (:func:`solve_bytes` at ``max_nodes``).  ``warn(message)`` is called once when the
-    number is capped.
+    number is capped (``default``: the number is the default, one per core, not the user's).
 
     Returns
     -------
@@ -121,6 +147,7 @@ def cap_processes(requested: int, option: str, max_nodes: int, warn) -> int:
         why = (f"{cores} usable cores" if n == cores else
                f"{_size(memory)} of memory available, about {_size(solve_bytes(max_nodes))} per worker "
                f"at solver.max_nodes = {max_nodes}")
-        warn(f"{option} {requested} is more than the machine holds ({why}): using {n} "
+        asked = f"the default {option} ({requested}, one per core)" if default else f"{option} {requested}"
+        warn(f"{asked} is more than the machine holds ({why}): using {n} "
              f"(each worker solves single-threaded; more than the cores would only share them)")
     return n

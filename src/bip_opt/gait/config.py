@@ -77,12 +77,18 @@ def _merge(base: dict, over: dict, prefix: str = "") -> dict:
     return out
 
 
-def given_keys(over: dict, prefix: str = "") -> frozenset:
-    """The "table.key" names of the values a user dict sets (tables recursed into)."""
+def given_keys(over: dict, base: dict, prefix: str = "") -> frozenset:
+    """The "table.key" names of the values a user dict sets to something else than in
+    ``base`` (the defaults; tables recursed into).  A file printed by ``--print-config``
+    holds every key: only the values changed in it count as set."""
     out = set()
     for key, val in over.items():
         name = f"{prefix}{key}"
-        out |= given_keys(val, name + ".") if isinstance(val, dict) else {name}
+        ref = base.get(key) if isinstance(base, dict) else None
+        if isinstance(val, dict):
+            out |= given_keys(val, ref if isinstance(ref, dict) else {}, name + ".")
+        elif val != ref:
+            out.add(name)
     return frozenset(out)
 
 
@@ -311,15 +317,12 @@ def load_config(path=None, overrides: dict | None = None) -> dict:
         message names the key, the value and the limit); a path that is missing, a
         directory, unreadable, not UTF-8 or not TOML (key ``--config``).
     """
-    cfg = defaults()
-    given = frozenset()
+    cfg = base = defaults()
     if path is not None:
-        user = _read_toml(Path(path))
-        cfg = _merge(cfg, user)
-        given |= given_keys(user)
+        cfg = _merge(cfg, _read_toml(Path(path)))
     if overrides:
         cfg = _merge(cfg, overrides)
-        given |= given_keys(overrides)
+    given = given_keys(cfg, base)
     resolved, auto = _resolve_auto(cfg)
     return GaitConfig.from_dict(validate(resolved, given, auto), auto, given)
 

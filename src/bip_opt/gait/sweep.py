@@ -1040,8 +1040,8 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
         from ..resources import cap_processes, check_mesh_fits, usable_cores
 
         check_mesh_fits(cfg.solver.max_nodes, cfg.solver.nodes)  # one solve must fit; then as many as fit
-        workers = cap_processes(workers or usable_cores(), "--workers", cfg.solver.max_nodes,
-                                warn or (lambda m: print(f"bip-opt: warning: {m}", file=sys.stderr, flush=True)))
+        workers = cap_processes(workers or usable_cores(), "--workers", cfg.solver.max_nodes, warn or _warn,
+                                default=workers is None)
     t0 = time.perf_counter()
     bip = bip or BipModel()
     settings = user_settings(cfg)
@@ -1131,6 +1131,10 @@ def _nworkers(client) -> int:
     return len(client.nthreads())
 
 
+def _warn(message: str) -> None:
+    print(f"bip-opt: warning: {message}", file=sys.stderr, flush=True)
+
+
 #: address schemes of a Dask scheduler whose location is host:port
 _HOST_PORT_SCHEMES = ("tcp", "tls", "ws", "wss")
 
@@ -1179,7 +1183,9 @@ def _connect(workers, scheduler, timeout_s):
         return client, None
     import dask
 
-    n = workers or os.cpu_count() or 1
+    from ..resources import usable_cores
+
+    n = workers or usable_cores()
     # Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536, which makes glibc give
     # memory back at nearly every free: the solver's many small arrays then run 1.6x slower
     # (docs/sweep.md); the workers get the allocator's defaults instead.  Their logs are kept

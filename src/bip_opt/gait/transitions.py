@@ -406,6 +406,13 @@ def loaded_point_seconds(spec) -> tuple[float, str]:
     return 2.0 * eps + 3.0 * (spec.duration - eps), "rear tip, front heel, and front tip once the foot is flat"
 
 
+#: relative allowance of :func:`check_contact_momentum`: the solver holds the contact rows at
+#: its nodes only, so a solved phase's impulses can differ from the balance by round-off and
+#: the quadrature (measured on the cyclic step: 0.02 %); a margin within this of its bound is
+#: left to the solver, not refused
+MOMENTUM_SLACK = 1e-3
+
+
 def check_contact_momentum(bip: BipModel, cfg, specs) -> None:
     """Refuse, before any solving, a normal-force margin or a friction coefficient that no
     motion between a phase's fixed end states can meet (docs/runs.md).
@@ -433,7 +440,7 @@ def check_contact_momentum(bip: BipModel, cfg, specs) -> None:
         dv = com_velocity(bip, spec.end) - com_velocity(bip, spec.start)
         normal = m * (g * T + dv[1])  # N s, the integral of the total normal force
         seconds, points = loaded_point_seconds(spec)
-        if nmin * seconds > normal:
+        if nmin * seconds > (1.0 + MOMENTUM_SLACK) * normal:
             raise ConfigError(
                 "gait.min_normal_force_N", nmin,
                 f"{spec.name}: its loaded contact points ({points}) must each carry at least this, "
@@ -442,7 +449,7 @@ def check_contact_momentum(bip: BipModel, cfg, specs) -> None:
                 f"m (g T + dv_y) = {normal:.4g} N s over the phase (vertical momentum, dv_y = {dv[1]:+.3f} m/s "
                 f"between its fixed end states): at most {normal / seconds:.4g} N per point on average",
             )
-        if m * abs(dv[0]) > f * normal:
+        if m * abs(dv[0]) > (1.0 + MOMENTUM_SLACK) * f * normal:
             raise ConfigError(
                 "gait.friction_coefficient", f,
                 f"{spec.name}: the centre of mass's forward velocity changes by {dv[0]:+.3f} m/s over {T:.4g} s "
