@@ -8,8 +8,9 @@ import pytest
 
 from bip_opt.errors import ConfigError
 from bip_opt.gait.config import load_config
-from bip_opt.gait.nlp import PieceExpressions, costates_from_multipliers, hamiltonian_costates, nlp_seed, solve_ssp_nlp
-from bip_opt.gait.phase import make_pieces, resolve_phase
+from bip_opt.gait.nlp import (PieceExpressions, costates_from_multipliers, hamiltonian_costates, nlp_seed, solve_nlp,
+                               solve_ssp_nlp)
+from bip_opt.gait.phase import homotopy_plan, make_pieces, resolve_phase
 from bip_opt.gait.sequence import cyclic_step_specs
 
 
@@ -34,7 +35,93 @@ def test_the_expressions_are_the_kernels_of_the_indirect_stage(ssp, rng):
     assert np.abs(np.array(ex.dynamics.map(K)(q.T, v.T, a.T, tau.T)).T - Q).max() <= 1e-10 * np.abs(Q).max()
     r0, dr_da, _ = piece.reaction_terms(kin, v)
     r = r0 + np.einsum("kri,ki->kr", dr_da, a)
-    assert np.abs(np.array(ex.reactions.map(K)(q.T, v.T, a.T)).T - r).max() <= 1e-10 * np.abs(r).max()
+    assert np.abs(np.array(ex.reactions.map(K)(q.T, v.T, a.T, tau.T)).T - r).max() <= 1e-10 * np.abs(r).max()
+
+
+@pytest.fixture(scope="module")
+def dsp(bip):
+    cfg = load_config()
+    spec = cyclic_step_specs(bip, cfg)[0]
+    pieces, breaks = make_pieces(bip, cfg, spec)
+    return cfg, spec, pieces, breaks
+
+
+def test_the_double_support_expressions_are_the_kernels(dsp, rng):
+    """Heel rocker and foot flat: dynamics with Phi^T lambda, the rear foot's reactions, the
+    closure and its acceleration, against pmp.Piece."""
+    cfg, spec, pieces, _ = dsp
+    K = 5
+    for pc in pieces:
+        ex = PieceExpressions(pc, cfg.solver.paper_level)
+        q = spec.start.phase_q("dsp") + 0.2 * rng.standard_normal((K, pc.n))
+        v, a = rng.standard_normal((K, pc.n)), 3.0 * rng.standard_normal((K, pc.n))
+        u = 40.0 * rng.standard_normal((K, pc.nu))
+        kin = pc.kinematics(q)
+        C, Phi = pc.closure(q)
+        Q = pc.generalized_force(kin, v, a) - u[:, :6] @ pc.B_act.T - np.einsum("kji,kj->ki", Phi, u[:, 6:])
+        assert np.abs(np.array(ex.dynamics.map(K)(q.T, v.T, a.T, u.T)).T - Q).max() <= 1e-10 * np.abs(Q).max()
+        r0, dr_da, _ = pc.reaction_terms(kin, v)
+        r = r0 + np.einsum("kri,ki->kr", dr_da, a) - u[:, 6:8]
+        assert np.abs(np.array(ex.reactions.map(K)(q.T, v.T, a.T, u.T)).T - r).max() <= 1e-10 * np.abs(r).max()
+        assert np.abs(np.array(ex.closure.map(K)(q.T)).T - C).max() <= 1e-12
+        st = pc._state(np.concatenate([q, np.einsum("kij,kj->ki", kin["M"], v), np.zeros((K, 2 * pc.n))], axis=1))
+        c_const, dc_da, _ = pc.closure_acceleration_terms(st, v)
+        cdd = c_const + np.einsum("kri,ki->kr", dc_da, a)
+        got = np.array(ex.closure_acceleration.map(K)(q.T, v.T, a.T)).T
+        assert np.abs(got - cdd).max() <= 1e-10 * np.abs(cdd).max()
+
+
+def test_the_mapped_costates_give_the_nlps_controls(bip, ssp, dsp):
+    """Maximum principle against KKT: at the NLP's midpoints, the pointwise QP of the
+    indirect stage, fed the NLP's states and mapped costates, returns the NLP's torques
+    and front-foot forces (the costates are right up to the closure's gauge, which does
+    not move the controls)."""
+    cfg = ssp[0]
+    cases = [([ssp[2]], [0.0, ssp[1].duration], ssp[1]), (dsp[2], dsp[3], dsp[1])]
+    for pieces, breaks, spec in cases:
+        ends = [(s.phase_q(spec.kind), s.phase_qdot(spec.kind)) for s in (spec.start, spec.end)]
+        res = solve_nlp(pieces, breaks, *ends, cfg.solver.paper_level, intervals=20)
+        assert res.success, res.status
+        params = homotopy_plan(spec.kind, cfg.solver, None)[-1]
+        for k, ((t_mid, w), pc) in enumerate(zip(costates_from_multipliers(pieces, res), pieces)):
+            sel = np.flatnonzero(res.piece_index == k)[1::2]
+            q, v = res.q[sel], res.v[sel]
+            Y = np.concatenate([q, np.einsum("kij,kj->ki", pc.kinematics(q)["M"], v), w], axis=1)
+            u = pc.evaluate(t_mid, Y, params).u
+            assert np.abs(u[:, :6] - res.tau[sel]).max() < 1e-5 * cfg.limits.torque_Nm
+            if pc.nh:
+                assert np.abs(u[:, 6:] - res.lam[k][1::2]).max() < 1e-5 * np.abs(res.lam[k]).max()
+
+
+def test_the_double_support_from_the_nlp_needs_no_homotopy(bip, dsp):
+    """The exact-closure double support: IPOPT on 20 intervals, then its costates in the
+    indirect stage's gauge with the landing multipliers (align_gauge): the final stage
+    converges at once, to costates and multipliers the seed already had."""
+    cfg, spec, pieces, breaks = dsp
+    ends = [(s.phase_q("dsp"), s.phase_qdot("dsp")) for s in (spec.start, spec.end)]
+    res = solve_nlp(pieces, breaks, *ends, cfg.solver.paper_level, intervals=20)
+    assert res.success and res.iterations < 100, (res.status, res.iterations)
+    for k, pc in enumerate(pieces):  # the closure held at the acceleration level, from the start
+        C = pc.closure(res.q[res.piece_index == k])[0]
+        assert np.abs(C).max() < 1e-4
+    seed = nlp_seed(spec, pieces, res)
+    out = resolve_phase(bip, cfg, spec, seed, label="from the NLP")
+    assert out.success, out.message
+    assert out.stages[0].label == "from the NLP" and out.stages[0].niter <= 5
+    from bip_opt.gait.report import analyse
+
+    J = analyse(bip, cfg, out)[0]["augmented_cost"]
+    print(f"J: NLP {res.cost:.3f}, indirect {J:.3f} ({(res.cost - J) / J:+.2e})")
+    assert abs(res.cost - J) <= 1e-3 * J
+    n2 = 2 * pieces[0].n
+    scale = np.abs(out.y[:, n2:]).max(axis=0)
+    for k in range(2):
+        a, b = seed.piece_index == k, out.piece_index == k
+        w = np.stack([np.interp(seed.t[a], out.t[b], out.y[b, n2 + j]) for j in range(n2)], axis=1)
+        err = np.abs(seed.y[a, n2:] - w) / scale
+        print(f"piece {k}: aligned costates within {err.max():.2e} (median {np.median(err):.1e})")
+        assert np.median(err) < 5e-3 and err.max() < 0.1
+    assert np.allclose(seed.junction_params, out.junction_params, rtol=0.05)
 
 
 def test_the_costates_transform_as_covectors(ssp, rng):
@@ -71,8 +158,8 @@ def test_the_single_support_from_the_nlp_needs_no_homotopy(bip, ssp):
     assert res.success and res.status == "Solve_Succeeded", res.status
     assert res.max_constraint_violation < 1e-6
     assert np.all(np.abs(res.tau) <= cfg.limits.torque_Nm + 1e-6)
-    assert np.all(res.reactions[:, 1:] >= cfg.gait.min_normal_force_N - 1e-6)  # both sole ends loaded
-    out = resolve_phase(bip, cfg, spec, nlp_seed(spec, piece, res), label="from the NLP")
+    assert np.all(res.reactions[0][:, 1:] >= cfg.gait.min_normal_force_N - 1e-6)  # both sole ends loaded
+    out = resolve_phase(bip, cfg, spec, nlp_seed(spec, [piece], res), label="from the NLP")
     assert out.success, out.message
     assert out.stages[0].label == "from the NLP" and out.stages[0].niter <= 5
     assert not any(s.label.startswith("track") for s in out.stages)
@@ -81,7 +168,7 @@ def test_the_single_support_from_the_nlp_needs_no_homotopy(bip, ssp):
     J = analyse(bip, cfg, out)[0]["augmented_cost"]
     print(f"J: NLP {res.cost:.3f}, indirect {J:.3f} ({(res.cost - J) / J:+.2e})")
     assert abs(res.cost - J) <= 1e-3 * J  # the discretization error of 20 intervals
-    t_mid, w_mid = costates_from_multipliers(piece, res)
+    ((t_mid, w_mid),) = costates_from_multipliers([piece], res)
     ti = out.t - spec.t0
     n2 = 2 * piece.n
     w_ind = np.stack([np.interp(t_mid, ti, out.y[:, n2 + j]) for j in range(n2)], axis=1)

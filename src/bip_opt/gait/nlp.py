@@ -36,7 +36,7 @@ from ..errors import BipOptError
 
 @dataclass(frozen=True)
 class NLPResult:
-    """Outcome of :func:`solve_ssp_nlp`.
+    """Outcome of :func:`solve_nlp`.
 
     Attributes
     ----------
@@ -48,13 +48,18 @@ class NLPResult:
     seconds : float
     cost : float
         J at the solution (Simpson quadrature of the running cost).
-    t : ndarray, shape (2 N + 1,)
-        Nodes and midpoints (s, phase time).
-    q, v, a, tau : ndarray, shape (2 N + 1, n) / (2 N + 1, 6)
-        Angles (rad), rates (rad/s), accelerations (rad/s^2), torques (N m).
-    reactions : ndarray, shape (2 N + 1, 3)
-        (T_AB1, N_A1, N_B1) (N).
-    defect_multipliers : ndarray, shape (N, 2, 2 n)
+    t : ndarray, shape (K,)
+        The points (nodes and midpoints) of every piece in turn, a switch twice (s,
+        phase time).
+    q, v, a : ndarray, shape (K, n)
+        Angles (rad), rates (rad/s), accelerations (rad/s^2).
+    tau : ndarray, shape (K, 6)
+        Torques (N m).
+    piece_index : ndarray of int, shape (K,)
+    reactions, lam : list of ndarray, one per piece
+        The rear (stance) foot's reactions (N), the front foot's forces (lambda, N, N,
+        N m; empty in single support), at the piece's points.
+    defect_multipliers : list of ndarray, one per piece, shape (N_k, 2, 2 n)
         IPOPT's multipliers of each interval's two collocation equations (midpoint
         interpolation, Simpson quadrature), states ordered (q, v).
     max_constraint_violation : float
@@ -70,9 +75,11 @@ class NLPResult:
     v: np.ndarray
     a: np.ndarray
     tau: np.ndarray
-    reactions: np.ndarray
-    defect_multipliers: np.ndarray
+    reactions: list
+    defect_multipliers: list
     max_constraint_violation: float
+    lam: list
+    piece_index: np.ndarray
 
 
 def _casadi():
@@ -84,30 +91,47 @@ def _casadi():
 
 
 class PieceExpressions:
-    """CasADi expressions of a piece's dynamics, reactions and penalties, from the same
-    coefficients as the numpy kernels of :class:`bip_opt.pmp.Piece` (checked against
-    them in the tests).
+    """CasADi expressions of a piece's dynamics, reactions, contact rows, closure and
+    penalties, from the same coefficients as the numpy kernels of
+    :class:`bip_opt.pmp.Piece` (checked against them in the tests).
 
     Parameters
     ----------
     piece : bip_opt.pmp.Piece
-        A single-support piece.
+        A single-support piece, or a double-support piece with the exact closure (the
+        heel rocker, nh = 2, or the foot flat, nh = 3).
     r_S : float
         The penalty factor of the joint ranges and the clearance.
+
+    Attributes
+    ----------
+    dynamics : casadi.Function (q, v, a, u) -> (n,)
+        M a - N (v o v) + dV/dq - B tau - Phi^T lambda, u = (tau, lambda).
+    reactions : casadi.Function (q, v, a, u) -> (nr,)
+        The rear (stance) foot's reactions: (T_AB1, N_A1, N_B1) in single support,
+        (T_B1, N_B1) in double support.
+    rows : casadi.Function (q, v, a, u) -> (nE + n_front,)
+        The contact rows E r and the front foot's rows A_c u, within :attr:`rows_lo`,
+        :attr:`rows_hi`.
+    closure : casadi.Function (q) -> (nh,) or None
+        C(q) of the front foot (m, m[, rad]).
+    running_cost : casadi.Function (q, v, a, u) -> ()
+        1/2 u^T D u + r_S / 2 |psi_S|^2.
     """
 
     def __init__(self, piece, r_S: float):
-        if piece.kind != "ssp":
-            raise BipOptError("the direct NLP transcribes the single support only so far")
+        if piece.kind == "dsp" and not piece.exact_closure:
+            raise BipOptError("the direct NLP holds the double support's closure exactly: solver.closure must be "
+                              '"exact"')
         ca = _casadi()
         self.piece = piece
         ch = piece.chain
-        n = piece.n
-        self.n = n
+        n, nu, nh = piece.n, piece.nu, piece.nh
+        self.n, self.nu, self.nh = n, nu, nh
         q = ca.SX.sym("q", n)
         v = ca.SX.sym("v", n)
         a = ca.SX.sym("a", n)
-        tau = ca.SX.sym("tau", 6)
+        u = ca.SX.sym("u", nu)
         theta = [ca.SX(float(x)) for x in piece.theta_fixed]
         for j, i in enumerate(piece.idx):
             theta[i] = q[j]
@@ -115,62 +139,81 @@ class PieceExpressions:
         s = [ca.sin(x) for x in theta]
         I = list(piece.idx)
         A, B = ch.A, ch.B
-        M = ca.SX(n, n)
-        N = ca.SX(n, n)
-        for ii, k in enumerate(I):
-            for jj, l in enumerate(I):
-                C = c[k] * c[l] + s[k] * s[l]
-                S = s[k] * c[l] - c[k] * s[l]
-                M[ii, jj] = A[k, l] * C + B[k, l] * S
-                N[ii, jj] = B[k, l] * C - A[k, l] * S
+        Cm = [[c[k] * c[l] + s[k] * s[l] for l in range(7)] for k in range(7)]
+        Sm = [[s[k] * c[l] - c[k] * s[l] for l in range(7)] for k in range(7)]
+        M7 = [[A[k, l] * Cm[k][l] + B[k, l] * Sm[k][l] for l in range(7)] for k in range(7)]
+        N7 = [[B[k, l] * Cm[k][l] - A[k, l] * Sm[k][l] for l in range(7)] for k in range(7)]
+        M = ca.vertcat(*[ca.horzcat(*[M7[k][l] for l in I]) for k in I])
+        N = ca.vertcat(*[ca.horzcat(*[N7[k][l] for l in I]) for k in I])
         m, g = ch.mass, ch.gravity
         Rc = [(c[k] * ch.com[k, 0] - s[k] * ch.com[k, 1], s[k] * ch.com[k, 0] + c[k] * ch.com[k, 1]) for k in range(7)]
         V_q = ca.vertcat(*[m * g * Rc[k][0] for k in I])
         v2 = v * v
         Q = ca.mtimes(M, a) - ca.mtimes(N, v2) + V_q
-        self.dynamics = ca.Function("dynamics", [q, v, a, tau], [Q - ca.mtimes(ca.DM(piece.B_act), tau)])
-        # reactions of the stance foot (Piece.reaction_terms): F = m (a_G + g), moment about B1
-        F0x = -m * sum(Rc[k][0] * v2[j] for j, k in enumerate(I))
-        F0y = -m * sum(Rc[k][1] * v2[j] for j, k in enumerate(I)) + m * g
-        Fx = F0x + m * sum(-Rc[k][1] * a[j] for j, k in enumerate(I))
-        Fy = F0y + m * sum(Rc[k][0] * a[j] for j, k in enumerate(I))
-        # full 7 x 7 row sums for the angular momentum about B1 (the fixed angle's row included)
-        M7 = [[A[k, l] * (c[k] * c[l] + s[k] * s[l]) + B[k, l] * (s[k] * c[l] - c[k] * s[l]) for l in range(7)]
-              for k in range(7)]
-        N7 = [[B[k, l] * (c[k] * c[l] + s[k] * s[l]) - A[k, l] * (s[k] * c[l] - c[k] * s[l]) for l in range(7)]
-              for k in range(7)]
-        m_row = [sum(M7[i][l] for i in range(7)) for l in I]
-        n_row = [sum(N7[i][l] for i in range(7)) for l in I]
-        Vq7 = sum(m * g * Rc[k][0] for k in range(7))
-        Mz = sum(m_row[j] * a[j] - n_row[j] * v2[j] for j in range(n)) + Vq7
-        ell = piece.ell
-        r = ca.vertcat(Fx, -Mz / ell, Fy + Mz / ell)
-        self.reactions = ca.Function("reactions", [q, v, a], [r])
-        # contact rows E r within [E_lo, E_hi]
-        self.rows = ca.Function("rows", [q, v, a], [ca.mtimes(ca.DM(piece.E), r)])
+        force = ca.mtimes(ca.DM(piece.B_act), u[:6])
+        if nh:
+            C = self._closure(ca, piece, ch, c, s, q)
+            Phi = ca.jacobian(C, q)
+            Cdot = ca.mtimes(Phi, v)
+            self.closure = ca.Function("closure", [q], [C])
+            self.closure_acceleration = ca.Function("closure_acceleration", [q, v, a],
+                                                    [ca.mtimes(Phi, a) + ca.mtimes(ca.jacobian(Cdot, q), v)])
+            force = force + ca.mtimes(Phi.T, u[6:])
+        else:
+            self.closure = self.closure_acceleration = None
+        self.dynamics = ca.Function("dynamics", [q, v, a, u], [Q - force])
+        # the ground's force on the robot: F = m (a_G + g) (Piece.reaction_terms)
+        Fx = -m * sum(Rc[k][0] * v2[j] for j, k in enumerate(I)) + m * sum(-Rc[k][1] * a[j] for j, k in enumerate(I))
+        Fy = (-m * sum(Rc[k][1] * v2[j] for j, k in enumerate(I)) + m * g
+              + m * sum(Rc[k][0] * a[j] for j, k in enumerate(I)))
+        if piece.kind == "ssp":  # the moment about B1 shared by the sole's ends
+            m_row = [sum(M7[i][l] for i in range(7)) for l in I]
+            n_row = [sum(N7[i][l] for i in range(7)) for l in I]
+            Mz = sum(m_row[j] * a[j] - n_row[j] * v2[j] for j in range(n)) + sum(m * g * Rc[k][0] for k in range(7))
+            r = ca.vertcat(Fx, -Mz / piece.ell, Fy + Mz / piece.ell)
+        else:  # the rear foot on its tip: the whole force less the front foot's (lambda_1, lambda_2)
+            r = ca.vertcat(Fx - u[6], Fy - u[7])
+        self.reactions = ca.Function("reactions", [q, v, a, u], [r])
+        rows = ca.mtimes(ca.DM(piece.E), r)
+        lo, hi = [piece.E_lo], [piece.E_hi]
+        if piece.A_c.size:
+            rows = ca.vertcat(rows, ca.mtimes(ca.DM(piece.A_c), u))
+            lo.append(piece.lo_c)
+            hi.append(piece.hi_c)
+        self.rows = ca.Function("rows", [q, v, a, u], [rows])
+        self.rows_lo, self.rows_hi = np.concatenate(lo), np.concatenate(hi)
         # penalties psi_S (Piece.penalty_terms), r_S / 2 |violation / unit|^2
         sp = piece.spec
         pen = 0
         phi = ca.mtimes(ca.DM(piece.J_joint), q) + ca.DM(piece.J_joint_const)
         for i in range(phi.shape[0]):
-            lo, hi = float(piece.joint_lo[i]), float(piece.joint_hi[i])
-            for viol in (lo - phi[i], phi[i] - hi):
+            for viol in (float(piece.joint_lo[i]) - phi[i], phi[i] - float(piece.joint_hi[i])):
                 pen += ca.fmax(viol, 0) ** 2 / sp.joint_unit ** 2
         for name in piece.points:
-            P0, D = ch.points[name]
-            X = P0[0] + sum(c[k] * D[k, 0] - s[k] * D[k, 1] for k in range(7))
-            Y = P0[1] + sum(s[k] * D[k, 0] + c[k] * D[k, 1] for k in range(7))
+            X, Y = self._point(ch, name, c, s)
             worst = None
             for lo_x, hi_x, h in piece.curves:
                 sb = (X - lo_x) * (hi_x - X) / (0.5 * (hi_x - lo_x)) ** 2
                 f = ca.if_else(ca.logic_and(X > lo_x, X < hi_x), h * sb * sb, 0)
-                viol = f - Y
-                worst = viol if worst is None else ca.fmax(worst, viol)
+                worst = f - Y if worst is None else ca.fmax(worst, f - Y)
             if worst is not None:
                 pen += ca.fmax(worst, 0) ** 2 / sp.clearance_unit ** 2
-        D_tau = ca.DM(piece.D[:6])
-        L = 0.5 * ca.sum1(D_tau * tau * tau) + 0.5 * r_S * pen
-        self.running_cost = ca.Function("L", [q, v, a, tau], [L])
+        L = 0.5 * ca.sum1(ca.DM(piece.D) * u * u) + 0.5 * r_S * pen
+        self.running_cost = ca.Function("L", [q, v, a, u], [L])
+
+    @staticmethod
+    def _point(ch, name, c, s):
+        P0, D = ch.points[name]
+        return (P0[0] + sum(c[k] * D[k, 0] - s[k] * D[k, 1] for k in range(7)),
+                P0[1] + sum(s[k] * D[k, 0] + c[k] * D[k, 1] for k in range(7)))
+
+    def _closure(self, ca, piece, ch, c, s, q):
+        """C(q) of Piece.closure: the front heel A6 at (heel_x, 0) [, theta_6 flat]."""
+        X, Y = self._point(ch, "A6", c, s)
+        C = [X - piece.spec.heel_x, Y]
+        if piece.nh == 3:
+            C.append(q[5] - piece.theta6_flat)
+        return ca.vertcat(*C)
 
 
 def _initial_guess(t, q0, v0, q1, v1, T):
@@ -185,99 +228,187 @@ def _initial_guess(t, q0, v0, q1, v1, T):
     return q, v, a
 
 
-def solve_ssp_nlp(piece, duration: float, x0: tuple, x1: tuple, r_S: float, intervals: int = 40,
-                  tol: float = 1e-8, max_iter: int = 500, print_level: int = 0) -> NLPResult:
-    """Solve a single support's optimal control problem by direct collocation and IPOPT.
+def piece_intervals(breaks, intervals: int) -> list[int]:
+    """Intervals of each piece: ``intervals`` shared in proportion to the pieces' durations,
+    at least 4 each."""
+    d = np.diff(np.asarray(breaks, dtype=float))
+    return [max(4, int(round(intervals * dk / d.sum()))) for dk in d]
+
+
+def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int = 20, landing: bool = True,
+              tol: float = 1e-8, max_iter: int = 500, print_level: int = 0) -> NLPResult:
+    """Solve a phase's optimal control problem by direct collocation and IPOPT.
 
     Parameters
     ----------
-    piece : bip_opt.pmp.Piece
-        The single-support piece (its control set, penalties and model).
-    duration : float
-        T (s).
+    pieces : list of bip_opt.pmp.Piece
+        The single support, or the double support's heel rocker and foot-flat pieces
+        (exact closure).
+    breaks : sequence of float
+        The pieces' boundaries (s, phase time from 0).
     x0, x1 : (q, v) pairs of ndarray, shape (n,)
         The end states: angles (rad) and rates (rad/s).
     r_S : float
         Penalty factor of the joint ranges and the clearance.
     intervals : int
-        Mesh intervals (uniform).
-    tol : float
-        IPOPT's ``tol``.
+        Mesh intervals of the phase, shared by the pieces (:func:`piece_intervals`).
+    landing : bool
+        Double support: the front foot lands flat and at rest at the switch
+        (theta_6 flat and its rate 0 there, as the indirect stage's junction).
 
     Returns
     -------
     NLPResult
+        On the points of every piece in turn (a switch point twice: the end of one piece
+        and the start of the next); ``piece_index`` says whose.
+
+    Notes
+    -----
+    The closure is held as the indirect stage holds it (docs/ocp.md): d2C/dt2 = 0 at
+    every point, C = dC/dt = 0 from the start state, so that the front-foot forces
+    lambda are determined at each point by the motion (index one).  At the end only the
+    state's components along the closure's tangent space are fixed: the 2 nh others
+    follow, to the scheme's accuracy, and fixing them too would over-determine the
+    discrete problem.  Held at the position level instead (C(q) = 0 at every point,
+    lambda free), the discrete problem is consistent too, but lambda and the torques
+    then alternate between nodes and midpoints and dC/dt reaches 4 mm/s (measured on
+    the cyclic double support): an index-three transcription, which Hermite-Simpson
+    does not damp.
     """
     ca = _casadi()
-    ex = PieceExpressions(piece, r_S)
-    n, N = piece.n, int(intervals)
-    K = 2 * N + 1
-    h = duration / N
-    t = np.linspace(0.0, duration, K)
-    Q = ca.MX.sym("Q", n, K)
-    V = ca.MX.sym("V", n, K)
-    Acc = ca.MX.sym("A", n, K)
-    U = ca.MX.sym("U", 6, K)
-    dyn = ex.dynamics.map(K)
-    rows = ex.rows.map(K)
-    Lmap = ex.running_cost.map(K)
-    g_dyn = ca.vec(dyn(Q, V, Acc, U))
-    g_rows = ca.vec(rows(Q, V, Acc))
-    L = Lmap(Q, V, Acc, U)
-    w = np.tile([1.0, 4.0], N)
-    w = np.append(w, 1.0)
-    w[0] = 1.0
-    w[2:-1:2] = 2.0  # composite Simpson over the nodes (even) and midpoints (odd)
-    J = ca.mtimes(L, ca.DM(w * h / 6.0))
-    X = ca.vertcat(Q, V)
-    F = ca.vertcat(V, Acc)
-    k0, km, k1 = np.arange(0, K - 1, 2), np.arange(1, K, 2), np.arange(2, K, 2)
-    interp = X[:, km] - 0.5 * (X[:, k0] + X[:, k1]) - h / 8.0 * (F[:, k0] - F[:, k1])
-    simpson = X[:, k1] - X[:, k0] - h / 6.0 * (F[:, k0] + 4.0 * F[:, km] + F[:, k1])
-    g_col = ca.vec(ca.vertcat(interp, simpson))  # per interval: 2 n interpolation rows, then 2 n quadrature rows
-    z = ca.vertcat(ca.vec(Q), ca.vec(V), ca.vec(Acc), ca.vec(U))
-    g = ca.vertcat(g_col, g_dyn, g_rows)
-    n_col, n_dyn = g_col.shape[0], g_dyn.shape[0]
-    lbg = np.concatenate([np.zeros(n_col + n_dyn), np.tile(piece.E_lo, K)])
-    ubg = np.concatenate([np.zeros(n_col + n_dyn), np.tile(piece.E_hi, K)])
-    inf = np.inf
-    lb = {"Q": np.full((n, K), -inf), "V": np.full((n, K), -inf), "A": np.full((n, K), -inf),
-          "U": np.tile(piece.box_lo[:6, None], (1, K))}
-    ub = {"Q": np.full((n, K), inf), "V": np.full((n, K), inf), "A": np.full((n, K), inf),
-          "U": np.tile(piece.box_hi[:6, None], (1, K))}
+    exs = [PieceExpressions(pc, r_S) for pc in pieces]
+    n = pieces[0].n
+    Ns = piece_intervals(breaks, intervals) if len(pieces) > 1 else [int(intervals)]
+    blocks = []  # per piece: symbols, times, step
+    for k, (pc, ex, Nk) in enumerate(zip(pieces, exs, Ns)):
+        K = 2 * Nk + 1
+        blocks.append(dict(K=K, N=Nk, h=(breaks[k + 1] - breaks[k]) / Nk,
+                           t=np.linspace(breaks[k], breaks[k + 1], K),
+                           Q=ca.MX.sym(f"Q{k}", n, K), V=ca.MX.sym(f"V{k}", n, K), A=ca.MX.sym(f"A{k}", n, K),
+                           U=ca.MX.sym(f"U{k}", pc.nu, K)))
+    J = 0
+    g_col, g_eq, g_rows, lo_rows, hi_rows = [], [], [], [], []
+    last = len(pieces) - 1
+    for k, (pc, ex, b) in enumerate(zip(pieces, exs, blocks)):
+        K, h = b["K"], b["h"]
+        Q, V, A, U = b["Q"], b["V"], b["A"], b["U"]
+        w = np.ones(K)
+        w[1::2] = 4.0
+        w[2:-1:2] = 2.0  # composite Simpson over the nodes (even) and midpoints (odd)
+        J = J + ca.mtimes(ex.running_cost.map(K)(Q, V, A, U), ca.DM(w * h / 6.0))
+        X, F = ca.vertcat(Q, V), ca.vertcat(V, A)
+        k0, km, k1 = np.arange(0, K - 1, 2), np.arange(1, K, 2), np.arange(2, K, 2)
+        interp = X[:, km] - 0.5 * (X[:, k0] + X[:, k1]) - h / 8.0 * (F[:, k0] - F[:, k1])
+        simpson = X[:, k1] - X[:, k0] - h / 6.0 * (F[:, k0] + 4.0 * F[:, km] + F[:, k1])
+        g_col.append(ca.vec(ca.vertcat(interp, simpson)))  # per interval: 2 n interpolation, then 2 n quadrature rows
+        g_eq.append(ca.vec(ex.dynamics.map(K)(Q, V, A, U)))
+        g_rows.append(ca.vec(ex.rows.map(K)(Q, V, A, U)))
+        lo_rows.append(np.tile(ex.rows_lo, K))
+        hi_rows.append(np.tile(ex.rows_hi, K))
+        if ex.closure is not None:  # d2C/dt2 = 0 at every point (C = dC/dt = 0 from the start state)
+            g_eq.append(ca.vec(ex.closure_acceleration.map(K)(Q, V, A)))
+        if k > 0:  # the switch: the state continuous; the landing (theta_6 flat, at rest) on the left point
+            prev = blocks[k - 1]
+            g_eq.append(ca.vec(ca.vertcat(Q[:, 0] - prev["Q"][:, -1], V[:, 0] - prev["V"][:, -1])))
+            if landing and pc.nh == 3:
+                g_eq.append(ca.vertcat(prev["Q"][5, -1] - pc.theta6_flat, prev["V"][5, -1]))
+    # the end state of a piece with a closure: only its components along the closure's tangent
+    # space (Z^T (x - x_end) = 0, Z a basis of the null space of Phi(q_end)); the normal ones
+    # follow from d2C/dt2 = 0 and the start, to the scheme's accuracy: fixing them too would ask
+    # the discrete motion for 2 nh more conditions than it can meet
     (q0, v0), (q1, v1) = x0, x1
-    for key, (end, val) in {"Q0": (0, q0), "Q1": (K - 1, q1), "V0": (0, v0), "V1": (K - 1, v1)}.items():
-        lb[key[0]][:, end] = val
-        ub[key[0]][:, end] = val
-    order = ("Q", "V", "A", "U")
-    flat = lambda d: np.concatenate([d[k].ravel(order="F") for k in order])  # noqa: E731 (column-major, as ca.vec)
-    qg, vg, ag = _initial_guess(t, np.asarray(q0), np.asarray(v0), np.asarray(q1), np.asarray(v1), duration)
-    # torques of the guess: B tau = the generalized force of the motion (least squares)
-    Qg = np.array(ex.dynamics.map(K)(qg.T, vg.T, ag.T, np.zeros((6, K)))).T
-    ug = np.linalg.lstsq(piece.B_act, Qg.T, rcond=None)[0].T
-    ug = np.clip(ug, piece.box_lo[:6], piece.box_hi[:6])
-    guess = {"Q": qg.T, "V": vg.T, "A": ag.T, "U": ug.T}
+    if pieces[last].nh:
+        Phi = pieces[last].closure(np.asarray(q1, dtype=float)[None])[1][0]
+        Zt = ca.DM(np.linalg.svd(Phi)[2][pieces[last].nh:])  # (n - nh, n)
+        b = blocks[last]
+        g_eq.append(ca.mtimes(Zt, b["Q"][:, -1] - ca.DM(np.asarray(q1, dtype=float))))
+        g_eq.append(ca.mtimes(Zt, b["V"][:, -1] - ca.DM(np.asarray(v1, dtype=float))))
+    g = ca.vertcat(*g_col, *g_eq, *g_rows)
+    n_col = sum(x.shape[0] for x in g_col)
+    n_eq = sum(x.shape[0] for x in g_eq)
+    lbg = np.concatenate([np.zeros(n_col + n_eq), *lo_rows])
+    ubg = np.concatenate([np.zeros(n_col + n_eq), *hi_rows])
+    z, lbz, ubz, z0 = [], [], [], []
+    T = breaks[-1] - breaks[0]
+    for k, (pc, ex, b) in enumerate(zip(pieces, exs, blocks)):
+        K = b["K"]
+        inf = np.full((n, K), np.inf)
+        lq, uq, lv, uv = -inf.copy(), inf.copy(), -inf.copy(), inf.copy()
+        if k == 0:
+            lq[:, 0] = uq[:, 0] = q0
+            lv[:, 0] = uv[:, 0] = v0
+        if k == last and not pc.nh:
+            lq[:, -1] = uq[:, -1] = q1
+            lv[:, -1] = uv[:, -1] = v1
+        lu, uu = np.tile(pc.box_lo[:, None], (1, K)), np.tile(pc.box_hi[:, None], (1, K))
+        qg, vg, ag = _initial_guess(b["t"] - breaks[0], np.asarray(q0), np.asarray(v0), np.asarray(q1),
+                                    np.asarray(v1), T)
+        if pc.nh:  # onto the closure (the indirect stage's projection), in (q, p) and back
+            from .phase import project_to_closure
+
+            kin = pc.kinematics(qg)
+            X = np.concatenate([qg, np.einsum("kij,kj->ki", kin["M"], vg)], axis=1)
+            X = project_to_closure([pc], np.array([b["t"][0] - 1.0, b["t"][-1] + 1.0]), b["t"], X)
+            qg = X[:, :n]
+            vg = np.linalg.solve(pc.kinematics(qg)["M"], X[:, n:, None])[..., 0]
+        # controls of the guess: the generalized force of its motion, least squares over (tau, lambda)
+        Qg = np.array(ex.dynamics.map(K)(qg.T, vg.T, ag.T, np.zeros((pc.nu, K)))).T
+        if pc.nh:
+            Phi = pc.closure(qg)[1]
+            Bs = np.concatenate([np.broadcast_to(pc.B_act, (K, n, 6)), np.swapaxes(Phi, 1, 2)], axis=2)
+        else:
+            Bs = np.broadcast_to(pc.B_act, (K, n, 6))
+        ug = np.stack([np.linalg.lstsq(Bs[i], Qg[i], rcond=None)[0] for i in range(K)])
+        ug = np.clip(ug, pc.box_lo, pc.box_hi)
+        for sym, lo_, hi_, guess in ((b["Q"], lq, uq, qg.T), (b["V"], lv, uv, vg.T), (b["A"], -inf, inf, ag.T),
+                                     (b["U"], lu, uu, ug.T)):
+            z.append(ca.vec(sym))
+            lbz.append(lo_.ravel(order="F"))
+            ubz.append(hi_.ravel(order="F"))
+            z0.append(np.asarray(guess).ravel(order="F"))
     opts = {"ipopt.tol": tol, "ipopt.max_iter": max_iter, "ipopt.print_level": print_level, "print_time": False,
             "ipopt.sb": "yes", "ipopt.mu_strategy": "adaptive"}
-    solver = ca.nlpsol("ssp_nlp", "ipopt", {"x": z, "f": J, "g": g}, opts)
+    solver = ca.nlpsol("phase_nlp", "ipopt", {"x": ca.vertcat(*z), "f": J, "g": g}, opts)
     t0 = time.perf_counter()
-    sol = solver(x0=flat(guess), lbx=flat(lb), ubx=flat(ub), lbg=lbg, ubg=ubg)
+    sol = solver(x0=np.concatenate(z0), lbx=np.concatenate(lbz), ubx=np.concatenate(ubz), lbg=lbg, ubg=ubg)
     seconds = time.perf_counter() - t0
     stats = solver.stats()
     zs = np.array(sol["x"]).ravel()
-    sizes = [n * K, n * K, n * K, 6 * K]
-    parts = np.split(zs, np.cumsum(sizes)[:-1])
-    q, v, a, tau = (p.reshape((-1, K), order="F").T for p in parts)
     gs = np.array(sol["g"]).ravel()
     viol = float(np.max(np.maximum(lbg - gs, 0.0) + np.maximum(gs - ubg, 0.0)))
-    # ca.vec of the (4 n, N) collocation block: one column per interval, interpolation rows first
-    lam = np.array(sol["lam_g"]).ravel()[:n_col].reshape((N, 2, 2 * n))
-    r = np.array(ex.reactions.map(K)(q.T, v.T, a.T)).T
+    lam_g = np.array(sol["lam_g"]).ravel()
+    out = dict(t=[], q=[], v=[], a=[], u=[], r=[], lam=[], idx=[])
+    pos, lpos = 0, 0
+    for k, (pc, ex, b) in enumerate(zip(pieces, exs, blocks)):
+        K = b["K"]
+        parts = []
+        for rows in (n, n, n, pc.nu):
+            parts.append(zs[pos:pos + rows * K].reshape((rows, K), order="F").T)
+            pos += rows * K
+        q, v, a, u = parts
+        out["t"].append(b["t"])
+        out["q"].append(q)
+        out["v"].append(v)
+        out["a"].append(a)
+        out["u"].append(u)
+        out["r"].append(np.array(ex.reactions.map(K)(q.T, v.T, a.T, u.T)).T)
+        size = 4 * n * b["N"]
+        out["lam"].append(lam_g[lpos:lpos + size].reshape((b["N"], 2, 2 * n)))
+        lpos += size
+        out["idx"].append(np.full(K, k))
     return NLPResult(
         success=bool(stats["success"]), status=str(stats["return_status"]), iterations=int(stats["iter_count"]),
-        seconds=seconds, cost=float(sol["f"]), t=t, q=q, v=v, a=a, tau=tau, reactions=r,
-        defect_multipliers=lam, max_constraint_violation=viol,
+        seconds=seconds, cost=float(sol["f"]), t=np.concatenate(out["t"]), q=np.concatenate(out["q"]),
+        v=np.concatenate(out["v"]), a=np.concatenate(out["a"]), tau=np.concatenate([u[:, :6] for u in out["u"]]),
+        reactions=out["r"], defect_multipliers=out["lam"], max_constraint_violation=viol,
+        lam=[u[:, 6:] for u in out["u"]], piece_index=np.concatenate(out["idx"]),
     )
+
+
+def solve_ssp_nlp(piece, duration: float, x0: tuple, x1: tuple, r_S: float, intervals: int = 20,
+                  **kw) -> NLPResult:
+    """:func:`solve_nlp` of a single support (one piece on [0, duration])."""
+    return solve_nlp([piece], [0.0, duration], x0, x1, r_S, intervals, **kw)
 
 
 def hamiltonian_costates(piece, q, v, lam_q, lam_v) -> np.ndarray:
@@ -299,35 +430,98 @@ def hamiltonian_costates(piece, q, v, lam_q, lam_v) -> np.ndarray:
     return np.concatenate([w_q, w_p], axis=1)
 
 
-def costates_from_multipliers(piece, res: NLPResult) -> tuple[np.ndarray, np.ndarray]:
-    """(t_mid, w) of the NLP: the multipliers of each interval's Simpson row, which
-    estimate the costate at the interval's midpoint (covector mapping), in the
-    Hamiltonian form of the indirect stage (:func:`hamiltonian_costates`).
+def costates_from_multipliers(pieces, res: NLPResult) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per piece (t_mid, w): the multipliers of each interval's Simpson row, which estimate
+    the costate at the interval's midpoint (covector mapping), in the Hamiltonian form of
+    the indirect stage (:func:`hamiltonian_costates`).
 
     Returns
     -------
-    t_mid : ndarray, shape (N,)
-        s, phase time.
-    w : ndarray, shape (N, 2 n)
+    list of (t_mid, w)
+        t_mid (N_k,) s, phase time; w (N_k, 2 n).
     """
+    out = []
+    for k, piece in enumerate(pieces):
+        n = piece.n
+        sel = np.flatnonzero(res.piece_index == k)[1::2]  # the piece's midpoints
+        lam = res.defect_multipliers[k][:, 1]
+        out.append((res.t[sel], hamiltonian_costates(piece, res.q[sel], res.v[sel], lam[:, :n], lam[:, n:])))
+    return out
+
+
+def closure_gradients(piece, x) -> np.ndarray:
+    """d(C, dC/dt)/dx (2 nh, 2 n) of ``piece``'s closure at a state x = (q, p) (complex
+    step, exact), as :meth:`bip_opt.pmp.PhaseProblem` computes its terminal gauge."""
     n = piece.n
-    lam = res.defect_multipliers[:, 1]
-    return res.t[1::2], hamiltonian_costates(piece, res.q[1::2], res.v[1::2], lam[:, :n], lam[:, n:])
+    h = 1e-30
+
+    def psi(xx):
+        C, Phi = piece.closure(xx[:n][None])
+        v = piece._state(np.concatenate([xx, np.zeros_like(xx)])[None])["v"][0]
+        return np.concatenate([C[0], Phi[0] @ v])
+
+    return np.array([psi(x + 1j * h * np.eye(2 * n)[j]).imag / h for j in range(2 * n)]).T
 
 
-def nlp_seed(spec, piece, res: NLPResult):
+def align_gauge(pieces, t, ys, idx, T: float):
+    """The double support's costates in the indirect stage's gauge, and its landing
+    multipliers: (ys, junction multipliers or None).
+
+    With d2C/dt2 = 0 held, C - (t - t1) dC/dt and dC/dt are conserved along the motion,
+    so their gradients solve the homogeneous adjoint: the costate is determined only up
+    to sum mu_i grad G_i(x(t)) (and the pointwise QP's controls do not change).  The
+    indirect stage fixes the gauge by G w(t1) = 0, G the gradients of (C, dC/dt) at the
+    end (``PhaseProblem.terminal_gauge``); the NLP has its own.  The mu that puts the
+    NLP's w(t1) in that gauge is applied along the flat piece, its heel part also along
+    the heel rocker (the same functions); the rest of the jump at the switch, along the
+    gradients of the landing's (C3, dC3/dt), is the junction multiplier pi of
+    ``PhaseProblem.junction`` (w_R - w_L = dN^T pi), by least squares.
+    """
+    last = pieces[-1]
+    nh = last.nh
+    ys = [y.copy() for y in ys]
+    n = last.n
+    grads = [np.array([closure_gradients(last, y[:2 * n]) for y in yk]) for yk in ys]  # (K, 2 nh, 2 n)
+    G1 = grads[-1][-1]
+    w1 = ys[-1][-1, 2 * n:]
+    mu = -np.linalg.solve(G1 @ G1.T, G1 @ w1)
+    mu_C, mu_D = mu[:nh], mu[nh:]
+    keep = [np.arange(nh) if k == len(pieces) - 1 else np.arange(pieces[k].nh) for k in range(len(pieces))]
+    for k, (yk, gk) in enumerate(zip(ys, grads)):
+        tk = t[idx == k]
+        i = keep[k]
+        dC, dD = gk[:, :nh], gk[:, nh:]
+        shift = (np.einsum("h,khj->kj", mu_C[i], dC[:, i] - (tk - T)[:, None, None] * dD[:, i])
+                 + np.einsum("h,khj->kj", mu_D[i], dD[:, i]))
+        yk[:, 2 * n:] += shift
+    pi = None
+    if len(pieces) == 2 and nh == 3:  # the landing at the switch: N = (C3, dC3/dt)
+        jump = ys[1][0, 2 * n:] - ys[0][-1, 2 * n:]
+        dN = grads[0][-1][[2, 5]]
+        pi = np.linalg.lstsq(dN.T, jump, rcond=None)[0]
+    return ys, pi
+
+
+def nlp_seed(spec, pieces, res: NLPResult, landing: bool = True):
     """The NLP's solution as the start of the indirect stage: a
-    :class:`bip_opt.gait.phase.PhaseResult` on the NLP's nodes and midpoints, states
-    (q, p = M v) and the costates of :func:`costates_from_multipliers` interpolated
-    linearly from the midpoints (held at the ends), for
-    :func:`bip_opt.gait.phase.resolve_phase`."""
+    :class:`bip_opt.gait.phase.PhaseResult` on the NLP's points, states (q, p = M v) and
+    the costates of :func:`costates_from_multipliers` interpolated linearly from each
+    piece's midpoints (held at its ends: the costates jump at a switch), in the indirect
+    stage's gauge with its landing multipliers in a double support (:func:`align_gauge`),
+    for :func:`bip_opt.gait.phase.resolve_phase`."""
     from .phase import PhaseResult
 
-    kin = piece.kinematics(res.q)
-    p = np.einsum("kij,kj->ki", kin["M"], res.v)
-    t_mid, w_mid = costates_from_multipliers(piece, res)
-    w = np.stack([np.interp(res.t, t_mid, w_mid[:, j]) for j in range(w_mid.shape[1])], axis=1)
-    y = np.concatenate([res.q, p, w], axis=1)
-    t = spec.t0 + res.t
-    return PhaseResult(spec, True, True, "direct NLP", [], t, y, np.zeros(t.size, dtype=int), [],
-                       np.array([0.0, spec.duration]), None, res.cost, res.cost, res.seconds, res.seconds)
+    ys = []
+    for k, ((t_mid, w_mid), piece) in enumerate(zip(costates_from_multipliers(pieces, res), pieces)):
+        sel = res.piece_index == k
+        p = np.einsum("kij,kj->ki", piece.kinematics(res.q[sel])["M"], res.v[sel])
+        w = np.stack([np.interp(res.t[sel], t_mid, w_mid[:, j]) for j in range(w_mid.shape[1])], axis=1)
+        ys.append(np.concatenate([res.q[sel], p, w], axis=1))
+    pi = None
+    if pieces[-1].nh:
+        ys, pi = align_gauge(pieces, res.t, ys, res.piece_index, spec.duration)
+        if not landing:
+            pi = None
+    breaks = np.concatenate([[0.0], [res.t[res.piece_index == k][-1] for k in range(len(pieces))]])
+    return PhaseResult(spec, True, True, "direct NLP", [], spec.t0 + res.t, np.concatenate(ys), res.piece_index,
+                       [], breaks, None, res.cost, res.cost, res.seconds, res.seconds, junction_params=pi)

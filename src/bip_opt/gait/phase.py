@@ -637,7 +637,7 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=Tr
             return res
         say(f"{spec.name}: the neighbour's solution did not converge; solving from the direct stage")
     nlp = None
-    if solver.direct == "nlp" and spec.kind == "ssp":
+    if solver.direct == "nlp" and (spec.kind == "ssp" or solver.closure == "exact"):
         res, nlp = _solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start)
         if res is not None and res.success:
             return res
@@ -675,15 +675,15 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=Tr
 
 
 def _solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start):
-    """(result or None, the NLP's figures) of a single support started from the direct
-    collocation NLP (:mod:`bip_opt.gait.nlp`): its states and mapped costates, then the
-    final stage and the error control as :func:`resolve_phase` does (no homotopy)."""
-    from .nlp import nlp_seed, solve_ssp_nlp
+    """(result or None, the NLP's figures) of a phase started from the direct collocation
+    NLP (:mod:`bip_opt.gait.nlp`): its states and mapped costates, then the final stage
+    and the error control as :func:`resolve_phase` does (no homotopy)."""
+    from .nlp import nlp_seed, solve_nlp
 
-    pieces, _, _, _ = _pieces_and_ends(bip, cfg, spec, chain)
-    piece = pieces[0]
-    ends = [(s.phase_q("ssp"), s.phase_qdot("ssp")) for s in (spec.start, spec.end)]
-    nlp = solve_ssp_nlp(piece, spec.duration, *ends, cfg.solver.paper_level, intervals=cfg.solver.nlp_intervals)
+    pieces, breaks, _, _ = _pieces_and_ends(bip, cfg, spec, chain)
+    ends = [(s.phase_q(spec.kind), s.phase_qdot(spec.kind)) for s in (spec.start, spec.end)]
+    nlp = solve_nlp(pieces, breaks, *ends, cfg.solver.paper_level, intervals=cfg.solver.nlp_intervals,
+                    landing=_landing(cfg, spec))
     info = {"solver": "IPOPT (CasADi), Hermite-Simpson", "intervals": cfg.solver.nlp_intervals,
             "success": nlp.success, "status": nlp.status, "iterations": nlp.iterations, "seconds": nlp.seconds,
             "cost": nlp.cost, "max_constraint_violation": nlp.max_constraint_violation, "message": nlp.status}
@@ -691,7 +691,7 @@ def _solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start)
         f"{nlp.seconds:.1f} s")
     if not nlp.success:
         return None, info
-    res = resolve_phase(bip, cfg, spec, nlp_seed(spec, piece, nlp), say, chain, error_control,
+    res = resolve_phase(bip, cfg, spec, nlp_seed(spec, pieces, nlp, _landing(cfg, spec)), say, chain, error_control,
                         label="from the NLP", hessian=hessian)
     res.warm_cost, res.warm_objective, res.warm_seconds = nlp.cost, nlp.cost, nlp.seconds
     res.warm_converged = nlp.success
