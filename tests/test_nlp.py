@@ -199,3 +199,47 @@ def test_solve_phase_with_the_nlp_start_records_it(bip, ssp):
     nlp = entry["direct_nlp"]
     assert nlp["status"] == "Solve_Succeeded" and nlp["intervals"] == 20 and nlp["iterations"] > 0
     assert entry["converged"] and entry["warm_start_cost"] == nlp["cost"]
+
+
+def test_a_gait_that_cannot_be_walked_is_certified_and_named(bip):
+    """The feasibility NLP (contact rows and torque box with slacks, their sum minimized):
+    the default cyclic double support is feasible; at V = 0.875 m/s, L = 0.45 m (a point
+    of the gait map that no solver path converges at) the front foot's tip would have
+    to pull on the ground just after the foot lands flat."""
+    from bip_opt.gait.nlp import infeasibility
+
+    verdicts = {}
+    for V, L in ((0.75, 0.5), (0.875, 0.45)):
+        cfg = load_config(overrides={"gait": {"speed_m_s": V, "step_length_m": L}})
+        spec = cyclic_step_specs(bip, cfg)[0]
+        pieces, breaks = make_pieces(bip, cfg, spec)
+        ends = [(s.phase_q("dsp"), s.phase_qdot("dsp")) for s in (spec.start, spec.end)]
+        verdicts[V] = infeasibility(pieces, breaks, *ends, cfg.solver.paper_level)
+    assert verdicts[0.75]["verdict"] == "feasible" and verdicts[0.75]["violated"] == []
+    v = verdicts[0.875]
+    assert v["verdict"] == "infeasible" and v["status"] == "Solve_Succeeded", v
+    worst = v["violated"][0]
+    print(worst)
+    assert worst["constraint"] == "N_B6 >= N_min (front tip)" and worst["largest"] > 50.0
+    assert cfg.gait.heel_rocker_s <= worst["first_s"] < 0.1  # right after the landing at the switch
+
+
+def test_an_infeasible_phase_is_said_so_in_its_result_and_row():
+    """mark_infeasible: a phase no path solved, with the certificate, says "infeasible" and
+    names the rows; the sweep's row is then "infeasible", not "not converged"."""
+    from types import SimpleNamespace
+
+    from bip_opt.gait.phase import mark_infeasible
+
+    verdict = {"verdict": "infeasible", "total_slack": 219.0, "violated": [
+        {"constraint": "N_B6 >= N_min (front tip)", "largest": 210.1, "points": 4, "first_s": 0.053, "last_s": 0.073}]}
+    res = SimpleNamespace(success=False, message="stage track did not converge", infeasible=None)
+    mark_infeasible(res, {"feasibility": verdict})
+    assert res.infeasible is verdict
+    assert res.message.startswith("infeasible: N_B6 >= N_min (front tip) short by up to 210 at 4 points")
+    solved = SimpleNamespace(success=True, message="converged", infeasible=None)
+    mark_infeasible(solved, {"feasibility": verdict})
+    assert solved.infeasible is None  # a solved phase is never called infeasible
+    unsure = SimpleNamespace(success=False, message="m", infeasible=None)
+    mark_infeasible(unsure, {"feasibility": dict(verdict, verdict="unknown")})
+    assert unsure.infeasible is None and unsure.message == "m"

@@ -63,6 +63,9 @@ class NLPResult:
         IPOPT's multipliers of each interval's two collocation equations (midpoint
         interpolation, Simpson quadrature), states ordered (q, v).
     max_constraint_violation : float
+    lam, piece_index : see above
+    violated : list of dict
+        Unsuccessful: the constraints left violated, worst first (:func:`_violations`).
     """
 
     success: bool
@@ -80,6 +83,7 @@ class NLPResult:
     max_constraint_violation: float
     lam: list
     piece_index: np.ndarray
+    violated: list = ()
 
 
 def _casadi():
@@ -236,7 +240,7 @@ def piece_intervals(breaks, intervals: int) -> list[int]:
 
 
 def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int = 20, landing: bool = True,
-              tol: float = 1e-8, max_iter: int = 500, print_level: int = 0) -> NLPResult:
+              tol: float = 1e-8, max_iter: int = 500, print_level: int = 0, elastic: bool = False) -> NLPResult:
     """Solve a phase's optimal control problem by direct collocation and IPOPT.
 
     Parameters
@@ -255,6 +259,12 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
     landing : bool
         Double support: the front foot lands flat and at rest at the switch
         (theta_6 flat and its rate 0 there, as the indirect stage's junction).
+    elastic : bool
+        Solve instead the feasibility problem: the contact rows and the torque box given
+        slacks s >= 0 (in N, N m), minimize their sum, every equation held.  A positive
+        minimum is a local certificate that the rows and the box cannot all be met
+        between these end states; ``violated`` names those left short, by how much and
+        when (:func:`infeasibility`).
 
     Returns
     -------
@@ -286,8 +296,9 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
                            t=np.linspace(breaks[k], breaks[k + 1], K),
                            Q=ca.MX.sym(f"Q{k}", n, K), V=ca.MX.sym(f"V{k}", n, K), A=ca.MX.sym(f"A{k}", n, K),
                            U=ca.MX.sym(f"U{k}", pc.nu, K)))
-    J = 0
+    J = J_slack = 0
     g_col, g_eq, g_rows, lo_rows, hi_rows = [], [], [], [], []
+    names_col, names_eq, names_rows = [], [], []  # (times, name or names) of each block of g, for a verdict
     last = len(pieces) - 1
     for k, (pc, ex, b) in enumerate(zip(pieces, exs, blocks)):
         K, h = b["K"], b["h"]
@@ -301,17 +312,38 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
         interp = X[:, km] - 0.5 * (X[:, k0] + X[:, k1]) - h / 8.0 * (F[:, k0] - F[:, k1])
         simpson = X[:, k1] - X[:, k0] - h / 6.0 * (F[:, k0] + 4.0 * F[:, km] + F[:, k1])
         g_col.append(ca.vec(ca.vertcat(interp, simpson)))  # per interval: 2 n interpolation, then 2 n quadrature rows
+        names_col.append((np.repeat(b["t"][km], 4 * n), "collocation (the equations of motion between points)"))
         g_eq.append(ca.vec(ex.dynamics.map(K)(Q, V, A, U)))
-        g_rows.append(ca.vec(ex.rows.map(K)(Q, V, A, U)))
-        lo_rows.append(np.tile(ex.rows_lo, K))
-        hi_rows.append(np.tile(ex.rows_hi, K))
+        names_eq.append((np.repeat(b["t"], n), "equations of motion at the points"))
+        row_names = list(pc.row_names[:pc.nE]) + list(pc.row_names[pc.nE + pc.nc:])
+        rows = ex.rows.map(K)(Q, V, A, U)
+        if elastic:  # the rows and the torque box with slacks: lo <= rows + s, rows - s <= hi
+            row_names += list(pc.box_names[:6])
+            rows = ca.vertcat(rows, U[:6, :])
+            lo = np.concatenate([ex.rows_lo, pc.box_lo[:6]])
+            hi = np.concatenate([ex.rows_hi, pc.box_hi[:6]])
+            b["S"] = ca.MX.sym(f"S{k}", len(lo), K)
+            J_slack = J_slack + ca.sum1(ca.sum2(b["S"]))
+            g_rows += [ca.vec(rows + b["S"]), ca.vec(rows - b["S"])]
+            names_rows += [(np.repeat(b["t"], len(lo)), row_names * K)] * 2
+            lo_rows += [np.tile(lo, K), np.full(K * len(lo), -np.inf)]
+            hi_rows += [np.full(K * len(lo), np.inf), np.tile(hi, K)]
+        else:
+            g_rows.append(ca.vec(rows))
+            names_rows.append((np.repeat(b["t"], len(row_names)), row_names * K))
+            lo_rows.append(np.tile(ex.rows_lo, K))
+            hi_rows.append(np.tile(ex.rows_hi, K))
+        b["row_names"] = row_names
         if ex.closure is not None:  # d2C/dt2 = 0 at every point (C = dC/dt = 0 from the start state)
             g_eq.append(ca.vec(ex.closure_acceleration.map(K)(Q, V, A)))
+            names_eq.append((np.repeat(b["t"], pc.nh), "d2C/dt2 = 0 (closure)"))
         if k > 0:  # the switch: the state continuous; the landing (theta_6 flat, at rest) on the left point
             prev = blocks[k - 1]
             g_eq.append(ca.vec(ca.vertcat(Q[:, 0] - prev["Q"][:, -1], V[:, 0] - prev["V"][:, -1])))
+            names_eq.append((np.full(2 * n, b["t"][0]), "the state continuous at the switch"))
             if landing and pc.nh == 3:
                 g_eq.append(ca.vertcat(prev["Q"][5, -1] - pc.theta6_flat, prev["V"][5, -1]))
+                names_eq.append((np.full(2, b["t"][0]), "the front foot lands flat and at rest (theta_6, its rate)"))
     # the end state of a piece with a closure: only its components along the closure's tangent
     # space (Z^T (x - x_end) = 0, Z a basis of the null space of Phi(q_end)); the normal ones
     # follow from d2C/dt2 = 0 and the start, to the scheme's accuracy: fixing them too would ask
@@ -323,7 +355,11 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
         b = blocks[last]
         g_eq.append(ca.mtimes(Zt, b["Q"][:, -1] - ca.DM(np.asarray(q1, dtype=float))))
         g_eq.append(ca.mtimes(Zt, b["V"][:, -1] - ca.DM(np.asarray(v1, dtype=float))))
+        names_eq.append((np.full(2 * Zt.shape[0], b["t"][-1]), "the end state (along the closure)"))
     g = ca.vertcat(*g_col, *g_eq, *g_rows)
+    g_time = np.concatenate([t for t, _ in names_col + names_eq + names_rows])
+    g_name = np.concatenate([np.broadcast_to(np.asarray(nm, dtype=object), t.shape) if isinstance(nm, str)
+                             else np.asarray(nm, dtype=object) for t, nm in names_col + names_eq + names_rows])
     n_col = sum(x.shape[0] for x in g_col)
     n_eq = sum(x.shape[0] for x in g_eq)
     lbg = np.concatenate([np.zeros(n_col + n_eq), *lo_rows])
@@ -341,6 +377,8 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
             lq[:, -1] = uq[:, -1] = q1
             lv[:, -1] = uv[:, -1] = v1
         lu, uu = np.tile(pc.box_lo[:, None], (1, K)), np.tile(pc.box_hi[:, None], (1, K))
+        if elastic:  # the torque box is a row with its slack
+            lu[:6], uu[:6] = -np.inf, np.inf
         qg, vg, ag = _initial_guess(b["t"] - breaks[0], np.asarray(q0), np.asarray(v0), np.asarray(q1),
                                     np.asarray(v1), T)
         if pc.nh:  # onto the closure (the indirect stage's projection), in (q, p) and back
@@ -366,6 +404,14 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
             lbz.append(lo_.ravel(order="F"))
             ubz.append(hi_.ravel(order="F"))
             z0.append(np.asarray(guess).ravel(order="F"))
+        if elastic:
+            nS = b["S"].shape[0]
+            z.append(ca.vec(b["S"]))
+            lbz.append(np.zeros(nS * K))
+            ubz.append(np.full(nS * K, np.inf))
+            z0.append(np.zeros(nS * K))
+    if elastic:
+        J = J_slack
     opts = {"ipopt.tol": tol, "ipopt.max_iter": max_iter, "ipopt.print_level": print_level, "print_time": False,
             "ipopt.sb": "yes", "ipopt.mu_strategy": "adaptive"}
     solver = ca.nlpsol("phase_nlp", "ipopt", {"x": ca.vertcat(*z), "f": J, "g": g}, opts)
@@ -375,7 +421,9 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
     stats = solver.stats()
     zs = np.array(sol["x"]).ravel()
     gs = np.array(sol["g"]).ravel()
-    viol = float(np.max(np.maximum(lbg - gs, 0.0) + np.maximum(gs - ubg, 0.0)))
+    each = np.maximum(lbg - gs, 0.0) + np.maximum(gs - ubg, 0.0)
+    viol = float(each.max())
+    violated = _violations(each, g_name, g_time) if not (stats["success"] or elastic) else []
     lam_g = np.array(sol["lam_g"]).ravel()
     out = dict(t=[], q=[], v=[], a=[], u=[], r=[], lam=[], idx=[])
     pos, lpos = 0, 0
@@ -385,6 +433,8 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
         for rows in (n, n, n, pc.nu):
             parts.append(zs[pos:pos + rows * K].reshape((rows, K), order="F").T)
             pos += rows * K
+        if elastic:
+            pos += b["S"].shape[0] * K
         q, v, a, u = parts
         out["t"].append(b["t"])
         out["q"].append(q)
@@ -396,13 +446,50 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
         out["lam"].append(lam_g[lpos:lpos + size].reshape((b["N"], 2, 2 * n)))
         lpos += size
         out["idx"].append(np.full(K, k))
+    if elastic:  # what the slacks say: the rows and the box left short at the least violation
+        slacks, names, times = [], [], []
+        zs_parts = _slack_values(zs, blocks, pieces, n)
+        for k, (b, S) in enumerate(zip(blocks, zs_parts)):
+            slacks.append(S.ravel(order="F"))
+            names.append(np.asarray(b["row_names"] * b["K"], dtype=object))
+            times.append(np.repeat(b["t"], S.shape[0]))
+        violated = _violations(np.concatenate(slacks), np.concatenate(names), np.concatenate(times), tol=1e-4)
     return NLPResult(
         success=bool(stats["success"]), status=str(stats["return_status"]), iterations=int(stats["iter_count"]),
         seconds=seconds, cost=float(sol["f"]), t=np.concatenate(out["t"]), q=np.concatenate(out["q"]),
         v=np.concatenate(out["v"]), a=np.concatenate(out["a"]), tau=np.concatenate([u[:, :6] for u in out["u"]]),
         reactions=out["r"], defect_multipliers=out["lam"], max_constraint_violation=viol,
-        lam=[u[:, 6:] for u in out["u"]], piece_index=np.concatenate(out["idx"]),
+        lam=[u[:, 6:] for u in out["u"]], piece_index=np.concatenate(out["idx"]), violated=violated,
     )
+
+
+def _slack_values(zs, blocks, pieces, n) -> list[np.ndarray]:
+    """The slack matrices (rows, K) of an elastic solution, per piece (they follow each
+    piece's Q, V, A, U in the variables)."""
+    out, pos = [], 0
+    for pc, b in zip(pieces, blocks):
+        K = b["K"]
+        pos += (3 * n + pc.nu) * K
+        nS = b["S"].shape[0]
+        out.append(zs[pos:pos + nS * K].reshape((nS, K), order="F"))
+        pos += nS * K
+    return out
+
+
+def _violations(each, names, times, tol: float = 1e-6, listed: int = 5) -> list[dict]:
+    """The constraints an unsuccessful NLP leaves violated by more than ``tol``, worst first,
+    grouped by name: {"constraint", "largest", "points", "first_s", "last_s"} (units of
+    the constraint: N for the contact rows, m/s^2 for the closure, ...).  At a point of
+    local infeasibility (IPOPT's restoration found none better) these are the constraints
+    that cannot be met together."""
+    out = {}
+    for i in np.flatnonzero(each > tol):
+        d = out.setdefault(names[i], {"constraint": str(names[i]), "largest": 0.0, "points": 0,
+                                      "first_s": float(times[i]), "last_s": float(times[i])})
+        d["largest"] = max(d["largest"], float(each[i]))
+        d["points"] += 1
+        d["first_s"], d["last_s"] = min(d["first_s"], float(times[i])), max(d["last_s"], float(times[i]))
+    return sorted(out.values(), key=lambda d: -d["largest"])[:listed]
 
 
 def solve_ssp_nlp(piece, duration: float, x0: tuple, x1: tuple, r_S: float, intervals: int = 20,
@@ -525,3 +612,32 @@ def nlp_seed(spec, pieces, res: NLPResult, landing: bool = True):
     breaks = np.concatenate([[0.0], [res.t[res.piece_index == k][-1] for k in range(len(pieces))]])
     return PhaseResult(spec, True, True, "direct NLP", [], spec.t0 + res.t, np.concatenate(ys), res.piece_index,
                        [], breaks, None, res.cost, res.cost, res.seconds, res.seconds, junction_params=pi)
+
+
+#: the least total slack (N, N m, summed over the points) that counts as a certificate of
+#: infeasibility; IPOPT's own tolerance is 1e-8 of the scaled problem
+INFEASIBLE_SLACK = 1e-3
+
+
+def infeasibility(pieces, breaks, x0, x1, r_S: float, intervals: int = 20, landing: bool = True) -> dict:
+    """The verdict of the feasibility problem (:func:`solve_nlp` with ``elastic``): can the
+    contact rows and the torque box all hold between these end states?
+
+    Returns
+    -------
+    dict
+        ``verdict``: "infeasible" (the least total slack, a local minimum IPOPT converged
+        to, is above :data:`INFEASIBLE_SLACK`: locally, no motion meets them all; the
+        problem is not convex, so this is a local certificate, not a global one),
+        "feasible" (a motion with no slack exists: the optimal control problem's failure
+        is the solver's), or "unknown" (IPOPT did not converge); ``total_slack``,
+        ``status``, ``iterations``, ``seconds``, and ``violated``: the rows left short,
+        worst first, by how much (N or N m) and when (s, phase time).
+    """
+    res = solve_nlp(pieces, breaks, x0, x1, r_S, intervals, landing=landing, elastic=True)
+    if not res.success:
+        verdict = "unknown"
+    else:
+        verdict = "infeasible" if res.cost > INFEASIBLE_SLACK else "feasible"
+    return {"verdict": verdict, "total_slack": res.cost, "status": res.status, "iterations": res.iterations,
+            "seconds": res.seconds, "violated": list(res.violated)}

@@ -192,6 +192,9 @@ class PhaseResult:
     plan: "PlanState | None" = None
     #: solver.direct = "nlp": the direct collocation NLP's figures (status, iterations, seconds, cost), or None
     direct_nlp: dict | None = None
+    #: not solved, and the feasibility NLP's local certificate that no motion meets the contact
+    #: rows and the torque box between the end states (:func:`mark_infeasible`), or None
+    infeasible: dict | None = None
     #: the plan was not solved here but taken from an earlier solve (``resume``)
     resumed: bool = False
 
@@ -438,6 +441,10 @@ def _solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control
                          error_control, hessian=hessian, keep_plan=keep_plan)
     again.closure, again.closure_fallback = "penalty", res.message
     again.seconds += res.seconds
+    if res.infeasible is not None and not again.success:  # the exact problem's verdict stands
+        again.direct_nlp = res.direct_nlp
+        again.infeasible = res.infeasible
+        again.message = res.message
     return again
 
 
@@ -671,7 +678,24 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=Tr
     res = _finish_phase(bip, cfg, spec, say, problem, out, warm, error_control, hessian,
                         replace(todo[-1], kappa=0.0, tracking=None), time.perf_counter() - t_start, plan)
     res.direct_nlp = nlp
+    if not res.success:
+        mark_infeasible(res, nlp)
     return res
+
+
+def mark_infeasible(res: PhaseResult, nlp: dict | None) -> None:
+    """A phase that no path solved, whose feasibility NLP certified (locally) that the
+    contact rows and the torque box cannot all hold between its end states: its result
+    says "infeasible", naming the rows left short (``res.infeasible``, the message)."""
+    v = (nlp or {}).get("feasibility") or {}
+    if v.get("verdict") != "infeasible" or res.success:
+        return
+    res.infeasible = v
+    worst = "; ".join(f"{d['constraint']} short by up to {d['largest']:.3g} at {d['points']} points "
+                      f"({d['first_s']:.3f}-{d['last_s']:.3f} s)" for d in v["violated"][:2])
+    res.message = (f"infeasible: {worst} (the least total slack of the contact rows and the torque box between "
+                   f"these end states is {v['total_slack']:.3g}, a local minimum of the feasibility NLP); "
+                   f"the solver: {res.message}")
 
 
 def _solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start):
@@ -686,10 +710,21 @@ def _solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start)
                     landing=_landing(cfg, spec))
     info = {"solver": "IPOPT (CasADi), Hermite-Simpson", "intervals": cfg.solver.nlp_intervals,
             "success": nlp.success, "status": nlp.status, "iterations": nlp.iterations, "seconds": nlp.seconds,
-            "cost": nlp.cost, "max_constraint_violation": nlp.max_constraint_violation, "message": nlp.status}
+            "cost": nlp.cost, "max_constraint_violation": nlp.max_constraint_violation, "message": nlp.status,
+            "violated": list(nlp.violated)}
+    if nlp.violated:
+        worst = nlp.violated[0]
+        info["message"] = (f"{nlp.status}: {worst['constraint']} violated by up to {worst['largest']:.3g} at "
+                           f"{worst['points']} points ({worst['first_s']:.3f}-{worst['last_s']:.3f} s)")
     say(f"{spec.name}: direct NLP {nlp.status}, J = {nlp.cost:.1f} in {nlp.iterations} IPOPT iterations, "
         f"{nlp.seconds:.1f} s")
-    if not nlp.success:
+    if not nlp.success:  # can the contact rows and the torque box be met at all? (the elastic NLP)
+        from .nlp import infeasibility
+
+        info["feasibility"] = infeasibility(pieces, breaks, *ends, cfg.solver.paper_level,
+                                            intervals=cfg.solver.nlp_intervals, landing=_landing(cfg, spec))
+        v = info["feasibility"]
+        say(f"{spec.name}: the feasibility NLP: {v['verdict']} (least total slack {v['total_slack']:.3g})")
         return None, info
     res = resolve_phase(bip, cfg, spec, nlp_seed(spec, pieces, nlp, _landing(cfg, spec)), say, chain, error_control,
                         label="from the NLP", hessian=hessian)

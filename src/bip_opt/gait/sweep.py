@@ -68,8 +68,10 @@ CONNECT_TIMEOUT_S = 10.0
 POLL_S = 0.05
 
 #: One row per point; units in the names.  ``status`` is "converged", "not converged",
-#: "infeasible" (the point's configuration or transition postures are out of reach:
-#: ``message`` says why; nothing was solved) or "error" (an exception in the worker).
+#: "infeasible" (a phase that no path solved, whose feasibility NLP certified locally that no
+#: motion meets its contact rows and torque box: ``solver.direct = "nlp"``; or, before any
+#: solving, the point's configuration or transition postures are out of reach, and nothing
+#: was solved: ``message`` says why) or "error" (an exception in the worker).
 #: ``<phase>_start`` is "scratch" (direct stage and homotopy), "neighbour" (from the
 #: solution of ``<phase>_neighbour``) or "fallback" (the neighbour's solution did not
 #: converge at some level; solved from the direct stage there).
@@ -503,8 +505,11 @@ def point_row(p: Point, out: dict, neighbours, mass_kg: float, gravity: float) -
     E = dsp["energy_J"] + ssp["energy_J"]
     T = p.step_length_m / p.speed_m_s
     bad = [f"{n}: {x['message']}" for n, x in e.items() if not x["converged"]]
+    # a phase that no path solved and whose feasibility NLP certifies no motion (docs/ocp.md)
+    certified = any(x.get("infeasible") for x in e.values() if not x["converged"])
     row.update(
-        status="converged" if ok else "not converged", converged=ok, message="; ".join(bad) or "converged",
+        status="converged" if ok else "infeasible" if certified else "not converged", converged=ok,
+        message="; ".join(bad) or "converged",
         dsp_converged=dsp["converged"], ssp_converged=ssp["converged"],
         dsp_cost=dsp["cost"], dsp_energy_J=dsp["energy_J"], ssp_cost=ssp["cost"], ssp_energy_J=ssp["energy_J"],
         step_energy_J=E, period_s=T, steady_power_W=E / T, cost_of_transport=E / (mass_kg * gravity * p.step_length_m),
