@@ -2,6 +2,7 @@
 change at a time (JSON: convergence, Newton steps, stages and time per case and phase).
 
     python benchmarks/bench_robustness.py [--runs 1] [--out benchmarks/results/robustness.json]
+        [--direct polynomial|nlp]
 
 Each case solves both phases of the cyclic step in one process, exactly as
 `bip-opt step cyclic --jobs 1` does with a configuration holding that one change.
@@ -39,12 +40,15 @@ def main():
     ap.add_argument("--runs", type=int, default=1)
     ap.add_argument("--out", default="benchmarks/results/robustness.json")
     ap.add_argument("--cases", default=None, help="comma-separated case names (default: all)")
+    ap.add_argument("--direct", default="polynomial", choices=("polynomial", "nlp"),
+                    help="solver.direct of every case (the indirect stage's start, docs/ocp.md)")
     a = ap.parse_args()
     bip = BipModel()
     names = a.cases.split(",") if a.cases else list(CASES)
-    out = {"runs": a.runs, "cases": {}}
+    out = {"runs": a.runs, "direct": a.direct, "cases": {}}
     for name in names:
-        cfg = load_config(overrides=CASES[name])
+        over = {**CASES[name], "solver": {**CASES[name].get("solver", {}), "direct": a.direct}}
+        cfg = load_config(overrides=over)
         runs = []
         for _ in range(a.runs):
             with tempfile.TemporaryDirectory() as d:
@@ -62,6 +66,7 @@ def main():
                     "closure_treatment": p.get("closure_treatment"), "closure_fallback": p.get("closure_fallback"),
                     "max_closure_residual_m": p.get("max_closure_residual_m"),
                     "drift_rad": p["forward_sim_drift"].get("max_angle_deviation_rad"),
+                    "direct_nlp": p.get("direct_nlp"), "infeasible": p.get("infeasible"),
                 } for p in summary["phases"]},
             })
         out["cases"][name] = {

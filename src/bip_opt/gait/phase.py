@@ -441,6 +441,8 @@ def _solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control
                          error_control, hessian=hessian, keep_plan=keep_plan)
     again.closure, again.closure_fallback = "penalty", res.message
     again.seconds += res.seconds
+    if again.direct_nlp is None:  # the NLP of the exact closure's attempt (the penalty has none)
+        again.direct_nlp = res.direct_nlp
     if res.infeasible is not None and not again.success:  # the exact problem's verdict stands
         again.direct_nlp = res.direct_nlp
         again.infeasible = res.infeasible
