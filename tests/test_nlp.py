@@ -220,7 +220,7 @@ def test_a_gait_that_cannot_be_walked_is_certified_and_named(bip):
     assert v["verdict"] == "infeasible" and v["status"] == "Solve_Succeeded", v
     worst = v["violated"][0]
     print(worst)
-    assert worst["constraint"] == "N_B6 >= N_min (front tip)" and worst["largest"] > 50.0
+    assert worst["constraint"] == "N_B6 >= N_min (front tip)" and worst["unit"] == "N" and worst["largest"] > 50.0
     assert cfg.gait.heel_rocker_s <= worst["first_s"] < 0.1  # right after the landing at the switch
 
 
@@ -236,10 +236,31 @@ def test_an_infeasible_phase_is_said_so_in_its_result_and_row():
     res = SimpleNamespace(success=False, message="stage track did not converge", infeasible=None)
     mark_infeasible(res, {"feasibility": verdict})
     assert res.infeasible is verdict
-    assert res.message.startswith("infeasible: N_B6 >= N_min (front tip) short by up to 210 at 4 points")
+    assert res.message.startswith("infeasible (certified locally): N_B6 >= N_min (front tip) short by up to 210 N "
+                                  "at 4 points")
     solved = SimpleNamespace(success=True, message="converged", infeasible=None)
     mark_infeasible(solved, {"feasibility": verdict})
     assert solved.infeasible is None  # a solved phase is never called infeasible
     unsure = SimpleNamespace(success=False, message="m", infeasible=None)
     mark_infeasible(unsure, {"feasibility": dict(verdict, verdict="unknown")})
     assert unsure.infeasible is None and unsure.message == "m"
+
+
+def test_a_certified_phase_makes_the_row_certified_infeasible():
+    """sweep.point_row: a phase with the certificate makes the point "certified infeasible",
+    distinct from "infeasible" (out of reach before solving) and from "not converged"."""
+    from bip_opt.gait.sweep import CERTIFIED, Point, point_row
+
+    def entry(name, converged, infeasible=False):
+        return {"name": name, "converged": converged, "infeasible": infeasible, "message": "m", "energy_J": 1.0,
+                "cost": 1.0, "max_abs_torque_Nm": [1.0], "max_tangential_ratio": {"a": 0.1},
+                "max_closure_residual_m": None, "start": "scratch", "newton_iterations": 1, "solve_seconds": 1.0}
+
+    p = Point("V0.875_L0.45_k0.25", 0.875, 0.45, 0.25, None, None)
+    rows = {}
+    for label, dsp in (("certified", entry("cyclic_dsp", False, True)), ("plain", entry("cyclic_dsp", False)),
+                       ("solved", entry("cyclic_dsp", True))):
+        out = {"phases": [{"entry": dsp}, {"entry": entry("cyclic_ssp", True)}], "seconds": 1.0}
+        rows[label] = point_row(p, out, (None, None), 104.81, 9.81)["status"]
+    assert rows == {"certified": CERTIFIED, "plain": "not converged", "solved": "converged"}
+    assert CERTIFIED != "infeasible"

@@ -269,7 +269,8 @@ def _cmd_sweep(args) -> int:
     finally:
         if display is not None:  # a bar left open on a terminal ends its line before any message
             display.close()
-    counts = ", ".join(f"{result.count(s)} {s}" for s in ("converged", "not converged", "infeasible", "error"))
+    counts = ", ".join(f"{result.count(s)} {s}" for s in ("converged", "not converged", "certified infeasible",
+                                                         "infeasible", "error"))
     print(f"{grid.size} points: {counts}; {result.solved} solved in this run in {result.seconds:.1f} s, "
           f"{result.skipped} already done; {Path(args.out) / 'sweep.csv'}")
     ok = [r for r in result.rows if r["status"] == "converged"]

@@ -1,7 +1,6 @@
 """The direct stage as a real NLP: Hermite-Simpson direct collocation solved by IPOPT.
 
-Issue 24's first part, for the single support (the double support's closure and
-front-foot forces are not transcribed yet).  The optimal control problem is the one
+Issue 24's first parts.  The optimal control problem is the one
 the indirect stage solves (:mod:`bip_opt.pmp`), written once more in CasADi from the
 same numbers (the planar closed forms of :class:`bip_opt.planar.PlanarChain` and the
 control set and penalties of a :class:`bip_opt.pmp.Piece`):
@@ -13,7 +12,8 @@ control set and penalties of a :class:`bip_opt.pmp.Piece`):
 * the torque box |tau_i| <= ``limits.torque_Nm`` as variable bounds, the stance
   foot's reactions N_A1, N_B1 >= N_min and |T_AB1| <= f (N_A1 + N_B1) as hard
   inequalities, at every node and midpoint;
-* both end states fixed (the transition states).
+* both end states fixed (the transition states; with a closure, the end along its
+  tangent space: :func:`solve_nlp`).
 
 Transcription: Hermite-Simpson in separated form on a uniform mesh of ``intervals``
 intervals, states (q, v), torques and accelerations at nodes and midpoints.  CasADi
@@ -63,7 +63,6 @@ class NLPResult:
         IPOPT's multipliers of each interval's two collocation equations (midpoint
         interpolation, Simpson quadrature), states ordered (q, v).
     max_constraint_violation : float
-    lam, piece_index : see above
     violated : list of dict
         Unsuccessful: the constraints left violated, worst first (:func:`_violations`).
     """
@@ -178,12 +177,18 @@ class PieceExpressions:
         else:  # the rear foot on its tip: the whole force less the front foot's (lambda_1, lambda_2)
             r = ca.vertcat(Fx - u[6], Fy - u[7])
         self.reactions = ca.Function("reactions", [q, v, a, u], [r])
+        # every row in N: the flat foot's tip row bounds lambda_3 = ell N_B6 (N m), so it is divided by ell
+        A_c = np.array(piece.A_c, dtype=float).reshape(-1, nu)
+        scale = np.ones(A_c.shape[0])
+        if nh == 3:
+            tip = [i for i in range(A_c.shape[0]) if np.flatnonzero(A_c[i]).tolist() == [8]]
+            scale[tip] = 1.0 / piece.ell
         rows = ca.mtimes(ca.DM(piece.E), r)
         lo, hi = [piece.E_lo], [piece.E_hi]
-        if piece.A_c.size:
-            rows = ca.vertcat(rows, ca.mtimes(ca.DM(piece.A_c), u))
-            lo.append(piece.lo_c)
-            hi.append(piece.hi_c)
+        if A_c.size:
+            rows = ca.vertcat(rows, ca.mtimes(ca.DM(A_c * scale[:, None]), u))
+            lo.append(piece.lo_c * scale)
+            hi.append(piece.hi_c * scale)
         self.rows = ca.Function("rows", [q, v, a, u], [rows])
         self.rows_lo, self.rows_hi = np.concatenate(lo), np.concatenate(hi)
         # penalties psi_S (Piece.penalty_terms), r_S / 2 |violation / unit|^2
@@ -261,7 +266,8 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
         (theta_6 flat and its rate 0 there, as the indirect stage's junction).
     elastic : bool
         Solve instead the feasibility problem: the contact rows and the torque box given
-        slacks s >= 0 (in N, N m), minimize their sum, every equation held.  A positive
+        slacks s >= 0 (N; N m for the torque box), minimize their integral over the phase
+        (Simpson: N s), every equation held.  A positive
         minimum is a local certificate that the rows and the box cannot all be met
         between these end states; ``violated`` names those left short, by how much and
         when (:func:`infeasibility`).
@@ -323,7 +329,8 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
             lo = np.concatenate([ex.rows_lo, pc.box_lo[:6]])
             hi = np.concatenate([ex.rows_hi, pc.box_hi[:6]])
             b["S"] = ca.MX.sym(f"S{k}", len(lo), K)
-            J_slack = J_slack + ca.sum1(ca.sum2(b["S"]))
+            # the slacks integrated in time (Simpson): N s (N m s for the torque box), mesh-independent
+            J_slack = J_slack + ca.sum1(ca.mtimes(b["S"], ca.DM(w * h / 6.0)))
             g_rows += [ca.vec(rows + b["S"]), ca.vec(rows - b["S"])]
             names_rows += [(np.repeat(b["t"], len(lo)), row_names * K)] * 2
             lo_rows += [np.tile(lo, K), np.full(K * len(lo), -np.inf)]
@@ -484,7 +491,8 @@ def _violations(each, names, times, tol: float = 1e-6, listed: int = 5) -> list[
     that cannot be met together."""
     out = {}
     for i in np.flatnonzero(each > tol):
-        d = out.setdefault(names[i], {"constraint": str(names[i]), "largest": 0.0, "points": 0,
+        unit = "N m" if str(names[i]).startswith("|T") else "N"
+        d = out.setdefault(names[i], {"constraint": str(names[i]), "largest": 0.0, "unit": unit, "points": 0,
                                       "first_s": float(times[i]), "last_s": float(times[i])})
         d["largest"] = max(d["largest"], float(each[i]))
         d["points"] += 1
@@ -614,8 +622,8 @@ def nlp_seed(spec, pieces, res: NLPResult, landing: bool = True):
                        [], breaks, None, res.cost, res.cost, res.seconds, res.seconds, junction_params=pi)
 
 
-#: the least total slack (N, N m, summed over the points) that counts as a certificate of
-#: infeasibility; IPOPT's own tolerance is 1e-8 of the scaled problem
+#: the least slack integral (N s) that counts as a certificate of infeasibility: 1 N short
+#: for 1 ms; the feasible cases measured end at 1e-8 (IPOPT's tolerance)
 INFEASIBLE_SLACK = 1e-3
 
 
@@ -626,11 +634,11 @@ def infeasibility(pieces, breaks, x0, x1, r_S: float, intervals: int = 20, landi
     Returns
     -------
     dict
-        ``verdict``: "infeasible" (the least total slack, a local minimum IPOPT converged
+        ``verdict``: "infeasible" (the least slack integral, a local minimum IPOPT converged
         to, is above :data:`INFEASIBLE_SLACK`: locally, no motion meets them all; the
         problem is not convex, so this is a local certificate, not a global one),
         "feasible" (a motion with no slack exists: the optimal control problem's failure
-        is the solver's), or "unknown" (IPOPT did not converge); ``total_slack``,
+        is the solver's), or "unknown" (IPOPT did not converge); ``total_slack`` (N s),
         ``status``, ``iterations``, ``seconds``, and ``violated``: the rows left short,
         worst first, by how much (N or N m) and when (s, phase time).
     """

@@ -693,11 +693,11 @@ def mark_infeasible(res: PhaseResult, nlp: dict | None) -> None:
     if v.get("verdict") != "infeasible" or res.success:
         return
     res.infeasible = v
-    worst = "; ".join(f"{d['constraint']} short by up to {d['largest']:.3g} at {d['points']} points "
-                      f"({d['first_s']:.3f}-{d['last_s']:.3f} s)" for d in v["violated"][:2])
-    res.message = (f"infeasible: {worst} (the least total slack of the contact rows and the torque box between "
-                   f"these end states is {v['total_slack']:.3g}, a local minimum of the feasibility NLP); "
-                   f"the solver: {res.message}")
+    worst = "; ".join(f"{d['constraint']} short by up to {d['largest']:.3g} {d.get('unit', 'N')} at {d['points']} "
+                      f"points ({d['first_s']:.3f}-{d['last_s']:.3f} s)" for d in v["violated"][:3])
+    res.message = (f"infeasible (certified locally): {worst} (the least integral of the contact rows' and the torque "
+                   f"box's shortfalls between these end states is {v['total_slack']:.3g} N s, a local minimum of "
+                   f"the feasibility NLP); the solver: {res.message}")
 
 
 def _solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start):
@@ -726,7 +726,7 @@ def _solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start)
         info["feasibility"] = infeasibility(pieces, breaks, *ends, cfg.solver.paper_level,
                                             intervals=cfg.solver.nlp_intervals, landing=_landing(cfg, spec))
         v = info["feasibility"]
-        say(f"{spec.name}: the feasibility NLP: {v['verdict']} (least total slack {v['total_slack']:.3g})")
+        say(f"{spec.name}: the feasibility NLP: {v['verdict']} (least slack integral {v['total_slack']:.3g} N s)")
         return None, info
     res = resolve_phase(bip, cfg, spec, nlp_seed(spec, pieces, nlp, _landing(cfg, spec)), say, chain, error_control,
                         label="from the NLP", hessian=hessian)

@@ -66,12 +66,16 @@ FORMAT = "bip-opt sweep 1"
 CONNECT_TIMEOUT_S = 10.0
 #: seconds between two looks at the tasks in flight
 POLL_S = 0.05
+#: the status of a point whose phase no path solved and whose feasibility NLP certified it
+#: locally infeasible (docs/ocp.md): a verdict on the gait, with the rows named
+CERTIFIED = "certified infeasible"
 
 #: One row per point; units in the names.  ``status`` is "converged", "not converged",
-#: "infeasible" (a phase that no path solved, whose feasibility NLP certified locally that no
-#: motion meets its contact rows and torque box: ``solver.direct = "nlp"``; or, before any
-#: solving, the point's configuration or transition postures are out of reach, and nothing
-#: was solved: ``message`` says why) or "error" (an exception in the worker).
+#: "certified infeasible" (:data:`CERTIFIED`: solved, a phase that no path solved, and whose
+#: feasibility NLP certified locally that no motion meets its contact rows and torque box,
+#: ``solver.direct = "nlp"``: ``message`` names the rows), "infeasible" (before any solving,
+#: the point's configuration or transition postures are out of reach, and nothing was
+#: solved: ``message`` says why) or "error" (an exception in the worker).
 #: ``<phase>_start`` is "scratch" (direct stage and homotopy), "neighbour" (from the
 #: solution of ``<phase>_neighbour``) or "fallback" (the neighbour's solution did not
 #: converge at some level; solved from the direct stage there).
@@ -508,7 +512,7 @@ def point_row(p: Point, out: dict, neighbours, mass_kg: float, gravity: float) -
     # a phase that no path solved and whose feasibility NLP certifies no motion (docs/ocp.md)
     certified = any(x.get("infeasible") for x in e.values() if not x["converged"])
     row.update(
-        status="converged" if ok else "infeasible" if certified else "not converged", converged=ok,
+        status="converged" if ok else CERTIFIED if certified else "not converged", converged=ok,
         message="; ".join(bad) or "converged",
         dsp_converged=dsp["converged"], ssp_converged=ssp["converged"],
         dsp_cost=dsp["cost"], dsp_energy_J=dsp["energy_J"], ssp_cost=ssp["cost"], ssp_energy_J=ssp["energy_J"],
@@ -944,7 +948,7 @@ class SweepResult:
     @property
     def success(self) -> bool:
         """Every feasible point converged."""
-        return all(r["status"] in ("converged", "infeasible") for r in self.rows)
+        return all(r["status"] in ("converged", "infeasible", CERTIFIED) for r in self.rows)
 
 
 class SweepInterrupted(KeyboardInterrupt):
@@ -974,7 +978,7 @@ class _Tally:
             s.done += 1
             s.converged += r["status"] == "converged"
             s.failed += r["status"] in ("not converged", "error")
-            s.infeasible += r["status"] == "infeasible"
+            s.infeasible += r["status"] in ("infeasible", CERTIFIED)
         if self.solved and self.task_seconds > 0:
             s.remaining_s = self.task_seconds / self.solved * to_solve / max(workers, 1)
         elif to_solve == 0:
@@ -1068,7 +1072,7 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
         manifest = sd.read_manifest()  # under the lock: what a run that just ended wrote
         sd.check_configuration(manifest, identity)
         rows = sd.read_rows()
-        redo = ("not converged", "error") if retry else ()
+        redo = ("not converged", "error", CERTIFIED) if retry else ()
         todo = [p for p in points if p.id not in rows or rows[p.id]["status"] in redo]
         skipped = len(points) - len(todo)
         feasible = [p for p in todo if p.infeasible is None]

@@ -95,7 +95,7 @@ def _map(rows, column: str, label: str, fmt: str, k: float, paper: dict) -> Figu
     mesh = ax.pcolormesh(eV, eL, np.ma.masked_invalid(Z), cmap="viridis", shading="flat")
     fig.colorbar(mesh, ax=ax, label=label)
     text = len(Vs) * len(Ls) <= 150
-    counts = {"converged": 0, "not converged": 0, "infeasible": 0, "error": 0}
+    counts = {"converged": 0, "not converged": 0, "certified infeasible": 0, "infeasible": 0, "error": 0}
     handles = []
     for r in rows:
         counts[r["status"]] = counts.get(r["status"], 0) + 1
@@ -106,6 +106,9 @@ def _map(rows, column: str, label: str, fmt: str, k: float, paper: dict) -> Figu
                                    edgecolor="0.55", hatch="//", lw=0.5))
         elif r["status"] in ("not converged", "error"):
             ax.plot(x, y, "x", color="red", ms=11, mew=2.2)
+        elif r["status"] == "certified infeasible":
+            ax.add_patch(Rectangle((eV[i], eL[j]), eV[i + 1] - eV[i], eL[j + 1] - eL[j], facecolor="0.75",
+                                   edgecolor="0.35", hatch="xx", lw=0.5))
         elif text and np.isfinite(Z[j, i]):  # below the centre, where the curve's markers are
             lo, hi = np.nanmin(Z), np.nanmax(Z)
             light = hi > lo and (Z[j, i] - lo) / (hi - lo) < 0.6
@@ -114,6 +117,9 @@ def _map(rows, column: str, label: str, fmt: str, k: float, paper: dict) -> Figu
     if counts["infeasible"]:
         handles.append(Patch(facecolor="0.88", edgecolor="0.55", hatch="//",
                              label=f"infeasible: transition posture out of reach ({counts['infeasible']})"))
+    if counts["certified infeasible"]:
+        handles.append(Patch(facecolor="0.75", edgecolor="0.35", hatch="xx",
+                             label=f"certified infeasible: contact rows cannot hold ({counts['certified infeasible']})"))
     failed = counts["not converged"] + counts["error"]
     if failed:
         handles.append(ax.plot([], [], "x", color="red", ms=9, mew=2, label=f"did not converge ({failed})")[0])
