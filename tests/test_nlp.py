@@ -264,3 +264,37 @@ def test_a_certified_phase_makes_the_row_certified_infeasible():
         rows[label] = point_row(p, out, (None, None), 104.81, 9.81)["status"]
     assert rows == {"certified": CERTIFIED, "plain": "not converged", "solved": "converged"}
     assert CERTIFIED != "infeasible"
+
+
+def test_the_rows_and_the_running_cost_are_the_kernels(ssp, dsp, rng):
+    """The contact rows (E r, then the front foot's A_c u, the flat foot's tip row in N) and the
+    running cost 1/2 u^T D u + r_S / 2 |psi_S|^2, penalties active, against pmp.Piece."""
+    cfg = ssp[0]
+    r_S = cfg.solver.paper_level
+    K = 6
+    exercised = []
+    for pc, spec in [(ssp[2], ssp[1])] + [(pc, dsp[1]) for pc in dsp[2]]:
+        ex = PieceExpressions(pc, r_S)
+        q = spec.start.phase_q(spec.kind) + 1.0 * rng.standard_normal((K, pc.n))  # joint ranges violated
+        v, a = rng.standard_normal((K, pc.n)), 3.0 * rng.standard_normal((K, pc.n))
+        u = 60.0 * rng.standard_normal((K, pc.nu))
+        kin = pc.kinematics(q)
+        r0, dr_da, _ = pc.reaction_terms(kin, v)
+        r = r0 + np.einsum("kri,ki->kr", dr_da, a)
+        if pc.nh:
+            r = r - u[:, 6:8]
+        rows = [r @ pc.E.T]
+        if pc.A_c.size:
+            front = u @ pc.A_c.T
+            if pc.nh == 3:  # the tip row bounds lambda_3 = ell N_B6: in N in the NLP
+                front[:, -1] /= pc.ell
+            rows.append(front)
+        want = np.concatenate(rows, axis=1)
+        got = np.array(ex.rows.map(K)(q.T, v.T, a.T, u.T)).T
+        assert np.abs(got - want).max() <= 1e-10 * np.abs(want).max()
+        pen = sum(0.5 * f * (vv * vv).sum(axis=1) for f, vv, _ in pc.penalty_terms(kin, r_S, 0.0))
+        L = 0.5 * (u * u * pc.D).sum(axis=1) + pen
+        exercised.append(bool(np.any(pen > 0)))
+        got_L = np.array(ex.running_cost.map(K)(q.T, v.T, a.T, u.T)).ravel()
+        assert np.abs(got_L - L).max() <= 1e-10 * np.abs(L).max()
+    assert all(exercised), exercised  # the penalties are active at some of the points of every piece
