@@ -97,14 +97,10 @@ def _check_jobs(args):
         raise BipOptError(f"--jobs = {args.jobs}: must be >= 1")
 
 
-def warn(message: str) -> None:
-    """A warning on stderr (the command goes on)."""
-    print(f"bip-opt: warning: {message}", file=sys.stderr, flush=True)
-
-
 def _check_machine(args, cfg) -> None:
     """The processes capped at what the machine holds, and the mesh limit checked against
     its memory (bip_opt.resources), before any solving."""
+    from .io import warn
     from .resources import cap_processes, check_mesh_fits
 
     check_mesh_fits(cfg.solver.max_nodes, cfg.solver.nodes)  # one solve must fit; then as many as fit
@@ -258,7 +254,7 @@ def _cmd_sweep(args) -> int:
     try:
         result = run_sweep(grid, cfg, args.out, workers=args.workers, scheduler=args.scheduler,
                            continuation=not args.no_continuation, retry=args.retry, progress=display,
-                           connect_timeout_s=args.connect_timeout, warn=warn)
+                           connect_timeout_s=args.connect_timeout)
     except SweepInterrupted as exc:
         if display is not None:
             display.close()

@@ -383,6 +383,13 @@ def read_input_file(path, key: str, limit: int = MAX_INPUT_BYTES) -> bytes:
     return data
 
 
+def warn(message: str) -> None:
+    """A warning on stderr, one line (the command goes on)."""
+    import sys
+
+    print(f"bip-opt: warning: {message}", file=sys.stderr, flush=True)
+
+
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 

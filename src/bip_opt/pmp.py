@@ -801,6 +801,20 @@ def rot90_rows(R):
     return np.stack([-R[..., 1, :], R[..., 0, :]], axis=-2)
 
 
+def closure_gradients(piece: Piece, x) -> np.ndarray:
+    """d(C, dC/dt)/dx (2 nh, 2 n) of ``piece``'s closure at a state x = (q, p), by complex
+    step (exact to round-off)."""
+    n = piece.n
+
+    def psi(xx):
+        C, Phi = piece.closure(xx[:n][None])
+        st = piece._state(np.concatenate([xx, np.zeros_like(xx)])[None])
+        return np.concatenate([C[0], np.einsum("hi,i->h", Phi[0], st["v"][0])])
+
+    h = 1e-30
+    return np.array([psi(x + 1j * h * np.eye(2 * n)[j]).imag / h for j in range(2 * n)]).T
+
+
 class PhaseProblem:
     """The boundary value problem of a phase at one homotopy stage (problem protocol
     of :func:`bip_opt.bvp.solve_collocation`).
@@ -852,16 +866,7 @@ class PhaseProblem:
 
     def _constraint_gradients(self, x):
         """d(C, dC/dt)/dx (2 nc, nx) of the last piece's closure at a state x (complex step)."""
-        piece = self.pieces[-1]
-        n, nx = piece.n, self.nx
-
-        def psi(xx):
-            C, Phi = piece.closure(xx[:n][None])
-            st = piece._state(np.concatenate([xx, np.zeros_like(xx)])[None])
-            return np.concatenate([C[0], np.einsum("hi,i->h", Phi[0], st["v"][0])])
-
-        h = 1e-30
-        return np.array([psi(x + 1j * h * np.eye(nx)[j]).imag / h for j in range(nx)]).T
+        return closure_gradients(self.pieces[-1], x)
 
     def with_params(self, params: StageParams) -> "PhaseProblem":
         out = PhaseProblem.__new__(PhaseProblem)

@@ -440,8 +440,10 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
         for rows in (n, n, n, pc.nu):
             parts.append(zs[pos:pos + rows * K].reshape((rows, K), order="F").T)
             pos += rows * K
-        if elastic:
-            pos += b["S"].shape[0] * K
+        if elastic:  # the slacks follow the piece's Q, V, A, U
+            nS = b["S"].shape[0]
+            b["S_value"] = zs[pos:pos + nS * K].reshape((nS, K), order="F")
+            pos += nS * K
         q, v, a, u = parts
         out["t"].append(b["t"])
         out["q"].append(q)
@@ -455,11 +457,10 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
         out["idx"].append(np.full(K, k))
     if elastic:  # what the slacks say: the rows and the box left short at the least violation
         slacks, names, times = [], [], []
-        zs_parts = _slack_values(zs, blocks, pieces, n)
-        for k, (b, S) in enumerate(zip(blocks, zs_parts)):
-            slacks.append(S.ravel(order="F"))
+        for b in blocks:
+            slacks.append(b["S_value"].ravel(order="F"))
             names.append(np.asarray(b["row_names"] * b["K"], dtype=object))
-            times.append(np.repeat(b["t"], S.shape[0]))
+            times.append(np.repeat(b["t"], b["S_value"].shape[0]))
         violated = _violations(np.concatenate(slacks), np.concatenate(names), np.concatenate(times), tol=1e-4)
     return NLPResult(
         success=bool(stats["success"]), status=str(stats["return_status"]), iterations=int(stats["iter_count"]),
@@ -468,19 +469,6 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
         reactions=out["r"], defect_multipliers=out["lam"], max_constraint_violation=viol,
         lam=[u[:, 6:] for u in out["u"]], piece_index=np.concatenate(out["idx"]), violated=violated,
     )
-
-
-def _slack_values(zs, blocks, pieces, n) -> list[np.ndarray]:
-    """The slack matrices (rows, K) of an elastic solution, per piece (they follow each
-    piece's Q, V, A, U in the variables)."""
-    out, pos = [], 0
-    for pc, b in zip(pieces, blocks):
-        K = b["K"]
-        pos += (3 * n + pc.nu) * K
-        nS = b["S"].shape[0]
-        out.append(zs[pos:pos + nS * K].reshape((nS, K), order="F"))
-        pos += nS * K
-    return out
 
 
 def _violations(each, names, times, tol: float = 1e-6, listed: int = 5) -> list[dict]:
@@ -515,11 +503,9 @@ def hamiltonian_costates(piece, q, v, lam_q, lam_v) -> np.ndarray:
     the maximum principle's (H = w^T F - L maximized, docs/ocp.md): IPOPT's multipliers
     of the Simpson rows x_k+1 - x_k - h/6 (...) = 0 are w itself.
     """
-    kin = piece.kinematics(q)
-    M, N = kin["M"], kin["N"]
-    n = piece.n
-    Nv = np.einsum("kij,kj->ki", N, v)
-    Kmat = np.einsum("ki,ij->kij", Nv, np.eye(n)) - N * v[:, None, :]  # as Piece._state
+    M = piece.kinematics(q)["M"]
+    p = np.einsum("kij,kj->ki", M, v)
+    Kmat = piece._state(np.concatenate([q, p, np.zeros_like(q), np.zeros_like(q)], axis=1))["Kmat"]
     w_p = np.linalg.solve(M, lam_v[..., None])[..., 0]
     w_q = lam_q - np.einsum("kji,kj->ki", Kmat, w_p)
     return np.concatenate([w_q, w_p], axis=1)
@@ -544,20 +530,6 @@ def costates_from_multipliers(pieces, res: NLPResult) -> list[tuple[np.ndarray, 
     return out
 
 
-def closure_gradients(piece, x) -> np.ndarray:
-    """d(C, dC/dt)/dx (2 nh, 2 n) of ``piece``'s closure at a state x = (q, p) (complex
-    step, exact), as :meth:`bip_opt.pmp.PhaseProblem` computes its terminal gauge."""
-    n = piece.n
-    h = 1e-30
-
-    def psi(xx):
-        C, Phi = piece.closure(xx[:n][None])
-        v = piece._state(np.concatenate([xx, np.zeros_like(xx)])[None])["v"][0]
-        return np.concatenate([C[0], Phi[0] @ v])
-
-    return np.array([psi(x + 1j * h * np.eye(2 * n)[j]).imag / h for j in range(2 * n)]).T
-
-
 def align_gauge(pieces, t, ys, idx, T: float):
     """The double support's costates in the indirect stage's gauge, and its landing
     multipliers: (ys, junction multipliers or None).
@@ -572,6 +544,8 @@ def align_gauge(pieces, t, ys, idx, T: float):
     gradients of the landing's (C3, dC3/dt), is the junction multiplier pi of
     ``PhaseProblem.junction`` (w_R - w_L = dN^T pi), by least squares.
     """
+    from ..pmp import closure_gradients
+
     last = pieces[-1]
     nh = last.nh
     ys = [y.copy() for y in ys]

@@ -51,6 +51,7 @@ from distributed.diagnostics.plugin import WorkerPlugin
 from ..errors import BipOptError, ConfigError
 from ..io import (DirectoryLock, StagedDirectory, atomic_write, make_dirs, new_run_id, not_ours, remove_dirs,
                   write_summary)
+from ..io import warn as io_warn
 from .config import GaitConfig, load_config
 from .phase import PhaseResult, solve_phase
 from .report import analyse, write_phase_file
@@ -1049,7 +1050,7 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
         from ..resources import cap_processes, check_mesh_fits, usable_cores
 
         check_mesh_fits(cfg.solver.max_nodes, cfg.solver.nodes)  # one solve must fit; then as many as fit
-        workers = cap_processes(workers or usable_cores(), "--workers", cfg.solver.max_nodes, warn or _warn,
+        workers = cap_processes(workers or usable_cores(), "--workers", cfg.solver.max_nodes, warn or io_warn,
                                 default=workers is None)
     t0 = time.perf_counter()
     bip = bip or BipModel()
@@ -1138,10 +1139,6 @@ def _finish_manifest(sd, manifest, result: SweepResult, state: str) -> None:
 
 def _nworkers(client) -> int:
     return len(client.nthreads())
-
-
-def _warn(message: str) -> None:
-    print(f"bip-opt: warning: {message}", file=sys.stderr, flush=True)
 
 
 #: address schemes of a Dask scheduler whose location is host:port
