@@ -108,3 +108,21 @@ def test_a_symbolic_link_is_followed_and_kept(tmp_path):
         write_summary(stage.path / "summary.json", {"run_id": stage.run_id, "sequence": []})
         stage.commit()
     assert link.is_symlink() and read_results(link)[0]["run_id"] == stage.run_id
+
+
+def test_a_ctrl_c_inside_foreign_code_is_delivered_when_it_returns():
+    """interrupts_after: a SIGINT received inside the block (where a C library would swallow
+    the KeyboardInterrupt, as CasADi does inside IPOPT) is not raised there, but right after."""
+    import signal
+
+    from bip_opt.io import interrupts_after
+
+    reached = []
+    with pytest.raises(KeyboardInterrupt):
+        with interrupts_after():
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(1000):  # the handler has run by now: it only recorded the signal
+                pass
+            reached.append("the end of the block")
+    assert reached == ["the end of the block"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored

@@ -436,6 +436,37 @@ def signals_deferred(reraise: bool = True):
             signal.raise_signal(received[0])
 
 
+@contextlib.contextmanager
+def interrupts_after(what: str = ""):
+    """Hold Ctrl-C and SIGTERM back until a call into foreign C code returns, then raise them.
+
+    A KeyboardInterrupt raised inside a callback of a C library (CasADi calling back
+    into Python while IPOPT iterates) is caught there: IPOPT reports
+    ``NonIpopt_Exception_Thrown`` and the program would go on as if nothing was asked.
+    Inside this block the signals that Python handles (SIGINT; SIGTERM where the command
+    line turns it into KeyboardInterrupt) are only recorded; when the block ends the
+    first is delivered again, to its own handler.  A signal left to the kernel (a
+    worker's SIGTERM, which kills it at once; an ignored SIGINT) is not touched, so a
+    worker still stops at once.  Outside the main thread this does nothing.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    received: list[int] = []
+    previous = {}
+    for sig in STOP_SIGNALS:
+        handler = signal.getsignal(sig)
+        if callable(handler):
+            previous[sig] = signal.signal(sig, lambda signum, frame: received.append(signum))
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        if received:
+            signal.raise_signal(received[0])
+
+
 # --- whole directories, all-or-nothing -------------------------------------------------
 #: the file list of a directory that bip-opt wrote, in that directory (docs/runs.md)
 MANIFEST = ".bip-opt-files.json"

@@ -422,8 +422,11 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
     opts = {"ipopt.tol": tol, "ipopt.max_iter": max_iter, "ipopt.print_level": print_level, "print_time": False,
             "ipopt.sb": "yes", "ipopt.mu_strategy": "adaptive"}
     solver = ca.nlpsol("phase_nlp", "ipopt", {"x": ca.vertcat(*z), "f": J, "g": g}, opts)
+    from ..io import interrupts_after
+
     t0 = time.perf_counter()
-    sol = solver(x0=np.concatenate(z0), lbx=np.concatenate(lbz), ubx=np.concatenate(ubz), lbg=lbg, ubg=ubg)
+    with interrupts_after():  # Ctrl-C inside IPOPT would be swallowed by CasADi: delivered when it returns
+        sol = solver(x0=np.concatenate(z0), lbx=np.concatenate(lbz), ubx=np.concatenate(ubz), lbg=lbg, ubg=ubg)
     seconds = time.perf_counter() - t0
     stats = solver.stats()
     zs = np.array(sol["x"]).ravel()
