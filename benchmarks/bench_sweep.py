@@ -3,7 +3,7 @@ without continuation (JSON: wall time, points per minute, convergence, how each 
 was started, agreement of the two maps, the machine's load).
 
     python benchmarks/bench_sweep.py [--speed 0.5:1.0:5] [--step-length 0.35:0.55:5]
-        [--workers 2] [--out benchmarks/results/sweep.json] [--keep DIR] [--pairs 4]
+        [--workers 2] [--out benchmarks/results/sweep.json] [--keep DIR] [--pairs 4] [--direct nlp]
 
 Each mode runs `bip-opt sweep` (the library function behind it) into a fresh directory
 with the shipped configuration.  Then a neighbour study, in one process: for a few
@@ -122,15 +122,18 @@ def main():
     ap.add_argument("--out", default="benchmarks/results/sweep.json")
     ap.add_argument("--keep", default=None, help="keep the continuation sweep's directory here")
     ap.add_argument("--pairs", type=int, default=4, help="pairs of the neighbour study (0: none)")
+    ap.add_argument("--direct", choices=("polynomial", "nlp"), default=None,
+                    help="solver.direct (default: the shipped configuration's)")
     a = ap.parse_args()
-    cfg = load_config()
+    cfg = load_config(overrides={"solver": {"direct": a.direct}} if a.direct else None)
     bip = BipModel()
     grid = SweepGrid.make(cfg, speed_m_s=parse_axis(a.speed, "speed_m_s"),
                           step_length_m=parse_axis(a.step_length, "step_length_m"))
     report = {
         "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0], "platform": platform.platform(),
                     "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
-        "grid": grid.to_dict(), "workers": a.workers, "solver_nodes": cfg.solver.nodes,
+        "command": "python benchmarks/bench_sweep.py " + " ".join(sys.argv[1:]),
+        "grid": grid.to_dict(), "workers": a.workers, "solver_nodes": cfg.solver.nodes, "direct": cfg.solver.direct,
         "loadavg": {"before": loadavg()}, "modes": {},
     }
     print(f"grid {len(grid.speed_m_s)} x {len(grid.step_length_m)}, {a.workers} workers, load {loadavg()}", flush=True)

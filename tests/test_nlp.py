@@ -298,3 +298,118 @@ def test_the_rows_and_the_running_cost_are_the_kernels(ssp, dsp, rng):
         got_L = np.array(ex.running_cost.map(K)(q.T, v.T, a.T, u.T)).ravel()
         assert np.abs(got_L - L).max() <= 1e-10 * np.abs(L).max()
     assert all(exercised), exercised  # the penalties are active at some of the points of every piece
+
+
+#: the LQ problem's start: the bound u >= -1 is active on [0, t_s], t_s = 0.31
+LQ_X0 = 0.9
+
+
+def _lq_with_a_switching_bound():
+    """min int_0^1 (u^2 + x^2)/2 dt, dx/dt = u, x(0) = x0, x(1) = 0, u >= -1.
+
+    The bound holds on [0, t_s] (u = -1, x = x0 - t), then u = w, x = c sinh(1 - t) with
+    u and x continuous at t_s: c cosh(1 - t_s) = 1, c sinh(1 - t_s) = x0 - t_s.  The
+    costate (H = w u - L maximized, dw/dt = -dH/dx = x): w = -c cosh(1 - t) after t_s,
+    and before it w(t) = -1 - int_t^t_s x ds.  Convex, so these conditions are the optimum.
+    """
+    from scipy.optimize import brentq
+
+    t_s = brentq(lambda s: np.tanh(1.0 - s) - (LQ_X0 - s), 1e-6, LQ_X0)
+    c = 1.0 / np.cosh(1.0 - t_s)
+
+    def w(t):
+        t = np.asarray(t, dtype=float)
+        before = -1.0 - (LQ_X0 * (t_s - t) - 0.5 * (t_s**2 - t**2))
+        return np.where(t <= t_s, before, -c * np.cosh(1.0 - t))
+
+    return t_s, w
+
+
+@pytest.mark.parametrize("N", [20, 40, 80])
+def test_the_quadrature_rows_multipliers_are_the_costate_on_an_lq_problem_with_a_switching_bound(N):
+    """The covector mapping behind costates_from_multipliers, on the transcription itself
+    (nlp.hermite_simpson, the Simpson weights, IPOPT's sign): the multipliers of the
+    quadrature rows against the analytic costate at the midpoints, second order away from
+    the bound's switch (not a mesh point), and within 1e-2 h at the intervals near it."""
+    import casadi as ca
+
+    from bip_opt.gait.nlp import hermite_simpson, simpson_weights
+
+    t_s, w_exact = _lq_with_a_switching_bound()
+    assert 0.2 < t_s < 0.8  # the bound is active on a real arc
+    K, h = 2 * N + 1, 1.0 / N
+    X, U = ca.MX.sym("X", 1, K), ca.MX.sym("U", 1, K)
+    J = ca.mtimes(0.5 * (X**2 + U**2), ca.DM(simpson_weights(K) * h / 6.0))
+    g = hermite_simpson(X, U, h)
+    lbx = np.concatenate([np.r_[LQ_X0, np.full(K - 2, -np.inf), 0.0], np.full(K, -1.0)])
+    ubx = np.concatenate([np.r_[LQ_X0, np.full(K - 2, np.inf), 0.0], np.full(K, np.inf)])
+    solver = ca.nlpsol("lq", "ipopt", {"x": ca.vertcat(ca.vec(X), ca.vec(U)), "f": J, "g": g},
+                       {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-12})
+    sol = solver(x0=np.zeros(2 * K), lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
+    assert solver.stats()["success"]
+    lam = np.array(sol["lam_g"]).ravel().reshape(N, 2)[:, 1]  # per interval: interpolation, quadrature row
+    t_mid = (np.arange(N) + 0.5) * h
+    err = np.abs(lam - w_exact(t_mid))
+    far = np.abs(t_mid - t_s) > 1.5 * h
+    # measured: 1.4e-4, 5.6e-6, 7.7e-6 at N = 20, 40, 80 (|w| <= 1.3; the opposite sign would be off by 2 |w|)
+    assert err[far].max() <= 5e-4 * (20 / N) ** 2
+    assert err.max() <= 1e-2 * h  # the intervals near the switch: the costate's kink
+    u = np.array(sol["x"]).ravel()[K:]
+    assert np.all(u[: 2 * int(0.8 * t_s / h)] <= -1.0 + 1e-6)  # the bound is active before t_s ...
+    assert np.all(u[int(2 * (t_s / h + 1.5)):] > -1.0 + 1e-4)  # ... and not after it
+
+
+@pytest.fixture(scope="module")
+def neighbour_pair(bip):
+    """Both phases of the cyclic step at the default gait (V = 0.75 m/s) and at V = 0.875
+    m/s, the NLP start; the second solved from the first (continuation) and from scratch."""
+    from bip_opt.gait.sweep import build_point, seed_of, solve_from_neighbour, user_settings
+
+    settings = user_settings(load_config(overrides={"solver": {"direct": "nlp"}}))
+    a, b = (build_point(bip, settings, V, 0.5, 0.25) for V in (0.75, 0.875))
+    out = {}
+    for sa, sb in zip(a.specs, b.specs):
+        seed = solve_phase_nlp(bip, a.cfg, sa)
+        out[sb.kind] = (seed, solve_from_neighbour(bip, b.cfg, sb, seed_of(seed)), solve_phase_nlp(bip, b.cfg, sb),
+                        b.cfg)
+    return out
+
+
+def solve_phase_nlp(bip, cfg, spec):
+    from bip_opt.gait.phase import solve_phase
+
+    return solve_phase(bip, cfg, spec)
+
+
+@pytest.mark.parametrize("kind", ["dsp", "ssp"])
+def test_continuation_in_the_gait_starts_the_nlp_from_the_neighbours_and_lands_where_scratch_does(
+        neighbour_pair, bip, kind):
+    """A phase of a neighbouring gait (one grid step in V) started from the neighbour's NLP
+    solution and multipliers: converged from it (the sweep's "neighbour" start), with no
+    homotopy, to the J of the solve from scratch within the error control's accuracy."""
+    from bip_opt.gait.report import analyse
+
+    seed, cont, scratch, cfg = neighbour_pair[kind]
+    assert seed.success and seed.nlp_motion is not None
+    assert scratch.success and cont.result.success, (scratch.message, cont.result.message)
+    assert cont.start == "neighbour"
+    assert cont.result.direct_nlp["start"] == "neighbour" and cont.result.direct_nlp["success"]
+    assert "neighbouring gait's direct NLP" in cont.result.message
+    J_cont, J_scratch = (analyse(bip, cfg, r)[0]["cost"] for r in (cont.result, scratch))
+    assert abs(J_cont - J_scratch) <= 1e-3 * abs(J_scratch)
+
+
+def test_a_seed_keeps_its_nlp_solution_through_the_continuation_file(neighbour_pair, tmp_path):
+    """continuation.npz keeps the NLP's motion and IPOPT's multipliers (seed_arrays), and the
+    seed read back starts a neighbour's NLP as the seed in memory does."""
+    from bip_opt.gait.sweep import seed_arrays, seed_from_arrays, seed_of
+
+    for kind in ("dsp", "ssp"):
+        seed = seed_of(neighbour_pair[kind][0])
+        np.savez(tmp_path / f"{kind}.npz", **seed_arrays(seed))
+        with np.load(tmp_path / f"{kind}.npz", allow_pickle=False) as z:
+            back = seed_from_arrays(seed.spec, z).nlp_motion
+        m = seed.nlp_motion
+        for name in ("t", "q", "v", "a", "tau", "piece_index", "lam_x", "lam_g"):
+            assert np.array_equal(getattr(back, name), getattr(m, name)), name
+        assert len(back.lam) == len(m.lam) and all(np.array_equal(x, y) for x, y in zip(back.lam, m.lam))

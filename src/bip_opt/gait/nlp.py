@@ -83,6 +83,35 @@ class NLPResult:
     lam: list
     piece_index: np.ndarray
     violated: list = ()
+    #: IPOPT's multipliers of the bounds and the constraints at the solution, which warm-start
+    #: a neighbour's NLP of the same size (:func:`solve_nlp`'s ``guess``); None when not kept
+    lam_x: np.ndarray | None = None
+    lam_g: np.ndarray | None = None
+
+
+#: the arrays of an NLPResult that start a neighbour's NLP (:func:`guess_from`), with its
+#: front-foot forces and multipliers (:func:`motion_arrays`)
+MOTION_ARRAYS = ("t", "q", "v", "a", "tau", "piece_index")
+
+
+def motion_arrays(res: NLPResult) -> dict:
+    """The arrays of ``res`` that a neighbour's start needs (a file's), by name; the
+    front foot's forces of piece k as ``lam<k>`` (no columns in single support), IPOPT's
+    multipliers ``lam_x``, ``lam_g``."""
+    out = {k: getattr(res, k) for k in MOTION_ARRAYS}
+    out.update({f"lam{k}": lam for k, lam in enumerate(res.lam)})
+    if res.lam_x is not None:
+        out.update(lam_x=res.lam_x, lam_g=res.lam_g)
+    return out
+
+
+def motion_from_arrays(z: dict) -> NLPResult:
+    """An NLPResult (the motion and IPOPT's multipliers; cost nan) from :func:`motion_arrays`."""
+    idx = np.asarray(z["piece_index"])
+    duals = {k: np.asarray(z[k]) for k in ("lam_x", "lam_g") if k in z}
+    return NLPResult(True, "from a file", 0, 0.0, float("nan"), np.asarray(z["t"]), np.asarray(z["q"]),
+                     np.asarray(z["v"]), np.asarray(z["a"]), np.asarray(z["tau"]), [], [], 0.0,
+                     [np.asarray(z[f"lam{k}"]) for k in range(int(idx.max()) + 1)], idx, **duals)
 
 
 def _casadi():
@@ -237,6 +266,68 @@ def _initial_guess(t, q0, v0, q1, v1, T):
     return q, v, a
 
 
+#: IPOPT's options when a neighbour's solution and multipliers start it: the barrier
+#: parameter starts small and decreases monotonically (the default adaptive rule, or a
+#: monotone one from mu = 0.1, first pushes the start away from its active bounds; measured
+#: in docs/ocp.md), the start and its multipliers pushed off the bounds by 1e-6 only
+WARM_OPTIONS = {"ipopt.warm_start_init_point": "yes", "ipopt.mu_strategy": "monotone", "ipopt.mu_init": 1e-6,
+                "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6,
+                "ipopt.warm_start_slack_bound_push": 1e-6}
+
+
+def hermite_simpson(X, F, h: float):
+    """The collocation rows of separated Hermite-Simpson on a uniform mesh.
+
+    Parameters
+    ----------
+    X, F : casadi.MX, shape (nx, 2 N + 1)
+        States and their rates at the nodes (even columns) and midpoints (odd).
+    h : float
+        The interval (s).
+
+    Returns
+    -------
+    casadi.MX, shape (2 nx N,)
+        Per interval: nx interpolation rows x_m - (x_k + x_k+1)/2 - h/8 (f_k - f_k+1),
+        then nx quadrature rows x_k+1 - x_k - h/6 (f_k + 4 f_m + f_k+1).  At a solution,
+        IPOPT's multipliers of the quadrature rows estimate the maximum principle's
+        costate at the interval's midpoint (H = w^T f - L maximized), the covector
+        mapping :func:`costates_from_multipliers` uses (tested on an LQ problem with an
+        analytic costate, tests/test_nlp.py).
+    """
+    K = X.shape[1]
+    k0, km, k1 = np.arange(0, K - 1, 2), np.arange(1, K, 2), np.arange(2, K, 2)
+    interp = X[:, km] - 0.5 * (X[:, k0] + X[:, k1]) - h / 8.0 * (F[:, k0] - F[:, k1])
+    simpson = X[:, k1] - X[:, k0] - h / 6.0 * (F[:, k0] + 4.0 * F[:, km] + F[:, k1])
+    return _casadi().vec(_casadi().vertcat(interp, simpson))
+
+
+def simpson_weights(K: int) -> np.ndarray:
+    """Composite Simpson weights over the K = 2 N + 1 nodes and midpoints, times 6/h."""
+    w = np.ones(K)
+    w[1::2] = 4.0
+    w[2:-1:2] = 2.0
+    return w
+
+
+def guess_from(res: NLPResult, k: int, t) -> tuple:
+    """(q, v, a, u) of piece ``k`` of the solution ``res`` at the times ``t`` of this
+    problem's piece ``k``: mapped in normalized time, linearly between ``res``'s points,
+    the rates and accelerations scaled to the new duration (the same motion, faster or
+    slower); u = (tau, lambda)."""
+    sel = np.flatnonzero(res.piece_index == k)
+    t_old = res.t[sel]
+    r = (t_old[-1] - t_old[0]) / (t[-1] - t[0])
+    s_old = (t_old - t_old[0]) / (t_old[-1] - t_old[0])
+    s_new = (t - t[0]) / (t[-1] - t[0])
+    u_old = np.concatenate([res.tau[sel], res.lam[k]], axis=1)
+
+    def at(x):
+        return np.stack([np.interp(s_new, s_old, x[:, j]) for j in range(x.shape[1])], axis=1)
+
+    return at(res.q[sel]), r * at(res.v[sel]), r**2 * at(res.a[sel]), at(u_old)
+
+
 def piece_intervals(breaks, intervals: int) -> list[int]:
     """Intervals of each piece: ``intervals`` shared in proportion to the pieces' durations,
     at least 4 each."""
@@ -245,7 +336,8 @@ def piece_intervals(breaks, intervals: int) -> list[int]:
 
 
 def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int = 20, landing: bool = True,
-              tol: float = 1e-8, max_iter: int = 500, print_level: int = 0, elastic: bool = False) -> NLPResult:
+              tol: float = 1e-8, max_iter: int = 500, print_level: int = 0, elastic: bool = False,
+              guess: NLPResult | None = None) -> NLPResult:
     """Solve a phase's optimal control problem by direct collocation and IPOPT.
 
     Parameters
@@ -271,6 +363,10 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
         minimum is a local certificate that the rows and the box cannot all be met
         between these end states; ``violated`` names those left short, by how much and
         when (:func:`infeasibility`).
+    guess : NLPResult, optional
+        A solution of a phase of the same kind (another gait's, :func:`guess_from`):
+        IPOPT starts from its motion, torques and forces instead of the cubic guess
+        (continuation in the gait).
 
     Returns
     -------
@@ -292,6 +388,8 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
     does not damp.
     """
     ca = _casadi()
+    if guess is not None and int(guess.piece_index.max()) + 1 != len(pieces):
+        raise ValueError(f"a guess of {int(guess.piece_index.max()) + 1} pieces for a problem of {len(pieces)}")
     exs = [PieceExpressions(pc, r_S) for pc in pieces]
     n = pieces[0].n
     Ns = piece_intervals(breaks, intervals) if len(pieces) > 1 else [int(intervals)]
@@ -309,16 +407,10 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
     for k, (pc, ex, b) in enumerate(zip(pieces, exs, blocks)):
         K, h = b["K"], b["h"]
         Q, V, A, U = b["Q"], b["V"], b["A"], b["U"]
-        w = np.ones(K)
-        w[1::2] = 4.0
-        w[2:-1:2] = 2.0  # composite Simpson over the nodes (even) and midpoints (odd)
+        w = simpson_weights(K)
         J = J + ca.mtimes(ex.running_cost.map(K)(Q, V, A, U), ca.DM(w * h / 6.0))
-        X, F = ca.vertcat(Q, V), ca.vertcat(V, A)
-        k0, km, k1 = np.arange(0, K - 1, 2), np.arange(1, K, 2), np.arange(2, K, 2)
-        interp = X[:, km] - 0.5 * (X[:, k0] + X[:, k1]) - h / 8.0 * (F[:, k0] - F[:, k1])
-        simpson = X[:, k1] - X[:, k0] - h / 6.0 * (F[:, k0] + 4.0 * F[:, km] + F[:, k1])
-        g_col.append(ca.vec(ca.vertcat(interp, simpson)))  # per interval: 2 n interpolation, then 2 n quadrature rows
-        names_col.append((np.repeat(b["t"][km], 4 * n), "collocation (the equations of motion between points)"))
+        g_col.append(hermite_simpson(ca.vertcat(Q, V), ca.vertcat(V, A), h))
+        names_col.append((np.repeat(b["t"][1::2], 4 * n), "collocation (the equations of motion between points)"))
         g_eq.append(ca.vec(ex.dynamics.map(K)(Q, V, A, U)))
         names_eq.append((np.repeat(b["t"], n), "equations of motion at the points"))
         row_names = list(pc.row_names[:pc.nE]) + list(pc.row_names[pc.nE + pc.nc:])
@@ -386,8 +478,11 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
         lu, uu = np.tile(pc.box_lo[:, None], (1, K)), np.tile(pc.box_hi[:, None], (1, K))
         if elastic:  # the torque box is a row with its slack
             lu[:6], uu[:6] = -np.inf, np.inf
-        qg, vg, ag = _initial_guess(b["t"] - breaks[0], np.asarray(q0), np.asarray(v0), np.asarray(q1),
-                                    np.asarray(v1), T)
+        if guess is None:
+            qg, vg, ag = _initial_guess(b["t"] - breaks[0], np.asarray(q0), np.asarray(v0), np.asarray(q1),
+                                        np.asarray(v1), T)
+        else:
+            qg, vg, ag, ug_guess = guess_from(guess, k, b["t"])
         if pc.nh:  # onto the closure (the indirect stage's projection), in (q, p) and back
             from .phase import project_to_closure
 
@@ -396,21 +491,23 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
             X = project_to_closure([pc], np.array([b["t"][0] - 1.0, b["t"][-1] + 1.0]), b["t"], X)
             qg = X[:, :n]
             vg = np.linalg.solve(pc.kinematics(qg)["M"], X[:, n:, None])[..., 0]
-        # controls of the guess: the generalized force of its motion, least squares over (tau, lambda)
-        Qg = np.array(ex.dynamics.map(K)(qg.T, vg.T, ag.T, np.zeros((pc.nu, K)))).T
-        if pc.nh:
-            Phi = pc.closure(qg)[1]
-            Bs = np.concatenate([np.broadcast_to(pc.B_act, (K, n, 6)), np.swapaxes(Phi, 1, 2)], axis=2)
+        if guess is None:  # controls of the guess: the generalized force of its motion, least squares over (tau, lambda)
+            Qg = np.array(ex.dynamics.map(K)(qg.T, vg.T, ag.T, np.zeros((pc.nu, K)))).T
+            if pc.nh:
+                Phi = pc.closure(qg)[1]
+                Bs = np.concatenate([np.broadcast_to(pc.B_act, (K, n, 6)), np.swapaxes(Phi, 1, 2)], axis=2)
+            else:
+                Bs = np.broadcast_to(pc.B_act, (K, n, 6))
+            ug = np.stack([np.linalg.lstsq(Bs[i], Qg[i], rcond=None)[0] for i in range(K)])
         else:
-            Bs = np.broadcast_to(pc.B_act, (K, n, 6))
-        ug = np.stack([np.linalg.lstsq(Bs[i], Qg[i], rcond=None)[0] for i in range(K)])
+            ug = ug_guess
         ug = np.clip(ug, pc.box_lo, pc.box_hi)
-        for sym, lo_, hi_, guess in ((b["Q"], lq, uq, qg.T), (b["V"], lv, uv, vg.T), (b["A"], -inf, inf, ag.T),
+        for sym, lo_, hi_, start in ((b["Q"], lq, uq, qg.T), (b["V"], lv, uv, vg.T), (b["A"], -inf, inf, ag.T),
                                      (b["U"], lu, uu, ug.T)):
             z.append(ca.vec(sym))
             lbz.append(lo_.ravel(order="F"))
             ubz.append(hi_.ravel(order="F"))
-            z0.append(np.asarray(guess).ravel(order="F"))
+            z0.append(np.asarray(start).ravel(order="F"))
         if elastic:
             nS = b["S"].shape[0]
             z.append(ca.vec(b["S"]))
@@ -421,12 +518,18 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
         J = J_slack
     opts = {"ipopt.tol": tol, "ipopt.max_iter": max_iter, "ipopt.print_level": print_level, "print_time": False,
             "ipopt.sb": "yes", "ipopt.mu_strategy": "adaptive"}
+    duals = {}
+    nz, ng = sum(x.shape[0] for x in z), g.shape[0]
+    if guess is not None and guess.lam_x is not None and guess.lam_x.size == nz and guess.lam_g.size == ng:
+        duals = {"lam_x0": guess.lam_x, "lam_g0": guess.lam_g}
+        opts.update(WARM_OPTIONS)
     solver = ca.nlpsol("phase_nlp", "ipopt", {"x": ca.vertcat(*z), "f": J, "g": g}, opts)
     from ..io import interrupts_after
 
     t0 = time.perf_counter()
     with interrupts_after():  # Ctrl-C inside IPOPT would be swallowed by CasADi: delivered when it returns
-        sol = solver(x0=np.concatenate(z0), lbx=np.concatenate(lbz), ubx=np.concatenate(ubz), lbg=lbg, ubg=ubg)
+        sol = solver(x0=np.concatenate(z0), lbx=np.concatenate(lbz), ubx=np.concatenate(ubz), lbg=lbg, ubg=ubg,
+                     **duals)
     seconds = time.perf_counter() - t0
     stats = solver.stats()
     zs = np.array(sol["x"]).ravel()
@@ -471,6 +574,7 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
         v=np.concatenate(out["v"]), a=np.concatenate(out["a"]), tau=np.concatenate([u[:, :6] for u in out["u"]]),
         reactions=out["r"], defect_multipliers=out["lam"], max_constraint_violation=viol,
         lam=[u[:, 6:] for u in out["u"]], piece_index=np.concatenate(out["idx"]), violated=violated,
+        lam_x=np.array(sol["lam_x"]).ravel(), lam_g=lam_g,
     )
 
 
@@ -604,7 +708,8 @@ def nlp_seed(spec, pieces, res: NLPResult, landing: bool = True):
 INFEASIBLE_SLACK = 1e-3
 
 
-def infeasibility(pieces, breaks, x0, x1, r_S: float, intervals: int = 20, landing: bool = True) -> dict:
+def infeasibility(pieces, breaks, x0, x1, r_S: float, intervals: int = 20, landing: bool = True,
+                  motion: bool = False):
     """The verdict of the feasibility problem (:func:`solve_nlp` with ``elastic``): can the
     contact rows and the torque box all hold between these end states?
 
@@ -618,11 +723,15 @@ def infeasibility(pieces, breaks, x0, x1, r_S: float, intervals: int = 20, landi
         is the solver's), or "unknown" (IPOPT did not converge); ``total_slack`` (N s),
         ``status``, ``iterations``, ``seconds``, and ``violated``: the rows left short,
         worst first, by how much (N or N m) and when (s, phase time).
+    NLPResult
+        With ``motion``: the feasibility problem's solution, the motion that comes
+        closest (every equation held, the rows short by its slacks), as a second value.
     """
     res = solve_nlp(pieces, breaks, x0, x1, r_S, intervals, landing=landing, elastic=True)
     if not res.success:
         verdict = "unknown"
     else:
         verdict = "infeasible" if res.cost > INFEASIBLE_SLACK else "feasible"
-    return {"verdict": verdict, "total_slack": res.cost, "status": res.status, "iterations": res.iterations,
-            "seconds": res.seconds, "violated": list(res.violated)}
+    out = {"verdict": verdict, "total_slack": res.cost, "status": res.status, "iterations": res.iterations,
+           "seconds": res.seconds, "violated": list(res.violated)}
+    return (out, res) if motion else out

@@ -197,6 +197,9 @@ class PhaseResult:
     infeasible: dict | None = None
     #: the plan was not solved here but taken from an earlier solve (``resume``)
     resumed: bool = False
+    #: solver.direct = "nlp": the direct NLP's solution (:class:`bip_opt.gait.nlp.NLPResult`), which
+    #: starts the NLP of a neighbouring gait (continuation), or None
+    nlp_motion: object = None
 
     @property
     def r_S(self) -> float:
@@ -432,8 +435,8 @@ def _solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control
     if spec.kind != "dsp":
         return res
     res.closure = cfg.solver.closure
-    if res.success or cfg.solver.closure != "exact" or fail_fast:
-        return res
+    if res.success or res.infeasible is not None or cfg.solver.closure != "exact" or fail_fast:
+        return res  # certified infeasible: the penalty's contact rows and torque box are the same
     say = progress or (lambda msg: None)
     say(f"{spec.name}: the exact closure failed ({res.message[:120]}); solving with the paper's penalty")
     pen = replace(cfg, solver=replace(cfg.solver, closure="penalty"))
@@ -637,21 +640,34 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=Tr
         res.resumed = True
         return res
     paper = solver.paper_level
+    # solver.direct = "nlp": the NLP from the neighbour's NLP solution, then from scratch; then the
+    # neighbour's indirect solution; then the polynomial direct stage and the homotopy
+    nlp_mode = solver.direct == "nlp" and (spec.kind == "ssp" or solver.closure == "exact")
+    nlp, verdict = None, None
+    if initial is not None and nlp_mode and getattr(initial, "nlp_motion", None) is not None:
+        say(f"{spec.name}: the direct NLP from a neighbouring gait's")
+        res, nlp, verdict = _solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start,
+                                            guess=initial.nlp_motion)
+        if res is not None and (res.success or res.infeasible is not None):
+            if res.success:
+                res.message = "converged (from a neighbouring gait's direct NLP, no homotopy)"
+            return res
+        say(f"{spec.name}: the NLP from the neighbour's did not converge ({nlp['message']}); from scratch")
+    if nlp_mode:
+        res, nlp, verdict = _solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start,
+                                            verdict=verdict)
+        if res is not None and (res.success or res.infeasible is not None):
+            return res
+        say(f"{spec.name}: the NLP start did not converge ({nlp['message']})")
     if initial is not None:
         say(f"{spec.name}: from the solution of a neighbouring gait")
         res = resolve_phase(bip, cfg, spec, initial, progress, chain, error_control, label="neighbour",
                             hessian=hessian)
         if res.success:
             res.message = "converged (from a neighbouring gait)"
+            res.direct_nlp = nlp
             return res
         say(f"{spec.name}: the neighbour's solution did not converge; solving from the direct stage")
-    nlp = None
-    if solver.direct == "nlp" and (spec.kind == "ssp" or solver.closure == "exact"):
-        res, nlp = _solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start)
-        if res is not None and res.success:
-            return res
-        say(f"{spec.name}: the NLP start did not converge ({nlp['message']}); the polynomial direct stage "
-            "and the homotopy")
     pieces, breaks, x0, x1 = _pieces_and_ends(bip, cfg, spec, chain)
     nq = pieces[0].n
     t, switch = phase_mesh(breaks, solver.nodes)
@@ -700,17 +716,28 @@ def mark_infeasible(res: PhaseResult, nlp: dict | None) -> None:
                    f"the feasibility NLP); the solver: {res.message}")
 
 
-def _solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start):
-    """(result or None, the NLP's figures) of a phase started from the direct collocation
+def _solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start, guess=None, verdict=None):
+    """(result or None, the NLP's figures, the feasibility verdict or None) of a phase
+    started from the direct collocation
     NLP (:mod:`bip_opt.gait.nlp`): its states and mapped costates, then the final stage
-    and the error control as :func:`resolve_phase` does (no homotopy)."""
-    from .nlp import nlp_seed, solve_nlp
+    and the error control as :func:`resolve_phase` does (no homotopy).
+
+    ``guess``: a neighbouring gait's NLP solution, which starts IPOPT (the final stage is
+    then labelled "neighbour").  When the NLP fails and the feasibility NLP certifies
+    that the contact rows and the torque box cannot all hold, the result is that
+    verdict (``infeasible``; its motion the feasibility problem's, the closest one) and
+    nothing else is tried: no start of the same constraints can meet them.  ``verdict``:
+    the (verdict, motion) of an earlier attempt at the same phase, used instead of
+    solving the feasibility NLP again (it does not depend on the NLP's start)."""
+    from .nlp import infeasibility, nlp_seed, solve_nlp
 
     pieces, breaks, _, _ = _pieces_and_ends(bip, cfg, spec, chain)
     ends = [(s.phase_q(spec.kind), s.phase_qdot(spec.kind)) for s in (spec.start, spec.end)]
+    landing = _landing(cfg, spec)
     nlp = solve_nlp(pieces, breaks, *ends, cfg.solver.paper_level, intervals=cfg.solver.nlp_intervals,
-                    landing=_landing(cfg, spec))
+                    landing=landing, guess=guess)
     info = {"solver": "IPOPT (CasADi), Hermite-Simpson", "intervals": cfg.solver.nlp_intervals,
+            "start": "cubic" if guess is None else "neighbour",
             "success": nlp.success, "status": nlp.status, "iterations": nlp.iterations, "seconds": nlp.seconds,
             "cost": nlp.cost, "max_constraint_violation": nlp.max_constraint_violation, "message": nlp.status,
             "violated": list(nlp.violated)}
@@ -721,15 +748,27 @@ def _solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start)
     say(f"{spec.name}: direct NLP {nlp.status}, J = {nlp.cost:.1f} in {nlp.iterations} IPOPT iterations, "
         f"{nlp.seconds:.1f} s")
     if not nlp.success:  # can the contact rows and the torque box be met at all? (the elastic NLP)
-        from .nlp import infeasibility
-
-        info["feasibility"] = infeasibility(pieces, breaks, *ends, cfg.solver.paper_level,
-                                            intervals=cfg.solver.nlp_intervals, landing=_landing(cfg, spec))
-        v = info["feasibility"]
-        say(f"{spec.name}: the feasibility NLP: {v['verdict']} (least slack integral {v['total_slack']:.3g} N s)")
-        return None, info
-    res = resolve_phase(bip, cfg, spec, nlp_seed(spec, pieces, nlp, _landing(cfg, spec)), say, chain, error_control,
-                        label="from the NLP", hessian=hessian)
+        if verdict is None:
+            verdict = infeasibility(pieces, breaks, *ends, cfg.solver.paper_level,
+                                    intervals=cfg.solver.nlp_intervals, landing=landing, motion=True)
+            say(f"{spec.name}: the feasibility NLP: {verdict[0]['verdict']} (least slack integral "
+                f"{verdict[0]['total_slack']:.3g} N s)")
+        v, closest = verdict
+        info["feasibility"] = v
+        if v["verdict"] != "infeasible":
+            return None, info, verdict
+        seed = nlp_seed(spec, pieces, closest, landing)
+        final = homotopy_plan(spec.kind, cfg.solver, None)[-1]
+        res = PhaseResult(spec, False, False, f"the direct NLP: {info['message']}", [], seed.t, seed.y, seed.piece_index, pieces,
+                          seed.breaks, final, nlp.cost, nlp.cost, nlp.seconds, time.perf_counter() - t_start,
+                          warm_converged=False, direct_nlp=info)
+        if spec.kind == "dsp":
+            res.closure = cfg.solver.closure
+        mark_infeasible(res, info)
+        return res, info, verdict
+    res = resolve_phase(bip, cfg, spec, nlp_seed(spec, pieces, nlp, landing), say, chain, error_control,
+                        label="from the NLP" if guess is None else "neighbour", hessian=hessian)
+    res.nlp_motion = nlp
     res.warm_cost, res.warm_objective, res.warm_seconds = nlp.cost, nlp.cost, nlp.seconds
     res.warm_converged = nlp.success
     res.seconds = time.perf_counter() - t_start
@@ -738,7 +777,7 @@ def _solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start)
         res.message = "converged (from the direct NLP, no homotopy)"
     else:
         info["message"] = f"the final stage from its solution: {res.message[:200]}"
-    return res, info
+    return res, info, verdict
 
 
 def _finish_phase(bip, cfg, spec, say, problem: PhaseProblem, out: _PlanOutcome, warm: tuple, error_control: bool,

@@ -53,6 +53,7 @@ from ..io import (DirectoryLock, StagedDirectory, atomic_write, make_dirs, new_r
                   write_summary)
 from ..io import warn as io_warn
 from .config import GaitConfig, load_config
+from .nlp import motion_arrays, motion_from_arrays
 from .phase import PhaseResult, solve_phase
 from .report import analyse, write_phase_file
 from .sequence import _summary, cyclic_step_specs
@@ -375,7 +376,11 @@ class PhaseSolve:
 def started_from_neighbour(res: PhaseResult) -> bool:
     """Whether ``solve_phase(initial=...)`` converged from the neighbour's solution (its
     first stage, "neighbour", converged; the error control's stages follow it) rather
-    than falling back to the direct stage."""
+    than falling back to the direct stage.  With ``solver.direct = "nlp"``: its NLP started
+    from the neighbour's and either the final stage from it converged or the feasibility
+    verdict followed."""
+    if (res.direct_nlp or {}).get("start") == "neighbour" and (res.success or res.infeasible is not None):
+        return True
     return bool(res.stages) and res.stages[0].label == "neighbour" and res.stages[0].success
 
 
@@ -720,6 +725,8 @@ def seed_arrays(seed: PhaseResult) -> dict:
     out = {f"{n}.t": seed.t, f"{n}.y": seed.y, f"{n}.piece_index": seed.piece_index, f"{n}.breaks": seed.breaks}
     if seed.junction_params is not None:
         out[f"{n}.junction_params"] = np.asarray(seed.junction_params, dtype=float)
+    if seed.nlp_motion is not None:  # solver.direct = "nlp": the neighbour's NLP starts from it
+        out.update({f"{n}.nlp.{k}": v for k, v in motion_arrays(seed.nlp_motion).items()})
     return out
 
 
@@ -729,9 +736,13 @@ def seed_from_arrays(spec, z) -> PhaseResult:
     multipliers were kept gives a seed without them (the start then sets them to zero)."""
     n = spec.name
     jp = f"{n}.junction_params"
+    motion = None
+    prefix = f"{n}.nlp."
+    if f"{prefix}t" in z:
+        motion = motion_from_arrays({k[len(prefix):]: z[k] for k in getattr(z, "files", z) if k.startswith(prefix)})
     return PhaseResult(spec, True, True, "converged", [], np.asarray(z[f"{n}.t"]), np.asarray(z[f"{n}.y"]),
                        np.asarray(z[f"{n}.piece_index"]), [], np.asarray(z[f"{n}.breaks"]), None, math.nan, math.nan,
-                       0.0, 0.0, junction_params=np.asarray(z[jp]) if jp in z else None)
+                       0.0, 0.0, junction_params=np.asarray(z[jp]) if jp in z else None, nlp_motion=motion)
 
 
 # --------------------------------------------------------------------------------------
