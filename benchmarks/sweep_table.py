@@ -3,7 +3,7 @@ per point the status and its reason, the step energy, the seconds, and per doubl
 the closure treatment, the direct NLP's status and the feasibility verdict.
 
     python benchmarks/sweep_table.py DIR --command "bip-opt sweep ..." --wall-seconds S
-        [--out benchmarks/results/sweep_nlp.json]
+        [--out benchmarks/results/sweep_9x9_nlp.json]
 
 The map itself is made by the command (recorded in the JSON); this only reads its files.
 """
@@ -23,7 +23,7 @@ def main():
     ap.add_argument("dir")
     ap.add_argument("--command", required=True, help="the command that made the sweep")
     ap.add_argument("--wall-seconds", type=float, required=True, help="its wall time (s)")
-    ap.add_argument("--out", default="benchmarks/results/sweep_nlp.json")
+    ap.add_argument("--out", default="benchmarks/results/sweep_9x9_nlp.json")
     a = ap.parse_args()
     d = Path(a.dir)
     points = []

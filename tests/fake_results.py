@@ -63,7 +63,7 @@ def _phase_arrays(bip, kind, t, theta, rng_phase):
     )
 
 
-def make_fake_results(directory, n: int = 40, not_converged=()) -> Path:
+def make_fake_results(directory, n: int = 40, not_converged=(), solution=None) -> Path:
     """Write a fake cyclic-step results directory (see the module docstring: test data).
 
     Parameters
@@ -76,6 +76,8 @@ def make_fake_results(directory, n: int = 40, not_converged=()) -> Path:
         Samples per phase.
     not_converged : sequence of str
         Phases that summary.json reports as not converged.
+    solution : dict, optional
+        Phase name -> its summary entry's ``solution`` ("direct NLP", ...); "indirect" otherwise.
 
     Returns
     -------
@@ -116,9 +118,11 @@ def make_fake_results(directory, n: int = 40, not_converged=()) -> Path:
         "sequence": ["cyclic_ssp", "cyclic_dsp"],
         "phases": [
             {"name": "cyclic_ssp", "kind": "ssp", "t0": 0.0, "t1": T_SSP,
-             "converged": "cyclic_ssp" not in not_converged},
+             "converged": "cyclic_ssp" not in not_converged,
+             "solution": (solution or {}).get("cyclic_ssp", "indirect")},
             {"name": "cyclic_dsp", "kind": "dsp", "t0": t0, "t1": t0 + T_DSP,
-             "converged": "cyclic_dsp" not in not_converged, "switch_time": t0 + HEEL_ROCKER},
+             "converged": "cyclic_dsp" not in not_converged, "switch_time": t0 + HEEL_ROCKER,
+             "solution": (solution or {}).get("cyclic_dsp", "indirect")},
         ],
         "config": cfg.to_dict(),
         "fake": "test data from tests/fake_results.py, not a solution",

@@ -118,11 +118,16 @@ def test_a_ctrl_c_inside_foreign_code_is_delivered_when_it_returns():
     from bip_opt.io import interrupts_after
 
     reached = []
-    with pytest.raises(KeyboardInterrupt):
-        with interrupts_after():
-            os.kill(os.getpid(), signal.SIGINT)
-            for _ in range(1000):  # the handler has run by now: it only recorded the signal
-                pass
-            reached.append("the end of the block")
-    assert reached == ["the end of the block"]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    # Python's own handler, as in a terminal (a shell's background job inherits SIGINT ignored)
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with interrupts_after():
+                os.kill(os.getpid(), signal.SIGINT)
+                for _ in range(1000):  # the handler has run by now: it only recorded the signal
+                    pass
+                reached.append("the end of the block")
+        assert reached == ["the end of the block"]
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    finally:
+        signal.signal(signal.SIGINT, before)

@@ -183,6 +183,8 @@ def test_the_direct_key_is_validated():
         load_config(overrides={"solver": {"direct": "ipopt"}})
     with pytest.raises(ConfigError, match="solver.nlp_intervals"):
         load_config(overrides={"solver": {"nlp_intervals": 1}})
+    with pytest.raises(ConfigError, match=r"solver.nlp_max_intervals.* = 10.*solver.nlp_intervals = 20"):
+        load_config(overrides={"solver": {"nlp_max_intervals": 10}})
 
 
 def test_solve_phase_with_the_nlp_start_records_it(bip, ssp):
@@ -413,3 +415,40 @@ def test_a_seed_keeps_its_nlp_solution_through_the_continuation_file(neighbour_p
         for name in ("t", "q", "v", "a", "tau", "piece_index", "lam_x", "lam_g"):
             assert np.array_equal(getattr(back, name), getattr(m, name)), name
         assert len(back.lam) == len(m.lam) and all(np.array_equal(x, y) for x, y in zip(back.lam, m.lam))
+
+
+def test_a_final_stage_that_fails_from_the_nlp_is_tried_again_from_a_finer_nlp(bip):
+    """V = 0.75 m/s, L = 0.45 m: from the 20-interval NLP the exact closure's final stage
+    fails (a line search, measured); from the NLP on 40 intervals it converges, with no
+    homotopy and no penalty fallback, and the attempts are recorded."""
+    from bip_opt.gait.phase import solve_phase
+
+    cfg = load_config(overrides={"gait": {"step_length_m": 0.45}, "solver": {"direct": "nlp"}})
+    spec = cyclic_step_specs(bip, cfg)[0]
+    res = solve_phase(bip, cfg, spec)
+    assert res.success and res.closure == "exact" and res.closure_fallback is None, res.message
+    att = res.direct_nlp["attempts"]
+    assert [a["intervals"] for a in att] == [20, 40]
+    assert [a["final_stage"] for a in att] == [False, True]
+    assert res.direct_nlp["intervals"] == 40 and res.nlp_motion is not None
+    assert "no homotopy" in res.message and res.accuracy["max_defect_states"] <= cfg.solver.tol
+
+
+def test_a_converged_nlp_whose_indirect_stage_fails_is_written_marked_direct(bip):
+    """The NLP converges, the indirect stage does not (here: a mesh limit, 45 nodes, that its
+    error control cannot meet, from the NLP and from the polynomial start alike): the phase
+    is not converged, and its motion is the NLP's own, marked "direct NLP" in the result
+    and the summary entry."""
+    from bip_opt.gait.phase import solve_phase
+    from bip_opt.gait.report import analyse
+
+    cfg = load_config(overrides={"solver": {"direct": "nlp", "max_nodes": 45}})
+    spec = cyclic_step_specs(bip, cfg)[1]
+    res = solve_phase(bip, cfg, spec)
+    assert not res.success and res.solution == "direct NLP", res.message
+    assert res.direct_nlp["success"] and "the direct NLP's own solution is written" in res.message
+    n = res.pieces[0].n
+    assert np.array_equal(res.y[:, :n], res.nlp_motion.q)  # the NLP's states at its points
+    assert np.allclose(res.t - spec.t0, res.nlp_motion.t)
+    entry, _ = analyse(bip, cfg, res)
+    assert entry["solution"] == "direct NLP" and entry["converged"] is False

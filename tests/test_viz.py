@@ -229,6 +229,21 @@ def test_meshcat_page_of_a_non_converged_run_says_so(failed, html, tmp_path):
     assert "NOT CONVERGED" not in html.read_text()  # the converged run's page
 
 
+def test_a_phase_written_from_the_direct_nlp_says_so_in_its_figures_and_page(tmp_path):
+    """A phase whose motion is the direct NLP's (its indirect stage failed): the figures
+    and the Meshcat page say so beside NOT CONVERGED."""
+    from bip_opt.viz import plot_results, view_results
+
+    d = make_fake_results(tmp_path / "direct", n=20, not_converged=["cyclic_dsp"],
+                          solution={"cyclic_dsp": "direct NLP"})
+    plot_results(d, formats=("svg",), gif=False)
+    assert "NOT CONVERGED (direct NLP)" in (d / "plots" / "stick_cyclic_dsp.svg").read_text()
+    assert "NOT CONVERGED: cyclic_dsp (direct NLP: cyclic_dsp)" in (d / "plots" / "torques.svg").read_text()
+    assert "direct NLP" not in (d / "plots" / "stick_cyclic_ssp.svg").read_text()
+    page = view_results(d, static_html=tmp_path / "direct.html").read_text()
+    assert "cyclic_dsp: the direct NLP&#x27;s motion, not the maximum principle&#x27;s" in page
+
+
 _SIGNAL_IN_SERVER_CALLS = textwrap.dedent("""
     import os, signal, subprocess, sys, threading, time
     from bip_opt.viz.meshcat_view import MeshcatAnimation, _block_until_interrupted

@@ -248,8 +248,11 @@ def validate(cfg: dict, given=frozenset(), auto=frozenset()) -> dict:
     _positive(cfg, "solver", "tol")
     if s["direct"] not in ("polynomial", "nlp"):
         raise ConfigError("solver.direct", s["direct"], 'must be "polynomial" or "nlp"')
-    if not 2 <= s["nlp_intervals"] <= 2000:
+    if not (isinstance(s["nlp_intervals"], int) and 2 <= s["nlp_intervals"] <= 2000):
         raise ConfigError("solver.nlp_intervals", s["nlp_intervals"], "must be an integer in [2, 2000]")
+    if not (isinstance(s["nlp_max_intervals"], int) and s["nlp_intervals"] <= s["nlp_max_intervals"] <= 2000):
+        raise ConfigError("solver.nlp_max_intervals", s["nlp_max_intervals"],
+                          f"must be an integer in [solver.nlp_intervals = {s['nlp_intervals']}, 2000]")
     for section in ("start", "stop"):
         _positive(cfg, section, "duration_s")
     _validate_bounds(cfg)
@@ -418,6 +421,7 @@ class Solver:
     max_nodes: int
     direct: str
     nlp_intervals: int
+    nlp_max_intervals: int
 
 
 def _bounds_class(name: str, keys: tuple, doc: str):

@@ -275,6 +275,12 @@ WARM_OPTIONS = {"ipopt.warm_start_init_point": "yes", "ipopt.mu_strategy": "mono
                 "ipopt.warm_start_slack_bound_push": 1e-6}
 
 
+#: IPOPT's iteration cap from a neighbour's solution: the warm starts that converged on the 5 x 5
+#: map took 9-232 iterations (docs/ocp.md); one that has not converged by then is not near
+#: the solution, and the phase goes on from scratch (or to the feasibility verdict)
+WARM_MAX_ITER = 250
+
+
 def hermite_simpson(X, F, h: float):
     """The collocation rows of separated Hermite-Simpson on a uniform mesh.
 
@@ -326,6 +332,11 @@ def guess_from(res: NLPResult, k: int, t) -> tuple:
         return np.stack([np.interp(s_new, s_old, x[:, j]) for j in range(x.shape[1])], axis=1)
 
     return at(res.q[sel]), r * at(res.v[sel]), r**2 * at(res.a[sel]), at(u_old)
+
+
+def nlp_intervals(res: NLPResult) -> int:
+    """The mesh intervals of the solution ``res`` (all pieces)."""
+    return int(sum((np.count_nonzero(res.piece_index == k) - 1) // 2 for k in range(int(res.piece_index.max()) + 1)))
 
 
 def piece_intervals(breaks, intervals: int) -> list[int]:
@@ -523,6 +534,8 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
     if guess is not None and guess.lam_x is not None and guess.lam_x.size == nz and guess.lam_g.size == ng:
         duals = {"lam_x0": guess.lam_x, "lam_g0": guess.lam_g}
         opts.update(WARM_OPTIONS)
+    if guess is not None:  # a start near the solution or none: measured 9-232 iterations when it converged
+        opts["ipopt.max_iter"] = min(max_iter, WARM_MAX_ITER)
     solver = ca.nlpsol("phase_nlp", "ipopt", {"x": ca.vertcat(*z), "f": J, "g": g}, opts)
     from ..io import interrupts_after
 

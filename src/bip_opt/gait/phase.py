@@ -200,6 +200,10 @@ class PhaseResult:
     #: solver.direct = "nlp": the direct NLP's solution (:class:`bip_opt.gait.nlp.NLPResult`), which
     #: starts the NLP of a neighbouring gait (continuation), or None
     nlp_motion: object = None
+    #: what ``y`` is: "indirect" (the maximum principle's BVP), "direct NLP" (the NLP converged and the
+    #: indirect stage failed from every start: :func:`direct_solution`) or "feasibility NLP" (a certified
+    #: infeasible phase: the motion closest to meeting the rows)
+    solution: str = "indirect"
 
     @property
     def r_S(self) -> float:
@@ -450,6 +454,11 @@ def _solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control
         again.direct_nlp = res.direct_nlp
         again.infeasible = res.infeasible
         again.message = res.message
+    if res.solution == "direct NLP" and not again.success:  # the exact problem's NLP solution is the answer
+        res.closure, res.closure_fallback = "exact", None
+        res.message += f"; the penalty closure: {again.message[:200]}"
+        res.seconds += again.seconds
+        return res
     return again
 
 
@@ -644,6 +653,7 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=Tr
     # neighbour's indirect solution; then the polynomial direct stage and the homotopy
     nlp_mode = solver.direct == "nlp" and (spec.kind == "ssp" or solver.closure == "exact")
     nlp, verdict = None, None
+    from_nlp = None  # the result from a converged NLP whose final stage failed: its solution is the answer then
     if initial is not None and nlp_mode and getattr(initial, "nlp_motion", None) is not None:
         say(f"{spec.name}: the direct NLP from a neighbouring gait's")
         res, nlp, verdict = _solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start,
@@ -652,12 +662,14 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=Tr
             if res.success:
                 res.message = "converged (from a neighbouring gait's direct NLP, no homotopy)"
             return res
+        from_nlp = res
         say(f"{spec.name}: the NLP from the neighbour's did not converge ({nlp['message']}); from scratch")
     if nlp_mode:
         res, nlp, verdict = _solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start,
                                             verdict=verdict)
         if res is not None and (res.success or res.infeasible is not None):
             return res
+        from_nlp = res if res is not None else from_nlp
         say(f"{spec.name}: the NLP start did not converge ({nlp['message']})")
     if initial is not None:
         say(f"{spec.name}: from the solution of a neighbouring gait")
@@ -698,7 +710,24 @@ def _solve_phase(bip, cfg, spec, progress, chain, initial=None, error_control=Tr
     res.direct_nlp = nlp
     if not res.success:
         mark_infeasible(res, nlp)
+    if not res.success and from_nlp is not None:
+        return direct_solution(from_nlp, res)
     return res
+
+
+def direct_solution(from_nlp: PhaseResult, failed: PhaseResult) -> PhaseResult:
+    """The result of a phase whose NLP converged but whose indirect stage failed from every
+    start: the NLP's own solution (``from_nlp``, the failed final stage's start: the NLP's
+    states and mapped costates), marked ``solution = "direct NLP"``, not converged, with
+    the indirect stage's failure (``failed``) in its message and stages."""
+    from_nlp.success = False
+    from_nlp.solution = "direct NLP"
+    from_nlp.stages = list(from_nlp.stages) + list(failed.stages)
+    from_nlp.seconds = max(from_nlp.seconds, failed.seconds)
+    from_nlp.message = ("not converged: the direct NLP's own solution is written (a direct collocation on "
+                        f"{from_nlp.direct_nlp['intervals']} intervals, not the maximum principle's); the "
+                        f"indirect stage: {failed.message}")
+    return from_nlp
 
 
 def mark_infeasible(res: PhaseResult, nlp: dict | None) -> None:
@@ -720,7 +749,9 @@ def _solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start,
     """(result or None, the NLP's figures, the feasibility verdict or None) of a phase
     started from the direct collocation
     NLP (:mod:`bip_opt.gait.nlp`): its states and mapped costates, then the final stage
-    and the error control as :func:`resolve_phase` does (no homotopy).
+    and the error control as :func:`resolve_phase` does (no homotopy).  When the final
+    stage fails from it, the NLP is solved again on twice the intervals, up to
+    ``solver.nlp_max_intervals``, and the final stage tried from that (``attempts``).
 
     ``guess``: a neighbouring gait's NLP solution, which starts IPOPT (the final stage is
     then labelled "neighbour").  When the NLP fails and the feasibility NLP certifies
@@ -729,18 +760,19 @@ def _solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start,
     nothing else is tried: no start of the same constraints can meet them.  ``verdict``:
     the (verdict, motion) of an earlier attempt at the same phase, used instead of
     solving the feasibility NLP again (it does not depend on the NLP's start)."""
-    from .nlp import infeasibility, nlp_seed, solve_nlp
+    from .nlp import infeasibility, nlp_intervals, nlp_seed, solve_nlp
 
     pieces, breaks, _, _ = _pieces_and_ends(bip, cfg, spec, chain)
     ends = [(s.phase_q(spec.kind), s.phase_qdot(spec.kind)) for s in (spec.start, spec.end)]
     landing = _landing(cfg, spec)
-    nlp = solve_nlp(pieces, breaks, *ends, cfg.solver.paper_level, intervals=cfg.solver.nlp_intervals,
-                    landing=landing, guess=guess)
-    info = {"solver": "IPOPT (CasADi), Hermite-Simpson", "intervals": cfg.solver.nlp_intervals,
+    # from a neighbour: on its mesh (its NLP may have been refined), so that its multipliers fit
+    intervals = cfg.solver.nlp_intervals if guess is None else max(cfg.solver.nlp_intervals, nlp_intervals(guess))
+    nlp = solve_nlp(pieces, breaks, *ends, cfg.solver.paper_level, intervals=intervals, landing=landing, guess=guess)
+    info = {"solver": "IPOPT (CasADi), Hermite-Simpson", "intervals": intervals,
             "start": "cubic" if guess is None else "neighbour",
             "success": nlp.success, "status": nlp.status, "iterations": nlp.iterations, "seconds": nlp.seconds,
             "cost": nlp.cost, "max_constraint_violation": nlp.max_constraint_violation, "message": nlp.status,
-            "violated": list(nlp.violated)}
+            "violated": list(nlp.violated), "attempts": []}
     if nlp.violated:
         worst = nlp.violated[0]
         info["message"] = (f"{nlp.status}: {worst['constraint']} violated by up to {worst['largest']:.3g} at "
@@ -761,14 +793,35 @@ def _solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start,
         final = homotopy_plan(spec.kind, cfg.solver, None)[-1]
         res = PhaseResult(spec, False, False, f"the direct NLP: {info['message']}", [], seed.t, seed.y, seed.piece_index, pieces,
                           seed.breaks, final, nlp.cost, nlp.cost, nlp.seconds, time.perf_counter() - t_start,
-                          warm_converged=False, direct_nlp=info)
+                          warm_converged=False, direct_nlp=info, solution="feasibility NLP")
         if spec.kind == "dsp":
             res.closure = cfg.solver.closure
         mark_infeasible(res, info)
         return res, info, verdict
-    res = resolve_phase(bip, cfg, spec, nlp_seed(spec, pieces, nlp, landing), say, chain, error_control,
-                        label="from the NLP" if guess is None else "neighbour", hessian=hessian)
+    label = "from the NLP" if guess is None else "neighbour"
+    while True:  # the final stage from the NLP's solution; if it fails, the NLP on a mesh twice as fine
+        seed = nlp_seed(spec, pieces, nlp, landing)
+        res = resolve_phase(bip, cfg, spec, seed, say, chain, error_control, label=label, hessian=hessian)
+        info["attempts"].append({"intervals": intervals, "status": nlp.status, "iterations": nlp.iterations,
+                                 "seconds": nlp.seconds, "cost": nlp.cost, "final_stage": bool(res.success)})
+        if res.success or 2 * intervals > cfg.solver.nlp_max_intervals:
+            break
+        say(f"{spec.name}: the final stage failed from the NLP on {intervals} intervals; the NLP on {2 * intervals}")
+        finer = solve_nlp(pieces, breaks, *ends, cfg.solver.paper_level, intervals=2 * intervals, landing=landing)
+        say(f"{spec.name}: direct NLP {finer.status}, J = {finer.cost:.1f} in {finer.iterations} IPOPT iterations, "
+            f"{finer.seconds:.1f} s")
+        if not finer.success:
+            info["attempts"].append({"intervals": 2 * intervals, "status": finer.status,
+                                     "iterations": finer.iterations, "seconds": finer.seconds, "cost": finer.cost,
+                                     "final_stage": None})
+            break
+        nlp, intervals = finer, 2 * intervals
+        info.update(intervals=intervals, status=nlp.status, iterations=nlp.iterations, cost=nlp.cost,
+                    max_constraint_violation=nlp.max_constraint_violation,
+                    seconds=sum(a["seconds"] for a in info["attempts"]) + nlp.seconds)
     res.nlp_motion = nlp
+    if not res.success:  # the NLP's own solution (not the failed Newton iterate), should it be the answer
+        res.t, res.y, res.piece_index, res.breaks = seed.t, seed.y, seed.piece_index, seed.breaks
     res.warm_cost, res.warm_objective, res.warm_seconds = nlp.cost, nlp.cost, nlp.seconds
     res.warm_converged = nlp.success
     res.seconds = time.perf_counter() - t_start

@@ -208,6 +208,7 @@ def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
         "warm_start_converged": res.warm_converged,
         "warm_start_evaluations": int(res.warm_evaluations),
         "direct_nlp": res.direct_nlp,
+        "solution": res.solution,
         "infeasible": res.infeasible is not None,
         # the direct stage and the homotopy were an earlier solve's (solve_phase's resume;
         # solve_seconds include theirs)

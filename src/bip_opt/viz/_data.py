@@ -56,14 +56,29 @@ class Results:
         """Names of the phases that summary.json reports as not converged, in sequence order."""
         return [p.get("name", "?") for p in self.summary.get("phases", []) if p.get("converged") is False]
 
+    @property
+    def not_indirect(self) -> dict:
+        """Phase name -> what its motion is, for the phases whose motion is not the maximum
+        principle's (summary.json's ``solution``: "direct NLP", "feasibility NLP")."""
+        return {p.get("name", "?"): p["solution"] for p in self.summary.get("phases", [])
+                if p.get("solution", "indirect") != "indirect"}
+
     def flag(self, names) -> str:
         """Title suffix of a figure that shows the phases ``names``: "" if they all converged,
-        " — NOT CONVERGED" for one phase, " — NOT CONVERGED: a, b" for several."""
+        " — NOT CONVERGED" for one phase, " — NOT CONVERGED: a, b" for several; then, for a
+        phase whose motion is an NLP's, " (direct NLP)" or " (feasibility NLP: a)"."""
         names = list(names)
         bad = [n for n in self.not_converged if n in names]
         if not bad:
             return ""
-        return " — NOT CONVERGED" if len(names) == 1 else f" — NOT CONVERGED: {', '.join(bad)}"
+        out = " — NOT CONVERGED" if len(names) == 1 else f" — NOT CONVERGED: {', '.join(bad)}"
+        kinds = {}
+        for n, what in self.not_indirect.items():
+            if n in bad:
+                kinds.setdefault(what, []).append(n)
+        for what, ns in kinds.items():
+            out += f" ({what})" if len(names) == 1 else f" ({what}: {', '.join(ns)})"
+        return out
 
 
 def load(directory) -> Results:

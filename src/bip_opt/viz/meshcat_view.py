@@ -360,7 +360,9 @@ def view_results(directory, static_html=None, open_browser: bool = False, fps: f
         print(f"meshcat: {anim.vis.url()}  ({anim.n_frames} frames, {anim.duration:.2f} s); Ctrl-C to stop",
               flush=True)
         if anim.results.not_converged:
-            print(f"meshcat: NOT CONVERGED: {', '.join(anim.results.not_converged)} (see summary.json)", flush=True)
+            kinds = anim.results.not_indirect
+            print(f"meshcat: NOT CONVERGED: {', '.join(anim.results.not_converged)} (see summary.json)"
+                  + "".join(f"; {n}: the {w}'s motion" for n, w in kinds.items()), flush=True)
         if open_browser:
             anim.vis.open()
         _block_until_interrupted(anim.vis.window.server_proc)
@@ -380,7 +382,10 @@ def _mark_page(page: str, res: Results) -> str:
     bad = res.not_converged
     if not bad:
         return page
-    text = html.escape(f"NOT CONVERGED: {', '.join(bad)} (see summary.json); this motion is not a solution")
+    kinds = res.not_indirect
+    what = "; ".join(f"{n}: the {kinds[n]}'s motion, not the maximum principle's" for n in bad if n in kinds)
+    text = html.escape(f"NOT CONVERGED: {', '.join(bad)} (see summary.json); this motion is not a solution"
+                       + (f" ({what})" if what else ""))
     banner = ('<div id="bip-opt-not-converged" style="position:fixed;top:0;left:0;right:0;z-index:1000;'
               'padding:6px 12px;background:#c00000;color:#fff;font:bold 16px sans-serif;text-align:center">'
               f'{text}</div>')
