@@ -1,6 +1,7 @@
 """Shared helpers of the tests."""
 
 import os
+import signal
 import time
 
 import numpy as np
@@ -24,6 +25,15 @@ def standing_theta(bip):
 
 
 # --- processes (Linux /proc) -----------------------------------------------------------
+def sigint_as_in_a_terminal():
+    """``preexec_fn`` of a child process a test interrupts: SIGINT at its default disposition,
+    so that Python installs its KeyboardInterrupt handler as in a terminal.  A background job
+    of a non-interactive shell inherits SIGINT ignored (POSIX), and so would the child of a
+    test run started that way: it would ignore the test's Ctrl-C."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+
 def children(pid: int) -> list[tuple[int, str]]:
     """(pid, start time) of the child processes of ``pid`` (Linux /proc)."""
     out = []

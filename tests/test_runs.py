@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from fake_results import make_fake_results
-from helpers import children, still_running, wait_for
+from helpers import children, sigint_as_in_a_terminal, still_running, wait_for
 
 CLI = [sys.executable, "-m", "bip_opt.cli"]
 EXIT_TIME_S = 2.0  # the issue's bound: a command stops within 2 s of SIGINT or SIGTERM
@@ -62,7 +62,7 @@ def running(*args):
     """``bip-opt *args`` started in its own session (a terminal's Ctrl-C reaches its whole
     process group, which os.killpg(p.pid, ...) imitates); killed with its group at the end."""
     p = subprocess.Popen(CLI + [str(a) for a in args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, start_new_session=True)
+                         text=True, start_new_session=True, preexec_fn=sigint_as_in_a_terminal)
     try:
         yield p
     finally:

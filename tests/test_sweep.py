@@ -34,7 +34,7 @@ from bip_opt.gait.sweep import (
     parse_axis, read_csv, solve_from_neighbour, user_settings,
 )  # fmt: skip
 from bip_opt.io import read_results
-from helpers import descendants, start_time, still_running, wait_for
+from helpers import descendants, sigint_as_in_a_terminal, start_time, still_running, wait_for
 
 CLI = [sys.executable, "-m", "bip_opt.cli"]
 SHORT = "[solver]\nnodes = 21\n"  # a short mesh: each point solves in a few seconds
@@ -393,7 +393,8 @@ def test_killed_sweep_resumes_without_recomputing(tmp_path, short_config):
     args = ["sweep", "--config", short_config, "--speed", "0.7,0.8", "--step-length", "0.5,0.56",
             "--workers", "1", "--out", out, "--quiet"]
     proc = subprocess.Popen(CLI + [str(a) for a in args], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=sigint_as_in_a_terminal)
     try:
         wait_for(lambda: len(solved_rows(out / "sweep.csv")) >= 1, 120, "the first point's row")
         procs = descendants(proc.pid)
@@ -429,7 +430,7 @@ def test_ctrl_c_stops_sweep_and_local_workers(tmp_path, short_config):
     proc = subprocess.Popen(CLI + ["sweep", "--config", str(short_config), "--speed", "0.7,0.8",
                                    "--step-length", "0.5", "--workers", "2", "--out", str(out)],
                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=sigint_as_in_a_terminal)
     try:
         # both workers up (a nanny's worker process each) and the points handed out
         wait_for(lambda: len(descendants(proc.pid)) >= 3 and (out / "sweep.json").exists(), 60, "the workers")

@@ -16,6 +16,7 @@ import pytest
 from bip_opt.errors import BipOptError
 
 from fake_results import make_fake_results  # tests/ is on pytest's pythonpath
+from helpers import sigint_as_in_a_terminal
 from matplotlib import image as mpimg
 
 STANCE_RGB = np.array([0.2, 0.4, 0.8])  # URDF materials of L1-L3 and L4-L6
@@ -166,7 +167,7 @@ def test_live_viewer_stops_its_server_on_ctrl_c(results):
         print("returned", flush=True)
     """)
     p = subprocess.Popen([sys.executable, "-u", "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True)
+                         text=True, preexec_fn=sigint_as_in_a_terminal)
     try:
         line = p.stdout.readline()
         assert line.startswith("meshcat: http://"), line + p.stderr.read()
@@ -298,7 +299,7 @@ def test_a_stop_signal_never_lands_inside_the_server_process_calls():
     Now the signals are only recorded while the server is waited for and stopped.  A stand-in
     server makes both calls slow, so the old code's exception fell inside them in every run."""
     out = subprocess.run([sys.executable, "-c", _SIGNAL_IN_SERVER_CALLS], capture_output=True, text=True,
-                         timeout=60)
+                         timeout=60, preexec_fn=sigint_as_in_a_terminal)
     assert out.returncode == 0, out.stderr
     stopped, last = out.stdout.strip().splitlines()
     assert stopped == "meshcat: stopped", out.stdout
