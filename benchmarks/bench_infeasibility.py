@@ -20,7 +20,7 @@ from pathlib import Path
 
 from bip_opt.gait.config import load_config
 from bip_opt.gait.nlp import infeasibility
-from bip_opt.gait.phase import _landing, make_pieces
+from bip_opt.gait.phase import lands_flat, make_pieces
 from bip_opt.gait.sweep import SweepGrid, build_point, parse_axis, user_settings
 from bip_opt.model import BipModel
 
@@ -53,7 +53,7 @@ def main():
             for N in meshes:
                 t0 = time.perf_counter()
                 v = infeasibility(pieces, breaks, *ends, p.cfg.solver.paper_level, intervals=N,
-                                  landing=_landing(p.cfg, spec))
+                                  landing=lands_flat(p.cfg, spec))
                 entry["meshes"][str(N)] = {"verdict": v["verdict"], "total_slack_N_s": v["total_slack"],
                                            "status": v["status"], "iterations": v["iterations"],
                                            "seconds": time.perf_counter() - t0, "violated": v["violated"][:3]}

@@ -96,7 +96,7 @@ def child_step(phase: str, m: int) -> dict:
     from scipy.sparse.linalg import splu
 
     from bip_opt.gait.config import load_config
-    from bip_opt.gait.phase import SCHEMES, _landing, _pieces_and_ends, homotopy_plan, project_to_closure
+    from bip_opt.gait.phase import SCHEMES, homotopy_plan, lands_flat, pieces_and_ends, project_to_closure
     from bip_opt.gait.sequence import cyclic_step_specs
     from bip_opt.model import BipModel
     from bip_opt.pmp import PhaseProblem, phase_mesh
@@ -105,9 +105,9 @@ def child_step(phase: str, m: int) -> dict:
     bip = BipModel()
     cfg = load_config()
     spec = {s.name: s for s in cyclic_step_specs(bip, cfg)}[phase]
-    pieces, breaks, x0, x1 = _pieces_and_ends(bip, cfg, spec)
+    pieces, breaks, x0, x1 = pieces_and_ends(bip, cfg, spec)
     final = homotopy_plan(spec.kind, cfg.solver, None)[-1]  # kappa = 0: the error control's problem
-    problem = PhaseProblem(pieces, breaks, x0, x1, final, landing=_landing(cfg, spec))
+    problem = PhaseProblem(pieces, breaks, x0, x1, final, landing=lands_flat(cfg, spec))
     scheme = SCHEMES[cfg.solver.scheme]
     n_pieces = len(pieces)
     # the solver's mesh: phase_mesh's nodes per piece (switches shared), then one junction copy per switch

@@ -163,7 +163,9 @@ def test_exact_closure_failure_falls_back_to_the_penalty(bip, monkeypatch):
         return phase.PhaseResult(spec, ok, ok, "converged" if ok else "stage track failed: test", [], np.zeros(1),
                                  np.zeros((1, 1)), np.zeros(1, int), [], np.zeros(2), None, 0.0, 0.0, 0.0, 1.0)
 
-    monkeypatch.setattr(phase, "_solve_phase", fake)
+    from bip_opt.gait.phase import solve as solve_module  # the solve of one closure treatment, replaced
+
+    monkeypatch.setattr(solve_module, "solve_configured", fake)
     dsp, ssp = cyclic_step_specs(bip, cfg)
     res = solve_phase(bip, cfg, dsp)
     assert calls == ["exact", "penalty"]

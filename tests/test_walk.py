@@ -15,7 +15,7 @@ from bip_opt.gait.config import load_config
 from bip_opt.gait.sequence import cyclic_step_specs, run, walk_specs
 from bip_opt.gait.transitions import TransitionState, static_reactions, swap_legs
 from bip_opt.io import read_results
-from bip_opt.warmstart import DIRECT_MAX_NFEV
+from bip_opt.gait.phase.warmstart import DIRECT_MAX_NFEV
 
 NAMES = ["start_ssp", "cyclic_dsp", "cyclic_ssp", "decel_dsp", "stop_ssp"]
 

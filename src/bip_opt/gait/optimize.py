@@ -43,7 +43,7 @@ import numpy as np
 from ..errors import BipOptError, ConfigError
 from .config import _TABLES, BOUND_TABLES
 from .config import with_values as config_with_values
-from .phase import _dynamics
+from .phase import phase_dynamics
 from .sequence import solve_jobs
 from .transitions import posture_margins
 
@@ -202,7 +202,7 @@ class TransitionProblem:
         self.lo, self.span = bounds_arrays(self.params)
         #: the transition tables whose postures the free values move
         self.sections = tuple(dict.fromkeys(p.section for p in self.params))
-        self._dyn = {kind: _dynamics(bip, kind) for kind in ("ssp", "dsp")}
+        self._dyn = {kind: phase_dynamics(bip, kind) for kind in ("ssp", "dsp")}
         self.evaluations = 0
         self.phase_solves = 0
         #: phase solves of spare jobs (:class:`bip_opt.gait.sequence.SpareJobs`):

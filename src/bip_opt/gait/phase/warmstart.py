@@ -41,7 +41,7 @@ from numpy.polynomial import polynomial as P
 from scipy.interpolate import CubicSpline
 from scipy.optimize import least_squares
 
-from .gait.transitions import TransitionState, bip_len, point_velocity
+from ..transitions import TransitionState, bip_len, point_velocity
 
 VIOLATION_WEIGHT = 1e4  # residual weight of control-set violations (per N^2, N^2 m^2)
 N_MODES = 5

@@ -1,0 +1,80 @@
+"""What a phase is (:class:`PhaseSpec`) and what it is made of: its pieces (the single
+support; the double support's heel rocker and foot flat) with their control sets, end
+states and landing condition.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ...model import BipModel
+from ...planar import PlanarChain
+from ...pmp import Piece, PieceSpec
+from ..transitions import TransitionState
+
+
+@dataclass
+class PhaseSpec:
+    """What a phase is: kind, times, end states and contact geometry."""
+
+    name: str
+    kind: str
+    t0: float
+    duration: float
+    start: TransitionState
+    end: TransitionState
+    heel_x: float = 0.0
+    heel_rocker: float = 0.0
+    origin_x: float = 0.0
+    #: SSP: abscissae (a, b) of the clearance curve (27), from the swing foot's lift-off
+    #: point to its landing point, in the phase frame (m)
+    curve: tuple | None = None
+
+
+def piece_spec(bip: BipModel, cfg: dict, kind: str, nh: int = 0, heel_x: float = 0.0, curve=None) -> PieceSpec:
+    """The numbers of one piece, read from the configuration."""
+    g, lim, w = cfg.gait, cfg.limits, cfg.weights
+    h = cfg.clearance.height_m
+    curves = ((float(curve[0]), float(curve[1]), h),) if (kind == "ssp" and curve is not None and h > 0) else ()
+    points = ("A6", "B6") + (("M6",) if cfg.clearance.mid_sole else ()) if curves else ()
+    return PieceSpec(
+        kind=kind, nh=nh, heel_x=heel_x, D_tau=w.D_tau, D_lambda=w.D_lambda, closure=cfg.solver.closure,
+        friction=g.friction_coefficient, n_min=g.min_normal_force_N, torque_max=lim.torque_Nm,
+        rear_knee_max=math.radians(lim.rear_knee_max_deg),
+        front_knee_min=math.radians(lim.front_knee_min_deg),
+        joint_unit=math.radians(w.joint_unit_deg), clearance_unit=1e-3 * w.clearance_unit_mm,
+        closure_unit=1e-3 * w.closure_unit_mm, curves=curves, points=points,
+    )
+
+
+def make_pieces(bip: BipModel, cfg: dict, spec: PhaseSpec, chain: PlanarChain | None = None):
+    """(pieces, breaks) of a phase: the single support, or heel rocker then foot flat."""
+    chain = chain or PlanarChain(bip)
+    if spec.kind == "ssp":
+        L = cfg.gait.step_length_m
+        curve = spec.curve or (-L, L - bip.foot.sole_length)
+        return [Piece(bip, chain, piece_spec(bip, cfg, "ssp", curve=curve))], np.array([0.0, spec.duration])
+    pieces = [Piece(bip, chain, piece_spec(bip, cfg, "dsp", nh, spec.heel_x)) for nh in (2, 3)]
+    return pieces, np.array([0.0, spec.heel_rocker, spec.duration])
+
+
+def pieces_and_ends(bip: BipModel, cfg, spec: PhaseSpec, chain: PlanarChain | None = None) -> tuple:
+    """(pieces, breaks, x0, x1) of a phase: :func:`make_pieces` and its end states (q, p)."""
+    pieces, breaks = make_pieces(bip, cfg, spec, chain)
+    dyn = phase_dynamics(bip, spec.kind)
+    return pieces, breaks, spec.start.phase_x(dyn), spec.end.phase_x(dyn)
+
+
+def lands_flat(cfg, spec) -> bool:
+    """With the exact closure the foot lands flat and at rest at the heel-rocker switch."""
+    return spec.kind == "dsp" and cfg.solver.closure == "exact"
+
+
+def phase_dynamics(bip, kind):
+    from ...constraints import Closure
+    from ...dynamics import HamiltonianDynamics
+
+    return HamiltonianDynamics(bip, kind, Closure(bip, 0.0, 3) if kind == "dsp" else None)
