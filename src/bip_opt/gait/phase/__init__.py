@@ -28,6 +28,7 @@ The parts, one concept each:
 * :mod:`.warmstart` -- the polynomial direct stage;
 * :mod:`.plan` -- the homotopy plan and its continuation;
 * :mod:`.accuracy` -- the error control: what "converged" means;
+* :mod:`.finish` -- the one place where a solved plan becomes a :class:`PhaseResult`;
 * :mod:`.sensitivity` -- d^2 J* / d(x0, x1)^2 for the outer optimization;
 * :mod:`.settings` -- the solver's constants.
 """

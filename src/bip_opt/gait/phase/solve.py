@@ -16,13 +16,13 @@ from threadpoolctl import threadpool_limits
 
 from ...model import BipModel
 from ...pmp import PhaseProblem, Tracking, phase_mesh
-from .accuracy import binding_note, check_accuracy, project_to_closure
+from .accuracy import binding_note, project_to_closure
+from .finish import finish
 from .plan import homotopy_plan, run_plan
-from .result import PhaseResult, PlanOutcome, PlanState, plan_fingerprint, unstack
-from .sensitivity import end_state_hessian
+from .result import PhaseResult, PlanOutcome, PlanState, plan_fingerprint
 from .spec import PhaseSpec, lands_flat, pieces_and_ends
 from .starts import direct_solution, mark_infeasible, resolve_phase, solve_from_nlp
-from .settings import FAIL_FAST_INSERTED_STAGES, MAX_INSERTED_STAGES, SCHEMES, TRACK_ANGLE_UNIT, TRACK_MOMENTUM_UNIT
+from .settings import FAIL_FAST_INSERTED_STAGES, MAX_INSERTED_STAGES, TRACK_ANGLE_UNIT, TRACK_MOMENTUM_UNIT
 from .warmstart import warm_start
 
 
@@ -137,8 +137,9 @@ def solve_configured(bip, cfg, spec, progress, chain, initial=None, error_contro
         out = PlanOutcome(list(resume.stages), True, True, "converged", resume.t.copy(), resume.Y.copy(),
                            resume.params, None, p=None if resume.p is None else np.array(resume.p),
                            inserted=resume.inserted, limited=resume.limited)
-        res = finish_phase(bip, cfg, spec, say, problem, out, resume.warm, error_control, hessian, None,
-                            resume.seconds + time.perf_counter() - t_start, resume if keep_plan else None)
+        res = finish(bip, cfg, spec, problem, out, say, error_control=error_control, hessian=hessian,
+                     seconds_before=resume.seconds + time.perf_counter() - t_start, warm=resume.warm,
+                     plan=resume if keep_plan else None)
         res.resumed = True
         return res
     paper = solver.paper_level
@@ -198,39 +199,12 @@ def solve_configured(bip, cfg, spec, progress, chain, initial=None, error_contro
                          copy.deepcopy(problem.cache), warm, time.perf_counter() - t_start)
     if not out.success:
         out.message += binding_note(*out.failed, ws)
-    res = finish_phase(bip, cfg, spec, say, problem, out, warm, error_control, hessian,
-                        replace(todo[-1], kappa=0.0, tracking=None), time.perf_counter() - t_start, plan)
+    res = finish(bip, cfg, spec, problem, out, say, error_control=error_control, hessian=hessian,
+                 seconds_before=time.perf_counter() - t_start, last_params=replace(todo[-1], kappa=0.0, tracking=None),
+                 warm=warm, plan=plan)
     res.direct_nlp = nlp
     if not res.success:
         mark_infeasible(res, nlp)
     if not res.success and from_nlp is not None:
         return direct_solution(from_nlp, res)
     return res
-
-
-def finish_phase(bip, cfg, spec, say, problem: PhaseProblem, out: PlanOutcome, warm: tuple, error_control: bool,
-                  hessian: bool, last_params, seconds_before: float, plan: PlanState | None = None) -> PhaseResult:
-    """The PhaseResult of a solved plan ``out`` of ``problem``: the error control (or
-    none), the end-state Hessian; ``last_params`` stand for the stage of a plan that
-    converged none; ``seconds_before``: the plan's seconds."""
-    t_start = time.perf_counter()
-    solver = cfg.solver
-    success, message = out.success, out.message
-    acc = None
-    if success and not out.paper_ok:
-        success = False
-        message = "the plan ended below the paper's penalty level"
-    elif success and not error_control:
-        message = "converged on the initial mesh (no error control)"
-    elif success:
-        success, message, acc = check_accuracy(bip, problem, out, solver, spec.name, say)
-    params = out.params if out.params is not None else last_params
-    hess = None
-    if hessian and success:
-        hess = end_state_hessian(problem.with_params(params), out.t, out.Y, out.p, SCHEMES[solver.scheme])
-    t_abs, Yn, idx = unstack(spec, problem.breaks, out.t, out.Y)
-    w_cost, w_objective, w_seconds, w_converged, w_evaluations = warm
-    return PhaseResult(spec, success, out.paper_ok, message, out.stages, t_abs, Yn, idx, problem.pieces,
-                       problem.breaks, params, w_cost, w_objective, w_seconds,
-                       seconds_before + time.perf_counter() - t_start, acc, junction_params=out.p,
-                       end_state_hessian=hess, warm_converged=w_converged, warm_evaluations=w_evaluations, plan=plan)

@@ -12,12 +12,10 @@ from dataclasses import replace
 import numpy as np
 
 from ...pmp import PhaseProblem
-from .accuracy import check_accuracy
+from .finish import finish
 from .plan import homotopy_plan, run_plan
-from .result import PhaseResult, unstack
-from .sensitivity import end_state_hessian
+from .result import PhaseResult
 from .spec import PhaseSpec, lands_flat, pieces_and_ends
-from .settings import SCHEMES
 
 
 def neighbour_guess(initial: PhaseResult, breaks) -> tuple:
@@ -66,18 +64,8 @@ def resolve_phase(bip, cfg, spec: PhaseSpec, initial: PhaseResult, progress=None
         p0 = None  # another closure treatment: other junction conditions
     todo = [replace(final, label=label)]
     out = run_plan(problem, todo, t0, Y0, solver, spec.name, say, adapt=0, p0=p0)
-    acc = None
-    ok, msg = out.success, out.message
-    if ok and error_control:
-        ok, msg, acc = check_accuracy(bip, problem, out, solver, spec.name, say)
-    elif ok:
-        msg = "converged on the fixed mesh (no error control)"
-    hess = (end_state_hessian(problem.with_params(out.params), out.t, out.Y, out.p, SCHEMES[solver.scheme])
-            if hessian and ok else None)
-    t_abs, Yn, idx = unstack(spec, breaks, out.t, out.Y)
-    res = PhaseResult(spec, ok, out.paper_ok and ok, msg, out.stages, t_abs, Yn, idx, pieces, breaks,
-                      out.params if out.params is not None else final, np.nan, np.nan, 0.0,
-                      time.perf_counter() - t_start, acc, junction_params=out.p, end_state_hessian=hess)
+    res = finish(bip, cfg, spec, problem, out, say, error_control=error_control, hessian=hessian,
+                 seconds_before=time.perf_counter() - t_start, last_params=final)
     if spec.kind == "dsp":
         res.closure = cfg.solver.closure
     return res
