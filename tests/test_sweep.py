@@ -30,7 +30,7 @@ from bip_opt.gait.phase import solve_phase
 from bip_opt.gait.report import analyse
 from bip_opt.gait.sequence import cyclic_step_specs
 from bip_opt.gait.sweep import (
-    CSV_COLUMNS, NEIGHBOUR_RADIUS, Point, SweepGrid, _Planner, build_point, format_csv, load_sweep_file,
+    CSV_COLUMNS, NEIGHBOUR_RADIUS, Point, SweepGrid, Planner, build_point, format_csv, load_sweep_file,
     parse_axis, read_csv, solve_from_neighbour, user_settings,
 )  # fmt: skip
 from bip_opt.io import read_results
@@ -238,7 +238,7 @@ def _fake_point(V, L):
 def test_planner_starts_from_nearest_solved_neighbour():
     grid = [(V, L) for V in (0.5, 0.6, 0.7) for L in (0.4, 0.45, 0.5)]
     pts = [_fake_point(V, L) for V, L in grid]
-    pl = _Planner(pts, (0.1, 0.05, 1.0), (0.6, 0.45, 0.25), continuation=True)
+    pl = Planner(pts, (0.1, 0.05, 1.0), (0.6, 0.45, 0.25), continuation=True)
     p, seeds, ids = pl.next()
     assert (p.speed_m_s, p.step_length_m) == (0.6, 0.45) and seeds == (None, None)  # the configuration's gait
     p2, seeds, _ = pl.next()  # nothing solved yet: the next nearest to the configuration's gait, from scratch
@@ -252,7 +252,7 @@ def test_planner_starts_from_nearest_solved_neighbour():
     assert d == pytest.approx(1.0)  # an adjacent point before a diagonal one
     # a seed that cannot be loaded (a damaged file) is dropped and another choice made
     far = _fake_point(0.5, 0.4)
-    pl2 = _Planner([far], (0.1, 0.05, 1.0), (0.6, 0.45, 0.25), continuation=True)
+    pl2 = Planner([far], (0.1, 0.05, 1.0), (0.6, 0.45, 0.25), continuation=True)
     pl2.add("gone", (0.6, 0.45, 0.25), "cyclic_dsp", lambda: None)
     assert pl2.next() == (far, (None, None), ("", ""))
     assert NEIGHBOUR_RADIUS < 2  # two grid steps away is too far to start from

@@ -10,8 +10,8 @@ from ...pmp import PhaseProblem
 from .accuracy import check_accuracy
 from .result import PhaseResult, PlanOutcome, PlanState, unstack
 from .sensitivity import end_state_hessian
-from .spec import PhaseSpec
 from .settings import SCHEMES
+from .spec import PhaseSpec
 
 
 def finish(bip, cfg, spec: PhaseSpec, problem: PhaseProblem, out: PlanOutcome, say, *, error_control: bool,

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+
 from ...bvp import arclength, solve_collocation
 from ...pmp import PhaseProblem, StageParams, Tracking
 from .accuracy import max_closure

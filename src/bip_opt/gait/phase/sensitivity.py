@@ -4,7 +4,6 @@ optimization of the transition states.
 
 from __future__ import annotations
 
-
 import numpy as np
 
 from ...bvp import boundary_sensitivity

@@ -20,9 +20,9 @@ from .accuracy import binding_note, project_to_closure
 from .finish import finish
 from .plan import homotopy_plan, run_plan
 from .result import PhaseResult, PlanOutcome, PlanState, plan_fingerprint
+from .settings import FAIL_FAST_INSERTED_STAGES, MAX_INSERTED_STAGES, TRACK_ANGLE_UNIT, TRACK_MOMENTUM_UNIT
 from .spec import PhaseSpec, lands_flat, pieces_and_ends
 from .starts import direct_solution, mark_infeasible, resolve_phase, solve_from_nlp
-from .settings import FAIL_FAST_INSERTED_STAGES, MAX_INSERTED_STAGES, TRACK_ANGLE_UNIT, TRACK_MOMENTUM_UNIT
 from .warmstart import warm_start
 
 

@@ -1,0 +1,192 @@
+"""What a worker does with a point: the model built once per process, both phases solved
+(from a solved neighbour when one is given) and analysed (:func:`solve_point`).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+import traceback
+from dataclasses import dataclass, replace
+
+from distributed.diagnostics.plugin import WorkerPlugin
+
+from ..config import GaitConfig
+from ..phase import PhaseResult, solve_phase
+from ..report import analyse
+
+
+# --------------------------------------------------------------------------------------
+# worker side
+# --------------------------------------------------------------------------------------
+_MODELS: dict = {}
+_MODELS_LOCK = threading.Lock()
+#: how many times this process built the model (one per worker thread: 1 in a sweep's workers)
+MODEL_LOADS = 0
+
+
+def worker_model():
+    """(BipModel, PlanarChain) of this process and thread, built on first use and kept."""
+    global MODEL_LOADS
+    from ...model import BipModel
+    from ...planar import PlanarChain
+
+    key = (os.getpid(), threading.get_ident())
+    with _MODELS_LOCK:
+        m = _MODELS.get(key)
+        if m is None:
+            bip = BipModel()
+            m = _MODELS[key] = (bip, PlanarChain(bip))
+            MODEL_LOADS += 1
+    return m
+
+
+class SweepWorkerPlugin(WorkerPlugin):
+    """Builds the model when a worker starts (:func:`worker_model`); in the workers of our
+    own LocalCluster (``ignore_sigint``) also ignores SIGINT: a Ctrl-C in the terminal
+    reaches the whole process group, and the client decides."""
+
+    name = "bip-opt-sweep"
+
+    def __init__(self, ignore_sigint: bool = False):
+        self.ignore_sigint = ignore_sigint
+
+    def setup(self, worker):
+        if self.ignore_sigint and threading.current_thread() is threading.main_thread():
+            import signal
+
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+        executor = getattr(worker, "executors", {}).get("default")
+        if executor is not None:  # built by the thread that runs the tasks, before the first one
+            executor.submit(worker_model)
+        else:
+            worker_model()
+
+
+def continuation_configs(cfg: GaitConfig, kind: str) -> list:
+    """The configurations of the steps of a start from a neighbour: for a double support
+    with the penalty closure, the paper's level and then each closure level in turn
+    (``solver.closure_levels`` truncated); otherwise (single support, exact closure,
+    which has no closure levels) the configuration itself."""
+    if kind != "dsp" or cfg.solver.closure != "penalty":
+        return [cfg]
+    levels = [r for r in cfg.solver.closure_levels if r > cfg.solver.paper_level]
+    return [replace(cfg, solver=replace(cfg.solver, closure_levels=tuple(levels[:j]))) for j in range(len(levels) + 1)]
+
+
+@dataclass
+class PhaseSolve:
+    """One phase of a point: the result, how it was started, its stages and time."""
+
+    result: PhaseResult
+    start: str  # "scratch", "neighbour", "fallback"
+    stages: list
+    newton_iterations: int
+    seconds: float
+
+
+def started_from_neighbour(res: PhaseResult) -> bool:
+    """Whether ``solve_phase(initial=...)`` converged from the neighbour's solution (its
+    first stage, "neighbour", converged; the error control's stages follow it) rather
+    than falling back to the direct stage.  With ``solver.direct = "nlp"``: its NLP started
+    from the neighbour's and either the final stage from it converged or the feasibility
+    verdict followed."""
+    if (res.direct_nlp or {}).get("start") == "neighbour" and (res.success or res.infeasible is not None):
+        return True
+    return bool(res.stages) and res.stages[0].label == "neighbour" and res.stages[0].success
+
+
+def solve_from_neighbour(bip, cfg: GaitConfig, spec, seed: PhaseResult | None, chain=None) -> PhaseSolve:
+    """Solve a phase, from the solved phase ``seed`` of a neighbouring gait if given.
+
+    ``solve_phase(initial=seed)`` starts the final stage of the plan directly from the
+    neighbour's solution.  For a double support that final stage is the highest closure
+    level (r_h = 1e6 by default), too far from a neighbour one grid step away (measured:
+    docs/sweep.md), so the level is raised as in the plan: the paper's level from the
+    neighbour, then each closure level from the previous level's solution
+    (:func:`continuation_configs`).  A step that does not converge from its start is
+    solved from the direct stage by ``solve_phase`` itself (``start`` is then
+    "fallback"), and the chain goes on from that solution.
+
+    Returns
+    -------
+    PhaseSolve
+        ``seconds`` (s, wall) and ``newton_iterations`` over the whole chain; a failed
+        start from the neighbour counts in the seconds (``solve_phase`` does not report
+        its stage).
+    """
+    t0 = time.perf_counter()
+    if seed is None:
+        res = solve_phase(bip, cfg, spec, chain=chain)
+        return PhaseSolve(res, "scratch", list(res.stages), sum(s.niter for s in res.stages),
+                          time.perf_counter() - t0)
+    start, stages, res = "neighbour", [], seed
+    for c in continuation_configs(cfg, spec.kind):
+        res = solve_phase(bip, c, spec, chain=chain, initial=res)
+        stages += res.stages
+        if not started_from_neighbour(res):
+            start = "fallback"
+        if not res.success:
+            break
+    return PhaseSolve(res, start, stages, sum(s.niter for s in stages), time.perf_counter() - t0)
+
+
+def seed_of(res: PhaseResult) -> PhaseResult:
+    """What a neighbour's start needs of a solved phase: the result without its pieces
+    (which hold the Pinocchio models) and stages, small enough to send and store."""
+    return replace(res, pieces=[], stages=[])
+
+
+@dataclass
+class PointTask:
+    """What a worker is sent for one point."""
+
+    id: str
+    cfg: GaitConfig
+    specs: tuple
+    seeds: tuple  # per phase: PhaseResult of a neighbour, or None
+    neighbours: tuple  # per phase: the neighbour's id, or ""
+
+
+def solve_point(task: PointTask) -> dict:
+    """Solve both phases of a point (runs on a worker) and analyse them.
+
+    Returns
+    -------
+    dict
+        ``id``, ``worker`` (the Dask worker's address), ``pid``, ``model_loads``,
+        ``malloc_trim_threshold`` (the worker's MALLOC_TRIM_THRESHOLD_, docs/sweep.md),
+        ``seconds`` (wall, s), and either ``phases`` (per phase: ``entry`` and
+        ``arrays`` of :func:`bip_opt.gait.report.analyse`, ``seed`` if it converged,
+        ``start``) or ``error`` and ``traceback`` (an exception, recorded, not raised).
+    """
+    t0 = time.perf_counter()
+    out = {"id": task.id, "worker": _worker_name(), "pid": os.getpid(),
+           "malloc_trim_threshold": os.environ.get("MALLOC_TRIM_THRESHOLD_")}
+    try:
+        bip, chain = worker_model()
+        phases = []
+        for spec, seed in zip(task.specs, task.seeds):
+            ph = solve_from_neighbour(bip, task.cfg, spec, seed, chain)
+            entry, arrays = analyse(bip, task.cfg, ph.result)
+            entry.update(stages=[s.__dict__ for s in ph.stages], newton_iterations=ph.newton_iterations,
+                         solve_seconds=ph.seconds, start=ph.start)
+            phases.append({"entry": entry, "arrays": arrays, "start": ph.start,
+                           "seed": seed_of(ph.result) if ph.result.success else None})
+        out["phases"] = phases
+    except Exception as exc:  # recorded in the point's row; the sweep goes on
+        out["error"] = f"{type(exc).__name__}: {exc}"
+        out["traceback"] = traceback.format_exc()
+    out["model_loads"] = MODEL_LOADS
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
+def _worker_name() -> str:
+    try:
+        from distributed import get_worker
+
+        return get_worker().address
+    except (ImportError, ValueError):
+        return f"pid {os.getpid()}"
