@@ -489,7 +489,7 @@ class GaitConfig:
         for f in dataclasses.fields(cls):
             if f.name in ("auto", "given"):
                 continue
-            sub = _TABLES[f.name]
+            sub = TABLES[f.name]
             values = dict(d[f.name])
             for key, v in values.items():
                 if isinstance(v, list):
@@ -512,11 +512,12 @@ class GaitConfig:
         return getattr(self, name)
 
 
-_TABLES = {"gait": Gait, "toe_off": ToeOff, "heel_touch": HeelTouch, "start": Standing,
-           "decel_toe_off": ToeOff, "stop": Standing, "limits": Limits, "clearance": Clearance,
-           "weights": Weights, "solver": Solver, "toe_off_bounds": ToeOffBounds,
-           "heel_touch_bounds": HeelTouchBounds, "start_bounds": StandingBounds,
-           "decel_toe_off_bounds": ToeOffBounds, "stop_bounds": StandingBounds, "optimize": Optimize}
+#: the configuration's tables by name: their frozen dataclasses
+TABLES = {"gait": Gait, "toe_off": ToeOff, "heel_touch": HeelTouch, "start": Standing,
+          "decel_toe_off": ToeOff, "stop": Standing, "limits": Limits, "clearance": Clearance,
+          "weights": Weights, "solver": Solver, "toe_off_bounds": ToeOffBounds,
+          "heel_touch_bounds": HeelTouchBounds, "start_bounds": StandingBounds,
+          "decel_toe_off_bounds": ToeOffBounds, "stop_bounds": StandingBounds, "optimize": Optimize}
 
 
 def with_values(cfg: GaitConfig, values: dict) -> GaitConfig:

@@ -41,14 +41,14 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ..errors import BipOptError, ConfigError
-from .config import _TABLES, BOUND_TABLES
+from .config import TABLES, BOUND_TABLES
 from .config import with_values as config_with_values
 from .phase import phase_dynamics
 from .sequence import solve_jobs
 from .transitions import posture_margins
 
 #: the free values of each transition table: the keys of its ``<table>_bounds`` table
-FREE_KEYS = {table: tuple(f.name for f in dataclasses.fields(_TABLES[bounds])) for bounds, table in BOUND_TABLES.items()}
+FREE_KEYS = {table: tuple(f.name for f in dataclasses.fields(TABLES[bounds])) for bounds, table in BOUND_TABLES.items()}
 #: relative step of the central differences of the end states (fraction of each range)
 STATE_FD_STEP = 1e-6
 #: Armijo's sufficient-decrease factor

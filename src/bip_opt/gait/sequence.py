@@ -291,7 +291,7 @@ def run(specs, bip: BipModel, cfg, out_dir, progress=None, workers: int = 1, bef
         entries = [entry for entry, _ in results]
         for spec, (_, arrays) in zip(specs, results):
             write_phase_file(stage.path / f"{spec.name}.npz", spec, arrays, run_id=stage.run_id)
-        summary = _summary(specs, entries, time.perf_counter() - t_start, workers, cfg, stage.run_id)
+        summary = run_summary(specs, entries, time.perf_counter() - t_start, workers, cfg, stage.run_id)
         more = extra.get("summary", {})
         summary.update(more, success=bool(summary["success"] and more.get("success", True)))
         for name, text in extra.get("files", {}).items():
@@ -303,7 +303,10 @@ def run(specs, bip: BipModel, cfg, out_dir, progress=None, workers: int = 1, bef
     return summary
 
 
-def _summary(specs, entries, seconds, workers, cfg, run_id) -> dict:
+def run_summary(specs, entries, seconds, workers, cfg, run_id) -> dict:
+    """summary.json of a run: its phases' entries (:func:`bip_opt.gait.report.analyse`), the
+    total energy, duration and mean power, the steady power of a cyclic step, the seconds
+    (wall) and workers, the configuration and the run id."""
     energies = [e["energy_J"] for e in entries]
     duration = float(sum(s.duration for s in specs))
     by_name = {e["name"]: e for e in entries}

@@ -22,7 +22,7 @@ from matplotlib.patheffects import withStroke
 
 from ..errors import BipOptError
 from ..io import StagedDirectory
-from .plots import _save_all, check_formats
+from .figures import check_formats, save_all
 
 #: the paper's cyclic step (Section 7.1): V (m/s), L (m), step energy (J), power (W)
 PAPER_POINT = (0.75, 0.5, 205.8, 307.0)
@@ -188,7 +188,7 @@ def plot_sweep(directory, out_dir=None, formats=("png", "svg")) -> list[Path]:
             sel = [r for r in rows if r["dsp_fraction"] == k]
             suffix = f"_k{k:g}" if len(ks) > 1 else ""
             for column, stem, label, fmt in MAPS:
-                names += [p.name for p in _save_all(_map(sel, column, label, fmt, k, paper), stage.path,
+                names += [p.name for p in save_all(_map(sel, column, label, fmt, k, paper), stage.path,
                                                     stem + suffix, formats)]
         stage.commit()
     return [out / n for n in names]

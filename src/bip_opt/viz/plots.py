@@ -18,9 +18,9 @@ from ..errors import BipOptError
 from ..io import StagedDirectory, publish
 from ..model import PAPER_TORQUE_NAMES, BipModel
 from ._data import Results, load
+from .figures import check_formats, save_all, save_figure
 
 JOINT_RATE_NAMES = ("V(L2/L1)", "V(L3/L2)", "V(L7/L3)", "V(L4/L7)", "V(L5/L4)", "V(L6/L5)")
-FORMATS = ("png", "svg", "pdf", "eps", "ps")
 GIF_MAX_FRAMES = 60
 STANCE_COLOR = (0.2, 0.4, 0.8)  # the URDF's L1-L3 material
 SWING_COLOR = (0.9, 0.5, 0.1)  # L4-L6
@@ -30,25 +30,6 @@ try:  # the trunk has no end frame; its drawn length is the URDF visual's
     from ..urdf import TRUNK_VISUAL_LENGTH
 except ImportError:  # pragma: no cover - older urdf module
     TRUNK_VISUAL_LENGTH = 0.75
-
-
-# --- output ------------------------------------------------------------------------------
-def _save(fig: Figure, path: Path) -> Path:
-    """Save atomically (temporary file, then os.replace): no half-written plot on Ctrl-C."""
-    FigureCanvasAgg(fig)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, format=path.suffix[1:], dpi=100)
-        publish(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
-
-
-def _save_all(fig, out_dir: Path, stem: str, formats) -> list[Path]:
-    return [_save(fig, out_dir / f"{stem}.{ext}") for ext in formats]
 
 
 # --- time charts -------------------------------------------------------------------------
@@ -253,7 +234,7 @@ def stick_comparison(directories, titles, path, n_postures: int = 16) -> Path:
         ax.set_xlim(x0, x1)
         ax.set_ylim(-0.03, y1)
     fig.tight_layout()
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 # --- animation ---------------------------------------------------------------------------
@@ -303,15 +284,6 @@ def _gif(res: Results, bip: BipModel, path: Path, max_frames: int = GIF_MAX_FRAM
 
 
 # --- entry point -------------------------------------------------------------------------
-def check_formats(formats) -> tuple:
-    """Normalized image formats ("png", ".SVG" -> "svg"); BipOptError for an unknown one."""
-    formats = tuple(f.lower().lstrip(".") for f in ([formats] if isinstance(formats, str) else formats))
-    bad = [f for f in formats if f not in FORMATS]
-    if bad or not formats:
-        raise BipOptError(f"plot formats {list(bad) or '[]'} not supported; choose among {', '.join(FORMATS)}")
-    return formats
-
-
 def plot_results(directory, out_dir=None, formats=("png", "svg"), gif: bool = True) -> list[Path]:
     """Draw the time charts, stick diagrams and a stick animation of a results directory,
     or the maps of a sweep directory (one with a ``sweep.csv``: :func:`bip_opt.viz.maps.plot_sweep`).
@@ -365,14 +337,14 @@ def plot_results(directory, out_dir=None, formats=("png", "svg"), gif: bool = Tr
 def _draw_all(res: Results, out: Path, formats, gif: bool) -> list[Path]:
     bip = BipModel()
     written: list[Path] = []
-    written += _save_all(_torques(res), out, "torques", formats)
-    written += _save_all(_contact_forces(res), out, "contact_forces", formats)
-    written += _save_all(_joint_velocities(res), out, "joint_velocities", formats)
+    written += save_all(_torques(res), out, "torques", formats)
+    written += save_all(_contact_forces(res), out, "contact_forces", formats)
+    written += save_all(_joint_velocities(res), out, "joint_velocities", formats)
     for p in res.phases:
         fig = _stick_figure(res, bip, [p], 12, f"Stick diagram: {p['name']} ({p['kind'].upper()})")
-        written += _save_all(fig, out, f"stick_{p['name']}", formats)
+        written += save_all(fig, out, f"stick_{p['name']}", formats)
     n_seq = max(12, 8 * len(res.phases))
-    written += _save_all(_stick_figure(res, bip, res.phases, n_seq, "Stick diagram: whole sequence"),
+    written += save_all(_stick_figure(res, bip, res.phases, n_seq, "Stick diagram: whole sequence"),
                          out, "stick_sequence", formats)
     if gif:
         written.append(_gif(res, bip, out / "stick.gif"))

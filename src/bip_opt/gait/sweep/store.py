@@ -20,7 +20,7 @@ from ...io import StagedDirectory, atomic_write, write_summary
 from ..nlp import motion_arrays, motion_from_arrays
 from ..phase import PhaseResult
 from ..report import write_phase_file
-from ..sequence import _summary
+from ..sequence import run_summary
 from .grid import Point
 
 
@@ -256,7 +256,7 @@ class SweepDirectory:
                 entries = [ph["entry"] for ph in out["phases"]]
                 for spec, ph in zip(p.specs, out["phases"]):
                     write_phase_file(stage.path / f"{spec.name}.npz", spec, ph["arrays"], run_id=stage.run_id)
-                summary = _summary(list(p.specs), entries, out["seconds"], 1, p.cfg, stage.run_id)
+                summary = run_summary(list(p.specs), entries, out["seconds"], 1, p.cfg, stage.run_id)
                 summary["sweep_point"] = {
                     "id": p.id, "speed_m_s": p.speed_m_s, "step_length_m": p.step_length_m,
                     "dsp_fraction": p.dsp_fraction, "worker": out["worker"], "worker_pid": out["pid"],
