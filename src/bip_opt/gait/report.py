@@ -7,6 +7,7 @@ assumed.  docs/ocp.md explains each check.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -16,6 +17,9 @@ from ..io import write_phase
 from ..model import BipModel
 from .phase import PhaseResult, PhaseSpec
 from .transitions import point_velocity, TransitionState
+
+if TYPE_CHECKING:  # annotations only: no import at run time
+    from .config import GaitConfig
 
 
 def node_outputs(res: PhaseResult):
@@ -65,7 +69,7 @@ def _pinocchio_reactions(bip, res: PhaseResult, U, lam):
     return out
 
 
-def analyse(bip: BipModel, cfg: dict, res: PhaseResult) -> tuple[dict, dict]:
+def analyse(bip: BipModel, cfg: GaitConfig, res: PhaseResult) -> tuple[dict, dict]:
     """(summary entry, phase arrays) of a phase result.
 
     The controls and multipliers come from the solver's pointwise QPs; every checked

@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from ..errors import BipOptError
 from ..io import StagedDirectory, write_summary
@@ -14,8 +15,11 @@ from .phase import PhaseSpec, solve_phase
 from .report import analyse, write_phase_file
 from .transitions import check_contact_momentum, heel_touch_state, standing_state, swap_legs, toe_off_state
 
+if TYPE_CHECKING:  # annotations only: no import at run time
+    from .config import GaitConfig
 
-def cyclic_step_specs(bip: BipModel, cfg: dict, t0: float = 0.0, origin_x: float = 0.0):
+
+def cyclic_step_specs(bip: BipModel, cfg: GaitConfig, t0: float = 0.0, origin_x: float = 0.0):
     """The cyclic step as [cyclic_dsp, cyclic_ssp] (heel-touch -> toe-off -> heel-touch).
 
     The double support runs in the frame of its rear foot; the single support that
@@ -35,7 +39,7 @@ def cyclic_step_specs(bip: BipModel, cfg: dict, t0: float = 0.0, origin_x: float
     return [dsp, ssp]
 
 
-def walk_specs(bip: BipModel, cfg: dict):
+def walk_specs(bip: BipModel, cfg: GaitConfig):
     """The walking sequence of Section 7: start_ssp, cyclic_dsp, cyclic_ssp, decel_dsp,
     stop_ssp.  Each phase is its own two-point problem; the end state of one is the
     start state of the next (the frames shift by L at each change of stance foot)."""

@@ -20,13 +20,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pinocchio as pin
 
 from ..errors import BipOptError, ConfigError
-from .config import blame
 from ..model import BipModel
+from .config import blame
+
+if TYPE_CHECKING:  # annotations only: no import at run time
+    from .config import GaitConfig
 
 
 @dataclass(frozen=True)
@@ -156,7 +160,7 @@ def bip_len(bip: BipModel, joint: str) -> float:
     return float(np.linalg.norm(m.jointPlacements[m.getJointId(joint)].translation))
 
 
-def _single_support_state(bip: BipModel, cfg: dict, section: str, c: dict, theta6: float, foot: str,
+def _single_support_state(bip: BipModel, cfg: GaitConfig, section: str, c: dict, theta6: float, foot: str,
                           foot_pos: np.ndarray, ankle: np.ndarray, foot_rate: float,
                           check_torques: bool = True) -> TransitionState:
     """Stance foot flat; hip, trunk, swing-foot angle and one swing-foot point given (eqs 23-24).
@@ -264,7 +268,7 @@ def posture_margins(bip: BipModel, cfg, section: str) -> dict:
     return out
 
 
-def _swing_leg_guess(bip: BipModel, cfg: dict, section: str, hip: np.ndarray, ankle: np.ndarray):
+def _swing_leg_guess(bip: BipModel, cfg: GaitConfig, section: str, hip: np.ndarray, ankle: np.ndarray):
     """Swing-leg angles reaching ``ankle`` from ``hip``, knee ahead of the hip-ankle line
     (phi_5 = theta_5 - theta_4 <= 0, eq. 25).
 
@@ -300,7 +304,7 @@ def _angle_param(c: dict, section: str, key: str) -> float:
     return v
 
 
-def toe_off_state(bip: BipModel, cfg: dict, section: str = "toe_off") -> TransitionState:
+def toe_off_state(bip: BipModel, cfg: GaitConfig, section: str = "toe_off") -> TransitionState:
     """x^i of the cyclic step (start of the single support); ``section`` names the table
     of the configuration ("decel_toe_off" for the end of the decelerating DSP)."""
     geometry = _section_geometry(bip, cfg, section)  # the lift angle checked first
@@ -308,7 +312,7 @@ def toe_off_state(bip: BipModel, cfg: dict, section: str = "toe_off") -> Transit
     return _single_support_state(bip, cfg, section, *geometry)
 
 
-def standing_state(bip: BipModel, cfg: dict, section: str) -> TransitionState:
+def standing_state(bip: BipModel, cfg: GaitConfig, section: str) -> TransitionState:
     """Standing still, feet together and flat (the swing foot on the stance foot's sole),
     checked for static balance (``section``: "start" or "stop")."""
     state = _section_state(bip, cfg, section)
@@ -338,7 +342,7 @@ def static_reactions(bip: BipModel, state: TransitionState) -> np.ndarray:
     return r0 + R @ static_torques(bip, state)
 
 
-def check_holding_torques(bip: BipModel, state: TransitionState, cfg: dict, section: str) -> None:
+def check_holding_torques(bip: BipModel, state: TransitionState, cfg: GaitConfig, section: str) -> None:
     """The torques that hold the posture against gravity within ``limits.torque_Nm``, else ConfigError.
 
     For a standing posture this is exact: standing still takes these torques.  At
@@ -375,7 +379,7 @@ def clearance_height_limit(bip: BipModel) -> float:
     return f.ankle_height + legs + max(f.tip_to_ankle, f.heel_to_ankle)
 
 
-def check_clearance_height(bip: BipModel, cfg: dict) -> None:
+def check_clearance_height(bip: BipModel, cfg: GaitConfig) -> None:
     """``clearance.height_m`` below :func:`clearance_height_limit`, else ConfigError."""
     h = cfg.clearance.height_m
     h_max = clearance_height_limit(bip)
@@ -459,7 +463,7 @@ def check_contact_momentum(bip: BipModel, cfg, specs) -> None:
             )
 
 
-def check_static_balance(bip: BipModel, state: TransitionState, cfg: dict, section: str) -> None:
+def check_static_balance(bip: BipModel, state: TransitionState, cfg: GaitConfig, section: str) -> None:
     """Both sole-end forces at least the contact margin, else ConfigError on hip_x_m."""
     r = static_reactions(bip, state)
     nmin = cfg.gait.min_normal_force_N
@@ -482,7 +486,7 @@ def check_static_balance(bip: BipModel, state: TransitionState, cfg: dict, secti
         )
 
 
-def heel_touch_state(bip: BipModel, cfg: dict) -> TransitionState:
+def heel_touch_state(bip: BipModel, cfg: GaitConfig) -> TransitionState:
     """x^t of the cyclic step (end of the single support, start of the double support)."""
     return _section_state(bip, cfg, "heel_touch")
 

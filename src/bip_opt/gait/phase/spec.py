@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -14,6 +15,9 @@ from ...model import BipModel
 from ...planar import PlanarChain
 from ...pmp import Piece, PieceSpec
 from ..transitions import TransitionState
+
+if TYPE_CHECKING:  # annotations only: no import at run time
+    from ..config import GaitConfig
 
 
 @dataclass
@@ -34,7 +38,7 @@ class PhaseSpec:
     curve: tuple | None = None
 
 
-def piece_spec(bip: BipModel, cfg: dict, kind: str, nh: int = 0, heel_x: float = 0.0, curve=None) -> PieceSpec:
+def piece_spec(bip: BipModel, cfg: GaitConfig, kind: str, nh: int = 0, heel_x: float = 0.0, curve=None) -> PieceSpec:
     """The numbers of one piece, read from the configuration."""
     g, lim, w = cfg.gait, cfg.limits, cfg.weights
     h = cfg.clearance.height_m
@@ -50,7 +54,7 @@ def piece_spec(bip: BipModel, cfg: dict, kind: str, nh: int = 0, heel_x: float =
     )
 
 
-def make_pieces(bip: BipModel, cfg: dict, spec: PhaseSpec, chain: PlanarChain | None = None):
+def make_pieces(bip: BipModel, cfg: GaitConfig, spec: PhaseSpec, chain: PlanarChain | None = None):
     """(pieces, breaks) of a phase: the single support, or heel rocker then foot flat."""
     chain = chain or PlanarChain(bip)
     if spec.kind == "ssp":
