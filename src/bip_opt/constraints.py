@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from .errors import check_shape
+from .errors import ArgumentError, check_shape
 from .model import BipModel
 
 
@@ -53,7 +53,7 @@ class Closure:
 
     def __init__(self, bip: BipModel, heel_x: float, nh: int = 3):
         if nh not in (2, 3):
-            raise ValueError(f"closure size nh must be 2 (heel rocker) or 3 (foot flat), got {nh}")
+            raise ArgumentError(f"closure size nh must be 2 (heel rocker) or 3 (foot flat), got {nh}")
         self.bip = bip
         self.phase = bip.dsp
         self.model = bip.dsp.model
@@ -103,7 +103,7 @@ def contact_forces_from_lambda(lam: np.ndarray, sole_length: float) -> np.ndarra
     """
     lam = np.asarray(lam, dtype=float)
     if lam.shape[-1] not in (2, 3):
-        raise ValueError(f"lambda: last dimension must be 2 or 3, got shape {lam.shape}")
+        raise ArgumentError(f"lambda: last dimension must be 2 or 3, got shape {lam.shape}")
     nb = lam[..., 2] / sole_length if lam.shape[-1] == 3 else np.zeros(lam.shape[:-1])
     return np.stack([lam[..., 0], lam[..., 1] - nb, nb], axis=-1)
 
@@ -112,7 +112,7 @@ def lambda_from_contact_forces(forces: np.ndarray, sole_length: float) -> np.nda
     """(lambda_1, lambda_2, lambda_3) from (T_AB6, N_A6, N_B6) in N, eq. (29)."""
     forces = np.asarray(forces, dtype=float)
     if forces.shape[-1] != 3:
-        raise ValueError(f"contact forces: last dimension must be 3, got shape {forces.shape}")
+        raise ArgumentError(f"contact forces: last dimension must be 3, got shape {forces.shape}")
     T, na, nb = forces[..., 0], forces[..., 1], forces[..., 2]
     return np.stack([T, na + nb, sole_length * nb], axis=-1)
 

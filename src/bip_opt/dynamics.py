@@ -32,7 +32,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from .errors import check_shape
+from .errors import ArgumentError, check_shape
 from .model import BipModel, PhaseModel
 
 
@@ -88,9 +88,9 @@ class HamiltonianDynamics:
         self.phase: PhaseModel = bip.phase(kind)
         self.kind = kind
         if kind == "dsp" and closure is None:
-            raise ValueError("double-support dynamics need a Closure (its multipliers are controls)")
+            raise ArgumentError("double-support dynamics need a Closure (its multipliers are controls)")
         if kind == "ssp" and closure is not None:
-            raise ValueError("single-support dynamics take no closure")
+            raise ArgumentError("single-support dynamics take no closure")
         self.closure = closure
         self.nq = self.phase.nq
         self.nx = 2 * self.nq

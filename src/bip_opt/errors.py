@@ -61,6 +61,13 @@ class DimensionError(BipOptError, ValueError):
         super().__init__(f"{what}: expected shape {self.expected}, got {self.actual}")
 
 
+class ArgumentError(BipOptError, ValueError):
+    """A function was given an argument it cannot take: a phase kind or a closure size that
+    does not exist, a guess from another kind of phase, arrays missing from a phase file.
+    The message names the argument and what it must be.  (A ValueError too, for callers
+    that catch one.)"""
+
+
 class ConfigError(BipOptError, ValueError):
     """A configuration value is out of its admissible range or unknown.
 

@@ -49,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import BipOptError
+from .errors import ArgumentError, BipOptError
 
 PHASE_ARRAYS = (
     "t", "theta", "theta_dot", "q", "qdot", "p", "w", "tau", "tau_paper", "joint_rates",
@@ -162,15 +162,15 @@ def write_phase(path, *, name: str, kind: str, origin_x: float = 0.0, switch_tim
     """Write one phase file atomically; every array of :data:`PHASE_ARRAYS` is required."""
     missing = [k for k in PHASE_ARRAYS if k not in arrays]
     if missing:
-        raise ValueError(f"phase {name!r}: missing arrays {missing}")
+        raise ArgumentError(f"phase {name!r}: missing arrays {missing}")
     extra = sorted(set(arrays) - set(PHASE_ARRAYS))
     if extra:
-        raise ValueError(f"phase {name!r}: unknown arrays {extra}")
+        raise ArgumentError(f"phase {name!r}: unknown arrays {extra}")
     data = {k: np.asarray(v, dtype=float) for k, v in arrays.items()}
     N = data["t"].shape[0]
     for k, v in data.items():
         if v.shape[0] != N:
-            raise ValueError(f"phase {name!r}: array {k!r} has {v.shape[0]} rows, t has {N}")
+            raise ArgumentError(f"phase {name!r}: array {k!r} has {v.shape[0]} rows, t has {N}")
     data.update(name=np.array(name), kind=np.array(kind), origin_x=np.array(float(origin_x)),
                 switch_time=np.array(float(switch_time)))
     if run_id is not None:

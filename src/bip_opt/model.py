@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from .errors import BipOptError, FrameNotFound, ModelError, check_shape
+from .errors import ArgumentError, BipOptError, FrameNotFound, ModelError, check_shape
 from .urdf import ACTUATED_JOINTS, CHAIN, default_urdf_path
 
 #: Paper index (0-based: theta_1 -> 0) of each URDF joint's child link.
@@ -313,7 +313,7 @@ class BipModel:
             return self.ssp
         if kind == "dsp":
             return self.dsp
-        raise ValueError(f"phase kind must be 'ssp' or 'dsp', got {kind!r}")
+        raise ArgumentError(f"phase kind must be 'ssp' or 'dsp', got {kind!r}")
 
     # --- whole-configuration helpers (paper theta_1..theta_7) --------------------------
     def frame_positions(self, theta7: np.ndarray, names=REQUIRED_FRAMES) -> dict:
@@ -351,5 +351,5 @@ class BipModel:
         """The paper's T21, T32, T73, T74, T45, T56 (N m) from URDF joint torques."""
         tau = np.asarray(tau)
         if tau.shape[-1] != 6:
-            raise ValueError(f"joint torques: expected last dimension 6, got shape {tau.shape}")
+            raise ArgumentError(f"joint torques: expected last dimension 6, got shape {tau.shape}")
         return tau * PAPER_TORQUE_SIGNS

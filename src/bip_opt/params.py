@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from .errors import ArgumentError
 
 GRAVITY = 9.81  # m/s^2, standard value; the paper does not print its own
 
@@ -80,11 +81,11 @@ class FootGeometry:
 
     def __post_init__(self):
         if not 0.0 < self.ankle_height < self.tip_to_ankle:
-            raise ValueError(
+            raise ArgumentError(
                 f"ankle_height = {self.ankle_height} m must lie in (0, tip_to_ankle = {self.tip_to_ankle} m)"
             )
         if self.sole_length <= self.tip_x:
-            raise ValueError(
+            raise ArgumentError(
                 f"sole_length = {self.sole_length} m must exceed the tip-to-ankle horizontal "
                 f"distance {self.tip_x:.4f} m (the heel must lie behind the ankle)"
             )

@@ -34,6 +34,7 @@ import numpy as np
 
 from .control import PointwiseQP, kkt_on_active_set, solve_qp_batch
 from .planar import PlanarChain
+from .errors import ArgumentError
 
 INF = np.inf
 RHO_L1 = 1e6  # exact-penalty weight of the elastic reaction rows (per N)
@@ -230,10 +231,10 @@ class Piece:
         self.theta_fixed = np.zeros(7)
         if spec.kind == "ssp":
             if spec.nh:
-                raise ValueError("single support has no closure")
+                raise ArgumentError("single support has no closure")
             self.theta_fixed[0] = bip.theta1_flat
         elif spec.nh not in (2, 3):
-            raise ValueError(f"double-support closure size must be 2 or 3, got {spec.nh}")
+            raise ArgumentError(f"double-support closure size must be 2 or 3, got {spec.nh}")
         self.nh = spec.nh
         self.nu = 6 + self.nh
         self.B_act = np.array(ph.B)  # (n, 6), paper coordinates
@@ -262,7 +263,7 @@ class Piece:
         self.nE = nE = self.E.shape[0]
         self.nr = self.E.shape[1]
         if spec.closure not in ("penalty", "exact"):
-            raise ValueError(f"closure must be 'penalty' or 'exact', got {spec.closure!r}")
+            raise ArgumentError(f"closure must be 'penalty' or 'exact', got {spec.closure!r}")
         self.exact_closure = spec.kind == "dsp" and spec.closure == "exact"
         self.nc = self.nh if self.exact_closure else 0  # acceleration-level closure rows
         A_c, lo_c, hi_c, front_names = [], [], [], []

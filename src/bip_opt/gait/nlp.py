@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import BipOptError
+from ..errors import ArgumentError, BipOptError
 
 
 @dataclass(frozen=True)
@@ -400,7 +400,7 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
     """
     ca = _casadi()
     if guess is not None and int(guess.piece_index.max()) + 1 != len(pieces):
-        raise ValueError(f"a guess of {int(guess.piece_index.max()) + 1} pieces for a problem of {len(pieces)}")
+        raise ArgumentError(f"a guess of {int(guess.piece_index.max()) + 1} pieces for a problem of {len(pieces)}")
     exs = [PieceExpressions(pc, r_S) for pc in pieces]
     n = pieces[0].n
     Ns = piece_intervals(breaks, intervals) if len(pieces) > 1 else [int(intervals)]

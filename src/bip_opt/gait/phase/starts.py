@@ -16,6 +16,7 @@ from .finish import finish
 from .plan import homotopy_plan, run_plan
 from .result import PhaseResult
 from .spec import PhaseSpec, lands_flat, pieces_and_ends
+from ...errors import ArgumentError
 
 
 def neighbour_guess(initial: PhaseResult, breaks) -> tuple:
@@ -54,7 +55,7 @@ def resolve_phase(bip, cfg, spec: PhaseSpec, initial: PhaseResult, progress=None
     say = progress or (lambda msg: None)
     solver = cfg.solver
     if initial.spec.kind != spec.kind:
-        raise ValueError(f"initial guess of a {initial.spec.kind} phase for a {spec.kind} phase")
+        raise ArgumentError(f"initial guess of a {initial.spec.kind} phase for a {spec.kind} phase")
     pieces, breaks, x0, x1 = pieces_and_ends(bip, cfg, spec, chain)
     final = homotopy_plan(spec.kind, cfg.solver, None)[-1]
     t0, Y0 = neighbour_guess(initial, breaks)
