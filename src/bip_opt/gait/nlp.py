@@ -334,11 +334,6 @@ def guess_from(res: NLPResult, k: int, t) -> tuple:
     return at(res.q[sel]), r * at(res.v[sel]), r**2 * at(res.a[sel]), at(u_old)
 
 
-def nlp_intervals(res: NLPResult) -> int:
-    """The mesh intervals of the solution ``res`` (all pieces)."""
-    return int(sum((np.count_nonzero(res.piece_index == k) - 1) // 2 for k in range(int(res.piece_index.max()) + 1)))
-
-
 def piece_intervals(breaks, intervals: int) -> list[int]:
     """Intervals of each piece: ``intervals`` shared in proportion to the pieces' durations,
     at least 4 each."""

@@ -117,13 +117,14 @@ def solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start, 
     nothing else is tried: no start of the same constraints can meet them.  ``verdict``:
     the (verdict, motion) of an earlier attempt at the same phase, used instead of
     solving the feasibility NLP again (it does not depend on the NLP's start)."""
-    from ..nlp import infeasibility, nlp_intervals, nlp_seed, solve_nlp
+    from ..nlp import infeasibility, nlp_seed, solve_nlp
 
     pieces, breaks, _, _ = pieces_and_ends(bip, cfg, spec, chain)
     ends = [(s.phase_q(spec.kind), s.phase_qdot(spec.kind)) for s in (spec.start, spec.end)]
     landing = lands_flat(cfg, spec)
-    # from a neighbour: on its mesh (its NLP may have been refined), so that its multipliers fit
-    intervals = cfg.solver.nlp_intervals if guess is None else max(cfg.solver.nlp_intervals, nlp_intervals(guess))
+    # from a neighbour too on the configured mesh: a neighbour's refined NLP would otherwise pass its
+    # finer mesh on to every later point (the neighbour's multipliers start IPOPT where the sizes fit)
+    intervals = cfg.solver.nlp_intervals
     nlp = solve_nlp(pieces, breaks, *ends, cfg.solver.paper_level, intervals=intervals, landing=landing, guess=guess)
     info = {"solver": "IPOPT (CasADi), Hermite-Simpson", "intervals": intervals,
             "start": "cubic" if guess is None else "neighbour",
