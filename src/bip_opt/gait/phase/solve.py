@@ -22,7 +22,7 @@ from .plan import homotopy_plan, run_plan
 from .result import PhaseResult, PlanOutcome, PlanState, plan_fingerprint
 from .settings import FAIL_FAST_INSERTED_STAGES, MAX_INSERTED_STAGES, TRACK_ANGLE_UNIT, TRACK_MOMENTUM_UNIT
 from .spec import PhaseSpec, lands_flat, pieces_and_ends
-from .starts import direct_solution, mark_infeasible, resolve_phase, solve_from_nlp
+from .starts import direct_solution, resolve_phase, solve_from_nlp
 from .warmstart import warm_start
 
 
@@ -122,36 +122,33 @@ def solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control=
 
 
 def solve_configured(bip, cfg, spec, progress, chain, initial=None, error_control=True,
-                 adapt: int = MAX_INSERTED_STAGES, hessian: bool = False, keep_plan: bool = False,
-                 resume: PlanState | None = None) -> PhaseResult:
+                     adapt: int = MAX_INSERTED_STAGES, hessian: bool = False, keep_plan: bool = False,
+                     resume: PlanState | None = None) -> PhaseResult:
+    """The phase with the configured closure treatment (no fallback to another): the first of
+    these starts that converges.
+
+    1. A kept plan of the same problem (``resume``): its error control only.
+    2. With ``solver.direct = "nlp"``: the NLP from the neighbour's NLP solution (``initial``),
+       then from scratch (:func:`bip_opt.gait.phase.starts.solve_from_nlp`).  A certified
+       verdict of infeasibility ends the solve there.
+    3. The neighbour's indirect solution (``initial``): the final stage from it.
+    4. The polynomial direct stage and the homotopy plan.
+
+    When every start fails and an NLP converged, the result is that NLP's own solution,
+    marked ``solution = "direct NLP"`` (:func:`bip_opt.gait.phase.starts.direct_solution`).
+    """
     t_start = time.perf_counter()
     say = progress or (lambda msg: None)
     solver = cfg.solver
     if resume is not None and initial is None and resume.serves(bip, spec, cfg, adapt):
-        say(f"{spec.name}: the plan of an earlier solve of this phase ({resume.seconds:.1f} s), "
-            + ("then the error control" if error_control else "on its mesh"))
-        pieces, breaks, x0, x1 = pieces_and_ends(bip, cfg, spec, chain)
-        problem = PhaseProblem(pieces, breaks, x0, x1, resume.params, cache=copy.deepcopy(resume.cache),
-                               landing=lands_flat(cfg, spec))
-        # copies: the plan may serve again (in this process, with one worker)
-        out = PlanOutcome(list(resume.stages), True, True, "converged", resume.t.copy(), resume.Y.copy(),
-                           resume.params, None, p=None if resume.p is None else np.array(resume.p),
-                           inserted=resume.inserted, limited=resume.limited)
-        res = finish(bip, cfg, spec, problem, out, say, error_control=error_control, hessian=hessian,
-                     seconds_before=resume.seconds + time.perf_counter() - t_start, warm=resume.warm,
-                     plan=resume if keep_plan else None)
-        res.resumed = True
-        return res
-    paper = solver.paper_level
-    # solver.direct = "nlp": the NLP from the neighbour's NLP solution, then from scratch; then the
-    # neighbour's indirect solution; then the polynomial direct stage and the homotopy
+        return _from_kept_plan(bip, cfg, spec, say, chain, resume, error_control, hessian, keep_plan, t_start)
     nlp_mode = solver.direct == "nlp" and (spec.kind == "ssp" or solver.closure == "exact")
     nlp, verdict = None, None
     from_nlp = None  # the result from a converged NLP whose final stage failed: its solution is the answer then
     if initial is not None and nlp_mode and getattr(initial, "nlp_motion", None) is not None:
         say(f"{spec.name}: the direct NLP from a neighbouring gait's")
         res, nlp, verdict = solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start,
-                                            guess=initial.nlp_motion)
+                                           guess=initial.nlp_motion)
         if res is not None and (res.success or res.infeasible is not None):
             if res.success:
                 res.message = "converged (from a neighbouring gait's direct NLP, no homotopy)"
@@ -160,7 +157,7 @@ def solve_configured(bip, cfg, spec, progress, chain, initial=None, error_contro
         say(f"{spec.name}: the NLP from the neighbour's did not converge ({nlp['message']}); from scratch")
     if nlp_mode:
         res, nlp, verdict = solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start,
-                                            verdict=verdict)
+                                           verdict=verdict)
         if res is not None and (res.success or res.infeasible is not None):
             return res
         from_nlp = res if res is not None else from_nlp
@@ -174,11 +171,40 @@ def solve_configured(bip, cfg, spec, progress, chain, initial=None, error_contro
             res.direct_nlp = nlp
             return res
         say(f"{spec.name}: the neighbour's solution did not converge; solving from the direct stage")
+    res = _from_polynomial(bip, cfg, spec, say, chain, error_control, hessian, keep_plan, adapt, t_start)
+    res.direct_nlp = nlp
+    if not res.success and from_nlp is not None:
+        return direct_solution(from_nlp, res)
+    return res
+
+
+def _from_kept_plan(bip, cfg, spec, say, chain, resume: PlanState, error_control, hessian, keep_plan,
+                    t_start) -> PhaseResult:
+    """The phase from the plan of an earlier solve of the same problem: its error control only."""
+    say(f"{spec.name}: the plan of an earlier solve of this phase ({resume.seconds:.1f} s), "
+        + ("then the error control" if error_control else "on its mesh"))
+    pieces, breaks, x0, x1 = pieces_and_ends(bip, cfg, spec, chain)
+    problem = PhaseProblem(pieces, breaks, x0, x1, resume.params, cache=copy.deepcopy(resume.cache),
+                           landing=lands_flat(cfg, spec))
+    # copies: the plan may serve again (in this process, with one worker)
+    out = PlanOutcome(list(resume.stages), True, True, "converged", resume.t.copy(), resume.Y.copy(),
+                      resume.params, None, p=None if resume.p is None else np.array(resume.p),
+                      inserted=resume.inserted, limited=resume.limited)
+    res = finish(bip, cfg, spec, problem, out, say, error_control=error_control, hessian=hessian,
+                 seconds_before=resume.seconds + time.perf_counter() - t_start, warm=resume.warm,
+                 plan=resume if keep_plan else None)
+    res.resumed = True
+    return res
+
+
+def _from_polynomial(bip, cfg, spec, say, chain, error_control, hessian, keep_plan, adapt, t_start) -> PhaseResult:
+    """The phase from the polynomial direct stage (:mod:`.warmstart`) and the homotopy plan."""
+    solver = cfg.solver
     pieces, breaks, x0, x1 = pieces_and_ends(bip, cfg, spec, chain)
     nq = pieces[0].n
     t, switch = phase_mesh(breaks, solver.nodes)
     say(f"{spec.name}: direct warm start")
-    ws = warm_start(bip, pieces, breaks, t, spec.start, spec.end, paper, heel_x=spec.heel_x)
+    ws = warm_start(bip, pieces, breaks, t, spec.start, spec.end, solver.paper_level, heel_x=spec.heel_x)
     say(f"{spec.name}: warm start J = {ws.cost:.1f} in {ws.seconds:.1f} s"
         + (f" (largest control-set violation {ws.max_violation:.3g})" if ws.max_violation > 1e-6 else ""))
     x_ws = ws.x
@@ -199,12 +225,6 @@ def solve_configured(bip, cfg, spec, progress, chain, initial=None, error_contro
                          copy.deepcopy(problem.cache), warm, time.perf_counter() - t_start)
     if not out.success:
         out.message += binding_note(*out.failed, ws)
-    res = finish(bip, cfg, spec, problem, out, say, error_control=error_control, hessian=hessian,
-                 seconds_before=time.perf_counter() - t_start, last_params=replace(todo[-1], kappa=0.0, tracking=None),
-                 warm=warm, plan=plan)
-    res.direct_nlp = nlp
-    if not res.success:
-        mark_infeasible(res, nlp)
-    if not res.success and from_nlp is not None:
-        return direct_solution(from_nlp, res)
-    return res
+    return finish(bip, cfg, spec, problem, out, say, error_control=error_control, hessian=hessian,
+                  seconds_before=time.perf_counter() - t_start,
+                  last_params=replace(todo[-1], kappa=0.0, tracking=None), warm=warm, plan=plan)
