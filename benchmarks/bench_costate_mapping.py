@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from bip_opt.gait.config import load_config
-from bip_opt.gait.nlp import nlp_seed, solve_nlp
+from bip_opt.gait.nlp import interp_columns, nlp_seed, solve_nlp
 from bip_opt.gait.phase import lands_flat, make_pieces, solve_phase
 from bip_opt.gait.report import analyse
 from bip_opt.gait.sequence import walk_specs
@@ -49,7 +49,7 @@ def main():
         scale = np.abs(res.y[:, n2:]).max(axis=0)
         for k in range(len(pieces)):
             s_sel, r_sel = seed.piece_index == k, res.piece_index == k
-            w_ind = np.stack([np.interp(seed.t[s_sel], res.t[r_sel], res.y[r_sel, n2 + j]) for j in range(n2)], axis=1)
+            w_ind = interp_columns(seed.t[s_sel], res.t[r_sel], res.y[r_sel, n2:])
             errs.append(np.abs(seed.y[s_sel, n2:] - w_ind) / scale)
         err = np.concatenate(errs)
         J = analyse(bip, cfg, res)[0]["augmented_cost"] if res.success else None

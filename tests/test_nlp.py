@@ -365,22 +365,16 @@ def test_the_quadrature_rows_multipliers_are_the_costate_on_an_lq_problem_with_a
 def neighbour_pair(bip):
     """Both phases of the cyclic step at the default gait (V = 0.75 m/s) and at V = 0.875
     m/s, the NLP start; the second solved from the first (continuation) and from scratch."""
+    from bip_opt.gait.phase import solve_phase
     from bip_opt.gait.sweep import build_point, seed_of, solve_from_neighbour, user_settings
 
     settings = user_settings(load_config(overrides={"solver": {"direct": "nlp"}}))
     a, b = (build_point(bip, settings, V, 0.5, 0.25) for V in (0.75, 0.875))
     out = {}
     for sa, sb in zip(a.specs, b.specs):
-        seed = solve_phase_nlp(bip, a.cfg, sa)
-        out[sb.kind] = (seed, solve_from_neighbour(bip, b.cfg, sb, seed_of(seed)), solve_phase_nlp(bip, b.cfg, sb),
-                        b.cfg)
+        seed = solve_phase(bip, a.cfg, sa)
+        out[sb.kind] = (seed, solve_from_neighbour(bip, b.cfg, sb, seed_of(seed)), solve_phase(bip, b.cfg, sb), b.cfg)
     return out
-
-
-def solve_phase_nlp(bip, cfg, spec):
-    from bip_opt.gait.phase import solve_phase
-
-    return solve_phase(bip, cfg, spec)
 
 
 @pytest.mark.parametrize("kind", ["dsp", "ssp"])

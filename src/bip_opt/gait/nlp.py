@@ -327,11 +327,13 @@ def guess_from(res: NLPResult, k: int, t) -> tuple:
     s_old = (t_old - t_old[0]) / (t_old[-1] - t_old[0])
     s_new = (t - t[0]) / (t[-1] - t[0])
     u_old = np.concatenate([res.tau[sel], res.lam[k]], axis=1)
+    q, v, a, u = (interp_columns(s_new, s_old, x) for x in (res.q[sel], res.v[sel], res.a[sel], u_old))
+    return q, r * v, r**2 * a, u
 
-    def at(x):
-        return np.stack([np.interp(s_new, s_old, x[:, j]) for j in range(x.shape[1])], axis=1)
 
-    return at(res.q[sel]), r * at(res.v[sel]), r**2 * at(res.a[sel]), at(u_old)
+def interp_columns(t, times, values) -> np.ndarray:
+    """Each column of ``values`` (len(times), m), interpolated linearly at ``t``: shape (len(t), m)."""
+    return np.stack([np.interp(t, times, values[:, j]) for j in range(values.shape[1])], axis=1)
 
 
 def piece_intervals(breaks, intervals: int) -> list[int]:
@@ -699,7 +701,7 @@ def nlp_seed(spec, pieces, res: NLPResult, landing: bool = True):
     for k, ((t_mid, w_mid), piece) in enumerate(zip(costates_from_multipliers(pieces, res), pieces)):
         sel = res.piece_index == k
         p = np.einsum("kij,kj->ki", piece.kinematics(res.q[sel])["M"], res.v[sel])
-        w = np.stack([np.interp(res.t[sel], t_mid, w_mid[:, j]) for j in range(w_mid.shape[1])], axis=1)
+        w = interp_columns(res.t[sel], t_mid, w_mid)
         ys.append(np.concatenate([res.q[sel], p, w], axis=1))
     pi = None
     if pieces[-1].nh:

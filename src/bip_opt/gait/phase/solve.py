@@ -93,8 +93,8 @@ def solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control=
     problem's, with its closure residual reported (mm, not 0.01 mm).
     """
     res = solve_configured(bip, cfg, spec, progress, chain, initial, error_control,
-                       adapt=FAIL_FAST_INSERTED_STAGES if fail_fast else MAX_INSERTED_STAGES, hessian=hessian,
-                       keep_plan=keep_plan, resume=resume)
+                           adapt=FAIL_FAST_INSERTED_STAGES if fail_fast else MAX_INSERTED_STAGES, hessian=hessian,
+                           keep_plan=keep_plan, resume=resume)
     if spec.kind != "dsp":
         return res
     res.closure = cfg.solver.closure
@@ -103,20 +103,16 @@ def solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control=
     say = progress or (lambda msg: None)
     say(f"{spec.name}: the exact closure failed ({res.message[:120]}); solving with the paper's penalty")
     pen = replace(cfg, solver=replace(cfg.solver, closure="penalty"))
-    again = solve_configured(bip, pen, spec, progress, chain, initial if initial and initial.closure == "penalty" else None,
-                         error_control, hessian=hessian, keep_plan=keep_plan)
+    again = solve_configured(bip, pen, spec, progress, chain,
+                             initial if initial and initial.closure == "penalty" else None, error_control,
+                             hessian=hessian, keep_plan=keep_plan)
     again.closure, again.closure_fallback = "penalty", res.message
     again.seconds += res.seconds
     if again.direct_nlp is None:  # the NLP of the exact closure's attempt (the penalty has none)
         again.direct_nlp = res.direct_nlp
-    if res.infeasible is not None and not again.success:  # the exact problem's verdict stands
-        again.direct_nlp = res.direct_nlp
-        again.infeasible = res.infeasible
-        again.message = res.message
     if res.solution == "direct NLP" and not again.success:  # the exact problem's NLP solution is the answer
-        res.closure, res.closure_fallback = "exact", None
         res.message += f"; the penalty closure: {again.message[:200]}"
-        res.seconds += again.seconds
+        res.seconds = again.seconds  # both attempts
         return res
     return again
 

@@ -102,6 +102,18 @@ def mark_infeasible(res: PhaseResult, nlp: dict | None) -> None:
                    f"the feasibility NLP); the solver: {res.message}")
 
 
+def _say_nlp(say, spec, nlp) -> None:
+    say(f"{spec.name}: direct NLP {nlp.status}, J = {nlp.cost:.1f} in {nlp.iterations} IPOPT iterations, "
+        f"{nlp.seconds:.1f} s")
+
+
+def _attempt(nlp, intervals: int, final_stage: bool | None) -> dict:
+    """An entry of ``direct_nlp.attempts``: an NLP tried and whether the final stage converged
+    from it (None: not tried, the NLP failed)."""
+    return {"intervals": intervals, "status": nlp.status, "iterations": nlp.iterations, "seconds": nlp.seconds,
+            "cost": nlp.cost, "final_stage": final_stage}
+
+
 def solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start, guess=None, verdict=None):
     """(result or None, the NLP's figures, the feasibility verdict or None) of a phase
     started from the direct collocation
@@ -135,12 +147,11 @@ def solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start, 
         worst = nlp.violated[0]
         info["message"] = (f"{nlp.status}: {worst['constraint']} violated by up to {worst['largest']:.3g} at "
                            f"{worst['points']} points ({worst['first_s']:.3f}-{worst['last_s']:.3f} s)")
-    say(f"{spec.name}: direct NLP {nlp.status}, J = {nlp.cost:.1f} in {nlp.iterations} IPOPT iterations, "
-        f"{nlp.seconds:.1f} s")
+    _say_nlp(say, spec, nlp)
     if not nlp.success:  # can the contact rows and the torque box be met at all? (the elastic NLP)
         if verdict is None:
-            verdict = infeasibility(pieces, breaks, *ends, cfg.solver.paper_level,
-                                    intervals=cfg.solver.nlp_intervals, landing=landing, motion=True)
+            verdict = infeasibility(pieces, breaks, *ends, cfg.solver.paper_level, intervals=intervals,
+                                    landing=landing, motion=True)
             say(f"{spec.name}: the feasibility NLP: {verdict[0]['verdict']} (least slack integral "
                 f"{verdict[0]['total_slack']:.3g} N s)")
         v, closest = verdict
@@ -149,9 +160,12 @@ def solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start, 
             return None, info, verdict
         seed = nlp_seed(spec, pieces, closest, landing)
         final = homotopy_plan(spec.kind, cfg.solver, None)[-1]
-        res = PhaseResult(spec, False, False, f"the direct NLP: {info['message']}", [], seed.t, seed.y, seed.piece_index, pieces,
-                          seed.breaks, final, nlp.cost, nlp.cost, nlp.seconds, time.perf_counter() - t_start,
-                          warm_converged=False, direct_nlp=info, solution="feasibility NLP")
+        res = PhaseResult(spec=spec, success=False, paper_level_converged=False,
+                          message=f"the direct NLP: {info['message']}", stages=[], t=seed.t, y=seed.y,
+                          piece_index=seed.piece_index, pieces=pieces, breaks=seed.breaks, params=final,
+                          warm_cost=nlp.cost, warm_objective=nlp.cost, warm_seconds=nlp.seconds,
+                          seconds=time.perf_counter() - t_start, warm_converged=False, direct_nlp=info,
+                          solution="feasibility NLP")
         if spec.kind == "dsp":
             res.closure = cfg.solver.closure
         mark_infeasible(res, info)
@@ -160,27 +174,23 @@ def solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start, 
     while True:  # the final stage from the NLP's solution; if it fails, the NLP on a mesh twice as fine
         seed = nlp_seed(spec, pieces, nlp, landing)
         res = resolve_phase(bip, cfg, spec, seed, say, chain, error_control, label=label, hessian=hessian)
-        info["attempts"].append({"intervals": intervals, "status": nlp.status, "iterations": nlp.iterations,
-                                 "seconds": nlp.seconds, "cost": nlp.cost, "final_stage": bool(res.success)})
+        info["attempts"].append(_attempt(nlp, intervals, bool(res.success)))
         if res.success or 2 * intervals > cfg.solver.nlp_max_intervals:
             break
         say(f"{spec.name}: the final stage failed from the NLP on {intervals} intervals; the NLP on {2 * intervals}")
         finer = solve_nlp(pieces, breaks, *ends, cfg.solver.paper_level, intervals=2 * intervals, landing=landing)
-        say(f"{spec.name}: direct NLP {finer.status}, J = {finer.cost:.1f} in {finer.iterations} IPOPT iterations, "
-            f"{finer.seconds:.1f} s")
+        _say_nlp(say, spec, finer)
         if not finer.success:
-            info["attempts"].append({"intervals": 2 * intervals, "status": finer.status,
-                                     "iterations": finer.iterations, "seconds": finer.seconds, "cost": finer.cost,
-                                     "final_stage": None})
+            info["attempts"].append(_attempt(finer, 2 * intervals, None))
             break
         nlp, intervals = finer, 2 * intervals
         info.update(intervals=intervals, status=nlp.status, iterations=nlp.iterations, cost=nlp.cost,
-                    max_constraint_violation=nlp.max_constraint_violation,
-                    seconds=sum(a["seconds"] for a in info["attempts"]) + nlp.seconds)
+                    max_constraint_violation=nlp.max_constraint_violation)
+    info["seconds"] = sum(a["seconds"] for a in info["attempts"])  # every NLP tried
     res.nlp_motion = nlp
     if not res.success:  # the NLP's own solution (not the failed Newton iterate), should it be the answer
         res.t, res.y, res.piece_index, res.breaks = seed.t, seed.y, seed.piece_index, seed.breaks
-    res.warm_cost, res.warm_objective, res.warm_seconds = nlp.cost, nlp.cost, nlp.seconds
+    res.warm_cost, res.warm_objective, res.warm_seconds = nlp.cost, nlp.cost, info["seconds"]
     res.warm_converged = nlp.success
     res.seconds = time.perf_counter() - t_start
     res.direct_nlp = info

@@ -18,7 +18,7 @@ from ..config import GaitConfig
 from .grid import SweepGrid, build_point, sweep_identity, user_settings
 from .planner import Planner
 from .progress import SweepProgress
-from .store import CERTIFIED, FORMAT, PHASES, SweepDirectory, utc_now, infeasible_row, point_row
+from .store import CERTIFIED, FORMAT, PHASES, SweepDirectory, infeasible_row, point_row, utc_now
 from .worker import PointTask, SweepWorkerPlugin, solve_point
 
 
