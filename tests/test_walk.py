@@ -1,4 +1,4 @@
-"""The whole walking sequence from the shipped configuration, solved once for the module.
+"""The whole walking sequence from the shipped configuration, solved once for the session (the ``walk`` fixture of conftest.py).
 
 Checks of the sequence issue: every phase converges (at the paper's level and the
 final level), continuity of q and qdot between phases to 1e-9, the contact checks of
@@ -12,20 +12,12 @@ import numpy as np
 import pytest
 
 from bip_opt.gait.config import load_config
-from bip_opt.gait.sequence import cyclic_step_specs, run, walk_specs
+from bip_opt.gait.sequence import cyclic_step_specs, run
 from bip_opt.gait.transitions import TransitionState, static_reactions, swap_legs
 from bip_opt.io import read_results
 from bip_opt.gait.phase.warmstart import DIRECT_MAX_NFEV
 
 NAMES = ["start_ssp", "cyclic_dsp", "cyclic_ssp", "decel_dsp", "stop_ssp"]
-
-
-@pytest.fixture(scope="module")
-def walk(tmp_path_factory, bip):
-    out = tmp_path_factory.mktemp("walk")
-    cfg = load_config()
-    summary = run(walk_specs(bip, cfg), bip, cfg, out, workers=2)
-    return cfg, summary, out
 
 
 def test_sequence_converges(walk):

@@ -307,6 +307,16 @@ def _cmd_view(args) -> int:
     return EXIT_INTERRUPTED  # the live viewer runs until Ctrl-C or SIGTERM
 
 
+def _cmd_simulate(args) -> int:
+    from .sim.report import simulate_directory
+
+    result, out = simulate_directory(args.dir, args.out, config_path=args.config,
+                                     feedforward_only=args.feedforward_only, video=not args.no_video)
+    print(out)
+    print(f"bip-opt: {result.message}", file=sys.stderr)
+    return EXIT_OK if result.success else EXIT_NOT_CONVERGED
+
+
 def _solve_options(p: argparse.ArgumentParser, default_out: str) -> None:
     """Options shared by the solving commands (walk, step)."""
     p.add_argument("--config", default=None, help="gait configuration TOML (default: the shipped one)")
@@ -386,6 +396,17 @@ def build_parser() -> argparse.ArgumentParser:
     vw.add_argument("--open", action="store_true", help="open the browser")
     vw.add_argument("--fps", type=float, default=50.0, help="animation frame rate (default 50)")
     vw.set_defaults(func=_cmd_view)
+
+    sm = sub.add_parser("simulate", help="play a walk or step directory in MuJoCo with PD tracking of the plan "
+                        "(docs/simulation.md); exit 1 if the robot falls or a criterion is missed")
+    sm.add_argument("dir", help="results directory of a converged walk or step")
+    sm.add_argument("--out", default=None, help="output directory (default: DIR-sim beside DIR)")
+    sm.add_argument("--config", default=None, metavar="FILE",
+                    help="gait TOML whose [simulation] table replaces the run's (gains, step, contact)")
+    sm.add_argument("--feedforward-only", action="store_true",
+                    help="the planned torques alone, each phase from its planned start (reports the drift)")
+    sm.add_argument("--no-video", action="store_true", help="skip simulation.mp4 and simulation.gif")
+    sm.set_defaults(func=_cmd_simulate)
     return p
 
 

@@ -256,7 +256,23 @@ def validate(cfg: dict, given=frozenset(), auto=frozenset()) -> dict:
     for section in ("start", "stop"):
         _positive(cfg, section, "duration_s")
     _validate_bounds(cfg)
+    _validate_simulation(cfg)
     return cfg
+
+
+def _validate_simulation(cfg: dict) -> None:
+    sim = cfg["simulation"]
+    for key in ("timestep_s", "contact_timeconst_s", "contact_dampratio", "sphere_radius_m"):
+        _positive(cfg, "simulation", key)
+    for key in ("kp_Nm_rad", "kd_Nms_rad"):
+        if not sim[key] >= 0.0:
+            raise ConfigError(f"simulation.{key}", sim[key], "must be >= 0")
+    if not sim["timestep_s"] <= 5e-3:
+        raise ConfigError("simulation.timestep_s", sim["timestep_s"], "must be <= 5e-3 s")
+    if not sim["contact_timeconst_s"] >= 2.0 * sim["timestep_s"]:
+        raise ConfigError("simulation.contact_timeconst_s", sim["contact_timeconst_s"],
+                          f"must be at least twice simulation.timestep_s = {sim['timestep_s']:g} s "
+                          "(MuJoCo does not resolve a soft contact faster than two steps)")
 
 
 #: the tables of bounds of --optimize-transitions and the transition each one bounds
@@ -456,6 +472,18 @@ class Optimize:
 
 
 @dataclass(frozen=True)
+class Simulation:
+    """Settings of ``bip-opt simulate`` (bip_opt.sim, docs/simulation.md)."""
+
+    timestep_s: float
+    contact_timeconst_s: float
+    contact_dampratio: float
+    sphere_radius_m: float
+    kp_Nm_rad: float
+    kd_Nms_rad: float
+
+
+@dataclass(frozen=True)
 class GaitConfig:
     """The whole configuration, one frozen dataclass per TOML table (units in the names)."""
 
@@ -475,6 +503,7 @@ class GaitConfig:
     decel_toe_off_bounds: ToeOffBounds
     stop_bounds: StandingBounds
     optimize: Optimize
+    simulation: Simulation
     #: "table.key" of the values given as "auto" (resolved to numbers, docs/gait.md)
     auto: frozenset = frozenset()
     #: "table.key" of the values the user set (a file, overrides, a trial point of the
@@ -517,7 +546,8 @@ TABLES = {"gait": Gait, "toe_off": ToeOff, "heel_touch": HeelTouch, "start": Sta
           "decel_toe_off": ToeOff, "stop": Standing, "limits": Limits, "clearance": Clearance,
           "weights": Weights, "solver": Solver, "toe_off_bounds": ToeOffBounds,
           "heel_touch_bounds": HeelTouchBounds, "start_bounds": StandingBounds,
-          "decel_toe_off_bounds": ToeOffBounds, "stop_bounds": StandingBounds, "optimize": Optimize}
+          "decel_toe_off_bounds": ToeOffBounds, "stop_bounds": StandingBounds, "optimize": Optimize,
+          "simulation": Simulation}
 
 
 def with_values(cfg: GaitConfig, values: dict) -> GaitConfig:

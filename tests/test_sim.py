@@ -1,0 +1,202 @@
+"""The MuJoCo simulation (bip_opt.sim): the model against Pinocchio's, the leg swap, the
+figures of merit on a made-up trace, a standing robot, the default walk end to end and
+bad input."""
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+mujoco = pytest.importorskip("mujoco")
+
+from bip_opt.gait.config import load_config  # noqa: E402
+from bip_opt.gait.transitions import TransitionState, point_velocity, standing_state, static_reactions  # noqa: E402
+from bip_opt.gait.transitions import static_torques  # noqa: E402
+from bip_opt.sim.model import SimModel, SimSettings  # noqa: E402
+from bip_opt.sim.run import (  # noqa: E402
+    Kinematics, PhaseTrace, PlannedPhase, phase_metrics, planned_state, simulate_phase, swap_roles,
+)
+from fake_results import make_fake_results  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def sm(bip):
+    return SimModel.build(bip, SimSettings.from_config(load_config()))
+
+
+def _body(m, name):
+    return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+
+
+def test_model_masses_inertias_and_joints_are_pinocchio_s(bip, sm):
+    m, pm = sm.model, bip.full
+    assert m.nq == m.nv == 9 and m.nu == 6
+    assert abs(m.body_mass.sum() - bip.total_mass) < 1e-12
+    for j in range(1, pm.njoints):
+        link = pm.frames[[f.parentJoint == j and f.type == pin.FrameType.BODY for f in pm.frames].index(True)].name
+        b = _body(m, link)
+        I = pm.inertias[j]
+        assert abs(m.body_mass[b] - I.mass) < 1e-12, link
+        np.testing.assert_allclose(m.body_ipos[b], I.lever, atol=1e-12, err_msg=link)
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, m.body_iquat[b])
+        R = R.reshape(3, 3)
+        np.testing.assert_allclose(R @ np.diag(m.body_inertia[b]) @ R.T, I.inertia, atol=1e-12, err_msg=link)
+        M = pm.jointPlacements[j]
+        np.testing.assert_allclose(m.body_pos[b], M.translation, atol=1e-12, err_msg=link)
+        Rb = np.zeros(9)
+        mujoco.mju_quat2Mat(Rb, m.body_quat[b])
+        np.testing.assert_allclose(Rb.reshape(3, 3), M.rotation, atol=1e-12, err_msg=link)
+        jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, pm.names[j])
+        np.testing.assert_allclose(m.jnt_axis[jid], pm.joints[j].extract().axis, atol=1e-12)
+        assert m.jnt_bodyid[jid] == b
+    # actuators: the six torques in URDF chain order, bounded by limits.torque_Nm
+    names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_ACTUATOR, i) for i in range(m.nu)]
+    assert names == [pm.names[j] for j in range(2, pm.njoints)]
+    np.testing.assert_array_equal(m.actuator_ctrlrange, np.tile([-250.0, 250.0], (6, 1)))
+
+
+def test_forward_kinematics_agree_with_pinocchio(bip, sm, rng):
+    m = sm.model
+    d = mujoco.MjData(m)
+    kin = Kinematics(bip)
+    for _ in range(5):
+        phi = rng.uniform(-2, 2, 7)
+        root = rng.uniform(-1, 1, 2)
+        sm.set_state(d, root, phi, np.zeros(2), np.zeros(7))
+        mujoco.mj_kinematics(m, d)
+        pd = bip.full.createData()
+        pin.forwardKinematics(bip.full, pd, phi)
+        for j in range(1, bip.full.njoints):
+            link = bip.full.frames[[f.parentJoint == j and f.type == pin.FrameType.BODY
+                                    for f in bip.full.frames].index(True)].name
+            b = _body(m, link)
+            np.testing.assert_allclose(d.xpos[b], pd.oMi[j].translation + [root[0], 0, root[1]], atol=1e-12)
+            np.testing.assert_allclose(d.xmat[b].reshape(3, 3), pd.oMi[j].rotation, atol=1e-12)
+        # the contact spheres sit one radius inside the sole ends
+        pts = kin.points(root, phi)
+        r = sm.settings.sphere_radius_m
+        for c, g in sm.contact_geoms.items():
+            centre = d.geom_xpos[g][[0, 2]]
+            assert abs(np.linalg.norm(centre - pts[c]) - r) < 1e-12
+
+
+def test_swap_roles_keeps_every_point_and_its_velocity(bip, rng):
+    kin = Kinematics(bip)
+    theta = np.array([2.70, 1.03, 1.64, -1.03, -1.34, -2.47, 1.57]) + rng.normal(0, 0.05, 7)
+    theta_dot = rng.normal(0, 1.0, 7)
+    root, root_v = np.array([0.3, 0.01]), np.array([0.2, -0.1])
+    phi, phidot = bip.dsp.phi_from_theta(theta), bip.dsp.phidot_from_thetadot(theta_dot)
+    new = swap_roles(bip, kin, root, phi, root_v, phidot)
+    before, after = kin.points(root, phi), kin.points(new[0], new[1])
+    for old, now in (("A6", "A1"), ("B6", "B1"), ("A1", "A6"), ("B1", "B6"), ("hip", "hip")):
+        np.testing.assert_allclose(after[now], before[old], atol=1e-12, err_msg=f"{old} -> {now}")
+
+    def velocity(r_v, ph, phd, name):
+        th, thd = bip.dsp.theta_from_phi(ph), bip.dsp.thetadot_from_phidot(phd)
+        return r_v + point_velocity(bip, TransitionState("x", th, thd), name)
+
+    for old, now in (("A6", "A1"), ("A1", "A6"), ("B1", "B6"), ("hip", "hip")):
+        np.testing.assert_allclose(velocity(new[2], new[1], new[3], now), velocity(root_v, phi, phidot, old),
+                                   atol=1e-12, err_msg=f"{old} -> {now}")
+
+
+def _trace(n=100, dt=1e-3):
+    t = dt * np.arange(1, n + 1)
+    zeros = np.zeros((n, 7))
+    contacts = ("A1", "B1", "A6", "B6")
+    normal = {c: np.full(n, 100.0) for c in contacts}
+    normal["B1"][20:45] = 0.0  # a held contact without force for 25 ms
+    normal["A6"][:] = 0.0
+    normal["A6"][60:63] = 50.0  # an unplanned touch of 3 ms
+    x = {c: np.zeros(n) for c in contacts}
+    x["A1"] = np.linspace(0, 3e-3, n)  # slides 3 mm
+    held = {c: np.array([c in ("A1", "B1")] * n) for c in contacts}
+    phi = zeros.copy()
+    phi[:, 3] = np.linspace(0, 0.1, n)  # one joint drifts to 0.1 rad
+    return PhaseTrace("p", "ssp", t, phi, zeros, np.zeros((n, 2)), np.zeros((n, 2)), np.zeros((n, 2)),
+                      np.full(n, math.pi / 2), np.full(n, math.pi / 2), np.zeros((n, 6)), np.zeros((n, 6)),
+                      np.zeros((n, 6), bool), normal, {c: np.full(n, 100.0) * held[c][0] for c in contacts},
+                      {c: np.zeros(n) for c in contacts}, x, held, {c: np.zeros(n) for c in contacts})
+
+
+def test_phase_metrics_on_a_made_up_trace():
+    dt = 1e-3
+    m = phase_metrics(_trace(dt=dt), dt)
+    assert m["max_slip_m"]["A1"] == pytest.approx(3e-3)
+    assert m["max_slip_m"]["B1"] == 0.0
+    assert m["longest_contact_lost_s"]["B1"] == pytest.approx(0.025)
+    assert m["longest_contact_lost_s"]["A1"] == 0.0
+    assert m["unplanned_contact_s"]["A6"] == pytest.approx(0.003)
+    assert m["max_joint_error_deg"] == pytest.approx(math.degrees(0.1))
+    # the first sample beyond 0.05 rad: phi = 0.1 k / 99 > 0.05 from k = 50, t = 0.051 s
+    assert m["joint_drift_s"] == pytest.approx(0.051)
+    assert m["normal_force_rel_rms"]["rear"] == pytest.approx(np.sqrt(25 * 100.0 ** 2 / 100) / 200.0)
+
+
+def test_a_standing_robot_stays_put(bip, sm):
+    """The start posture held 1 s with its static torques and the PD: the stance foot
+    does not slide (< 0.1 mm) and carries the weight."""
+    cfg = load_config()
+    st = standing_state(bip, cfg, "start")
+    ph = PlannedPhase.standing(st.theta, static_torques(bip, st), static_reactions(bip, st), 1.0)
+    kin = Kinematics(bip)
+    trace, _ = simulate_phase(sm, kin, ph, planned_state(bip, ph, 0.0), kp=sm.settings.kp_Nm_rad,
+                              kd=sm.settings.kd_Nms_rad, standing_hip_z=1.0)
+    m = phase_metrics(trace, sm.model.opt.timestep)
+    assert not m["fell"]
+    assert m["max_slip_m"]["A1"] < 1e-4 and m["max_slip_m"]["B1"] < 1e-4
+    assert np.linalg.norm(trace.hip[-1] - trace.hip[0]) < 1e-4
+    total = sum(trace.normal[c][-200:].mean() for c in trace.normal)
+    assert total == pytest.approx(bip.total_mass * bip.gravity, rel=1e-3)
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "bip_opt.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=600)
+
+
+def test_the_default_walk_in_mujoco(walk, tmp_path):
+    """The whole default walk played in MuJoCo with PD tracking, through the CLI: every
+    phase simulated, no fall, the exit code and simulation.json agree on success."""
+    _, summary, out = walk
+    assert summary["success"]
+    sim = tmp_path / "sim"
+    r = _cli("simulate", out, "--out", sim)
+    assert r.returncode in (0, 1), r.stderr
+    rep = json.loads((sim / "simulation.json").read_text())
+    assert (r.returncode == 0) == rep["success"]
+    assert [p["name"] for p in rep["phases"]] == summary["sequence"]
+    for p in rep["phases"]:
+        assert not p["fell"], p["fell_reason"]
+        assert (p["failed"] == []) == all(
+            (max(v.values()) if isinstance(v, dict) and v else v or 0.0) <= lim
+            for k, lim in rep["criteria"].items() for v in [p[k]])
+    cyclic = {p["name"]: p for p in rep["phases"]}
+    # the tracked cyclic step: joints within the criterion, no slip beyond it
+    for name in ("cyclic_dsp", "cyclic_ssp"):
+        assert cyclic[name]["max_joint_error_deg"] <= 2.0
+        assert cyclic[name]["max_slip_all_m"] <= 2e-3
+    for f in ("tracking.png", "contacts.png", "torques.png", "simulation.npz"):
+        assert (sim / f).stat().st_size > 0
+    if "video skipped" not in r.stderr:
+        assert (sim / "simulation.mp4").stat().st_size > 0 and (sim / "simulation.gif").stat().st_size > 0
+
+
+def test_bad_input_exits_2_naming_it(tmp_path):
+    fake = make_fake_results(tmp_path / "fake", not_converged=("cyclic_dsp",))
+    r = _cli("simulate", fake, "--out", tmp_path / "s")
+    assert r.returncode == 2 and "cyclic_dsp" in r.stderr and "did not converge" in r.stderr, r.stderr
+    assert not (tmp_path / "s").exists()
+    r = _cli("simulate", tmp_path / "nowhere")
+    assert r.returncode == 2 and "nowhere" in r.stderr
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[simulation]\ntimestep_s = -1.0\n")
+    fake = make_fake_results(tmp_path / "fake2")
+    r = _cli("simulate", fake, "--config", bad, "--out", tmp_path / "s2")
+    assert r.returncode == 2 and "simulation.timestep_s" in r.stderr and "-1" in r.stderr, r.stderr
+    assert not (tmp_path / "s2").exists()
