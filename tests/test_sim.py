@@ -200,3 +200,65 @@ def test_bad_input_exits_2_naming_it(tmp_path):
     r = _cli("simulate", fake, "--config", bad, "--out", tmp_path / "s2")
     assert r.returncode == 2 and "simulation.timestep_s" in r.stderr and "-1" in r.stderr, r.stderr
     assert not (tmp_path / "s2").exists()
+
+
+def test_export_columns_units_and_replay(walk, tmp_path, bip):
+    """bip-opt export at 1 kHz: every column named with its unit in the header, the plan's
+    angles at the nodes, the controls' jumps kept, and the cyclic step replayed from the
+    exported torques (linear between the rows) within 1e-3 rad."""
+    from bip_opt.gait.export import columns
+    from bip_opt.gait.replay import replay_samples
+    from bip_opt.viz._data import load
+
+    _, _, out = walk
+    csv = tmp_path / "ref.csv"
+    r = _cli("export", out, "--rate", 1000, "--out", csv)
+    assert r.returncode == 0, r.stderr
+    head = [line[2:] for line in csv.read_text().splitlines() if line.startswith("# ")]
+    names = [c for c, _, _ in columns()]
+    for name, unit, _ in columns():
+        assert any(line.startswith(f"  {name} [{unit}]:") for line in head), name
+    assert head[-1] == ",".join(names)
+    data = np.loadtxt(csv, delimiter=",")
+    assert data.shape[1] == len(names)
+    npz = tmp_path / "ref.npz"
+    assert _cli("export", out, "--format", "npz", "--out", npz).returncode == 0
+    with np.load(npz) as z:
+        np.testing.assert_array_equal(z["data"], data)  # the CSV keeps 17 digits: exact
+        assert list(z["columns"]) == names
+    col = {c: i for i, c in enumerate(names)}
+    res = load(out)
+    t = data[:, col["t"]]
+    assert np.all(np.diff(t) >= 0) and np.diff(t).max() <= 1e-3 + 1e-12
+    for k, p in enumerate(res.phases):
+        rows = data[data[:, col["phase"]] == k]
+        assert rows[0, 0] == p["t"][0] and rows[-1, 0] == pytest.approx(p["t"][-1], abs=1e-12)
+        # at the nodes the export is the plan
+        q = rows[:, col["q_j1_toe_rear"]:col["q_j1_toe_rear"] + 7]
+        on = np.isin(rows[:, 0], p["t"])
+        for i in np.flatnonzero(on)[:5]:
+            j = np.flatnonzero(p["t"] == rows[i, 0])[0]
+            np.testing.assert_allclose(q[i], bip.dsp.phi_from_theta(p["theta"][j]), atol=1e-8)
+        if p["kind"] == "dsp":  # the heel-rocker switch: two rows, the torques' jump between them
+            s = float(p["switch_time"])
+            at = np.flatnonzero(rows[:, 0] == s)
+            assert at.size == 2
+            tau = rows[:, col["tau_j2_ankle_rear"]:col["tau_j2_ankle_rear"] + 6]
+            assert np.abs(tau[at[1]] - tau[at[0]]).max() > 1.0
+        if p["name"].startswith("cyclic"):
+            taus = rows[:, col["tau_j2_ankle_rear"]:col["tau_j2_ankle_rear"] + 6]
+            front = rows[:, [col["front_T"], col["front_N_A"], col["front_N_B"]]]
+            dev = replay_samples(bip, p, rows[:, 0], taus, front)["max_angle_deviation_rad"]
+            assert dev <= 1e-3, (p["name"], dev)
+
+
+def test_export_bad_input_exits_2(tmp_path, walk):
+    _, _, out = walk
+    for rate in (0, -5):
+        r = _cli("export", out, "--rate", rate, "--out", tmp_path / "x.csv")
+        assert r.returncode == 2 and "--rate" in r.stderr and str(rate) in r.stderr, r.stderr
+        assert not (tmp_path / "x.csv").exists()
+    fake = make_fake_results(tmp_path / "fake", not_converged=("cyclic_ssp",))
+    r = _cli("export", fake, "--out", tmp_path / "y.csv")
+    assert r.returncode == 2 and "cyclic_ssp" in r.stderr
+    assert not (tmp_path / "y.csv").exists()

@@ -317,6 +317,15 @@ def _cmd_simulate(args) -> int:
     return EXIT_OK if result.success else EXIT_NOT_CONVERGED
 
 
+def _cmd_export(args) -> int:
+    from .gait.export import export_directory
+
+    d = Path(args.dir)
+    out = args.out if args.out is not None else d.parent / f"{d.name}-reference.{args.format}"
+    print(export_directory(args.dir, out, rate=args.rate, fmt=args.format))
+    return EXIT_OK
+
+
 def _solve_options(p: argparse.ArgumentParser, default_out: str) -> None:
     """Options shared by the solving commands (walk, step)."""
     p.add_argument("--config", default=None, help="gait configuration TOML (default: the shipped one)")
@@ -407,6 +416,14 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the planned torques alone, each phase from its planned start (reports the drift)")
     sm.add_argument("--no-video", action="store_true", help="skip simulation.mp4 and simulation.gif")
     sm.set_defaults(func=_cmd_simulate)
+
+    ex = sub.add_parser("export", help="the planned sequence as one uniformly sampled time series (CSV or NPZ) "
+                        "for a controller: joint angles, rates, accelerations, torques, contact forces")
+    ex.add_argument("dir", help="results directory of a converged walk or step")
+    ex.add_argument("--rate", type=float, default=1000.0, help="samples per second (default 1000)")
+    ex.add_argument("--format", choices=("csv", "npz"), default="csv", help="file format (default csv)")
+    ex.add_argument("--out", default=None, metavar="FILE", help="output file (default: DIR-reference.<format>)")
+    ex.set_defaults(func=_cmd_export)
     return p
 
 

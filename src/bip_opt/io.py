@@ -23,6 +23,10 @@ joint_rates        (N, 6)       relative rates across the six actuated joints (r
 lam                (N, 3)       front-foot multipliers (N, N, N m); zeros in SSP
 contact_rear       (N, 3)       rear/stance foot (T, N_A, N_B) (N); N_A = 0 in DSP
 contact_front      (N, 3)       front foot (T_AB6, N_A6, N_B6) (N); zeros in SSP
+tau_mid            (N, 6)       Hermite-Simpson: tau at the midpoint of [t_j, t_j+1] (N m);
+                                NaN in the last row and for zero-length intervals (optional)
+contact_rear_mid   (N, 3)       likewise contact_rear (N) (optional)
+contact_front_mid  (N, 3)       likewise contact_front (N) (optional)
 origin_x           ()           X of this phase's frame origin in the sequence (m)
 kind               ()           "ssp" or "dsp"
 name               ()           phase name
@@ -55,6 +59,8 @@ PHASE_ARRAYS = (
     "t", "theta", "theta_dot", "q", "qdot", "p", "w", "tau", "tau_paper", "joint_rates",
     "lam", "contact_rear", "contact_front",
 )  # fmt: skip
+#: written by the Hermite–Simpson scheme only (its controls at the interval midpoints)
+OPTIONAL_PHASE_ARRAYS = ("tau_mid", "contact_rear_mid", "contact_front_mid")
 
 
 def _current_umask() -> int:
@@ -163,7 +169,7 @@ def write_phase(path, *, name: str, kind: str, origin_x: float = 0.0, switch_tim
     missing = [k for k in PHASE_ARRAYS if k not in arrays]
     if missing:
         raise ArgumentError(f"phase {name!r}: missing arrays {missing}")
-    extra = sorted(set(arrays) - set(PHASE_ARRAYS))
+    extra = sorted(set(arrays) - set(PHASE_ARRAYS) - set(OPTIONAL_PHASE_ARRAYS))
     if extra:
         raise ArgumentError(f"phase {name!r}: unknown arrays {extra}")
     data = {k: np.asarray(v, dtype=float) for k, v in arrays.items()}

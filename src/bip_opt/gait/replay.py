@@ -109,3 +109,67 @@ def forward_drift(bip, problem, t, Y, scheme) -> dict:
     out["max_angle_deviation_rad"] = worst
     out["per_piece"] = per_piece
     return out
+
+
+def replay_samples(bip, arrays: dict, t, tau, contact_front) -> dict:
+    """Replay a phase file with torques (and front-foot forces) linear between samples.
+
+    What a user of ``bip-opt export`` does: the phase is integrated open loop from its
+    start state with Pinocchio's dynamics (DOP853, rtol = atol = 1e-10), the torques
+    ``tau`` and, in double support, the front foot's (T, N_A, N_B) interpolated
+    linearly between the sample times ``t`` (held at the ends), the front foot held by
+    its closure (heel on the ground during the heel rocker, the sole flat after
+    ``switch_time``).
+
+    Parameters
+    ----------
+    bip : BipModel
+    arrays : dict
+        A phase file's arrays (:mod:`bip_opt.io`).
+    t : ndarray, shape (m,)
+        Sample times within the phase (s).
+    tau : ndarray, shape (m, 6)
+        N m.
+    contact_front : ndarray, shape (m, 3)
+        N (ignored in single support).
+
+    Returns
+    -------
+    dict
+        ``max_angle_deviation_rad`` from the phase's nodes, or ``failed``.
+    """
+    from ..constraints import lambda_from_contact_forces
+
+    kind = str(arrays["kind"])
+    tn = np.asarray(arrays["t"], dtype=float)
+    q_nodes = np.asarray(arrays["q"], dtype=float)
+    n = q_nodes.shape[1]
+    x = np.concatenate([q_nodes[0], np.asarray(arrays["p"], dtype=float)[0]])
+    t = np.asarray(t, dtype=float)
+    lam = lambda_from_contact_forces(np.asarray(contact_front, dtype=float), bip.foot.sole_length)
+    if kind == "dsp":
+        ts = float(arrays["switch_time"])
+        heel_x = bip.frame_positions(np.asarray(arrays["theta"])[0], ("A6",))["A6"][0]
+        pieces = [(tn[0], ts, Closure(bip, heel_x, 2)), (ts, tn[-1], Closure(bip, heel_x, 3))]
+    else:
+        pieces = [(tn[0], tn[-1], None)]
+    worst = 0.0
+    for a, b, closure in pieces:
+        dyn = HamiltonianDynamics(bip, kind, closure)
+        data = dyn.create_data()
+        nh = closure.nh if closure is not None else 0
+
+        def rhs(tau_, xx, dyn=dyn, data=data, nh=nh):
+            u = np.array([np.interp(tau_, t, tau[:, i]) for i in range(6)])
+            if nh:
+                u = np.concatenate([u, [np.interp(tau_, t, lam[:, i]) for i in range(nh)]])
+            return dyn.calc(data, xx, u).copy()
+
+        sel = (tn >= a) & (tn <= b)
+        sol = solve_ivp(rhs, (a, b), x, method="DOP853", t_eval=np.unique(tn[sel]), rtol=RTOL, atol=ATOL)
+        if not sol.success:
+            return {"failed": str(sol.message)}
+        ref = np.array([q_nodes[np.flatnonzero(tn == s)[0]] for s in sol.t])
+        worst = max(worst, float(np.abs(sol.y[:n].T - ref).max()))
+        x = sol.y[:, -1].copy()
+    return {"max_angle_deviation_rad": worst}

@@ -48,6 +48,53 @@ def node_outputs(res: PhaseResult):
     return out
 
 
+def midpoint_outputs(bip, res: PhaseResult) -> dict:
+    """Hermite–Simpson's controls and contact forces at the interval midpoints.
+
+    Row j describes the midpoint of the interval [t_j, t_j+1] (the state there is the
+    scheme's, (y_j + y_j+1)/2 - h/8 (f_j+1 - f_j)); rows of zero-length intervals (the
+    copies of a switch node) and the last row are NaN.  Between a node and its
+    neighbours the scheme's control is the quadratic through (u_j, u_mid, u_j+1).
+
+    Returns
+    -------
+    dict
+        ``tau_mid`` (m, 6) N m, ``contact_rear_mid`` and ``contact_front_mid`` (m, 3) N,
+        laid out as ``contact_rear`` and ``contact_front``.
+    """
+    m = res.t.size
+    tau = np.full((m, 6), np.nan)
+    rear = np.full((m, 3), np.nan)
+    front = np.full((m, 3), np.nan)
+    kind = res.spec.kind
+    ell = bip.foot.sole_length
+    for k, piece in enumerate(res.pieces):
+        sel = np.flatnonzero(res.piece_index == k)
+        if sel.size < 2:
+            continue
+        tt = res.t[sel] - res.spec.t0
+        te = tt.copy()
+        if k + 1 < len(res.pieces):
+            te[-1] = np.nextafter(te[-1], -np.inf)  # one-sided at the switch, as the scheme sees it
+        y = res.y[sel]
+        F = piece.evaluate(te, y, res.params).ydot
+        h = np.diff(tt)
+        ok = h > 0
+        ym = 0.5 * (y[:-1] + y[1:]) - 0.125 * h[:, None] * (F[1:] - F[:-1])
+        ev = piece.evaluate((tt[:-1] + 0.5 * h)[ok], ym[ok], res.params)
+        rows = sel[:-1][ok]
+        tau[rows] = ev.u[:, :6]
+        if kind == "ssp":
+            rear[rows] = ev.reactions[:, :3]
+            front[rows] = 0.0
+        else:
+            rear[rows] = np.stack([ev.reactions[:, 0], np.zeros(rows.size), ev.reactions[:, 1]], axis=1)
+            lam = np.zeros((rows.size, 3))
+            lam[:, : piece.nh] = ev.u[:, 6:6 + piece.nh]
+            front[rows] = contact_forces_from_lambda(lam, ell)
+    return {"tau_mid": tau, "contact_rear_mid": rear, "contact_front_mid": front}
+
+
 def _pinocchio_reactions(bip, res: PhaseResult, U, lam):
     """Rear/stance reactions recomputed with Pinocchio (ABA, RNEA, centre of mass): an
     independent check of the closed forms the solver uses."""
@@ -223,6 +270,8 @@ def analyse(bip: BipModel, cfg: GaitConfig, res: PhaseResult) -> tuple[dict, dic
         tau=U, tau_paper=bip.paper_torques(U), joint_rates=rel_rates, lam=lam,
         contact_rear=rear, contact_front=front,
     )
+    if cfg.solver.scheme == "hermite-simpson":
+        arrays.update(midpoint_outputs(bip, res))
     if res.end_state_hessian is not None:  # for the transition optimization, not a phase file's
         arrays["end_state_hessian"] = res.end_state_hessian
     if res.plan is not None:  # likewise (solve_phase's keep_plan)

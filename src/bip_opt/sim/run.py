@@ -12,8 +12,9 @@ The controller, at every MuJoCo step of ``SimSettings.timestep_s``::
 
     tau = tau_plan(t) + kp (phi_plan(t) - phi) + kd (phidot_plan(t) - phidot),  clipped to +-torque_Nm
 
-on the six actuated joints, with phi_plan the cubic Hermite interpolant of the planned
-angles and rates at the nodes and tau_plan the planned torques linear between the nodes.
+on the six actuated joints, with phi_plan the planned angles and tau_plan the planned
+torques, both the collocation scheme's interpolant between the nodes
+(:class:`bip_opt.gait.interpolant.PhaseInterpolant`).
 ``kp = kd = 0`` (``--feedforward-only``) plays the torques open loop; each phase is then
 started from its own planned start state, and the time until a joint is 0.05 rad off is
 reported.
@@ -22,13 +23,12 @@ reported.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
-from scipy.interpolate import CubicHermiteSpline
-
 from ..errors import BipOptError
+from ..gait.interpolant import PhaseInterpolant
 from ..gait.transitions import TransitionState, swap_legs
 from ..model import BipModel
 from .model import CONTACTS, SimModel
@@ -58,10 +58,8 @@ class PlannedPhase:
         World X of the phase's rear-foot tip B1 (m).
     switch_time : float
         DSP: the end of the heel rocker (s); NaN in SSP.
-    t : ndarray, shape (N,)
-    theta, theta_dot : ndarray, shape (N, 7)
-    tau : ndarray, shape (N, 6)
-    contact_rear, contact_front : ndarray, shape (N, 3)
+    plan : PhaseInterpolant
+        The scheme's interpolant of the phase's arrays.
     """
 
     name: str
@@ -70,24 +68,13 @@ class PlannedPhase:
     t1: float
     origin_x: float
     switch_time: float
-    t: np.ndarray
-    theta: np.ndarray
-    theta_dot: np.ndarray
-    tau: np.ndarray
-    contact_rear: np.ndarray
-    contact_front: np.ndarray
-    _spline: object = field(default=None, repr=False, compare=False)
+    plan: PhaseInterpolant
 
     @classmethod
     def from_arrays(cls, p: dict) -> "PlannedPhase":
-        t = np.asarray(p["t"], dtype=float)
-        keep = np.concatenate([[True], np.diff(t) > 0])  # junction copies: the first one
-        spline = CubicHermiteSpline(t[keep], np.asarray(p["theta"])[keep], np.asarray(p["theta_dot"])[keep])
-        return cls(str(p["name"]), str(p["kind"]), float(t[0]), float(t[-1]), float(p.get("origin_x", 0.0)),
-                   float(p.get("switch_time", np.nan)), t, np.asarray(p["theta"], dtype=float),
-                   np.asarray(p["theta_dot"], dtype=float), np.asarray(p["tau"], dtype=float),
-                   np.asarray(p["contact_rear"], dtype=float), np.asarray(p["contact_front"], dtype=float),
-                   spline)
+        plan = PhaseInterpolant(p)
+        return cls(str(p["name"]), str(p["kind"]), plan.t0, plan.t1, float(p.get("origin_x", 0.0)),
+                   float(p.get("switch_time", np.nan)), plan)
 
     @classmethod
     def standing(cls, theta7, tau, reactions, seconds: float, name: str = "standing") -> "PlannedPhase":
@@ -110,16 +97,16 @@ class PlannedPhase:
                                 "contact_front": np.zeros((2, 3))})
 
     def angles(self, t: float):
-        """(theta, theta_dot) of the plan at time t (cubic Hermite between the nodes)."""
-        return self._spline(t), self._spline(t, 1)
+        """(theta, theta_dot) of the plan at time t (the scheme's interpolant)."""
+        theta, theta_dot, _ = self.plan.angles(t)
+        return theta, theta_dot
 
     def torques(self, t: float) -> np.ndarray:
-        return np.array([np.interp(t, self.t, self.tau[:, i]) for i in range(6)])
+        return self.plan.torques(t)
 
     def normal_forces(self, t: float) -> dict:
         """Planned normal force (N) at each sole end; 0 where the plan has no contact."""
-        r = [np.interp(t, self.t, self.contact_rear[:, i]) for i in range(3)]
-        f = [np.interp(t, self.t, self.contact_front[:, i]) for i in range(3)]
+        r, f = self.plan.contacts(t)
         return {"A1": r[1], "B1": r[2], "A6": f[1], "B6": f[2]}
 
     def held(self, t: float) -> tuple:

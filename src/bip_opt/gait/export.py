@@ -1,0 +1,172 @@
+"""``bip-opt export DIR``: the whole planned sequence as one uniformly sampled time series.
+
+One row per sample at ``rate`` Hz from the first phase's start to the last phase's end,
+in one world frame (X forward from the first phase's rear-foot tip, Z up), and two rows
+at each time where the controls jump (the phase boundaries, the heel-rocker switch): the
+values just before and just after, so that linear interpolation keeps the jumps.  A
+uniform sample on a phase boundary is the later phase's.  Between the nodes every value is the
+collocation scheme's own interpolant (:class:`bip_opt.gait.interpolant.PhaseInterpolant`:
+cubic Hermite angles, Hermite–Simpson's quadratic controls through the midpoints).
+
+The joint columns are the URDF's (chain j1 j2 j3 j7 j4 j5 j6 of ``robots/bip_planar.urdf``,
+rooted at the rear-foot tip B1): at each leg swap (the start of each single support
+after a double support) the plan, like the paper, gives the rear role (j1..j3, j7) to
+the leg that was in front; ``stance_leg`` says which physical leg has it (0: the leg
+that is the rear leg in the first phase, 1: the other one).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import BipOptError
+from ..io import atomic_write, check_file_target
+from ..model import BipModel
+from ..urdf import CHAIN
+from .interpolant import PhaseInterpolant
+
+FORMATS = ("csv", "npz")
+MAX_RATE_HZ = 100_000.0
+
+
+def columns() -> list[tuple[str, str, str]]:
+    """(name, unit, meaning) of every exported column, in order."""
+    joints = [j for j, *_ in CHAIN]
+    actuated = joints[1:]
+    cols = [
+        ("t", "s", "time from the start of the sequence"),
+        ("phase", "1", "index of the phase in the sequence (the header lists their names)"),
+        ("stance_leg", "1", "physical leg in the rear (stance) role: 0 the first phase's rear leg, 1 the other"),
+        ("root_x", "m", "world X of the rear-foot tip B1 (the URDF's root, joint j1)"),
+        ("root_z", "m", "world Z of B1 (0: on the ground)"),
+    ]
+    cols += [(f"q_{j}", "rad", f"angle of URDF joint {j}" + (" (rear foot against the world X axis)"
+                                                               if j == joints[0] else "")) for j in joints]
+    cols += [(f"dq_{j}", "rad/s", f"rate of {j}") for j in joints]
+    cols += [(f"ddq_{j}", "rad/s^2", f"acceleration of {j}") for j in joints]
+    cols += [(f"tau_{j}", "N m", f"feedforward torque of {j} (Pinocchio's sign: parent link on child link)")
+             for j in actuated]
+    cols += [
+        ("rear_T", "N", "ground on the rear/stance foot, tangential (world X)"),
+        ("rear_N_A", "N", "ground on the rear/stance foot, normal at its heel A (0 in double support)"),
+        ("rear_N_B", "N", "ground on the rear/stance foot, normal at its tip B"),
+        ("front_T", "N", "ground on the front foot, tangential (0 in single support)"),
+        ("front_N_A", "N", "ground on the front foot, normal at its heel A"),
+        ("front_N_B", "N", "ground on the front foot, normal at its tip B"),
+    ]
+    return cols
+
+
+def check_rate(rate) -> float:
+    if not (isinstance(rate, (int, float)) and math.isfinite(rate) and 0 < rate <= MAX_RATE_HZ):
+        raise BipOptError(f"--rate {rate!r}: the sampling rate must be a number in (0, {MAX_RATE_HZ:g}] Hz")
+    return float(rate)
+
+
+def reference(bip: BipModel, phases: list, rate: float) -> tuple[np.ndarray, list[str]]:
+    """The sampled sequence, shape (n, len(columns())), and the phase names.
+
+    The rows are the uniform times ``t0 + k / rate`` and, where the controls jump (a
+    phase boundary, the heel-rocker switch inside a double support), two rows at that
+    very time: the value just before and the value just after.  Interpolating the rows
+    linearly (``numpy.interp``) then keeps each jump where it is.
+
+    Parameters
+    ----------
+    bip : BipModel
+    phases : list of dict
+        Phase arrays in sequence order (:func:`bip_opt.viz._data.load`).
+    rate : float
+        Hz.
+    """
+    rate = check_rate(rate)
+    plans = [PhaseInterpolant(p) for p in phases]
+    t_start, t_end = plans[0].t0, plans[-1].t1
+    n = int(math.floor((t_end - t_start) * rate + 1e-9)) + 1
+    uniform = t_start + np.arange(n) / rate
+    S_inv = bip.dsp.S_inv
+    blocks = []
+    leg = 0
+    for k, (p, pl) in enumerate(zip(phases, plans)):
+        if k > 0 and str(phases[k - 1]["kind"]) == "dsp" and str(p["kind"]) == "ssp":
+            leg = 1 - leg
+        last = k + 1 == len(plans)
+        inside = uniform[(uniform >= pl.t0) & ((uniform < pl.t1) | last)]
+        jumps = pl.jumps()
+        times, sides = [pl.t0], ["right"]  # the right value at the phase's start
+        for s in np.unique(np.concatenate([inside, jumps])):
+            if s == pl.t0:
+                continue
+            if s in jumps:
+                times += [s, s]
+                sides += ["left", "right"]
+            else:
+                times.append(s)
+                sides.append("right")
+        if not last or times[-1] < pl.t1:
+            times.append(pl.t1)  # the left value at the phase's end
+            sides.append("left")
+        tt = np.array(times)
+        left = np.array([sd == "left" for sd in sides])
+        theta, theta_dot, theta_ddot = pl.angles(tt)
+        # one-sided accelerations and controls where they jump
+        theta_ddot[left] = pl.angles(np.nextafter(tt[left], -np.inf))[2]
+        tau = pl.torques(tt)
+        tau[left] = pl.torques(tt[left], side="left")
+        rear, front = pl.contacts(tt)
+        rear_l, front_l = pl.contacts(tt[left], side="left")
+        rear[left], front[left] = rear_l, front_l
+        blocks.append(np.column_stack([
+            tt, np.full(tt.size, k), np.full(tt.size, leg), np.full(tt.size, float(p.get("origin_x", 0.0))),
+            np.zeros(tt.size), theta @ S_inv.T, theta_dot @ S_inv.T, theta_ddot @ S_inv.T, tau, rear, front,
+        ]))
+    return np.vstack(blocks), [str(p["name"]) for p in phases]
+
+
+def header(names: list[str], rate: float, directory) -> str:
+    lines = [f"bip-opt export of {directory}: the planned sequence at {rate:g} Hz",
+             "phases: " + ", ".join(f"{k} = {n}" for k, n in enumerate(names)),
+             "between the nodes: the collocation scheme's interpolant (cubic Hermite angles, "
+             "Hermite-Simpson's quadratic controls through the midpoints; docs/simulation.md)",
+             "columns (name [unit]: meaning):"]
+    lines += [f"  {name} [{unit}]: {what}" for name, unit, what in columns()]
+    return "\n".join(lines)
+
+
+def export_directory(directory, out, rate: float = 1000.0, fmt: str = "csv") -> Path:
+    """Write the reference time series of a converged results directory.
+
+    Raises
+    ------
+    BipOptError
+        A directory without a converged run, a rate <= 0, an unknown format, an output
+        path that cannot be written: before any work.
+    """
+    from ..sim.run import check_results
+    from ..viz._data import load
+
+    rate = check_rate(rate)
+    if fmt not in FORMATS:
+        raise BipOptError(f"--format {fmt!r}: choose {' or '.join(FORMATS)}")
+    res = load(directory)
+    check_results(res)
+    out = Path(out)
+    check_file_target(out, "--out")
+    data, names = reference(BipModel(), res.phases, rate)
+    head = header(names, rate, directory)
+    cols = [c for c, _, _ in columns()]
+    if fmt == "csv":
+        def write(fh):
+            buf = io.StringIO()
+            np.savetxt(buf, data, delimiter=",", fmt="%.17g", header=head + "\n" + ",".join(cols), comments="# ")
+            fh.write(buf.getvalue().encode())
+    else:
+        def write(fh):
+            np.savez_compressed(fh, data=data, columns=np.array(cols), units=np.array([u for _, u, _ in columns()]),
+                                phases=np.array(names), header=np.array(head))
+    atomic_write(out, write)
+    return out
