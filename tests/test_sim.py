@@ -181,7 +181,7 @@ def test_the_default_walk_in_mujoco(walk, tmp_path):
     for name in ("cyclic_dsp", "cyclic_ssp"):
         assert cyclic[name]["max_joint_error_deg"] <= 2.0
         assert cyclic[name]["max_slip_all_m"] <= 2e-3
-    for f in ("tracking.png", "contacts.png", "torques.png", "simulation.npz"):
+    for f in ("tracking.png", "contacts.png", "torques.png", "simulation.npz", "simulation.html"):
         assert (sim / f).stat().st_size > 0
     if "video skipped" not in r.stderr:
         assert (sim / "simulation.mp4").stat().st_size > 0 and (sim / "simulation.gif").stat().st_size > 0
@@ -262,3 +262,48 @@ def test_export_bad_input_exits_2(tmp_path, walk):
     r = _cli("export", fake, "--out", tmp_path / "y.csv")
     assert r.returncode == 2 and "cyclic_ssp" in r.stderr
     assert not (tmp_path / "y.csv").exists()
+
+
+def test_the_simulated_robot_in_meshcat_is_placed_as_the_plan(walk, bip):
+    """A "simulated" motion that is the plan itself is drawn exactly where the plan is."""
+    from bip_opt.viz._data import load
+    from bip_opt.viz.meshcat_view import _resample, _simulated_poses, _visual_objects
+
+    _, _, out = walk
+    res = load(out)
+    objects = _visual_objects(bip)
+    times, frames = _resample(res, 25.0)
+    p = res.phases[1]  # cyclic_dsp
+    keep = np.concatenate([[True], np.diff(p["t"]) > 0])
+    t = p["t"][keep]
+    phi = np.array([bip.dsp.phi_from_theta(th) for th in p["theta"][keep]])
+    root = np.tile([float(p["origin_x"]), 0.0], (t.size, 1))
+    near = [(k, int(np.argmin(np.abs(t - ft)))) for k, ft in enumerate(times)]
+    near = [(k, j) for k, j in near if abs(t[j] - times[k]) < 1e-9 and frames[k][0] is p]
+    assert len(near) >= 3, "too few frame times on nodes of cyclic_dsp"
+    inside = [k for k, _ in near]
+    rows = [j for _, j in near]
+    sim = _simulated_poses(bip, objects, (times[inside], root[rows], phi[rows]), times[inside])
+    model, data = bip.full, bip.full.createData()
+    for k, poses in zip(inside, sim):
+        pin.forwardKinematics(model, data, bip.dsp.phi_from_theta(frames[k][1]))
+        shift = np.eye(4)
+        shift[0, 3] = float(frames[k][0]["origin_x"])
+        for (_, j, M, _, _), T in zip(objects, poses):
+            np.testing.assert_allclose(T, shift @ data.oMi[j].homogeneous @ M, atol=1e-7)
+
+
+def test_without_offscreen_opengl_the_video_is_skipped_with_a_message(walk, tmp_path):
+    import os
+
+    _, _, out = walk
+    env = dict(os.environ, MUJOCO_GL="osmesa")  # no OSMesa here: rendering cannot start
+    r = subprocess.run([sys.executable, "-m", "bip_opt.cli", "simulate", str(out), "--out", str(tmp_path / "s"),
+                        "--no-html"], capture_output=True, text=True, timeout=600, env=env)
+    assert r.returncode in (0, 1), r.stderr
+    assert "Traceback" not in r.stderr
+    if "video skipped" in r.stderr:
+        assert not (tmp_path / "s" / "simulation.mp4").exists()
+    else:  # a machine with OSMesa renders
+        assert (tmp_path / "s" / "simulation.mp4").exists()
+    assert (tmp_path / "s" / "simulation.json").exists()

@@ -311,7 +311,8 @@ def _cmd_simulate(args) -> int:
     from .sim.report import simulate_directory
 
     result, out = simulate_directory(args.dir, args.out, config_path=args.config,
-                                     feedforward_only=args.feedforward_only, video=not args.no_video)
+                                     feedforward_only=args.feedforward_only, video=not args.no_video,
+                                     html=not args.no_html)
     print(out)
     print(f"bip-opt: {result.message}", file=sys.stderr)
     return EXIT_OK if result.success else EXIT_NOT_CONVERGED
@@ -415,6 +416,7 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--feedforward-only", action="store_true",
                     help="the planned torques alone, each phase from its planned start (reports the drift)")
     sm.add_argument("--no-video", action="store_true", help="skip simulation.mp4 and simulation.gif")
+    sm.add_argument("--no-html", action="store_true", help="skip simulation.html (the Meshcat page)")
     sm.set_defaults(func=_cmd_simulate)
 
     ex = sub.add_parser("export", help="the planned sequence as one uniformly sampled time series (CSV or NPZ) "

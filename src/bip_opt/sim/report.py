@@ -10,6 +10,7 @@ The output directory (default ``DIR-sim`` beside ``DIR``) is written all-or-noth
 ``tracking.png``       joint-angle error, hip path error, trunk angle against the plan
 ``contacts.png``       normal force per foot, simulated against planned; slip of held contacts
 ``torques.png``        applied torques against the planned (feedforward) ones, the bounds
+``simulation.html``    the Meshcat page of the plan, the simulated robot over it (grey)
 ``simulation.mp4``     the simulated walk side-on (MuJoCo's renderer, EGL), ``.gif``, and
                        ``still.png`` (its middle frame)
 =====================  ==============================================================
@@ -54,7 +55,7 @@ def run_config(res, config_path=None):
 
 
 def simulate_directory(directory, out=None, *, config_path=None, feedforward_only: bool = False,
-                       video: bool = True, say=None) -> tuple[SimulationResult, Path]:
+                       video: bool = True, html: bool = True, say=None) -> tuple[SimulationResult, Path]:
     """Simulate a results directory and write the output directory.
 
     Parameters
@@ -68,6 +69,9 @@ def simulate_directory(directory, out=None, *, config_path=None, feedforward_onl
     feedforward_only : bool
     video : bool
         Render ``simulation.mp4`` and ``simulation.gif``.
+    html : bool
+        Write ``simulation.html``: the Meshcat page of the plan with the simulated robot
+        over it (grey, translucent).
     say : callable, optional
         Progress lines (default: stderr).
 
@@ -112,6 +116,12 @@ def simulate_directory(directory, out=None, *, config_path=None, feedforward_onl
             said = write_video(sm, result, stage.path / "simulation.mp4", stage.path / "simulation.gif")
             if said:
                 say(said)
+        if html:
+            from ..viz.meshcat_view import view_results
+
+            view_results(directory, static_html=stage.path / "simulation.html", simulated=(
+                np.concatenate([tr.t for tr in result.traces]), np.vstack([tr.root for tr in result.traces]),
+                np.vstack([tr.phi for tr in result.traces])))
         stage.commit()
     return result, out
 

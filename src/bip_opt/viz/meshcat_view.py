@@ -179,7 +179,29 @@ def _set_camera(vis, center_xz, distance: float):
     vis["/Cameras/default/rotated/<object>"].set_property("position", [0.0, 0.0, float(distance)])
 
 
-def build_animation(directory, fps: float = 50, vis=None) -> MeshcatAnimation:
+#: the simulated robot beside the plan (``simulated=``): one grey, translucent robot
+SIMULATED_COLOR = 0x555555
+SIMULATED_OPACITY = 0.45
+
+
+def _simulated_poses(bip: BipModel, objects, simulated, times) -> list:
+    """Per frame time, the world transforms of the visuals of a simulated robot given as
+    (t (n,), root (n, 2) the rear-foot tip's world (x, z), phi (n, 7)): the sample at or
+    just before each frame time (the last one after its end)."""
+    t, root, phi = (np.asarray(a, dtype=float) for a in simulated)
+    model = bip.full
+    data = model.createData()
+    out = []
+    for ft in times:
+        i = int(np.clip(np.searchsorted(t, ft + 1e-12, side="right") - 1, 0, t.size - 1))
+        pin.forwardKinematics(model, data, phi[i])
+        shift = np.eye(4)
+        shift[0, 3], shift[2, 3] = root[i]
+        out.append([shift @ data.oMi[j].homogeneous @ M for _, j, M, _, _ in objects])
+    return out
+
+
+def build_animation(directory, fps: float = 50, vis=None, simulated=None) -> MeshcatAnimation:
     """Load a results directory into meshcat: robot, ground, force arrows, animation.
 
     Parameters
@@ -191,6 +213,9 @@ def build_animation(directory, fps: float = 50, vis=None) -> MeshcatAnimation:
     vis : meshcat.Visualizer, optional
         Draw into this one; by default a new server is started (stop it with
         :meth:`MeshcatAnimation.stop_server`).
+    simulated : tuple of arrays, optional
+        (t (n,) s, root (n, 2) m, phi (n, 7) rad) of a simulated motion (``bip-opt
+        simulate``), drawn as a second, grey and translucent robot over the planned one.
 
     Returns
     -------
@@ -234,6 +259,7 @@ def build_animation(directory, fps: float = 50, vis=None) -> MeshcatAnimation:
             (_cop(pt["A6"], pt["B6"], front[1], front[2]), np.array([front[0], front[1] + front[2]])),
         ))
 
+    sim_poses = _simulated_poses(bip, objects, simulated, times) if simulated is not None else None
     started = vis is None
     if started:
         # meshcat prints its URL on start; view_results prints its own line instead
@@ -244,6 +270,10 @@ def build_animation(directory, fps: float = 50, vis=None) -> MeshcatAnimation:
         for name, _, _, size, rgba in objects:
             robot[name].set_object(mg.Box(size.tolist()), mg.MeshLambertMaterial(
                 color=_rgb_int(rgba), opacity=float(rgba[3]), transparent=bool(rgba[3] < 1.0)))
+        if sim_poses is not None:
+            for name, _, _, size, _ in objects:
+                vis["simulated"][name].set_object(mg.Box(size.tolist()), mg.MeshLambertMaterial(
+                    color=SIMULATED_COLOR, opacity=SIMULATED_OPACITY, transparent=True))
         x_min, x_max = min(xs) - 0.5, max(xs) + 0.5
         ground = np.eye(4)
         ground[0, 3], ground[2, 3] = 0.5 * (x_min + x_max), -0.005
@@ -267,12 +297,18 @@ def build_animation(directory, fps: float = 50, vis=None) -> MeshcatAnimation:
             with anim.at_frame(vis, k) as frame:
                 for (name, *_), T in zip(objects, pose):
                     frame["bip"][name].set_transform(T)
+                if sim_poses is not None:
+                    for (name, *_), T in zip(objects, sim_poses[k]):
+                        frame["simulated"][name].set_transform(T)
                 for fname, (base, f) in zip(("rear", "front"), forces):
                     frame["forces"][fname].set_transform(_arrow_transform(base, f))
                     frame["forces"][fname].set_property("scale", "vector3", [1.0, 1.0, _arrow_length(f)])
         # the first frame as the static state: shown before playing and after it ends
         for (name, *_), T in zip(objects, poses[0]):
             robot[name].set_transform(T)
+        if sim_poses is not None:
+            for (name, *_), T in zip(objects, sim_poses[0]):
+                vis["simulated"][name].set_transform(T)
         for fname, (base, f) in zip(("rear", "front"), arrows[0]):
             vis["forces"][fname].set_transform(_arrow_transform(base, f))
             vis["forces"][fname].set_property("scale", [1.0, 1.0, _arrow_length(f)])
@@ -312,7 +348,7 @@ def _block_until_interrupted(proc, poll_s: float = 0.25):
     print("meshcat: stopped", flush=True)
 
 
-def view_results(directory, static_html=None, open_browser: bool = False, fps: float = 50):
+def view_results(directory, static_html=None, open_browser: bool = False, fps: float = 50, simulated=None):
     """Show the robot of a results directory in meshcat.
 
     Parameters
@@ -327,6 +363,8 @@ def view_results(directory, static_html=None, open_browser: bool = False, fps: f
         Open the URL in a web browser (live mode only).
     fps : float
         Animation frame rate (frames/s).
+    simulated : tuple of arrays, optional
+        A simulated motion drawn beside the plan (:func:`build_animation`).
 
     Returns
     -------
@@ -347,7 +385,7 @@ def view_results(directory, static_html=None, open_browser: bool = False, fps: f
     # the HTML path is checked before the server starts
     out = check_file_target(static_html, "static HTML file") if static_html is not None else None
     # static_html() asks the server for the scene tree, so a server runs in both modes
-    anim = build_animation(directory, fps=fps)
+    anim = build_animation(directory, fps=fps, simulated=simulated)
     try:
         anim.play()
         if out is not None:
