@@ -265,32 +265,28 @@ def test_export_bad_input_exits_2(tmp_path, walk):
 
 
 def test_the_simulated_robot_in_meshcat_is_placed_as_the_plan(walk, bip):
-    """A "simulated" motion that is the plan itself is drawn exactly where the plan is."""
+    """A "simulated" motion that is the plan itself is drawn exactly where the plan's
+    robot is drawn, frame by frame (frame times between and on its samples)."""
     from bip_opt.viz._data import load
-    from bip_opt.viz.meshcat_view import _resample, _simulated_poses, _visual_objects
+    from bip_opt.viz.meshcat_view import _simulated_poses, _visual_objects
 
     _, _, out = walk
-    res = load(out)
+    p = load(out).phases[1]  # cyclic_dsp
     objects = _visual_objects(bip)
-    times, frames = _resample(res, 25.0)
-    p = res.phases[1]  # cyclic_dsp
     keep = np.concatenate([[True], np.diff(p["t"]) > 0])
     t = p["t"][keep]
     phi = np.array([bip.dsp.phi_from_theta(th) for th in p["theta"][keep]])
     root = np.tile([float(p["origin_x"]), 0.0], (t.size, 1))
-    near = [(k, int(np.argmin(np.abs(t - ft)))) for k, ft in enumerate(times)]
-    near = [(k, j) for k, j in near if abs(t[j] - times[k]) < 1e-9 and frames[k][0] is p]
-    assert len(near) >= 3, "too few frame times on nodes of cyclic_dsp"
-    inside = [k for k, _ in near]
-    rows = [j for _, j in near]
-    sim = _simulated_poses(bip, objects, (times[inside], root[rows], phi[rows]), times[inside])
+    frames = np.concatenate([t[::7], t[:-1:7] + 0.5 * np.diff(t)[::7]])  # on samples, and between them
+    poses = _simulated_poses(bip, objects, (t, root, phi), frames)
     model, data = bip.full, bip.full.createData()
-    for k, poses in zip(inside, sim):
-        pin.forwardKinematics(model, data, bip.dsp.phi_from_theta(frames[k][1]))
+    for ft, pose in zip(frames, poses):
+        i = np.flatnonzero(t <= ft + 1e-12)[-1]  # the sample at or before the frame time
+        pin.forwardKinematics(model, data, phi[i])
         shift = np.eye(4)
-        shift[0, 3] = float(frames[k][0]["origin_x"])
-        for (_, j, M, _, _), T in zip(objects, poses):
-            np.testing.assert_allclose(T, shift @ data.oMi[j].homogeneous @ M, atol=1e-7)
+        shift[0, 3] = root[i, 0]
+        for (_, j, M, _, _), T in zip(objects, pose):
+            np.testing.assert_allclose(T, shift @ data.oMi[j].homogeneous @ M, atol=1e-12)
 
 
 def test_without_offscreen_opengl_the_video_is_skipped_with_a_message(walk, tmp_path):
