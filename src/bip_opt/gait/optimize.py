@@ -11,7 +11,7 @@ cycle), so impactless heel-touch, closure and the static checks hold as they do 
 
 The total criterion J*(pi) = sum of the phases' optimal augmented criteria is minimized
 over the free values pi by an outer trust-region Newton method with bounds.  Its
-gradient comes from the costates (../shared/notes: dJ*/dx1 = w(t1), dJ*/dx0 = -w(t0)):
+gradient comes from the costates (dJ*/dx1 = w(t1), dJ*/dx0 = -w(t0): the value function's sensitivity to the end states, docs/ocp.md):
 
     dJ*/dpi = sum over phases of  w(t1)^T dx1/dpi - w(t0)^T dx0/dpi,
 

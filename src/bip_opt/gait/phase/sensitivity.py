@@ -13,7 +13,7 @@ from ...pmp import PhaseProblem
 def end_state_hessian(problem: PhaseProblem, t, Y, p, scheme) -> np.ndarray:
     """d^2 J* / d(x0, x1)^2 of a solution (t, Y, p) of the phase's collocation equations.
 
-    J*'s gradient with respect to the end states is (-w(t0), w(t1)) (../shared/notes);
+    J*'s gradient with respect to the end states is (-w(t0), w(t1)) (docs/ocp.md, "Optimized transitions");
     its derivatives are the costates' sensitivities to the boundary conditions
     (:func:`bip_opt.bvp.boundary_sensitivity`, the Newton Jacobian at the solution).
 
