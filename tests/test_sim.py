@@ -245,6 +245,15 @@ def test_export_columns_units_and_replay(walk, tmp_path, bip):
             assert at.size == 2
             tau = rows[:, col["tau_j2_ankle_rear"]:col["tau_j2_ankle_rear"] + 6]
             assert np.abs(tau[at[1]] - tau[at[0]]).max() > 1.0
+        if k > 0:  # the physical joints are continuous across every phase boundary, the swaps included
+            prev = data[data[:, col["phase"]] == k - 1][-1]
+            assert prev[0] == rows[0, 0]
+            for pre in ("", "d"):
+                cols = [col[pre + c] for c in ("A_ankle", "A_knee", "A_hip", "B_hip", "B_knee", "B_ankle")]
+                assert np.abs(rows[0, cols] - prev[cols]).max() < 1e-6, (p["name"], pre)
+            if prev[col["stance_leg"]] != rows[0, col["stance_leg"]]:  # while the roles' columns jump
+                roles = [col[c] for c in names if c.startswith("q_j")][1:]
+                assert np.abs(rows[0, roles] - prev[roles]).max() > 0.1
         if p["name"].startswith("cyclic"):
             taus = rows[:, col["tau_j2_ankle_rear"]:col["tau_j2_ankle_rear"] + 6]
             front = rows[:, [col["front_T"], col["front_N_A"], col["front_N_B"]]]

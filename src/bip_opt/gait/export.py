@@ -8,11 +8,16 @@ uniform sample on a phase boundary is the later phase's.  Between the nodes ever
 collocation scheme's own interpolant (:class:`bip_opt.gait.interpolant.PhaseInterpolant`:
 cubic Hermite angles, Hermite–Simpson's quadratic controls through the midpoints).
 
-The joint columns are the URDF's (chain j1 j2 j3 j7 j4 j5 j6 of ``robots/bip_planar.urdf``,
-rooted at the rear-foot tip B1): at each leg swap (the start of each single support
-after a double support) the plan, like the paper, gives the rear role (j1..j3, j7) to
-the leg that was in front; ``stance_leg`` says which physical leg has it (0: the leg
-that is the rear leg in the first phase, 1: the other one).
+The ``q_*`` joint columns are the URDF's (chain j1 j2 j3 j7 j4 j5 j6 of
+``robots/bip_planar.urdf``, rooted at the rear-foot tip B1), in the plan's roles: at
+each leg swap (the start of each single support after a double support) the plan, like
+the paper, gives the rear role (j1..j3, j7) to the leg that was in front; ``stance_leg``
+says which physical leg has it (0: the leg that is the rear leg in the first phase, 1:
+the other one).  The ``A_*`` and ``B_*`` columns are the physical robot's six joints
+for a controller: leg A (the first phase's rear leg) in the conventions of j2 j3 j7,
+leg B in those of j4 j5 j6, whichever role each leg plays; they are continuous across
+the swaps (eqs 21-22: a role's angle is the other convention's negated, plus 0, pi or
+the foot's gamma; its rate and torque are negated).
 """
 
 from __future__ import annotations
@@ -50,6 +55,12 @@ def columns() -> list[tuple[str, str, str]]:
     cols += [(f"ddq_{j}", "rad/s^2", f"acceleration of {j}") for j in joints]
     cols += [(f"tau_{j}", "N m", f"feedforward torque of {j} (Pinocchio's sign: parent link on child link)")
              for j in actuated]
+    physical = (("A_ankle", "j2"), ("A_knee", "j3"), ("A_hip", "j7"), ("B_hip", "j4"), ("B_knee", "j5"),
+                ("B_ankle", "j6"))
+    for prefix, unit, what in (("", "rad", "angle"), ("d", "rad/s", "rate"), ("dd", "rad/s^2", "acceleration"),
+                               ("tau_", "N m", "torque")):
+        cols += [(f"{prefix}{name}", unit, f"physical joint {name.replace('_', ' ')}: {what} in the convention "
+                  f"of URDF joint {j} (leg {name[0]}, whichever role it plays)") for name, j in physical]
     cols += [
         ("rear_T", "N", "ground on the rear/stance foot, tangential (world X)"),
         ("rear_N_A", "N", "ground on the rear/stance foot, normal at its heel A (0 in double support)"),
@@ -120,11 +131,33 @@ def reference(bip: BipModel, phases: list, rate: float) -> tuple[np.ndarray, lis
         rear, front = pl.contacts(tt)
         rear_l, front_l = pl.contacts(tt[left], side="left")
         rear[left], front[left] = rear_l, front_l
+        q, dq, ddq = theta @ S_inv.T, theta_dot @ S_inv.T, theta_ddot @ S_inv.T
+        gamma = bip.foot.gamma
         blocks.append(np.column_stack([
             tt, np.full(tt.size, k), np.full(tt.size, leg), np.full(tt.size, float(p.get("origin_x", 0.0))),
-            np.zeros(tt.size), theta @ S_inv.T, theta_dot @ S_inv.T, theta_ddot @ S_inv.T, tau, rear, front,
+            np.zeros(tt.size), q, dq, ddq, tau,
+            physical_joints(q[:, 1:], leg, gamma), physical_joints(dq[:, 1:], leg, 0.0, rates=True),
+            physical_joints(ddq[:, 1:], leg, 0.0, rates=True), physical_joints(tau, leg, 0.0, rates=True),
+            rear, front,
         ]))
     return np.vstack(blocks), [str(p["name"]) for p in phases]
+
+
+def physical_joints(role, leg: int, gamma: float, rates: bool = False) -> np.ndarray:
+    """The physical joints (A ankle, knee, hip, B hip, knee, ankle) from the six actuated
+    joints in the plan's roles (chain order j2 j3 j7 j4 j5 j6), shape (..., 6).
+
+    ``leg = 0``: leg A has the rear role, the columns are the roles'.  ``leg = 1``: leg A
+    plays the front role and B the rear one; an angle across a joint in one convention is
+    minus the other's plus a constant (eqs 21-22: gamma at the ankles, pi at the hips, 0
+    at the knees); rates, accelerations and torques (``rates=True``) are only negated.
+    """
+    role = np.asarray(role, dtype=float)
+    if leg == 0:
+        return role.copy()
+    c = np.zeros(6) if rates else np.array([gamma, 0.0, np.pi, np.pi, 0.0, gamma])
+    # A ankle <- j6, A knee <- j5, A hip <- j4, B hip <- j7, B knee <- j3, B ankle <- j2
+    return -role[..., [5, 4, 3, 2, 1, 0]] - c
 
 
 def header(names: list[str], rate: float, directory) -> str:
