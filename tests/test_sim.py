@@ -312,3 +312,13 @@ def test_without_offscreen_opengl_the_video_is_skipped_with_a_message(walk, tmp_
     else:  # a machine with OSMesa renders
         assert (tmp_path / "s" / "simulation.mp4").exists()
     assert (tmp_path / "s" / "simulation.json").exists()
+
+
+def test_the_simulation_table_is_not_part_of_a_sweeps_identity():
+    """A sweep directory made before the [simulation] table existed, or with other simulation
+    settings, holds the same solutions: resuming it is not refused for that."""
+    from bip_opt.gait.sweep import sweep_identity
+
+    a, b = load_config(), load_config(overrides={"simulation": {"kp_Nm_rad": 10.0}})
+    assert a != b
+    assert sweep_identity(a) == sweep_identity(b) and "simulation" not in sweep_identity(a)

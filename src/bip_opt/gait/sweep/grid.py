@@ -195,10 +195,14 @@ def user_settings(cfg: GaitConfig) -> dict:
 
 
 def sweep_identity(cfg: GaitConfig) -> dict:
-    """What every point of a sweep shares: :func:`user_settings` without V, L and k."""
+    """What every point of a sweep shares: :func:`user_settings` without V, L and k, and
+    without the ``[simulation]`` table (``bip-opt simulate``'s settings take no part in a
+    solve: a sweep directory made before the table existed, or with other simulation
+    settings, holds the same solutions)."""
     d = user_settings(cfg)
     for key in AXES:
         d["gait"].pop(key)
+    d.pop("simulation", None)
     return d
 
 
