@@ -97,7 +97,7 @@ def test_continuation_from_a_neighbouring_gait(solved, bip):
     assert [s.label for s in near.stages][0] == "neighbour"
     scratch = solve_phase(bip, cfg, spec)
     assert scratch.success
-    a, b = analyse(bip, cfg, near)[0], analyse(bip, cfg, scratch)[0]
+    a, b = analyse(bip, cfg, near).entry, analyse(bip, cfg, scratch).entry
     assert a["cost"] == pytest.approx(b["cost"], rel=1e-4)
     assert a["energy_J"] == pytest.approx(b["energy_J"], rel=1e-3)
 

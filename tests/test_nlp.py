@@ -110,7 +110,7 @@ def test_the_double_support_from_the_nlp_needs_no_homotopy(bip, dsp):
     assert out.stages[0].label == "from the NLP" and out.stages[0].niter <= 5
     from bip_opt.gait.report import analyse
 
-    J = analyse(bip, cfg, out)[0]["augmented_cost"]
+    J = analyse(bip, cfg, out).augmented_cost
     print(f"J: NLP {res.cost:.3f}, indirect {J:.3f} ({(res.cost - J) / J:+.2e})")
     assert abs(res.cost - J) <= 1e-3 * J
     n2 = 2 * pieces[0].n
@@ -165,7 +165,7 @@ def test_the_single_support_from_the_nlp_needs_no_homotopy(bip, ssp):
     assert not any(s.label.startswith("track") for s in out.stages)
     from bip_opt.gait.report import analyse
 
-    J = analyse(bip, cfg, out)[0]["augmented_cost"]
+    J = analyse(bip, cfg, out).augmented_cost
     print(f"J: NLP {res.cost:.3f}, indirect {J:.3f} ({(res.cost - J) / J:+.2e})")
     assert abs(res.cost - J) <= 1e-3 * J  # the discretization error of 20 intervals
     ((t_mid, w_mid),) = costates_from_multipliers([piece], res)
@@ -197,7 +197,7 @@ def test_solve_phase_with_the_nlp_start_records_it(bip, ssp):
     cfg = load_config(overrides={"solver": {"direct": "nlp"}})
     res = solve_phase(bip, cfg, spec)
     assert res.success and "from the direct NLP" in res.message, res.message
-    entry = analyse(bip, cfg, res)[0]
+    entry = analyse(bip, cfg, res).entry
     nlp = entry["direct_nlp"]
     assert nlp["status"] == "Solve_Succeeded" and nlp["intervals"] == 20 and nlp["iterations"] > 0
     assert entry["converged"] and entry["warm_start_cost"] == nlp["cost"]
@@ -391,7 +391,7 @@ def test_continuation_in_the_gait_starts_the_nlp_from_the_neighbours_and_lands_w
     assert cont.start == "neighbour"
     assert cont.result.direct_nlp["start"] == "neighbour" and cont.result.direct_nlp["success"]
     assert "neighbouring gait's direct NLP" in cont.result.message
-    J_cont, J_scratch = (analyse(bip, cfg, r)[0]["cost"] for r in (cont.result, scratch))
+    J_cont, J_scratch = (analyse(bip, cfg, r).entry["cost"] for r in (cont.result, scratch))
     assert abs(J_cont - J_scratch) <= 1e-3 * abs(J_scratch)
 
 
@@ -444,5 +444,5 @@ def test_a_converged_nlp_whose_indirect_stage_fails_is_written_marked_direct(bip
     n = res.pieces[0].n
     assert np.array_equal(res.y[:, :n], res.nlp_motion.q)  # the NLP's states at its points
     assert np.allclose(res.t - spec.t0, res.nlp_motion.t)
-    entry, _ = analyse(bip, cfg, res)
+    entry = analyse(bip, cfg, res).entry
     assert entry["solution"] == "direct NLP" and entry["converged"] is False

@@ -15,6 +15,7 @@ import pytest
 from bip_opt.errors import ConfigError
 from bip_opt.gait import optimize as O
 from bip_opt.gait.config import Optimize, load_config, with_values
+from bip_opt.gait.report import PhaseOutcome
 from bip_opt.gait.sequence import cyclic_step_specs
 from bip_opt.gait.transitions import TransitionState, swap_legs
 
@@ -195,8 +196,8 @@ def test_optimized_walk_assembles_both_optimizations(bip, monkeypatch):
             moved = {f"{sections[0]}.hip_y_m": getattr(cfg.table(sections[0]), "hip_y_m") - 0.001}
             self.cfg = with_values(cfg, moved)
             specs = build_specs(bip, self.cfg)
-            results = [({"name": s.name, "t0": s.t0, "t1": s.t0 + s.duration, "converged": True},
-                        {"t": np.linspace(s.t0, s.t0 + s.duration, 5)}) for s in specs]
+            results = [PhaseOutcome({"name": s.name, "t0": s.t0, "t1": s.t0 + s.duration, "converged": True},
+                                    {"t": np.linspace(s.t0, s.t0 + s.duration, 5)}) for s in specs]
             self.point = O.Evaluation(np.zeros(1), True, "converged", 1.0, [1.0] * len(specs), np.zeros(1),
                                       results, self.cfg, specs)
 
@@ -217,10 +218,10 @@ def test_optimized_walk_assembles_both_optimizations(bip, monkeypatch):
     assert [s.name for s in specs] == ["start_ssp", "cyclic_dsp", "cyclic_ssp", "decel_dsp", "stop_ssp"]
     assert final.toe_off.hip_y_m == pytest.approx(cfg.toe_off.hip_y_m - 0.001)
     assert final.start.hip_y_m == pytest.approx(cfg.start.hip_y_m - 0.001)
-    for spec, (entry, arrays) in zip(specs, results):
-        assert entry["name"] == spec.name
-        assert entry["t0"] == pytest.approx(spec.t0) and arrays["t"][0] == pytest.approx(spec.t0)
-    assert results[1][0]["t0"] == pytest.approx(cfg.start.duration_s)  # shifted from the step's 0
+    for spec, r in zip(specs, results):
+        assert r.entry["name"] == spec.name
+        assert r.entry["t0"] == pytest.approx(spec.t0) and r.arrays["t"][0] == pytest.approx(spec.t0)
+    assert results[1].entry["t0"] == pytest.approx(cfg.start.duration_s)  # shifted from the step's 0
     assert set(extra["summary"]["transition_optimization"]) == {"cyclic", "ends"}
     toml = extra["files"]["optimized_gait.toml"]
     assert tomllib.loads(toml)["start"]["hip_y_m"] == pytest.approx(final.start.hip_y_m)
@@ -251,8 +252,9 @@ def test_spare_solves_are_taken_only_for_the_same_values_phase_and_options(bip, 
     batches = []
 
     def fake_solve_jobs(bip_, jobs, progress=None, workers=1, blas_threads=1, meanwhile=None, spare=None):
-        # (entry, arrays, options, batch): arrays without a kept plan
-        token = lambda job: ({"phase": job[1].name}, {}, tuple(sorted(job[2].items())), len(batches) - 1)  # noqa: E731
+        # an outcome without a kept plan, its entry naming the phase, the options and the batch
+        token = lambda job: PhaseOutcome({"phase": job[1].name, "options": tuple(sorted(job[2].items())),  # noqa: E731
+                                          "batch": len(batches) - 1}, {})
         batches.append({"jobs": [(j[1].name, j[2]) for j in jobs], "spare": []})
         meanwhile()
         if spare is not None:
@@ -271,14 +273,14 @@ def test_spare_solves_are_taken_only_for_the_same_values_phase_and_options(bip, 
     assert [name for name, _ in batches[0]["jobs"]] == ["cyclic_dsp", "cyclic_ssp"]
     assert batches[0]["spare"] == [(n, dict(checks, error_control=e)) for e in (False, True)
                                    for n in ("cyclic_dsp", "cyclic_ssp")]
-    assert all(r[3] == 0 for r in trial)
+    assert all(r.entry["batch"] == 0 for r in trial)
     later = problem.evaluate_many([v0, vp, vq], [False, True, True])
     assert [name for name, _ in batches[1]["jobs"]] == ["cyclic_dsp", "cyclic_ssp"]  # vq's only
-    assert [r[3] for e in later for r in e] == [0, 0, 0, 0, 1, 1]  # v0's and vp's from batch 0's spares
+    assert [r.entry["batch"] for e in later for r in e] == [0, 0, 0, 0, 1, 1]  # v0's and vp's from batch 0's spares
     assert problem.spare == {"offered": 4, "finished": 4, "used": 4} and problem.phase_solves == 8
     # taken once; and other options (a Hessian) are another solve
     again = problem.evaluate_many([v0, vp], [False, True], hessian=True)
-    assert len(batches[2]["jobs"]) == 4 and [r[3] for e in again for r in e] == [2, 2, 2, 2]
+    assert len(batches[2]["jobs"]) == 4 and [r.entry["batch"] for e in again for r in e] == [2, 2, 2, 2]
     assert problem.spare["used"] == 4
 
 
@@ -295,7 +297,7 @@ def test_a_later_solve_at_the_same_values_goes_on_from_the_kept_plan(bip, monkey
     def fake_solve_jobs(bip_, jobs, progress=None, workers=1, blas_threads=1, meanwhile=None, spare=None):
         batches.append([(j[1].name, j[2]) for j in jobs])
         meanwhile()
-        return [({"plan_resumed": "resume" in j[2]}, {"plan_state": ("plan", j[1].name, len(batches) - 1)})
+        return [PhaseOutcome({"plan_resumed": "resume" in j[2]}, {}, plan=("plan", j[1].name, len(batches) - 1))
                 for j in jobs]
 
     monkeypatch.setattr(O, "solve_jobs", fake_solve_jobs)
@@ -304,7 +306,7 @@ def test_a_later_solve_at_the_same_values_goes_on_from_the_kept_plan(bip, monkey
     vp = problem.from_z(problem.to_z(v0) + 1e-3)
     first = problem.evaluate(v0, error_control=False, hessian=True)
     assert all(o["keep_plan"] and "resume" not in o for _, o in batches[0])
-    assert all("plan_state" not in arrays for _, arrays in first)
+    assert all(r.plan is None for r in first)  # kept by the problem, not carried by the results
     problem.evaluate_many([v0, vp], fail_fast=False)
     resumed = {(name, o.get("resume")) for name, o in batches[1]}
     assert resumed == {("cyclic_dsp", ("plan", "cyclic_dsp", 0)), ("cyclic_ssp", ("plan", "cyclic_ssp", 0)),

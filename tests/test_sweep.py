@@ -347,7 +347,7 @@ def test_two_by_two_on_two_local_workers_matches_one_by_one(bip, tmp_path, short
         ref[r["id"]] = phases
         E = []
         for res1, ph in zip(phases, ("dsp", "ssp")):
-            entry, _ = analyse(bip, cfg, res1)
+            entry = analyse(bip, cfg, res1).entry
             assert entry["converged"]
             assert r[f"{ph}_cost"] == pytest.approx(entry["cost"], rel=1e-9)
             assert r[f"{ph}_energy_J"] == pytest.approx(entry["energy_J"], rel=1e-9)

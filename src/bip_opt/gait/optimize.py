@@ -44,6 +44,7 @@ from ..errors import BipOptError, ConfigError
 from .config import TABLES, BOUND_TABLES
 from .config import with_values as config_with_values
 from .phase import phase_dynamics
+from .report import PhaseOutcome
 from .sequence import solve_jobs
 from .transitions import posture_margins
 
@@ -166,8 +167,8 @@ class Evaluation:
     def arclength_phases(self) -> list:
         """The phases whose homotopy went around a turning point in kappa (an "arclength"
         stage, bip_opt.gait.phase), solved or not."""
-        return [spec.name for spec, (e, _) in zip(self.specs, self.results)
-                if any(st["label"] == "arclength" for st in e["stages"])]
+        return [spec.name for spec, r in zip(self.specs, self.results)
+                if any(st["label"] == "arclength" for st in r.entry["stages"])]
 
 
 def _solve_options(error_control: bool, fail_fast: bool, hessian: bool) -> dict:
@@ -371,7 +372,7 @@ class TransitionProblem:
         for i, r in zip(todo, solved):
             self._keep_plan(keyed[i][0], r)
             results[i] = r
-        self.resumed += sum(bool(r[0].get("plan_resumed")) for r in results)  # a spare's too
+        self.resumed += sum(bool(r.entry.get("plan_resumed")) for r in results)  # a spare's too
         for k, cfg, specs, first in prepared:
             out[k] = self._assemble(points[k], cfg, specs, results[first:first + len(specs)], sides[k])
         return out
@@ -394,9 +395,9 @@ class TransitionProblem:
         return cfg, specs, jobs
 
     def _keep_plan(self, key, result):
-        """Keep the plan of the solved phase ``result`` (its arrays' ``plan_state``, taken
-        out: it is not a phase file's) under its values and phase, ``key`` its job's."""
-        plan = result[1].pop("plan_state", None)
+        """Keep the plan of the solved phase ``result`` (a PhaseOutcome; its ``plan`` is
+        taken out, kept here only) under its values and phase, ``key`` its job's."""
+        plan, result.plan = result.plan, None
         (v, _), name = key
         if plan is not None:
             self._plans.setdefault((v, name), plan)
@@ -437,21 +438,18 @@ class TransitionProblem:
     def _assemble(self, values, cfg, specs, results, side: dict) -> Evaluation:
         """The Evaluation at ``values`` from its solved phases ``results`` and its
         :meth:`posture_derivatives` ``side``."""
-        # the end-state Hessians are the optimizer's, not arrays of the phase files (a failed
-        # evaluation's converged phases are written too, when the start fails)
-        phase_hess = [a.pop("end_state_hessian", None) for _, a in results]
-        entries = [e for e, _ in results]
-        for spec, e in zip(specs, entries):
-            if not e["converged"]:
-                return Evaluation(values, False, f"{spec.name}: {e['message']}", results=results, cfg=cfg,
+        phase_hess = [r.end_state_hessian for r in results]
+        for spec, r in zip(specs, results):
+            if not r.converged:
+                return Evaluation(values, False, f"{spec.name}: {r.message}", results=results, cfg=cfg,
                                   specs=specs)
-        treatment = [e.get("closure_treatment") for e in entries]
+        treatment = [r.entry.get("closure_treatment") for r in results]
         if self.closure_treatment is None:
             self.closure_treatment = treatment
         elif treatment != self.closure_treatment:
             return Evaluation(values, False, f"closure treatment {treatment} differs from {self.closure_treatment} "
                               "at the start", results=results, cfg=cfg, specs=specs)
-        costs = [float(e["augmented_cost"]) for e in entries]
+        costs = [r.augmented_cost for r in results]
         for key in ("jac", "margins"):
             if isinstance(side[key], BipOptError):
                 raise side[key]
@@ -517,7 +515,7 @@ def _difference(a, b, mid, h: float, what: str) -> np.ndarray:
 
 def _gradient(results, jac) -> np.ndarray:
     """dJ*/dpi = sum over phases of w(t1)^T dx1/dpi - w(t0)^T dx0/dpi (module docstring)."""
-    return sum(arrays["w"][-1] @ dx1 - arrays["w"][0] @ dx0 for (_, arrays), (dx0, dx1) in zip(results, jac))
+    return sum(r.arrays["w"][-1] @ dx1 - r.arrays["w"][0] @ dx0 for r, (dx0, dx1) in zip(results, jac))
 
 
 def projected_gradient(z, g) -> np.ndarray:
@@ -647,7 +645,7 @@ class OptimizationResult:
     params : tuple of FreeParameter
     point, start : Evaluation
         The error-controlled solutions at the optimum and at the configured values
-        (``point.results``: (summary entry, phase arrays) of each phase); ``point`` is
+        (``point.results``: the PhaseOutcome of each phase); ``point`` is
         ``start`` when that failed.  ``values``, ``cost``, ``costs``, ``grad`` (dJ*/dpi
         from the costates, units of J* per unit of each value) and ``cfg`` are the
         point's, ``initial_values``, ``initial_cost``, ``initial_costs`` the start's.
@@ -1176,15 +1174,14 @@ def optimized_walk(bip, cfg, progress=None, workers: int = 1):
     specs = walk_specs(bip, final)
     by_name = {}
     for run_ in runs:
-        for spec, (entry, arrays) in zip(run_.point.specs, run_.point.results):
-            by_name[spec.name] = (spec, entry, arrays)
+        for spec, r in zip(run_.point.specs, run_.point.results):
+            by_name[spec.name] = (spec, r)
     results = []
     for spec in specs:  # the cyclic phases were solved in the cyclic step's time frame
-        old, entry, arrays = by_name[spec.name]
+        old, r = by_name[spec.name]
         shift = spec.t0 - old.t0
-        entry = dict(entry, t0=entry["t0"] + shift, t1=entry["t1"] + shift)
-        arrays = dict(arrays, t=arrays["t"] + shift)
-        results.append((entry, arrays))
+        entry = dict(r.entry, t0=r.entry["t0"] + shift, t1=r.entry["t1"] + shift)
+        results.append(PhaseOutcome(entry, dict(r.arrays, t=r.arrays["t"] + shift)))
     return specs, final, results, {
         "summary": {"success": all(r.success for r in runs),
                     "transition_optimization": {"cyclic": cyc.summary(), "ends": ends.summary()}},

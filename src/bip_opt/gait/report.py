@@ -7,6 +7,7 @@ assumed.  docs/ocp.md explains each check.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -116,8 +117,45 @@ def _pinocchio_reactions(bip, res: PhaseResult, U, lam):
     return out
 
 
-def analyse(bip: BipModel, cfg: GaitConfig, res: PhaseResult) -> tuple[dict, dict]:
-    """(summary entry, phase arrays) of a phase result.
+@dataclass
+class PhaseOutcome:
+    """What a solved phase gives its caller: the report and the solver's extras.
+
+    Attributes
+    ----------
+    entry : dict
+        The phase's summary.json entry (plain JSON values).
+    arrays : dict
+        The phase file's arrays (:mod:`bip_opt.io`), nothing else.
+    plan : PlanState or None
+        ``solve_phase(keep_plan=True)``'s plan, for a later solve to resume from
+        (the transition optimization); never written.
+    end_state_hessian : ndarray or None
+        d^2 J* / d(x0, x1)^2 (``solve_phase(end_state_hessian=True)``); never written.
+    """
+
+    entry: dict
+    arrays: dict
+    plan: object = None
+    end_state_hessian: np.ndarray | None = None
+
+    @property
+    def converged(self) -> bool:
+        return bool(self.entry["converged"])
+
+    @property
+    def message(self) -> str:
+        return str(self.entry["message"])
+
+    @property
+    def augmented_cost(self) -> float:
+        """J of the phase with its penalties (what the transition optimization sums)."""
+        return float(self.entry["augmented_cost"])
+
+
+def analyse(bip: BipModel, cfg: GaitConfig, res: PhaseResult) -> PhaseOutcome:
+    """The :class:`PhaseOutcome` of a phase result: its summary entry and phase arrays,
+    with the solver's plan and end-state Hessian beside them.
 
     The controls and multipliers come from the solver's pointwise QPs; every checked
     quantity (reactions, closure, joint ranges, clearance, rates, heel-touch speed,
@@ -272,11 +310,7 @@ def analyse(bip: BipModel, cfg: GaitConfig, res: PhaseResult) -> tuple[dict, dic
     )
     if cfg.solver.scheme == "hermite-simpson":
         arrays.update(midpoint_outputs(bip, res))
-    if res.end_state_hessian is not None:  # for the transition optimization, not a phase file's
-        arrays["end_state_hessian"] = res.end_state_hessian
-    if res.plan is not None:  # likewise (solve_phase's keep_plan)
-        arrays["plan_state"] = res.plan
-    return entry, arrays
+    return PhaseOutcome(entry, arrays, res.plan, res.end_state_hessian)
 
 
 def _integral(res: PhaseResult, values) -> float:

@@ -67,7 +67,8 @@ def walk_specs(bip: BipModel, cfg: GaitConfig):
 
 
 def _solve_one(bip, cfg, spec, say, blas_threads=1, options=None):
-    """(summary entry, phase arrays) of one phase (``options``: more keywords of solve_phase)."""
+    """The :class:`~bip_opt.gait.report.PhaseOutcome` of one phase (``options``: more
+    keywords of solve_phase)."""
     res = solve_phase(bip, cfg, spec, progress=say, blas_threads=blas_threads, **(options or {}))
     say(f"{spec.name}: analysing {res.t.size} nodes")
     return analyse(bip, cfg, res)
@@ -292,9 +293,9 @@ def run(specs, bip: BipModel, cfg, out_dir, progress=None, workers: int = 1, bef
             results = solve_phases(bip, cfg, specs, progress, workers, blas_threads)
         else:
             specs, cfg, results, extra = solve()
-        entries = [entry for entry, _ in results]
-        for spec, (_, arrays) in zip(specs, results):
-            write_phase_file(stage.path / f"{spec.name}.npz", spec, arrays, run_id=stage.run_id)
+        entries = [r.entry for r in results]
+        for spec, r in zip(specs, results):
+            write_phase_file(stage.path / f"{spec.name}.npz", spec, r.arrays, run_id=stage.run_id)
         summary = run_summary(specs, entries, time.perf_counter() - t_start, workers, cfg, stage.run_id)
         more = extra.get("summary", {})
         summary.update(more, success=bool(summary["success"] and more.get("success", True)))

@@ -169,7 +169,8 @@ def solve_point(task: PointTask) -> dict:
         phases = []
         for spec, seed in zip(task.specs, task.seeds):
             ph = solve_from_neighbour(bip, task.cfg, spec, seed, chain)
-            entry, arrays = analyse(bip, task.cfg, ph.result)
+            outcome = analyse(bip, task.cfg, ph.result)
+            entry, arrays = outcome.entry, outcome.arrays
             entry.update(stages=[s.__dict__ for s in ph.stages], newton_iterations=ph.newton_iterations,
                          solve_seconds=ph.seconds, start=ph.start)
             phases.append({"entry": entry, "arrays": arrays, "start": ph.start,
