@@ -180,7 +180,7 @@ class DSPCheck:
         X, U = self.split(z)
         return np.concatenate([self.node_ineq(X[k], U[c], nh) for k, c, nh, _ in self.pairs()])
 
-    def _fd_jac(self, fun_node, z, rows_of):
+    def _fd_jac(self, fun_node, z):
         """Jacobian by forward differences, node by node (each row block depends on its
         node's state and control only), plus the exact linear parts."""
         X, U = self.split(z)
@@ -210,7 +210,7 @@ class DSPCheck:
         top[:14, :14] = np.eye(14)
         top[14:, nxs - 14:nxs] = np.eye(14)
         rows.append(top)
-        for k, c, Jx, Ju in self._fd_jac(lambda x, u, nh, cl: self.node_eq(x, u, nh, cl), z, None):
+        for k, c, Jx, Ju in self._fd_jac(self.node_eq, z):
             R = np.zeros((Jx.shape[0], self.n))
             R[:, 14 * k:14 * k + 14] = Jx
             R[:, nxs + 16 * c:nxs + 16 * c + 16] = Ju
@@ -234,7 +234,7 @@ class DSPCheck:
     def ineq_jac(self, z):
         nxs = self.n_nodes * 14
         rows = []
-        for k, c, Jx, Ju in self._fd_jac(lambda x, u, nh, cl: self.node_ineq(x, u, nh), z, None):
+        for k, c, Jx, Ju in self._fd_jac(lambda x, u, nh, cl: self.node_ineq(x, u, nh), z):
             R = np.zeros((Jx.shape[0], self.n))
             R[:, 14 * k:14 * k + 14] = Jx
             R[:, nxs + 16 * c:nxs + 16 * c + 16] = Ju

@@ -538,13 +538,25 @@ class HermiteSimpson(Trapezoid):
     order = 4
     defect_order = 3
 
+    @staticmethod
+    def midpoint_state(yl, yr, fl, fr, h):
+        """The scheme's state at the middle of an interval of length h (h broadcast
+        against the arrays): (y_k + y_k+1)/2 - h (f_k+1 - f_k)/8."""
+        return 0.5 * (yl + yr) - 0.125 * h * (fr - fl)
+
+    @staticmethod
+    def control(s, ul, um, ur):
+        """The scheme's control at the fraction s in [0, 1] of an interval: the quadratic
+        through u_k (s = 0), the midpoint's u_mid (s = 1/2) and u_k+1 (s = 1)."""
+        return 2 * (s - 0.5) * (s - 1) * ul - 4 * s * (s - 1) * um + 2 * s * (s - 0.5) * ur
+
     def slopes(self, problem, y, jac=False):
         out = self.rhs(problem, y, jac)
         fl, fr = out[0], out[1]
         reg = np.flatnonzero(self.regular)
         h = self.h[reg]
         tm = self.t[reg] + 0.5 * h
-        ym = 0.5 * (y[:, reg] + y[:, reg + 1]) - 0.125 * h * (fr[:, reg] - fl[:, reg])
+        ym = self.midpoint_state(y[:, reg], y[:, reg + 1], fl[:, reg], fr[:, reg], h)
         Fm, Jm = problem.rhs(tm, ym, jac)
         fm = 0.5 * (fl + fr)  # junction intervals: unused
         fm[:, reg] = Fm

@@ -33,6 +33,7 @@ from ..io import atomic_write, check_file_target
 from ..model import BipModel
 from ..urdf import CHAIN
 from .interpolant import PhaseInterpolant
+from .transitions import legs_swapped
 
 FORMATS = ("csv", "npz")
 MAX_RATE_HZ = 100_000.0
@@ -103,7 +104,7 @@ def reference(bip: BipModel, phases: list, rate: float) -> tuple[np.ndarray, lis
     blocks = []
     leg = 0
     for k, (p, pl) in enumerate(zip(phases, plans)):
-        if k > 0 and str(phases[k - 1]["kind"]) == "dsp" and str(p["kind"]) == "ssp":
+        if k > 0 and legs_swapped(str(phases[k - 1]["kind"]), str(p["kind"])):
             leg = 1 - leg
         last = k + 1 == len(plans)
         inside = uniform[(uniform >= pl.t0) & ((uniform < pl.t1) | last)]

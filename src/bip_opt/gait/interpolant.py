@@ -16,6 +16,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.interpolate import CubicHermiteSpline
 
+from ..bvp import HermiteSimpson
+
 
 class PhaseInterpolant:
     """The interpolant of one phase file's arrays (:mod:`bip_opt.io`).
@@ -71,8 +73,7 @@ class PhaseInterpolant:
         if um is None:
             return lin
         mid = um[k]
-        quad = 2 * (s - 0.5) * (s - 1) * u[k] - 4 * s * (s - 1) * mid + 2 * s * (s - 0.5) * u[k + 1]
-        return np.where(np.isfinite(mid), quad, lin)
+        return np.where(np.isfinite(mid), HermiteSimpson.control(s, u[k], mid, u[k + 1]), lin)
 
     def torques(self, t, side: str = "right"):
         """URDF joint torques (N m), shape (..., 6), chain order j2 j3 j7 j4 j5 j6.

@@ -49,7 +49,7 @@ def scheme_controls(problem, t, Y, scheme):
             h = np.diff(tk)
             tm = tk[:-1] + 0.5 * h
             fk = F[:, sel]
-            ym = 0.5 * (yk[:, :-1] + yk[:, 1:]) - 0.125 * h * (fk[:, 1:] - fk[:, :-1])
+            ym = HermiteSimpson.midpoint_state(yk[:, :-1], yk[:, 1:], fk[:, :-1], fk[:, 1:], h)
             u_mid = problem.evaluate_piece(k, tm, ym.T).u
         out.append((tk, u_nodes, u_mid))
     return out
@@ -63,8 +63,7 @@ def _interpolator(tk, u_nodes, u_mid):
         s = (tau - tk[k]) / (tk[k + 1] - tk[k])
         if u_mid is None:
             return (1 - s) * u_nodes[k] + s * u_nodes[k + 1]
-        return (2 * (s - 0.5) * (s - 1) * u_nodes[k] - 4 * s * (s - 1) * u_mid[k]
-                + 2 * s * (s - 0.5) * u_nodes[k + 1])
+        return HermiteSimpson.control(s, u_nodes[k], u_mid[k], u_nodes[k + 1])
 
     return u
 

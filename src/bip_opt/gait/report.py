@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..bvp import HermiteSimpson
 from ..constraints import contact_forces_from_lambda, energy
 from ..control import QPResult, kkt_residual
 from ..io import write_phase
@@ -81,7 +82,7 @@ def midpoint_outputs(bip, res: PhaseResult) -> dict:
         F = piece.evaluate(te, y, res.params).ydot
         h = np.diff(tt)
         ok = h > 0
-        ym = 0.5 * (y[:-1] + y[1:]) - 0.125 * h[:, None] * (F[1:] - F[:-1])
+        ym = HermiteSimpson.midpoint_state(y[:-1], y[1:], F[:-1], F[1:], h[:, None])
         ev = piece.evaluate((tt[:-1] + 0.5 * h)[ok], ym[ok], res.params)
         rows = sel[:-1][ok]
         tau[rows] = ev.u[:, :6]

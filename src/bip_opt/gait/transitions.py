@@ -508,6 +508,13 @@ def swap_legs(bip: BipModel, state: TransitionState, name: str = "end_dsp") -> T
     return TransitionState(name, theta, rates)
 
 
+def legs_swapped(before: str, after: str) -> bool:
+    """Whether the plan exchanges the legs (:func:`swap_legs`) between a phase of kind
+    ``before`` and the next one of kind ``after``: at each toe-off, from a double support
+    to a single support, the front foot becoming the stance foot L1."""
+    return before == "dsp" and after == "ssp"
+
+
 def point_velocity(bip: BipModel, state: TransitionState, frame: str) -> np.ndarray:
     """Velocity (m/s) of a named frame's origin in the sagittal plane."""
     ph = bip.dsp

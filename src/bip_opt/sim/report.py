@@ -128,7 +128,7 @@ def simulate_directory(directory, out=None, *, config_path=None, feedforward_onl
 
 def _write_traces(path: Path, result: SimulationResult) -> None:
     arrays = {}
-    for k, tr in enumerate(result.traces):
+    for tr in result.traces:
         for f in dataclasses.fields(tr):
             v = getattr(tr, f.name)
             if isinstance(v, np.ndarray):
@@ -145,8 +145,7 @@ def _write_traces(path: Path, result: SimulationResult) -> None:
 
 def write_video(sm: SimModel, result: SimulationResult, mp4: Path, gif: Path) -> str:
     """Render the simulated motion side-on; returns a message if the video was skipped."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    try:
+    try:  # MUJOCO_GL: bip_opt.sim sets egl unless the environment says otherwise
         import imageio_ffmpeg
         import mujoco
 
@@ -159,9 +158,8 @@ def write_video(sm: SimModel, result: SimulationResult, mp4: Path, gif: Path) ->
         cam = mujoco.MjvCamera()
         cam.type = mujoco.mjtCamera.mjCAMERA_FREE
         cam.distance, cam.azimuth, cam.elevation = 3.2, 90.0, -5.0
-        t_all = np.concatenate([tr.t for tr in result.traces])
         frames = []
-        t_next = t_all[0]
+        t_next = result.traces[0].t[0]
         for tr in result.traces:
             for i, t in enumerate(tr.t):
                 if t + 1e-12 < t_next:

@@ -29,7 +29,7 @@ import numpy as np
 import pinocchio as pin
 from ..errors import BipOptError
 from ..gait.interpolant import PhaseInterpolant
-from ..gait.transitions import TransitionState, swap_legs
+from ..gait.transitions import TransitionState, legs_swapped, point_velocity, swap_legs
 from ..model import BipModel
 from .model import CONTACTS, SimModel
 
@@ -134,16 +134,9 @@ class Kinematics:
         pin.framesForwardKinematics(self.model, self.data, phi)
         return {n: self.data.oMf[i].translation[[0, 2]] + root for n, i in self.fid.items()}
 
-    def point_velocity(self, phi, phidot, frame: str) -> np.ndarray:
-        m, d = self.model, self.data
-        pin.computeJointJacobians(m, d, phi)
-        pin.updateFramePlacements(m, d)
-        J = pin.getFrameJacobian(m, d, self.fid[frame], pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
-        return J[[0, 2]] @ phidot
-
 
 def planned_state(bip: BipModel, ph: PlannedPhase, t: float):
-    """(root, phi, root velocity, phidot) of the plan at t: B1 at (origin_x, 0), at rest."""
+    """(root, phi, root velocity, phidot) of the plan at t: B1 at (origin_x, 0) and still."""
     theta, theta_dot = ph.angles(t)
     return (np.array([ph.origin_x, 0.0]), bip.dsp.phi_from_theta(theta), np.zeros(2),
             bip.dsp.phidot_from_thetadot(theta_dot))
@@ -152,11 +145,10 @@ def planned_state(bip: BipModel, ph: PlannedPhase, t: float):
 def swap_roles(bip: BipModel, kin: Kinematics, root, phi, root_v, phidot):
     """The state with the legs' roles exchanged (eqs 21-22): the front foot becomes L1,
     rooted at its tip B6; each link keeps its position and velocity."""
-    theta = bip.dsp.theta_from_phi(phi)
-    theta_dot = bip.dsp.thetadot_from_phidot(phidot)
-    new = swap_legs(bip, TransitionState("sim", theta, theta_dot))
+    old = TransitionState("sim", bip.dsp.theta_from_phi(phi), bip.dsp.thetadot_from_phidot(phidot))
+    new = swap_legs(bip, old)
     new_root = kin.points(root, phi)["B6"]
-    new_root_v = root_v + kin.point_velocity(phi, phidot, "B6")
+    new_root_v = root_v + point_velocity(bip, old, "B6")
     return new_root, bip.dsp.phi_from_theta(new.theta), new_root_v, bip.dsp.phidot_from_thetadot(new.theta_dot)
 
 
@@ -427,7 +419,7 @@ def simulate_results(sm: SimModel, phases: list, *, feedforward_only: bool = Fal
     for k, ph in enumerate(planned):
         if feedforward_only:
             state = planned_state(bip, ph, ph.t0)
-        elif k > 0 and planned[k - 1].kind == "dsp" and ph.kind == "ssp":
+        elif k > 0 and legs_swapped(planned[k - 1].kind, ph.kind):
             before = _kinetic_energy(sm, state)
             state = swap_roles(bip, kin, *state)
             swaps.append({"before": ph.name, "kinetic_energy_J": [before, _kinetic_energy(sm, state)]})
