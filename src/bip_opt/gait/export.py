@@ -180,14 +180,13 @@ def export_directory(directory, out, rate: float = 1000.0, fmt: str = "csv") -> 
         A directory without a converged run, a rate <= 0, an unknown format, an output
         path that cannot be written: before any work.
     """
-    from ..sim.run import check_results
-    from ..viz._data import load
+    from ..viz._data import check_playable, load
 
     rate = check_rate(rate)
     if fmt not in FORMATS:
         raise BipOptError(f"--format {fmt!r}: choose {' or '.join(FORMATS)}")
     res = load(directory)
-    check_results(res)
+    check_playable(res)
     out = Path(out)
     check_file_target(out, "--out")
     data, names = reference(BipModel(), res.phases, rate)

@@ -31,9 +31,9 @@ import numpy as np
 from ..gait.config import load_config
 from ..io import StagedDirectory, atomic_write, write_summary
 from ..model import BipModel
-from ..viz._data import load
+from ..viz._data import check_playable, load
 from .model import SimModel, SimSettings
-from .run import CRITERIA, SimulationResult, check_results, simulate_results
+from .run import CRITERIA, SimulationResult, simulate_results
 
 VIDEO_FPS = 30
 VIDEO_SIZE = (640, 360)  # width, height (px)
@@ -87,7 +87,7 @@ def simulate_directory(directory, out=None, *, config_path=None, feedforward_onl
     """
     say = say or (lambda s: print(s, file=sys.stderr, flush=True))
     res = load(directory)
-    check_results(res)
+    check_playable(res)
     cfg = run_config(res, config_path)
     settings = SimSettings.from_config(cfg)
     out = Path(out) if out is not None else default_out(directory)

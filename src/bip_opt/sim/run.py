@@ -27,7 +27,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
-from ..errors import BipOptError
 from ..gait.interpolant import PhaseInterpolant
 from ..gait.transitions import TransitionState, legs_swapped, point_velocity, swap_legs
 from ..model import BipModel
@@ -455,20 +454,4 @@ def simulate_results(sm: SimModel, phases: list, *, feedforward_only: bool = Fal
     return SimulationResult(ok, msg, "feedforward" if feedforward_only else "tracking", metrics, traces, swaps)
 
 
-def check_results(res) -> None:
-    """Refuse a results directory the simulator cannot play (before any work)."""
-    bad = res.not_converged
-    if bad:
-        raise BipOptError(f"{res.directory}: phases {bad} did not converge (summary.json); "
-                          "only a converged run is simulated")
-    kinds = [p["kind"] for p in res.phases]
-    for a, b in zip(kinds, kinds[1:]):
-        if a == b:
-            raise BipOptError(f"{res.directory}: two {a} phases follow each other; the simulator plays "
-                              "alternating single and double supports")
-    for p in res.phases:
-        if "tau" not in p or p["tau"].shape != (p["t"].shape[0], 6):
-            raise BipOptError(f"{res.directory}: phase {p['name']!r} has no torques (tau)")
-
-
-__all__ = ["CONTACTS", "PlannedPhase", "SimulationResult", "simulate_results", "check_results"]
+__all__ = ["CONTACTS", "PlannedPhase", "SimulationResult", "simulate_results"]

@@ -112,3 +112,20 @@ def load(directory) -> Results:
             raise BipOptError(f"phase {p['name']!r} in {d}: theta has non-finite values")
     return Results(d, summary, phases)
 
+
+def check_playable(res: Results) -> None:
+    """Refuse a results directory that cannot be played as one sequence (``bip-opt
+    simulate``, ``bip-opt export``): a phase that did not converge, two phases of one kind
+    in a row, a phase without torques.  Before any work."""
+    bad = res.not_converged
+    if bad:
+        raise BipOptError(f"{res.directory}: phases {bad} did not converge (summary.json); "
+                          "only a converged run is simulated or exported")
+    kinds = [p["kind"] for p in res.phases]
+    for a, b in zip(kinds, kinds[1:]):
+        if a == b:
+            raise BipOptError(f"{res.directory}: two {a} phases follow each other; a sequence "
+                              "alternates single and double supports")
+    for p in res.phases:
+        if "tau" not in p or p["tau"].shape != (p["t"].shape[0], 6):
+            raise BipOptError(f"{res.directory}: phase {p['name']!r} has no torques (tau)")
