@@ -194,6 +194,11 @@ def test_bad_input_exits_2_naming_it(tmp_path):
     assert not (tmp_path / "s").exists()
     r = _cli("simulate", tmp_path / "nowhere")
     assert r.returncode == 2 and "nowhere" in r.stderr
+    taken = tmp_path / "a_file"
+    taken.write_text("mine")
+    r = _cli("simulate", make_fake_results(tmp_path / "fake3"), "--out", taken)
+    assert r.returncode == 2 and "it exists and is a regular file, not a directory" in r.stderr, r.stderr
+    assert taken.read_text() == "mine"
     bad = tmp_path / "bad.toml"
     bad.write_text("[simulation]\ntimestep_s = -1.0\n")
     fake = make_fake_results(tmp_path / "fake2")
