@@ -2,7 +2,7 @@
 
 import pytest
 
-from bip_opt.errors import ConfigError
+from bip_opt.errors import ConfigError, ParameterError
 from bip_opt.gait.config import default_text, load_config
 from bip_opt.gait.transitions import heel_touch_state, toe_off_state
 
@@ -60,19 +60,24 @@ def test_unreachable_posture_names_transition_and_excess(tmp_path, bip):
 
 
 def test_missing_and_broken_files(tmp_path):
-    with pytest.raises(ConfigError, match="file not found"):
+    with pytest.raises(ParameterError, match="file not found"):
         load_config(tmp_path / "none.toml")
-    with pytest.raises(ConfigError, match="not valid TOML"):
+    with pytest.raises(ParameterError, match="not valid TOML"):
         load_config(write(tmp_path, "[gait\n"))
 
 
 def test_config_path_errors(tmp_path):
-    with pytest.raises(ConfigError, match="is a directory") as err:
+    """A bad configuration path names the library's parameter; the command line names its
+    flag instead (cli.error_message)."""
+    from bip_opt.cli import error_message
+
+    with pytest.raises(ParameterError, match="is a directory") as err:
         load_config(tmp_path)
-    assert err.value.key == "--config"
+    assert err.value.param == "config" and str(err.value).startswith(f"config = {str(tmp_path)!r}: ")
+    assert error_message(err.value).startswith(f"--config = {str(tmp_path)!r}: is a directory")
     bad = tmp_path / "latin1.toml"
     bad.write_bytes("[gait]\n# vitesse réglée\n".encode("latin-1"))
-    with pytest.raises(ConfigError, match="not UTF-8"):
+    with pytest.raises(ParameterError, match="not UTF-8"):
         load_config(bad)
 
 

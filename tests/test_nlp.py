@@ -64,7 +64,7 @@ def test_the_double_support_expressions_are_the_kernels(dsp, rng):
         r = r0 + np.einsum("kri,ki->kr", dr_da, a) - u[:, 6:8]
         assert np.abs(np.array(ex.reactions.map(K)(q.T, v.T, a.T, u.T)).T - r).max() <= 1e-10 * np.abs(r).max()
         assert np.abs(np.array(ex.closure.map(K)(q.T)).T - C).max() <= 1e-12
-        st = pc._state(np.concatenate([q, np.einsum("kij,kj->ki", kin["M"], v), np.zeros((K, 2 * pc.n))], axis=1))
+        st = pc.node_data(np.concatenate([q, np.einsum("kij,kj->ki", kin.M, v), np.zeros((K, 2 * pc.n))], axis=1))
         c_const, dc_da, _ = pc.closure_acceleration_terms(st, v)
         cdd = c_const + np.einsum("kri,ki->kr", dc_da, a)
         got = np.array(ex.closure_acceleration.map(K)(q.T, v.T, a.T)).T
@@ -86,7 +86,7 @@ def test_the_mapped_costates_give_the_nlps_controls(bip, ssp, dsp):
         for k, ((t_mid, w), pc) in enumerate(zip(costates_from_multipliers(pieces, res), pieces)):
             sel = np.flatnonzero(res.piece_index == k)[1::2]
             q, v = res.q[sel], res.v[sel]
-            Y = np.concatenate([q, np.einsum("kij,kj->ki", pc.kinematics(q)["M"], v), w], axis=1)
+            Y = np.concatenate([q, np.einsum("kij,kj->ki", pc.kinematics(q).M, v), w], axis=1)
             u = pc.evaluate(t_mid, Y, params).u
             assert np.abs(u[:, :6] - res.tau[sel]).max() < 1e-5 * cfg.limits.torque_Nm
             if pc.nh:
@@ -134,7 +134,7 @@ def test_the_costates_transform_as_covectors(ssp, rng):
     w = rng.standard_normal(2 * n)
 
     def phi(qq, vv):  # linear in (q, p): its gradient is w
-        p = piece.kinematics(qq[None])["M"][0] @ vv
+        p = piece.kinematics(qq[None]).M[0] @ vv
         return w[:n] @ qq + w[n:] @ p
 
     h = 1e-6

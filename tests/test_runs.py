@@ -282,28 +282,32 @@ def test_result_files_have_the_mode_of_the_umask(tmp_path, umask, file_mode, dir
     assert (res.stat().st_mode & 0o777, (res / "plots").stat().st_mode & 0o777) == (dir_mode, dir_mode)
 
 
-def test_solve_jobs_starts_the_longest_first_and_runs_meanwhile_once(monkeypatch):
-    """sequence.solve_jobs on two workers (the solves replaced by sleeps, inherited by the
-    forked workers): results in the jobs' order; the double supports start first, the
-    error-controlled ones before the fixed-mesh ones; ``meanwhile`` runs once, in this
-    process, while a worker is still solving; in one process it runs before the solves."""
+def test_phase_jobs_start_the_longest_first_and_run_meanwhile_once():
+    """bip_opt.jobs.run_jobs on two workers in the phase solves' order
+    (sequence.expected_longest_first), the solves replaced by sleeps: results in the jobs'
+    order; the double supports start first, the error-controlled ones before the
+    fixed-mesh ones; ``meanwhile`` runs once, in this process, while a worker is still
+    solving; in one process it runs before the solves."""
     import types
 
     from bip_opt.gait import sequence
+    from bip_opt.jobs import run_jobs
 
-    def fake_solve(bip, cfg, spec, say, blas_threads, options):
+    def fake_solve(job, say):
+        spec = job[1]
         started = time.time()
         time.sleep({"dsp_refined": 1.2, "dsp_fixed": 1.0, "ssp_refined": 0.8, "ssp_fixed": 0.2}[spec.name])
         return {"name": spec.name, "started": started, "finished": time.time()}, {}
 
-    monkeypatch.setattr(sequence, "_solve_one", fake_solve)
+    solve_jobs = lambda jobs, workers, **kw: run_jobs(fake_solve, jobs, workers,  # noqa: E731
+                                                      order=sequence.expected_longest_first, **kw)
     spec = lambda kind, name: types.SimpleNamespace(kind=kind, name=name)  # noqa: E731
     jobs = [(None, spec("ssp", "ssp_fixed"), {"error_control": False}),
             (None, spec("dsp", "dsp_fixed"), {"error_control": False}),
             (None, spec("ssp", "ssp_refined"), {"error_control": True}),
             (None, spec("dsp", "dsp_refined"), None)]
     calls = []
-    out = sequence.solve_jobs(None, jobs, workers=2, meanwhile=lambda: calls.append((time.time(), os.getpid())))
+    out = solve_jobs(jobs, workers=2, meanwhile=lambda: calls.append((time.time(), os.getpid())))
     entries = [e for e, _ in out]
     assert [e["name"] for e in entries] == ["ssp_fixed", "dsp_fixed", "ssp_refined", "dsp_refined"]
     order = [e["name"] for e in sorted(entries, key=lambda e: e["started"])]
@@ -313,23 +317,25 @@ def test_solve_jobs_starts_the_longest_first_and_runs_meanwhile_once(monkeypatch
     # called once nothing is left to start, while the last solves still run
     assert max(e["started"] for e in entries) <= calls[0][0] < max(e["finished"] for e in entries)
     calls.clear()
-    out = sequence.solve_jobs(None, jobs[:2], workers=1, meanwhile=lambda: calls.append(time.time()))
+    out = solve_jobs(jobs[:2], workers=1, meanwhile=lambda: calls.append(time.time()))
     assert len(calls) == 1 and calls[0] < min(e["started"] for e, _ in out)
 
 
-def test_spare_jobs_fill_idle_workers_and_stop_with_the_batch(monkeypatch, tmp_path):
-    """sequence.solve_jobs(spare=SpareJobs(make, done)) on two workers, the solves replaced
-    by sleeps: ``make`` is called once, after ``meanwhile``, once a worker is idle; the
+def test_spare_jobs_fill_idle_workers_and_stop_with_the_batch(tmp_path):
+    """bip_opt.jobs.run_jobs(spare=SpareJobs(make, done)) on two workers, the solves
+    replaced by sleeps: ``make`` is called once, after ``meanwhile``, once a worker is idle; the
     spare jobs run shortest first on that worker, those finished before the batch's own
     jobs reach ``done`` (an error in one is dropped), the one still running is stopped
     with the batch: the batch does not wait for it and leaves no process behind."""
     import types
 
     from bip_opt.gait import sequence
+    from bip_opt.jobs import SpareJobs, run_jobs
 
     naps = {"main_dsp": 1.5, "main_ssp": 0.2, "spare_ssp_fixed": 0.3, "spare_error": 0.1, "spare_dsp": 30.0}
 
-    def fake_solve(bip, cfg, spec, say, blas_threads, options):
+    def fake_solve(job, say):
+        spec = job[1]
         started = time.time()
         (tmp_path / spec.name).write_text(str(os.getpid()))
         time.sleep(naps[spec.name])
@@ -337,7 +343,6 @@ def test_spare_jobs_fill_idle_workers_and_stop_with_the_batch(monkeypatch, tmp_p
             raise RuntimeError("a spare job's error")
         return {"name": spec.name, "started": started, "finished": time.time()}, {}
 
-    monkeypatch.setattr(sequence, "_solve_one", fake_solve)
     spec = lambda kind, name: types.SimpleNamespace(kind=kind, name=name)  # noqa: E731
     jobs = [(None, spec("ssp", "main_ssp"), None), (None, spec("dsp", "main_dsp"), None)]
     spares = [(None, spec("dsp", "spare_dsp"), None),
@@ -350,8 +355,9 @@ def test_spare_jobs_fill_idle_workers_and_stop_with_the_batch(monkeypatch, tmp_p
         return spares
 
     t0 = time.time()
-    out = sequence.solve_jobs(None, jobs, workers=2, meanwhile=lambda: calls.append(("meanwhile", time.time())),
-                              spare=sequence.SpareJobs(make, lambda k, r: done.update({k: r})))
+    out = run_jobs(fake_solve, jobs, 2, order=sequence.expected_longest_first,
+                   meanwhile=lambda: calls.append(("meanwhile", time.time())),
+                   spare=SpareJobs(make, lambda k, r: done.update({k: r})))
     elapsed = time.time() - t0
     assert [e["name"] for e, _ in out] == ["main_ssp", "main_dsp"]
     assert [c[0] for c in calls] == ["meanwhile", "make"]

@@ -324,20 +324,20 @@ def test_more_workers_than_cores_warn_and_are_capped(tmp_path, monkeypatch):
     monkeypatch.setattr(resources, "available_memory", lambda: 64 << 30)  # the cores decide
     said = []
     assert cap_processes(64, "--workers", 3000, said.append) == usable_cores()
-    assert len(said) == 1 and "--workers 64" in said[0] and f"{usable_cores()} usable cores" in said[0]
+    assert len(said) == 1 and "--workers = 64" in said[0] and f"{usable_cores()} usable cores" in said[0]
     said.clear()
     assert cap_processes(1, "--workers", 3000, said.append) == 1 and said == []
     # the memory decides: room for two solves at max_nodes = 3000
     monkeypatch.setattr(resources, "usable_cores", lambda: 16)
     monkeypatch.setattr(resources, "available_memory", lambda: int(2.2 * solve_bytes(3000) / 0.8))
     assert cap_processes(8, "--workers", 3000, said.append, default=True) == 2
-    assert "the default --workers (8, one per core)" in said[0] and "of memory available" in said[0]
+    assert "the default --workers = 8 (one per core)" in said[0] and "of memory available" in said[0]
     monkeypatch.undo()
     # the command: an infeasible point needs no cluster, the warning comes before
     out = run("sweep", "--workers", "64", "--speed", "5", "--step-length", "0.05", "--out", tmp_path / "s",
               "--quiet")
     assert out.returncode == 0, out.stderr
-    assert "--workers 64 is more than the machine holds (" in out.stderr
+    assert "--workers = 64 is more than the machine holds (" in out.stderr
 
 
 def test_a_malformed_scheduler_address_is_refused_at_once(tmp_path):

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from bip_opt import cli
-from bip_opt.errors import ConfigError
+from bip_opt.errors import ConfigError, ParameterError
 from bip_opt.gait.config import load_config
 from bip_opt.gait.phase import solve_phase
 from bip_opt.gait.report import analyse
@@ -103,7 +103,7 @@ def test_sweep_file(tmp_path):
     with pytest.raises(ConfigError, match="sweep.speed.*unknown key"):
         load_sweep_file(f)
     f.write_text("[sweep]\nspeed_m_s = 0.5\n[gait]\nstep_length_m = 0.5\n")
-    with pytest.raises(ConfigError, match="nothing else.*gait settings go in --config"):
+    with pytest.raises(ParameterError, match="sweep_file = .*nothing else.*gait settings go in the configuration"):
         load_sweep_file(f)
     f.write_text("[sweep]\nstep_length_m = true\n")
     with pytest.raises(ConfigError, match="sweep.step_length_m"):

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import BipOptError
+from .errors import BipOptError, ParameterError
 
 EXIT_OK, EXIT_NOT_CONVERGED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
@@ -250,6 +250,15 @@ def _cmd_sweep(args) -> int:
         if text is not None:
             axes[name] = parse_axis(text, name, "--" + opt.replace("_", "-"))
     grid = SweepGrid.make(cfg, **axes)
+    if args.scheduler is None and (args.workers is None or args.workers >= 1):
+        # the local cluster's workers, capped here so that the warning names the flag (run_sweep
+        # refuses a bad number)
+        from .io import warn
+        from .resources import cap_processes, check_mesh_fits, usable_cores
+
+        check_mesh_fits(cfg.solver.max_nodes, cfg.solver.nodes)
+        args.workers = cap_processes(args.workers or usable_cores(), "--workers", cfg.solver.max_nodes, warn,
+                                     default=args.workers is None)
     display = ProgressDisplay(sys.stderr) if not args.quiet else None
     try:
         result = run_sweep(grid, cfg, args.out, workers=args.workers, scheduler=args.scheduler,
@@ -429,6 +438,19 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: the flag of each library parameter whose value comes from the command line: a
+#: ParameterError names the parameter, and the command line names its own flag instead
+FLAGS = {"config": "--config", "sweep_file": "--sweep", "urdf": "--urdf", "workers": "--workers",
+         "scheduler": "--scheduler", "connect_timeout_s": "--connect-timeout", "rate": "--rate", "fmt": "--format"}
+
+
+def error_message(exc: BipOptError) -> str:
+    """The one line printed for a user error: a parameter's error names its flag."""
+    if isinstance(exc, ParameterError):
+        return exc.named(FLAGS)
+    return str(exc)
+
+
 def _on_sigterm(signum, frame):
     raise KeyboardInterrupt  # the same clean stop as Ctrl-C
 
@@ -442,7 +464,7 @@ def main(argv=None) -> int:
     except BipOptError as exc:
         if args.debug:
             raise
-        print(f"bip-opt: error: {exc}", file=sys.stderr)
+        print(f"bip-opt: error: {error_message(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("bip-opt: interrupted", file=sys.stderr)

@@ -68,6 +68,39 @@ class ArgumentError(BipOptError, ValueError):
     that catch one.)"""
 
 
+class ParameterError(BipOptError, ValueError):
+    """A parameter of a library call has a value it cannot take: the message names the
+    parameter, the value and the limit.
+
+    The command line names its own flag instead (:meth:`named`): the library does not know
+    which flag, if any, a value came from.
+
+    Parameters
+    ----------
+    param : str
+        The parameter's name (``workers``, ``scheduler``, ``rate_hz``...).
+    value : object
+    limit : str
+        What the value must be, or why it cannot be used.  With ``refs``, a template in
+        which ``{name}`` stands for each other parameter it names.
+    refs : tuple of str
+        The other parameters ``limit`` names.
+    """
+
+    def __init__(self, param: str, value, limit: str, refs: tuple = ()):
+        self.param = param
+        self.value = value
+        self.limit = limit
+        self.refs = tuple(refs)
+        super().__init__(self.named({}))
+
+    def named(self, names: dict) -> str:
+        """The message with each parameter called by its name in ``names`` (parameter ->
+        command-line flag), or by its own where ``names`` has none."""
+        limit = self.limit.format(**{r: names.get(r, r) for r in self.refs}) if self.refs else self.limit
+        return f"{names.get(self.param, self.param)} = {self.value!r}: {limit}"
+
+
 class ConfigError(BipOptError, ValueError):
     """A configuration value is out of its admissible range or unknown.
 

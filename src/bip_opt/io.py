@@ -353,7 +353,8 @@ MAX_INPUT_BYTES = 4 << 20
 
 
 def read_input_file(path, key: str, limit: int = MAX_INPUT_BYTES) -> bytes:
-    """The bytes of a small input file given by the user (``--config``, ``--sweep``, ``--urdf``).
+    """The bytes of a small input file given by the user (a configuration, a sweep file, a
+    URDF); ``key`` is the name of the parameter that gave the path (``config``...).
 
     Refused before reading: a path that does not exist, a directory, anything that is
     not a regular file (``/dev/zero``, a FIFO: either would be read for ever or block),
@@ -361,32 +362,32 @@ def read_input_file(path, key: str, limit: int = MAX_INPUT_BYTES) -> bytes:
 
     Raises
     ------
-    ConfigError
+    ParameterError
         Naming ``key``, the path and the reason (the size and the limit).
     """
-    from .errors import ConfigError
+    from .errors import ParameterError
 
     p = Path(path)
     try:
         st = os.stat(p)
     except FileNotFoundError:
-        raise ConfigError(key, str(p), "file not found") from None
+        raise ParameterError(key, str(p), "file not found") from None
     except OSError as exc:
-        raise ConfigError(key, str(p), f"cannot read: {_reason(exc)}") from None
+        raise ParameterError(key, str(p), f"cannot read: {_reason(exc)}") from None
     if stat.S_ISDIR(st.st_mode):
-        raise ConfigError(key, str(p), "is a directory, expected a file")
+        raise ParameterError(key, str(p), "is a directory, expected a file")
     if not stat.S_ISREG(st.st_mode):
-        raise ConfigError(key, str(p), f"is {_kind(st.st_mode)}, expected a regular file")
+        raise ParameterError(key, str(p), f"is {_kind(st.st_mode)}, expected a regular file")
     too_big = f"is larger than {limit} bytes ({limit >> 20} MiB), the most an input file may hold"
     if st.st_size > limit:
-        raise ConfigError(key, str(p), f"{too_big} ({st.st_size} bytes)")
+        raise ParameterError(key, str(p), f"{too_big} ({st.st_size} bytes)")
     try:
         with open(p, "rb") as fh:
             data = fh.read(limit + 1)
     except OSError as exc:
-        raise ConfigError(key, str(p), f"cannot read: {_reason(exc)}") from None
+        raise ParameterError(key, str(p), f"cannot read: {_reason(exc)}") from None
     if len(data) > limit:  # grew since the stat
-        raise ConfigError(key, str(p), too_big)
+        raise ParameterError(key, str(p), too_big)
     return data
 
 

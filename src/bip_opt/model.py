@@ -196,7 +196,7 @@ def _load_urdf(path: Path):
     if not path.exists():
         raise ModelError(f"URDF file not found: {path}")
     try:
-        data = read_input_file(path, "--urdf")
+        data = read_input_file(path, "urdf")
     except BipOptError as exc:
         raise ModelError(f"cannot load URDF {path}: {exc.limit}") from None
     if not data.strip():

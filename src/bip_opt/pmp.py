@@ -167,6 +167,250 @@ class PieceSpec:
     closure: str = "penalty"
 
 
+@dataclass(frozen=True)
+class ControlSet:
+    """The control set of a piece (eqs 30-33) as the pointwise QP sees it: controls u =
+    (tau, lambda), QP variables z = (u, s) with slacks s >= 0 on the elastic rows.
+
+    Built by :func:`control_set` from a :class:`PieceSpec`; every array is read-only.
+
+    Attributes
+    ----------
+    nh, nu : int
+        Closure multipliers (0 in single support, 2 or 3) and controls (6 + nh).
+    D : ndarray, shape (nu,)
+        Control weights of L.
+    box_lo, box_hi : ndarray, shape (nu,)
+        The torque box (N m) and, with the penalty closure, the front normal force's bound.
+    E, E_lo, E_hi : ndarray
+        Rows E r within [E_lo, E_hi] on the rear (stance) reactions r (N): normal-force
+        margins and friction; ``nE`` rows on ``nr`` reactions.
+    exact_closure : bool
+        A double support with the closure's acceleration rows d2C/dt2 = 0 (``nc`` of them).
+    A_c, lo_c, hi_c : ndarray
+        The front foot's rows on u (friction, normal forces).
+    reaction_names, row_names, box_names : tuple of str
+        Names of the reactions, of the QP's rows (reaction rows, closure rows, front rows)
+        and of the box sides (torques, multipliers), for reports.
+    n_rows, slack_rows, n_slack, slack_sign : the elastic rows' layout
+        ``slack_rows`` index the rows that carry a slack, whose sign makes s >= 0 relax them.
+    nz, Dz, z_lo, z_hi :
+        The QP's variables, Hessian diagonal and box.
+    """
+
+    nh: int
+    nu: int
+    D: np.ndarray
+    box_lo: np.ndarray
+    box_hi: np.ndarray
+    E: np.ndarray
+    E_lo: np.ndarray
+    E_hi: np.ndarray
+    nE: int
+    nr: int
+    exact_closure: bool
+    nc: int
+    A_c: np.ndarray
+    lo_c: np.ndarray
+    hi_c: np.ndarray
+    reaction_names: tuple
+    row_names: tuple
+    box_names: tuple
+    n_rows: int
+    slack_rows: np.ndarray
+    n_slack: int
+    slack_sign: np.ndarray
+    nz: int
+    Dz: np.ndarray
+    z_lo: np.ndarray
+    z_hi: np.ndarray
+
+
+def control_set(spec: PieceSpec, ell: float) -> ControlSet:
+    """The :class:`ControlSet` of a piece: its torque box, contact rows, friction and, in
+    double support, the front foot's rows (eqs 30-33); ``ell`` the sole length (m)."""
+    from .model import PAPER_TORQUE_NAMES
+
+    if spec.kind == "ssp":
+        if spec.nh:
+            raise ArgumentError("single support has no closure")
+    elif spec.nh not in (2, 3):
+        raise ArgumentError(f"double-support closure size must be 2 or 3, got {spec.nh}")
+    if spec.closure not in ("penalty", "exact"):
+        raise ArgumentError(f"closure must be 'penalty' or 'exact', got {spec.closure!r}")
+    nh = spec.nh
+    nu = 6 + nh
+    D = np.array([spec.D_tau] * 6 + [spec.D_lambda] * nh, dtype=float)
+    f, nmin = spec.friction, spec.n_min
+    box_lo = np.full(nu, -INF)
+    box_hi = np.full(nu, INF)
+    box_lo[:6], box_hi[:6] = -spec.torque_max, spec.torque_max
+    if spec.kind == "ssp":  # r = (T_AB1, N_A1, N_B1)
+        E = [[0, 1, 0], [0, 0, 1], [1, -f, -f], [-1, -f, -f]]
+        E_lo, E_hi = [nmin, nmin, -INF, -INF], [INF, INF, 0.0, 0.0]
+        reaction_names = ("T_AB1", "N_A1", "N_B1")
+        row_names = ["N_A1 >= N_min (stance heel)", "N_B1 >= N_min (stance tip)",
+                     "T_AB1 <= f N (stance friction)", "-T_AB1 <= f N (stance friction)"]
+    else:  # r = (T_B1, N_B1)
+        E = [[0, 1], [1, -f], [-1, -f]]
+        E_lo, E_hi = [nmin, -INF, -INF], [INF, 0.0, 0.0]
+        reaction_names = ("T_B1", "N_B1")
+        row_names = ["N_B1 >= N_min (rear tip)", "T_B1 <= f N_B1 (rear friction)",
+                     "-T_B1 <= f N_B1 (rear friction)"]
+    E = np.array(E, dtype=float)
+    E_lo, E_hi = np.array(E_lo), np.array(E_hi)
+    nE = E.shape[0]
+    exact_closure = spec.kind == "dsp" and spec.closure == "exact"
+    nc = nh if exact_closure else 0  # acceleration-level closure rows
+    A_c, lo_c, hi_c, front_names = [], [], [], []
+    lam_names = ()
+    if spec.kind == "dsp":  # front foot, eqs (32)-(33): u = (tau, lambda)
+        e = np.eye(nu)
+        A_c += [e[6] - f * e[7], -e[6] - f * e[7]]
+        lo_c += [-INF, -INF]
+        hi_c += [0.0, 0.0]
+        front_names += ["T_AB6 <= f lambda_2 (front friction)", "-T_AB6 <= f lambda_2 (front friction)"]
+        if nh == 3:
+            A_c.append(e[7] - e[8] / ell)  # N_A6 = lambda_2 - lambda_3 / l
+            lo_c.append(nmin)
+            hi_c.append(INF)
+            front_names.append("N_A6 >= N_min (front heel)")
+        # the normal force at the point the foot rests on: N_A6 = lambda_2 (heel rocker)
+        # or N_B6 = lambda_3 / l (flat); a box bound on lambda, or with the exact closure
+        # (lambda then follows from the motion) an elastic row like the reactions
+        j, bound = (7, nmin) if nh == 2 else (8, ell * nmin)
+        name = "N_A6 >= N_min (front heel)" if nh == 2 else "N_B6 >= N_min (front tip)"
+        if exact_closure:
+            A_c.append(e[j])
+            lo_c.append(bound)
+            hi_c.append(INF)
+            front_names.append(name)
+            lam_names = ("lambda_1", "lambda_2", "lambda_3")[:nh]
+        else:
+            box_lo[j] = bound
+            lam_names = ("lambda_1", name) if nh == 2 else ("lambda_1", "lambda_2", name)
+    A_c = np.array(A_c, dtype=float).reshape(-1, nu)
+    lo_c, hi_c = np.array(lo_c, dtype=float), np.array(hi_c, dtype=float)
+    closure_names = [f"d2C{i + 1}/dt2 = 0 (closure)" for i in range(nc)]
+    # QP variables z = (u, s): slacks s >= 0 on the elastic rows (the reaction rows, and
+    # with the exact closure the front-foot rows too), cost contact_weight * s
+    n_front = A_c.shape[0]
+    n_elastic_front = n_front if exact_closure else 0
+    slack_rows = np.r_[np.arange(nE), nE + nc + np.arange(n_elastic_front)].astype(int)
+    n_slack = int(slack_rows.size)
+    slack_lo = np.concatenate([E_lo, lo_c[:n_elastic_front]])
+    out = ControlSet(
+        nh=nh, nu=nu, D=D, box_lo=box_lo, box_hi=box_hi, E=E, E_lo=E_lo, E_hi=E_hi, nE=nE, nr=E.shape[1],
+        exact_closure=exact_closure, nc=nc, A_c=A_c, lo_c=lo_c, hi_c=hi_c, reaction_names=reaction_names,
+        row_names=tuple(row_names + closure_names + front_names),
+        box_names=tuple(f"|{n}| <= torque_Nm" for n in PAPER_TORQUE_NAMES) + lam_names,
+        n_rows=nE + nc + n_front, slack_rows=slack_rows, n_slack=n_slack,
+        slack_sign=np.where(np.isfinite(slack_lo), 1.0, -1.0), nz=nu + n_slack,
+        Dz=np.concatenate([D, np.full(n_slack, SLACK_QUADRATIC)]),
+        z_lo=np.concatenate([box_lo, np.zeros(n_slack)]), z_hi=np.concatenate([box_hi, np.full(n_slack, INF)]))
+    for value in vars(out).values():
+        if isinstance(value, np.ndarray):
+            value.setflags(write=False)
+    return out
+
+
+@dataclass(slots=True)
+class NodeData:
+    """The arrays of the node function at K nodes that do not depend on the control: the
+    scratch data of :meth:`Piece.node_data` (and, its first part, :meth:`Piece.kinematics`),
+    filled in order and read by the QP's assembly, the costate equations and the reactions.
+
+    Shapes: K nodes, n free angles (phase coordinates), 7 paper angles, nh closure rows.
+
+    Attributes
+    ----------
+    q, p : (K, n)
+        Angles (rad) and momenta (kg m^2/s).
+    c, s : (K, 7)
+        cos and sin of the paper angles.
+    M7, N7, Mo7 : (K, 7, 7)
+        Mass matrix and its angle-derivative factors over the seven links.
+    M, N, Mo : (K, n, n)
+        The same in the phase's free angles.
+    V_q, V_qq : (K, n)
+        dV/dq and the diagonal of its Hessian; ``Vq7`` (K, 7) dV/dtheta.
+    C, Phi, A6_second : closure (double support)
+        C (K, nh), its Jacobian Phi (K, nh, n), the heel A6's second derivatives (K, 2, n).
+    Minv, v, Nv, Kmat, v_q, T_q, T_qq :
+        M^-1, the rates v = M^-1 p, N v, (dM/dq_j) v as columns, dv/dq, and the kinetic
+        energy's q-derivatives at fixed p.
+    pdot0, Bstar, cvel, a0, Au :
+        dp/dt at u = 0, the control matrix B* = [B, Phi^T], Mdot v, and the accelerations
+        qddot = a0 + Au u.
+    Rc, JRc, m_row, n_row, dr_da, r0, R :
+        The reactions r = r0 + R u and their parts (:meth:`Piece.reaction_terms`).
+    Rd, JRd, dc_da, c0, Cu :
+        The exact closure's acceleration rows d2C/dt2 = c0 + Cu u.
+    """
+
+    q: np.ndarray = None
+    c: np.ndarray = None
+    s: np.ndarray = None
+    M7: np.ndarray = None
+    N7: np.ndarray = None
+    Mo7: np.ndarray = None
+    M: np.ndarray = None
+    N: np.ndarray = None
+    Mo: np.ndarray = None
+    V_q: np.ndarray = None
+    V_qq: np.ndarray = None
+    Vq7: np.ndarray = None
+    C: np.ndarray = None
+    Phi: np.ndarray = None
+    A6_second: np.ndarray = None
+    p: np.ndarray = None
+    Minv: np.ndarray = None
+    v: np.ndarray = None
+    Nv: np.ndarray = None
+    Kmat: np.ndarray = None
+    v_q: np.ndarray = None
+    T_q: np.ndarray = None
+    T_qq: np.ndarray = None
+    pdot0: np.ndarray = None
+    Bstar: np.ndarray = None
+    cvel: np.ndarray = None
+    a0: np.ndarray = None
+    Au: np.ndarray = None
+    Rc: np.ndarray = None
+    JRc: np.ndarray = None
+    m_row: np.ndarray = None
+    n_row: np.ndarray = None
+    dr_da: np.ndarray = None
+    r0: np.ndarray = None
+    R: np.ndarray = None
+    Rd: np.ndarray = None
+    JRd: np.ndarray = None
+    dc_da: np.ndarray = None
+    c0: np.ndarray = None
+    Cu: np.ndarray = None
+
+    def set(self, **arrays) -> None:
+        for name, value in arrays.items():
+            setattr(self, name, value)
+
+
+class QPWorkspace:
+    """The ProxSuite solvers of a piece's pointwise QPs (:func:`bip_opt.control.solve_qp_batch`):
+    a fast pass with moderate tolerances, then the strict defaults.  They warm-start from the
+    previous node, which only changes which active set ProxSuite proposes first: the result
+    is the exact KKT solution on an active set that is verified, so it does not depend on
+    what the workspace solved before.  :class:`PhaseProblem` keeps one per piece; a call of
+    :meth:`Piece.evaluate` without one uses a new one."""
+
+    def __init__(self, control: ControlSet):
+        # ProxSuite only has to find the active set that the exact KKT solve on it then
+        # verifies, so moderate tolerances do
+        self.solvers = (PointwiseQP(control.nz, control.n_rows, control.Dz, box_lower=control.z_lo,
+                                    box_upper=control.z_hi, polish=False, eps_abs=1e-8, eps_rel=1e-10, max_iter=2000),
+                        PointwiseQP(control.nz, control.n_rows, control.Dz, box_lower=control.z_lo,
+                                    box_upper=control.z_hi, polish=False))
+
+
 @dataclass
 class NodeEval:
     """A batch of node evaluations.
@@ -228,92 +472,16 @@ class Piece:
         self.n = n = len(self.idx)
         self.nx = 2 * n
         self.ny = 4 * n
+        self.control = control_set(spec, bip.foot.sole_length)  # checks the kind and closure first
+        # its fields read as the piece's own (piece.E is piece.control.E): the node function
+        # reads them at every evaluation
+        self.__dict__.update(vars(self.control))
         self.theta_fixed = np.zeros(7)
         if spec.kind == "ssp":
-            if spec.nh:
-                raise ArgumentError("single support has no closure")
             self.theta_fixed[0] = bip.theta1_flat
-        elif spec.nh not in (2, 3):
-            raise ArgumentError(f"double-support closure size must be 2 or 3, got {spec.nh}")
-        self.nh = spec.nh
-        self.nu = 6 + self.nh
         self.B_act = np.array(ph.B)  # (n, 6), paper coordinates
-        ell = bip.foot.sole_length
-        self.ell = ell
+        self.ell = bip.foot.sole_length
         self.theta6_flat = bip.theta6_flat
-        self.D = np.array([spec.D_tau] * 6 + [spec.D_lambda] * self.nh, dtype=float)
-        f, nmin = spec.friction, spec.n_min
-        box_lo = np.full(self.nu, -INF)
-        box_hi = np.full(self.nu, INF)
-        box_lo[:6], box_hi[:6] = -spec.torque_max, spec.torque_max
-        if spec.kind == "ssp":  # r = (T_AB1, N_A1, N_B1)
-            E = [[0, 1, 0], [0, 0, 1], [1, -f, -f], [-1, -f, -f]]
-            E_lo, E_hi = [nmin, nmin, -INF, -INF], [INF, INF, 0.0, 0.0]
-            self.reaction_names = ("T_AB1", "N_A1", "N_B1")
-            row_names = ["N_A1 >= N_min (stance heel)", "N_B1 >= N_min (stance tip)",
-                         "T_AB1 <= f N (stance friction)", "-T_AB1 <= f N (stance friction)"]
-        else:  # r = (T_B1, N_B1)
-            E = [[0, 1], [1, -f], [-1, -f]]
-            E_lo, E_hi = [nmin, -INF, -INF], [INF, 0.0, 0.0]
-            self.reaction_names = ("T_B1", "N_B1")
-            row_names = ["N_B1 >= N_min (rear tip)", "T_B1 <= f N_B1 (rear friction)",
-                         "-T_B1 <= f N_B1 (rear friction)"]
-        self.E = np.array(E, dtype=float)
-        self.E_lo, self.E_hi = np.array(E_lo), np.array(E_hi)
-        self.nE = nE = self.E.shape[0]
-        self.nr = self.E.shape[1]
-        if spec.closure not in ("penalty", "exact"):
-            raise ArgumentError(f"closure must be 'penalty' or 'exact', got {spec.closure!r}")
-        self.exact_closure = spec.kind == "dsp" and spec.closure == "exact"
-        self.nc = self.nh if self.exact_closure else 0  # acceleration-level closure rows
-        A_c, lo_c, hi_c, front_names = [], [], [], []
-        lam_names = ()
-        if spec.kind == "dsp":  # front foot, eqs (32)-(33): u = (tau, lambda)
-            e = np.eye(self.nu)
-            A_c += [e[6] - f * e[7], -e[6] - f * e[7]]
-            lo_c += [-INF, -INF]
-            hi_c += [0.0, 0.0]
-            front_names += ["T_AB6 <= f lambda_2 (front friction)", "-T_AB6 <= f lambda_2 (front friction)"]
-            if self.nh == 3:
-                A_c.append(e[7] - e[8] / ell)  # N_A6 = lambda_2 - lambda_3 / l
-                lo_c.append(nmin)
-                hi_c.append(INF)
-                front_names.append("N_A6 >= N_min (front heel)")
-            # the normal force at the point the foot rests on: N_A6 = lambda_2 (heel rocker)
-            # or N_B6 = lambda_3 / l (flat); a box bound on lambda, or with the exact closure
-            # (lambda then follows from the motion) an elastic row like the reactions
-            j, bound = (7, nmin) if self.nh == 2 else (8, ell * nmin)
-            name = "N_A6 >= N_min (front heel)" if self.nh == 2 else "N_B6 >= N_min (front tip)"
-            if self.exact_closure:
-                A_c.append(e[j])
-                lo_c.append(bound)
-                hi_c.append(INF)
-                front_names.append(name)
-                lam_names = ("lambda_1", "lambda_2", "lambda_3")[: self.nh]
-            else:
-                box_lo[j] = bound
-                lam_names = ("lambda_1", name) if self.nh == 2 else ("lambda_1", "lambda_2", name)
-        self.A_c = np.array(A_c, dtype=float).reshape(-1, self.nu)
-        self.lo_c, self.hi_c = np.array(lo_c, dtype=float), np.array(hi_c, dtype=float)
-        self.box_lo, self.box_hi = box_lo, box_hi
-        from .model import PAPER_TORQUE_NAMES
-
-        closure_names = [f"d2C{i + 1}/dt2 = 0 (closure)" for i in range(self.nc)]
-        self.row_names = tuple(row_names + closure_names + front_names)
-        self.box_names = tuple(f"|{n}| <= torque_Nm" for n in PAPER_TORQUE_NAMES) + lam_names
-        # QP variables z = (u, s): slacks s >= 0 on the elastic rows (the reaction rows, and
-        # with the exact closure the front-foot rows too), cost contact_weight * s
-        n_front = self.A_c.shape[0]
-        self.n_rows = nE + self.nc + n_front
-        n_elastic_front = n_front if self.exact_closure else 0
-        self.slack_rows = np.r_[np.arange(nE), nE + self.nc + np.arange(n_elastic_front)].astype(int)
-        self.n_slack = n_slack = int(self.slack_rows.size)
-        slack_lo = np.concatenate([self.E_lo, self.lo_c[:n_elastic_front]])
-        self.slack_sign = np.where(np.isfinite(slack_lo), 1.0, -1.0)
-        self.nz = self.nu + n_slack
-        self.Dz = np.concatenate([self.D, np.full(n_slack, SLACK_QUADRATIC)])
-        self.z_lo = np.concatenate([box_lo, np.zeros(n_slack)])
-        self.z_hi = np.concatenate([box_hi, np.full(n_slack, INF)])
         # joint ranges (25): relative angle across joint j = row j + 1 of the DSP's S_inv
         S_inv = bip.dsp.S_inv
         rows = {1: (0.0, spec.rear_knee_max), 4: (spec.front_knee_min, 0.0), 5: (-bip.foot.gamma, 0.0)}
@@ -323,19 +491,15 @@ class Piece:
         self.joint_hi = np.array([rows[j][1] for j in sorted(rows)])
         self.curves = tuple(spec.curves)
         self.points = tuple(spec.points) if self.curves else ()
-        # ProxSuite only has to find the active set that the exact KKT solve on it then
-        # verifies (control.solve_qp_batch), so moderate tolerances do
-        self._qp = (PointwiseQP(self.nz, self.n_rows, self.Dz, box_lower=self.z_lo, box_upper=self.z_hi,
-                                polish=False, eps_abs=1e-8, eps_rel=1e-10, max_iter=2000),
-                    PointwiseQP(self.nz, self.n_rows, self.Dz, box_lower=self.z_lo, box_upper=self.z_hi,
-                                polish=False))  # then the strict defaults
         self.closure_scale = np.full(self.nh, spec.closure_unit)
         if self.nh == 3:
-            self.closure_scale[2] = spec.closure_unit / ell
-        for arr in (self.B_act, self.D, self.E, self.E_lo, self.E_hi, self.A_c, self.lo_c, self.hi_c,
-                    self.box_lo, self.box_hi, self.Dz, self.z_lo, self.z_hi, self.J_joint,
-                    self.joint_lo, self.joint_hi, self.theta_fixed, self.closure_scale):
+            self.closure_scale[2] = spec.closure_unit / self.ell
+        for arr in (self.B_act, self.J_joint, self.joint_lo, self.joint_hi, self.theta_fixed, self.closure_scale):
             arr.setflags(write=False)
+
+    def workspace(self) -> "QPWorkspace":
+        """A new :class:`QPWorkspace` for this piece's pointwise QPs."""
+        return QPWorkspace(self.control)
 
     # ------------------------------------------------------------------------------------
     def full_angles(self, q):
@@ -359,27 +523,27 @@ class Piece:
         return np.stack(C, axis=-1), np.stack(Phi, axis=-2)
 
     # --- the node function ---------------------------------------------------------------
-    def kinematics(self, q):
-        """Configuration terms at K nodes (dict): trig, M7/N7/Mo7 (7 x 7), M/N/Mo (n x n),
+    def kinematics(self, q) -> NodeData:
+        """Configuration terms at K nodes (:class:`NodeData`, its first fields): trig, M7/N7/Mo7 (7 x 7), M/N/Mo (n x n),
         dV/dq and the diagonal of its Hessian (phase coordinates), dV/dtheta (all 7)."""
         ch, I = self.chain, self.idx
         c, s = ch.trig(self.full_angles(q))
         M7, N7, Mo7 = ch.mass_terms(c, s)
         ix = np.ix_(I, I)
         Vq7, Vqq7 = ch.potential_gradient(c, s)
-        kin = dict(q=q, c=c, s=s, M7=M7, N7=N7, Mo7=Mo7, M=M7[:, ix[0], ix[1]], N=N7[:, ix[0], ix[1]],
-                   Mo=Mo7[:, ix[0], ix[1]], V_q=Vq7[:, I], V_qq=Vqq7[:, I], Vq7=Vq7)
+        kin = NodeData(q=q, c=c, s=s, M7=M7, N7=N7, Mo7=Mo7, M=M7[:, ix[0], ix[1]], N=N7[:, ix[0], ix[1]],
+                       Mo=Mo7[:, ix[0], ix[1]], V_q=Vq7[:, I], V_qq=Vqq7[:, I], Vq7=Vq7)
         if self.nh:
             C, Phi = self.closure(q)
-            kin["C"], kin["Phi"] = C, Phi
-            kin["A6_second"] = ch.point_second("A6", c, s)[..., I]  # (K, 2, n)
+            kin.C, kin.Phi = C, Phi
+            kin.A6_second = ch.point_second("A6", c, s)[..., I]  # (K, 2, n)
         return kin
 
     def generalized_force(self, kin, v, a):
         """Q = M a - N (v o v) + dV/dq: the generalized force (N m) that produces the
         accelerations a at rates v (planar Lagrange equations in absolute angles)."""
-        return (np.einsum("kij,kj->ki", kin["M"], a) - np.einsum("kij,kj->ki", kin["N"], v * v)
-                + kin["V_q"])
+        return (np.einsum("kij,kj->ki", kin.M, a) - np.einsum("kij,kj->ki", kin.N, v * v)
+                + kin.V_q)
 
     def reaction_terms(self, kin, v):
         """Rear/stance reactions as r = r_const + dr_da a [- (lambda_1, lambda_2) in DSP].
@@ -394,10 +558,11 @@ class Piece:
         r_const : ndarray, shape (K, nr)
         dr_da : ndarray, shape (K, nr, n)
         extra : dict
-            Rc, JRc (R_k com_k and z0 x R_k com_k, (K, 2, n)); m_row, n_row (SSP).
+            Rc, JRc (R_k com_k and z0 x R_k com_k, (K, 2, n)); m_row, n_row (SSP): more
+            fields of the :class:`NodeData`.
         """
         ch, I = self.chain, self.idx
-        Rc = _rotated(ch.com, kin["c"], kin["s"])[..., I]
+        Rc = _rotated(ch.com, kin.c, kin.s)[..., I]
         JRc = rot90_rows(Rc)
         m = ch.mass
         v2 = v * v
@@ -406,21 +571,21 @@ class Piece:
         extra = dict(Rc=Rc, JRc=JRc)
         if self.kind == "dsp":
             return F0, dF_da, extra
-        m_row = kin["M7"].sum(axis=1)[:, I]
-        n_row = kin["N7"].sum(axis=1)[:, I]
-        Mz0 = -np.einsum("ki,ki->k", n_row, v2) + kin["Vq7"].sum(axis=1)
+        m_row = kin.M7.sum(axis=1)[:, I]
+        n_row = kin.N7.sum(axis=1)[:, I]
+        Mz0 = -np.einsum("ki,ki->k", n_row, v2) + kin.Vq7.sum(axis=1)
         extra.update(m_row=m_row, n_row=n_row)
         ell = self.ell
         r_const = np.stack([F0[:, 0], -Mz0 / ell, F0[:, 1] + Mz0 / ell], axis=1)
         dr_da = np.stack([dF_da[:, 0], -m_row / ell, dF_da[:, 1] + m_row / ell], axis=1)
         return r_const, dr_da, extra
 
-    def _state(self, Y):
-        """Everything at the nodes that does not depend on u (dict of arrays)."""
+    def node_data(self, Y) -> NodeData:
+        """Everything at the K nodes ``Y`` (K, ny) that does not depend on u."""
         n = self.n
         q, p = Y[:, :n], Y[:, n:2 * n]
         st = self.kinematics(q)
-        M, N, Mo = st["M"], st["N"], st["Mo"]
+        M, N, Mo = st.M, st.N, st.Mo
         Minv = np.linalg.inv(M)
         v = np.einsum("kij,kj->ki", Minv, p)
         Nv = np.einsum("kij,kj->ki", N, v)
@@ -429,32 +594,32 @@ class Piece:
         v_q = -Minv @ Kmat
         Mov = np.einsum("kij,kj->ki", Mo, v)
         T_qq = -v[:, :, None] * v[:, None, :] * Mo + _diag(v * Mov) + np.swapaxes(Kmat, 1, 2) @ Minv @ Kmat
-        st.update(p=p, Minv=Minv, v=v, Nv=Nv, Kmat=Kmat, v_q=v_q, T_q=T_q, T_qq=T_qq)
-        st["pdot0"] = -T_q - st["V_q"]
+        st.set(p=p, Minv=Minv, v=v, Nv=Nv, Kmat=Kmat, v_q=v_q, T_q=T_q, T_qq=T_qq)
+        st.pdot0 = -T_q - st.V_q
         Bstar = np.broadcast_to(self.B_act, (Y.shape[0], n, 6)).astype(M.dtype)
         if self.nh:
-            Bstar = np.concatenate([Bstar, np.swapaxes(st["Phi"], 1, 2)], axis=2)
-        st["Bstar"] = Bstar
+            Bstar = np.concatenate([Bstar, np.swapaxes(st.Phi, 1, 2)], axis=2)
+        st.Bstar = Bstar
         # Mdot v, and the accelerations qddot = a0 + Au u
-        st["cvel"] = v * Nv - np.einsum("kij,kj->ki", N, v * v)
-        st["a0"] = np.einsum("kij,kj->ki", Minv, st["pdot0"] - st["cvel"])
-        st["Au"] = Minv @ Bstar
+        st.cvel = v * Nv - np.einsum("kij,kj->ki", N, v * v)
+        st.a0 = np.einsum("kij,kj->ki", Minv, st.pdot0 - st.cvel)
+        st.Au = Minv @ Bstar
         r_const, dr_da, extra = self.reaction_terms(st, v)
-        st.update(extra)
-        st["dr_da"] = dr_da
-        st["r0"] = r_const + np.einsum("kri,ki->kr", dr_da, st["a0"])
-        R = dr_da @ st["Au"]
+        st.set(**extra)
+        st.dr_da = dr_da
+        st.r0 = r_const + np.einsum("kri,ki->kr", dr_da, st.a0)
+        R = dr_da @ st.Au
         if self.kind == "dsp":
             R = R.copy()
             R[:, 0, 6] -= 1.0
             R[:, 1, 7] -= 1.0
-        st["R"] = R
+        st.R = R
         if self.nc:
             c_const, dc_da, extra = self.closure_acceleration_terms(st, v)
-            st.update(extra)
-            st["dc_da"] = dc_da
-            st["c0"] = c_const + np.einsum("kri,ki->kr", dc_da, st["a0"])
-            st["Cu"] = dc_da @ st["Au"]
+            st.set(**extra)
+            st.dc_da = dc_da
+            st.c0 = c_const + np.einsum("kri,ki->kr", dc_da, st.a0)
+            st.Cu = dc_da @ st.Au
         return st
 
     def closure_acceleration_terms(self, kin, v):
@@ -463,7 +628,7 @@ class Piece:
         second derivatives) and theta_6's; c_const (K, nc), dc_da (K, nc, n)."""
         I = self.idx
         _, D = self.chain.points["A6"]
-        Rd = _rotated(D, kin["c"], kin["s"])[..., I]
+        Rd = _rotated(D, kin.c, kin.s)[..., I]
         JRd = rot90_rows(Rd)
         K = v.shape[0]
         c_const = np.zeros((K, self.nc), dtype=np.result_type(Rd, v))
@@ -479,23 +644,23 @@ class Piece:
         K = Y.shape[0]
         n, nu, nE = self.n, self.nu, self.nE
         w_p = Y[:, 3 * n:]
-        g = np.concatenate([np.einsum("kiu,ki->ku", st["Bstar"], w_p),
+        g = np.concatenate([np.einsum("kiu,ki->ku", st.Bstar, w_p),
                             np.full((K, self.n_slack), -params.contact_weight, dtype=w_p.dtype)], axis=1)
         nc = self.nc
-        G = np.zeros((K, self.n_rows, self.nz), dtype=st["R"].dtype)
-        G[:, :nE, :nu] = np.einsum("er,kru->keu", self.E, st["R"])
+        G = np.zeros((K, self.n_rows, self.nz), dtype=st.R.dtype)
+        G[:, :nE, :nu] = np.einsum("er,kru->keu", self.E, st.R)
         G[:, self.slack_rows, nu + np.arange(self.n_slack)] = self.slack_sign
         G[:, nE + nc:, :nu] = self.A_c
-        shift = np.einsum("er,kr->ke", self.E, st["r0"])
+        shift = np.einsum("er,kr->ke", self.E, st.r0)
         if params.contact:
             lo_E, hi_E = self.E_lo - shift, self.E_hi - shift
         else:
             lo_E, hi_E = np.full((K, nE), -INF), np.full((K, nE), INF)
         lo_parts, hi_parts = [lo_E], [hi_E]
         if nc:  # d2C/dt2 = c0 + Cu u = 0, equality rows
-            G[:, nE:nE + nc, :nu] = st["Cu"]
-            lo_parts.append(-st["c0"])
-            hi_parts.append(-st["c0"])
+            G[:, nE:nE + nc, :nu] = st.Cu
+            lo_parts.append(-st.c0)
+            hi_parts.append(-st.c0)
         lo_parts.append(np.broadcast_to(self.lo_c, (K, len(self.lo_c))))
         hi_parts.append(np.broadcast_to(self.hi_c, (K, len(self.hi_c))))
         return g, G, np.concatenate(lo_parts, axis=1), np.concatenate(hi_parts, axis=1)
@@ -506,7 +671,7 @@ class Piece:
         and dv/dq (K, j, n); the penalty is 1/2 sum factor |v|^2 (eqs 36-39).  With
         closure multipliers ``nu`` (at times ``t``) the closure's v is c + nu / r_h:
         1/2 r_h |c + nu/r_h|^2 = nu^T c + 1/2 r_h |c|^2 + |nu|^2 / (2 r_h)."""
-        q = kin["q"]
+        q = kin.q
         sp = self.spec
         out = []
         if r_S > 0.0 and self.J_joint.size:
@@ -519,8 +684,8 @@ class Piece:
         if r_S > 0.0 and self.points:
             cols, dcols = [], []
             for name in self.points:
-                P = self.chain.point(name, kin["c"], kin["s"])
-                JP = self.chain.point_jacobian(name, kin["c"], kin["s"])[..., self.idx]
+                P = self.chain.point(name, kin.c, kin.s)
+                JP = self.chain.point_jacobian(name, kin.c, kin.s)[..., self.idx]
                 X = P[:, 0]
                 best = None
                 for a, b, h in self.curves:
@@ -542,15 +707,15 @@ class Piece:
                 dcols.append(np.where(on[:, None], best[1], 0.0) / sp.clearance_unit)
             out.append((r_S, np.stack(cols, axis=1), np.stack(dcols, axis=1)))
         if self.nh and r_h > 0.0 and not self.exact_closure:
-            c = kin["C"] / self.closure_scale
+            c = kin.C / self.closure_scale
             if nu is not None:
                 c = c + nu.at(t, self.nh) / r_h
-            out.append((r_h, c, kin["Phi"] / self.closure_scale[:, None]))
+            out.append((r_h, c, kin.Phi / self.closure_scale[:, None]))
         return out
 
     def _penalties(self, st, params: StageParams, t):
         """Value (K,) and q-gradient (K, n) of r_S psi_S + r_h psi_h (+ nu^T c)."""
-        q = st["q"]
+        q = st.q
         val = np.zeros(q.shape[0], dtype=q.dtype)
         grad = np.zeros_like(q)
         nu = params.closure_multipliers if self.nh else None
@@ -567,13 +732,13 @@ class Piece:
         n, nu, nE = self.n, self.nu, self.nE
         u = z[:, :nu]
         w_q, w_p = Y[:, 2 * n:3 * n], Y[:, 3 * n:]
-        v, Minv, v_q = st["v"], st["Minv"], st["v_q"]
-        pdot = st["pdot0"] + np.einsum("kiu,ku->ki", st["Bstar"], u)
+        v, Minv, v_q = st.v, st.Minv, st.v_q
+        pdot = st.pdot0 + np.einsum("kiu,ku->ki", st.Bstar, u)
         # dpdot/dq at fixed u (symmetric): -T_qq - V_qq + d(Phi^T lambda)/dq (diagonal)
-        diag = -st["V_qq"]
+        diag = -st.V_qq
         if self.nh:
-            diag = diag + np.einsum("kji,kj->ki", st["A6_second"], u[:, 6:8])
-        pdot_q = -st["T_qq"] + _diag(diag)
+            diag = diag + np.einsum("kji,kj->ki", st.A6_second, u[:, 6:8])
+        pdot_q = -st.T_qq + _diag(diag)
         # -(dF/dx)^T w
         wdot_q = -(np.einsum("kji,kj->ki", v_q, w_q) + np.einsum("kij,kj->ki", pdot_q, w_p))
         wdot_p = -(np.einsum("kij,kj->ki", Minv, w_q) - np.einsum("kij,kj->ki", v_q, w_p))
@@ -594,7 +759,7 @@ class Piece:
             wdot_q = wdot_q + rq
             wdot_p = wdot_p + rp
         ydot = np.concatenate([v, pdot, wdot_q, wdot_p], axis=1)
-        reactions = st["r0"] + np.einsum("kru,ku->kr", st["R"], u)
+        reactions = st.r0 + np.einsum("kru,ku->kr", st.R, u)
         H = (np.einsum("ki,ki->k", w_q, v) + np.einsum("ki,ki->k", w_p, pdot)
              - 0.5 * np.einsum("ku,u,ku->k", u, self.D, u) - pen)
         return ydot, reactions, pen, H
@@ -602,23 +767,23 @@ class Piece:
     def _reaction_vjp(self, st, u, pdot_q, rho, mu_c=None):
         """(dr/dq)^T rho and (dr/dp)^T rho at fixed u (the chain rule through qddot), plus
         the same for the closure accelerations with mu_c when they are rows."""
-        v, Minv, N, Mo, v_q = st["v"], st["Minv"], st["N"], st["Mo"], st["v_q"]
-        a = st["a0"] + np.einsum("kiu,ku->ki", st["Au"], u)
+        v, Minv, N, Mo, v_q = st.v, st.Minv, st.N, st.Mo, st.v_q
+        a = st.a0 + np.einsum("kiu,ku->ki", st.Au, u)
         m = self.chain.mass
         v2 = v * v
-        Rc, JRc = st["Rc"], st["JRc"]
+        Rc, JRc = st.Rc, st.JRc
         # r = rho(q, v, a): partial derivatives, shape (K, nr, n)
         dF_dq = m * (-Rc * a[:, None, :] - JRc * v2[:, None, :])
         dF_dv = -2.0 * m * Rc * v[:, None, :]
         if self.kind == "ssp":
             a7 = self.full_rates(a)
             v27 = self.full_rates(v2)
-            N7, Mo7 = st["N7"], st["Mo7"]
+            N7, Mo7 = st.N7, st.Mo7
             I = self.idx
-            dMz_dq = (np.einsum("kij,kj->ki", N7, a7)[:, I] - st["n_row"] * a
+            dMz_dq = (np.einsum("kij,kj->ki", N7, a7)[:, I] - st.n_row * a
                       + np.einsum("kij,kj->ki", Mo7, v27)[:, I] - Mo7.sum(axis=1)[:, I] * v2
-                      + st["V_qq"])
-            dMz_dv = -2.0 * st["n_row"] * v
+                      + st.V_qq)
+            dMz_dv = -2.0 * st.n_row * v
             ell = self.ell
             dr_dq = np.stack([dF_dq[:, 0], -dMz_dq / ell, dF_dq[:, 1] + dMz_dq / ell], axis=1)
             dr_dv = np.stack([dF_dv[:, 0], -dMz_dv / ell, dF_dv[:, 1] + dMz_dv / ell], axis=1)
@@ -630,14 +795,14 @@ class Piece:
         Pv = _dN(Mo, v)
         Pv2 = _dN(Mo, v2)
         cvel_q = v[:, :, None] * Pv - Pv2
-        cvel_v = _diag(st["Nv"]) + v[:, :, None] * N - 2.0 * N * v[:, None, :]
+        cvel_v = _diag(st.Nv) + v[:, :, None] * N - 2.0 * N * v[:, None, :]
         # partial sums over the rows: (d/da, d/dv, d/dq at fixed v and a)^T of the weights
-        ga = np.einsum("kri,kr->ki", st["dr_da"], rho)
+        ga = np.einsum("kri,kr->ki", st.dr_da, rho)
         gv0 = np.einsum("kri,kr->ki", dr_dv, rho)
         gq0 = np.einsum("kri,kr->ki", dr_dq, rho)
         if mu_c is not None:
-            Rd, JRd = st["Rd"], st["JRd"]
-            ga = ga + np.einsum("kri,kr->ki", st["dc_da"], mu_c)
+            Rd, JRd = st.Rd, st.JRd
+            ga = ga + np.einsum("kri,kr->ki", st.dc_da, mu_c)
             m2 = mu_c[:, :2]
             gq0 = gq0 + np.einsum("kri,kr->ki", -Rd * a[:, None, :] - JRd * v2[:, None, :], m2)
             gv0 = gv0 + np.einsum("kri,kr->ki", -2.0 * Rd * v[:, None, :], m2)
@@ -655,7 +820,8 @@ class Piece:
         return out
 
     # --- public ----------------------------------------------------------------------------
-    def evaluate(self, t, Y, params: StageParams, act=None, jac: bool = False) -> NodeEval:
+    def evaluate(self, t, Y, params: StageParams, act=None, jac: bool = False,
+                 workspace: QPWorkspace | None = None) -> NodeEval:
         """Node function (and its Jacobian) at K nodes.
 
         Parameters
@@ -670,13 +836,15 @@ class Piece:
             the result is the verified QP optimum whatever is given).
         jac : bool
             Also the exact Jacobian d ydot / dy (complex step, active sets fixed).
+        workspace : QPWorkspace, optional
+            The pointwise QPs' solvers to use (a new one when absent).
         """
         Y = np.asarray(Y, dtype=float)
         t = np.asarray(t, dtype=float)
-        st = self._state(Y)
+        st = self.node_data(Y)
         g, G, lo, hi = self._qp_data(st, Y, params)
         t0 = time.perf_counter()
-        z, z_rows, z_box, act_row, act_box, failed = self.solve_qps(g, G, lo, hi, act)
+        z, z_rows, z_box, act_row, act_box, failed = self.solve_qps(g, G, lo, hi, act, workspace)
         t_qp = time.perf_counter() - t0
         ydot, reactions, pen, H = self._finish(st, Y, t, z, z_rows, params)
         ydot[failed] = np.nan
@@ -734,7 +902,7 @@ class Piece:
         """The pointwise QPs at K nodes (real): (g, G, lower, upper), box (z_lo, z_hi),
         Hessian Dz, in the form of :func:`bip_opt.control.kkt_residuals`."""
         Y = np.asarray(Y, dtype=float)
-        g, G, lo, hi = self._qp_data(self._state(Y), Y, params)
+        g, G, lo, hi = self._qp_data(self.node_data(Y), Y, params)
         return g, G, lo, hi
 
     def jacobian(self, t, Y, params, act_row, act_box):
@@ -754,7 +922,7 @@ class Piece:
         Yc = (Y[:, None, :] + 1j * h * E[None]).reshape(K * nd, ny)
         tc = np.repeat(t, nd)
         rep = lambda a: np.repeat(a, nd, axis=0)  # noqa: E731
-        st = self._state(Yc)
+        st = self.node_data(Yc)
         g, G, lo, hi = self._qp_data(st, Yc, params)
         z, z_rows, _ = kkt_on_active_set(self.Dz, g, G, lo, hi, self.z_lo, self.z_hi,
                                          rep(act_row), rep(act_box))
@@ -762,19 +930,20 @@ class Piece:
         J = np.zeros((K, ny, ny))
         J[:, :, dirs] = np.swapaxes(ydot.imag.reshape(K, nd, ny) / h, 1, 2)
         # the w_q columns, from the real state (one node of each batch of directions)
-        st0 = {key: st[key][::nd].real for key in ("v_q", "Minv")}
-        J[:, 2 * n:3 * n, 2 * n:3 * n] = -np.swapaxes(st0["v_q"], 1, 2)
-        J[:, 3 * n:, 2 * n:3 * n] = -st0["Minv"]
+        J[:, 2 * n:3 * n, 2 * n:3 * n] = -np.swapaxes(st.v_q[::nd].real, 1, 2)
+        J[:, 3 * n:, 2 * n:3 * n] = -st.Minv[::nd].real
         return J
 
-    def solve_qps(self, g, G, lo, hi, act=None):
-        """Exact solutions of the K pointwise QPs (real data): :func:`bip_opt.control.solve_qp_batch`.
+    def solve_qps(self, g, G, lo, hi, act=None, workspace: QPWorkspace | None = None):
+        """Exact solutions of the K pointwise QPs (real data): :func:`bip_opt.control.solve_qp_batch`
+        with the solvers of ``workspace`` (a new :class:`QPWorkspace` when absent).
 
         Returns
         -------
         z, z_rows, z_box, act_row, act_box, failed
         """
-        return solve_qp_batch(self._qp, self.Dz, g, G, lo, hi, self.z_lo, self.z_hi, act, PDAS_STEPS)
+        workspace = workspace or self.workspace()
+        return solve_qp_batch(workspace.solvers, self.Dz, g, G, lo, hi, self.z_lo, self.z_hi, act, PDAS_STEPS)
 
 
 def _diag(v):
@@ -809,8 +978,8 @@ def closure_gradients(piece: Piece, x) -> np.ndarray:
 
     def psi(xx):
         C, Phi = piece.closure(xx[:n][None])
-        st = piece._state(np.concatenate([xx, np.zeros_like(xx)])[None])
-        return np.concatenate([C[0], np.einsum("hi,i->h", Phi[0], st["v"][0])])
+        st = piece.node_data(np.concatenate([xx, np.zeros_like(xx)])[None])
+        return np.concatenate([C[0], np.einsum("hi,i->h", Phi[0], st.v[0])])
 
     h = 1e-30
     return np.array([psi(x + 1j * h * np.eye(2 * n)[j]).imag / h for j in range(2 * n)]).T
@@ -845,6 +1014,8 @@ class PhaseProblem:
         self.ny = self.pieces[0].ny
         self.nx = self.pieces[0].nx
         self.cache = {} if cache is None else cache
+        #: the pointwise QPs' solvers, one QPWorkspace per piece (shared with with_params copies)
+        self.workspaces = [p.workspace() for p in self.pieces]
         #: work counters of this problem: node evaluations (with and without the
         #: Jacobian), seconds in right-hand sides, in pointwise QPs and in Jacobians
         self.stats = dict(nodes=0, jacobian_nodes=0, rhs_seconds=0.0, qp_seconds=0.0, jacobian_seconds=0.0)
@@ -881,12 +1052,12 @@ class PhaseProblem:
         state x (real or complex): theta_6 - theta_6_flat and the rate (M^-1 p)_6."""
         piece = self.pieces[-1]
         n = piece.n
-        st = piece._state(np.concatenate([x, np.zeros_like(x)])[None])
-        N = np.array([x[5] - piece.theta6_flat, st["v"][0, 5]])
-        dN = np.zeros((2, self.nx), dtype=st["v"].dtype)
+        st = piece.node_data(np.concatenate([x, np.zeros_like(x)])[None])
+        N = np.array([x[5] - piece.theta6_flat, st.v[0, 5]])
+        dN = np.zeros((2, self.nx), dtype=st.v.dtype)
         dN[0, 5] = 1.0
-        dN[1, :n] = st["v_q"][0, 5]
-        dN[1, n:] = st["Minv"][0, 5]
+        dN[1, :n] = st.v_q[0, 5]
+        dN[1, n:] = st.Minv[0, 5]
         return N, dN
 
     def junction(self, i, yl, yr, p, jac=False):
@@ -978,7 +1149,7 @@ class PhaseProblem:
                 out.append((sel, None))
                 continue
             act = self._cached_sets(k, t[sel])
-            ev = piece.evaluate(t[sel], y[:, sel].T, self.params, act=act, jac=jac)
+            ev = piece.evaluate(t[sel], y[:, sel].T, self.params, act=act, jac=jac, workspace=self.workspaces[k])
             store = self.cache.setdefault(k, {})
             for j, tt in enumerate(t[sel]):
                 store[float(tt)] = (ev.act_row[j], ev.act_box[j])
@@ -988,7 +1159,8 @@ class PhaseProblem:
 
     def evaluate_piece(self, k, t, Y):
         """NodeEval of piece k at times t (K,) and nodes Y (K, ny), with the cache."""
-        return self.pieces[k].evaluate(t, Y, self.params, act=self._cached_sets(k, np.asarray(t, float)))
+        return self.pieces[k].evaluate(t, Y, self.params, act=self._cached_sets(k, np.asarray(t, float)),
+                                       workspace=self.workspaces[k])
 
     def _cached_sets(self, k, times):
         """Active sets to try first at ``times`` of piece k: those of the last evaluation at

@@ -147,7 +147,7 @@ def cap_processes(requested: int, option: str, max_nodes: int, warn, default: bo
         why = (f"{cores} usable cores" if n == cores else
                f"{_size(memory)} of memory available, about {_size(solve_bytes(max_nodes))} per worker "
                f"at solver.max_nodes = {max_nodes}")
-        asked = f"the default {option} ({requested}, one per core)" if default else f"{option} {requested}"
+        asked = f"the default {option} = {requested} (one per core)" if default else f"{option} = {requested}"
         warn(f"{asked} is more than the machine holds ({why}): using {n} "
              f"(each worker solves single-threaded; more than the cores would only share them)")
     return n

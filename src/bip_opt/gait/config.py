@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from importlib.resources import files
 from pathlib import Path
 
-from ..errors import ConfigError
+from ..errors import ConfigError, ParameterError
 
 DEFAULT_PATH = Path(str(files("bip_opt") / "data" / "default_gait.toml"))
 
@@ -315,15 +315,15 @@ def _validate_bounds(cfg: dict) -> None:
 def _read_toml(path: Path) -> dict:
     from ..io import read_input_file
 
-    data = read_input_file(path, "--config")  # a regular file of at most 4 MiB
+    data = read_input_file(path, "config")  # a regular file of at most 4 MiB
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise ConfigError("--config", str(path), f"not UTF-8 text (byte {exc.start}), TOML must be") from None
+        raise ParameterError("config", str(path), f"not UTF-8 text (byte {exc.start}), TOML must be") from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("--config", str(path), f"not valid TOML: {exc}") from None
+        raise ParameterError("config", str(path), f"not valid TOML: {exc}") from None
 
 
 def load_config(path=None, overrides: dict | None = None) -> dict:

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import BipOptError
+from ..errors import ParameterError
 from ..io import atomic_write, check_file_target
 from ..model import BipModel
 from ..urdf import CHAIN
@@ -75,7 +75,7 @@ def columns() -> list[tuple[str, str, str]]:
 
 def check_rate(rate) -> float:
     if not (isinstance(rate, (int, float)) and math.isfinite(rate) and 0 < rate <= MAX_RATE_HZ):
-        raise BipOptError(f"--rate {rate!r}: the sampling rate must be a number in (0, {MAX_RATE_HZ:g}] Hz")
+        raise ParameterError("rate", rate, f"the sampling rate must be a number in (0, {MAX_RATE_HZ:g}] Hz")
     return float(rate)
 
 
@@ -184,11 +184,11 @@ def export_directory(directory, out, rate: float = 1000.0, fmt: str = "csv") -> 
 
     rate = check_rate(rate)
     if fmt not in FORMATS:
-        raise BipOptError(f"--format {fmt!r}: choose {' or '.join(FORMATS)}")
+        raise ParameterError("fmt", fmt, f"choose {' or '.join(FORMATS)}")
     res = load(directory)
     check_playable(res)
     out = Path(out)
-    check_file_target(out, "--out")
+    check_file_target(out, "the reference file")
     data, names = reference(BipModel(), res.phases, rate)
     head = header(names, rate, directory)
     cols = [c for c, _, _ in columns()]

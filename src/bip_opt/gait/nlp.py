@@ -495,10 +495,10 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
             from .phase import project_to_closure
 
             kin = pc.kinematics(qg)
-            X = np.concatenate([qg, np.einsum("kij,kj->ki", kin["M"], vg)], axis=1)
+            X = np.concatenate([qg, np.einsum("kij,kj->ki", kin.M, vg)], axis=1)
             X = project_to_closure([pc], np.array([b["t"][0] - 1.0, b["t"][-1] + 1.0]), b["t"], X)
             qg = X[:, :n]
-            vg = np.linalg.solve(pc.kinematics(qg)["M"], X[:, n:, None])[..., 0]
+            vg = np.linalg.solve(pc.kinematics(qg).M, X[:, n:, None])[..., 0]
         if guess is None:  # controls of the guess: the generalized force of its motion, least squares over (tau, lambda)
             Qg = np.array(ex.dynamics.map(K)(qg.T, vg.T, ag.T, np.zeros((pc.nu, K)))).T
             if pc.nh:
@@ -620,9 +620,9 @@ def hamiltonian_costates(piece, q, v, lam_q, lam_v) -> np.ndarray:
     the maximum principle's (H = w^T F - L maximized, docs/ocp.md): IPOPT's multipliers
     of the Simpson rows x_k+1 - x_k - h/6 (...) = 0 are w itself.
     """
-    M = piece.kinematics(q)["M"]
+    M = piece.kinematics(q).M
     p = np.einsum("kij,kj->ki", M, v)
-    Kmat = piece._state(np.concatenate([q, p, np.zeros_like(q), np.zeros_like(q)], axis=1))["Kmat"]
+    Kmat = piece.node_data(np.concatenate([q, p, np.zeros_like(q), np.zeros_like(q)], axis=1)).Kmat
     w_p = np.linalg.solve(M, lam_v[..., None])[..., 0]
     w_q = lam_q - np.einsum("kji,kj->ki", Kmat, w_p)
     return np.concatenate([w_q, w_p], axis=1)
@@ -700,7 +700,7 @@ def nlp_seed(spec, pieces, res: NLPResult, landing: bool = True):
     ys = []
     for k, ((t_mid, w_mid), piece) in enumerate(zip(costates_from_multipliers(pieces, res), pieces)):
         sel = res.piece_index == k
-        p = np.einsum("kij,kj->ki", piece.kinematics(res.q[sel])["M"], res.v[sel])
+        p = np.einsum("kij,kj->ki", piece.kinematics(res.q[sel]).M, res.v[sel])
         w = interp_columns(res.t[sel], t_mid, w_mid)
         ys.append(np.concatenate([res.q[sel], p, w], axis=1))
     pi = None

@@ -206,7 +206,7 @@ class TransitionProblem:
         self._dyn = {kind: phase_dynamics(bip, kind) for kind in ("ssp", "dsp")}
         self.evaluations = 0
         self.phase_solves = 0
-        #: phase solves of spare jobs (:class:`bip_opt.gait.sequence.SpareJobs`):
+        #: phase solves of spare jobs (:class:`bip_opt.jobs.SpareJobs`):
         #: ``offered``, ``finished`` before their batch ended, ``used`` by a later batch
         self.spare = {"offered": 0, "finished": 0, "used": 0}
         self._spare_results = {}  # job key (values, phase, options) -> solved phase
@@ -323,12 +323,12 @@ class TransitionProblem:
 
         ``spare``: a callable giving points ``(values, error_control)`` that a later call
         may ask for with ``fail_fast`` True and ``hessian`` False.  Their phases are solved
-        by the workers this batch leaves idle (:class:`bip_opt.gait.sequence.SpareJobs`).
+        by the workers this batch leaves idle (:class:`bip_opt.jobs.SpareJobs`).
         A later call takes a phase solved that way instead of solving it again, if the
         values, the phase and the options are the same.  A solve is a function of those
         alone, so it is the solve the later call would make (docs/ocp.md, "Spare work").
         """
-        from .sequence import SpareJobs
+        from ..jobs import SpareJobs
 
         points = [np.asarray(v, dtype=float) for v in points]
         ec = [error_control] * len(points) if isinstance(error_control, bool) else list(error_control)

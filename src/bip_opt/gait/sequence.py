@@ -4,12 +4,11 @@ write ``DIR/<phase>.npz`` and ``DIR/summary.json``."""
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
+from functools import partial
 from typing import TYPE_CHECKING
 
-from ..errors import BipOptError
 from ..io import StagedDirectory, write_summary
+from ..jobs import SpareJobs, run_jobs
 from ..model import BipModel
 from .phase import PhaseSpec, solve_phase
 from .report import analyse, write_phase_file
@@ -66,170 +65,32 @@ def walk_specs(bip: BipModel, cfg: GaitConfig):
     return [start, dsp, ssp, decel, stop]
 
 
-def _solve_one(bip, cfg, spec, say, blas_threads=1, options=None):
-    """The :class:`~bip_opt.gait.report.PhaseOutcome` of one phase (``options``: more
-    keywords of solve_phase)."""
+def solve_one(bip: BipModel, job, say, blas_threads: int | None = 1):
+    """The :class:`~bip_opt.gait.report.PhaseOutcome` of one job ``(cfg, spec, options)``
+    (``options``: more keywords of :func:`~bip_opt.gait.phase.solve_phase`, or None)."""
+    cfg, spec, options = job
     res = solve_phase(bip, cfg, spec, progress=say, blas_threads=blas_threads, **(options or {}))
     say(f"{spec.name}: analysing {res.t.size} nodes")
     return analyse(bip, cfg, res)
 
 
-def _worker(conn, parent_pid, bip, cfg, spec, quiet, blas_threads, options=None):
-    """Body of a worker process (forked): solve one phase, send the outcome through ``conn``.
-
-    The worker ignores SIGINT (the parent decides: a Ctrl-C in the terminal reaches the
-    whole process group) and dies on SIGTERM, which the parent sends to stop it; it
-    is also sent SIGTERM if the parent dies (Linux).
-    """
-    import signal
-    import sys
-    import traceback
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    _die_with_parent(parent_pid)
-    t0 = time.perf_counter()
-
-    def say(msg):
-        if not quiet:
-            print(f"[{time.perf_counter() - t0:7.1f} s] {msg}", file=sys.stderr, flush=True)
-
-    try:
-        conn.send(("ok", _solve_one(bip, cfg, spec, say, blas_threads, options)))
-    except BaseException as exc:  # sent to the parent, which stops the run
-        conn.send(("error", isinstance(exc, BipOptError), type(exc).__name__, str(exc), traceback.format_exc()))
-    finally:
-        conn.close()
-
-
-def _die_with_parent(parent_pid: int):
-    """Ask Linux to send this process SIGTERM when its parent dies (prctl PR_SET_PDEATHSIG)."""
-    import ctypes
-    import os
-    import signal
-
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # 1 = PR_SET_PDEATHSIG
-    except (OSError, AttributeError):  # not Linux: the parent's clean-up still stops us
-        return
-    if os.getppid() != parent_pid:  # the parent died before the prctl
-        os._exit(1)
-
-
-def _expected_longest_first(job) -> tuple:
-    """Sort key of a job (index, (cfg, spec, options)): double supports before single
-    supports, error-controlled solves before fixed-mesh ones (measured 2026-12-18 on the
-    cyclic step: a double support takes 1.3-3 times its single support, and the error
-    control adds 1-3 times the fixed-mesh solve's time), and a solve from scratch before
-    one that goes on from a kept plan (``resume``, which skips the direct stage and the
-    homotopy); a fixed-mesh solve from a kept plan, which then solves nothing, last."""
-    _, (_, spec, options) = job
+def expected_longest_first(job) -> tuple:
+    """Sort key of a job ``(cfg, spec, options)``: double supports before single supports,
+    error-controlled solves before fixed-mesh ones (on the cyclic step a double support
+    takes 1.3-3 times its single support, and the error control adds 1-3 times the
+    fixed-mesh solve's time), and a solve from scratch before one that goes on from a kept
+    plan (``resume``, which skips the direct stage and the homotopy); a fixed-mesh solve
+    from a kept plan, which then solves nothing, last."""
+    _, spec, options = job
     options = options or {}
     fine, resumed = options.get("error_control", True), options.get("resume") is not None
     return resumed and not fine, spec.kind != "dsp", not fine, resumed
 
 
-@dataclass(frozen=True)
-class SpareJobs:
-    """Jobs for workers that a batch would leave idle (:func:`solve_jobs`).
-
-    ``make()`` gives the jobs ``(cfg, spec, options)``.  It is called once, in this
-    process, when a worker is first idle with the batch's own queue empty (after
-    ``meanwhile``).  The spare jobs then start, shortest first, whenever a worker is idle
-    and none of the batch's own jobs is waiting.  Each one that finishes before the
-    batch's own jobs is passed to ``done(k, result)``, ``k`` its index in ``make()``'s
-    list.  An error in a spare job is dropped: whoever needs that solve later meets it
-    in its own batch.  The spare jobs still running when the batch's own jobs are done
-    are stopped.  So they never delay the batch by more than the time a worker takes to
-    be stopped.
-    """
-
-    make: Callable[[], list]
-    done: Callable[[int, object], None]
-
-
-def _solve_parallel(bip, jobs, workers: int, quiet: bool, blas_threads=1, meanwhile=None, spare=None):
-    """Solve the jobs (cfg, spec, options) in at most ``workers`` forked processes;
-    results in ``jobs`` order.  The longest solves start first (the double supports, and
-    within each kind the error-controlled ones, and among those the solves from scratch:
-    the workers then finish closer together; :func:`_expected_longest_first`).
-    ``meanwhile()`` is called once in this process, as soon as a worker is idle with
-    nothing left to start (or at the end).  ``spare``: :class:`SpareJobs` for the idle
-    workers after that.
-
-    A phase that does not converge is a result like any other.  An exception in a
-    worker, Ctrl-C or SIGTERM stops everything at once: the queued phases are dropped
-    and the running workers terminated before the exception goes on.
-    """
-    import multiprocessing as mp
-    import os
-    from multiprocessing.connection import wait
-
-    from ..io import signals_deferred
-
-    ctx = mp.get_context("fork")
-    queue = sorted(enumerate(jobs), key=_expected_longest_first)
-    spare_queue = None if spare is not None else []
-    running = {}  # connection -> (process, index, spare)
-    results = [None] * len(jobs)
-
-    def start(i, job, is_spare):
-        cfg, spec, options = job
-        recv, send = ctx.Pipe(duplex=False)
-        proc = ctx.Process(target=_worker, args=(send, os.getpid(), bip, cfg, spec, quiet, blas_threads, options),
-                           daemon=True, name=f"bip-opt {spec.name}")
-        proc.start()
-        send.close()
-        running[recv] = (proc, i, is_spare)
-
-    try:
-        while queue or any(not is_spare for *_, is_spare in running.values()):
-            if not queue and len(running) < workers:
-                if meanwhile is not None:
-                    meanwhile()
-                    meanwhile = None
-                if spare_queue is None:  # shortest first: the most of them done in an unknown time
-                    spare_queue = sorted(enumerate(spare.make()), key=_expected_longest_first, reverse=True)
-            while queue and len(running) < workers:
-                start(*queue.pop(0), False)
-            while not queue and spare_queue and len(running) < workers:
-                start(*spare_queue.pop(0), True)
-            for conn in wait(list(running)):
-                proc, i, is_spare = running.pop(conn)
-                try:
-                    msg = conn.recv()
-                except EOFError:
-                    proc.join()
-                    msg = ("error", False, "died", f"exit code {proc.exitcode}", "")
-                conn.close()
-                proc.join()
-                if is_spare:
-                    if msg[0] == "ok":
-                        spare.done(i, msg[1])
-                    continue
-                if msg[0] == "error":
-                    _, user_error, kind, text, tb = msg
-                    name = jobs[i][1].name
-                    if user_error:
-                        raise BipOptError(f"{name}: {text}")
-                    raise RuntimeError(f"phase {name} failed in its worker process: {kind}: {text}\n{tb}")
-                results[i] = msg[1]
-        if meanwhile is not None:
-            meanwhile()
-    finally:
-        with signals_deferred():
-            for proc, *_ in running.values():
-                proc.terminate()
-            for conn, (proc, *_) in running.items():
-                proc.join()
-                conn.close()
-    return results
-
-
 def solve_phases(bip: BipModel, cfg, specs, progress=None, workers: int = 1, blas_threads: int | None = 1,
                  options: dict | None = None) -> list:
-    """(summary entry, phase arrays) of each phase, in ``workers`` processes if > 1
-    (the phases are independent two-point problems; same results either way).
+    """The :class:`~bip_opt.gait.report.PhaseOutcome` of each phase, in ``workers`` processes
+    if > 1 (the phases are independent two-point problems; same results either way).
     ``options``: more keywords of :func:`bip_opt.gait.phase.solve_phase`
     (``error_control``, ``fail_fast``)."""
     return solve_jobs(bip, [(cfg, spec, options) for spec in specs], progress, workers, blas_threads)
@@ -237,25 +98,21 @@ def solve_phases(bip: BipModel, cfg, specs, progress=None, workers: int = 1, bla
 
 def solve_jobs(bip: BipModel, jobs, progress=None, workers: int = 1, blas_threads: int | None = 1,
                meanwhile=None, spare: SpareJobs | None = None) -> list:
-    """(summary entry, phase arrays) of each job ``(cfg, spec, options)``: phases of
-    possibly different configurations (several transition points at once,
+    """The :class:`~bip_opt.gait.report.PhaseOutcome` of each job ``(cfg, spec, options)``:
+    phases of possibly different configurations (several transition points at once,
     :meth:`bip_opt.gait.optimize.TransitionProblem.evaluate_many`), in ``workers``
-    processes if > 1; results in ``jobs`` order, the same either way.
+    processes if > 1 (:func:`bip_opt.jobs.run_jobs`, the longest first); results in
+    ``jobs`` order, the same either way.
 
     ``meanwhile``: a callable run once in this process, with the workers, when one of
     them is idle (the caller's own work that does not need the results: it then uses
     a core the last solves leave free); before the solves in one process.
 
-    ``spare``: :class:`SpareJobs` solved by the workers the batch leaves idle (none in
-    one process: no worker is idle there)."""
-    say = progress or (lambda m: None)
-    jobs = list(jobs)
-    if workers > 1 and (len(jobs) > 1 or spare is not None):
-        return _solve_parallel(bip, jobs, workers, quiet=progress is None, blas_threads=blas_threads,
-                               meanwhile=meanwhile, spare=spare)
-    if meanwhile is not None:
-        meanwhile()
-    return [_solve_one(bip, cfg, spec, say, blas_threads, options) for cfg, spec, options in jobs]
+    ``spare``: :class:`~bip_opt.jobs.SpareJobs` solved by the workers the batch leaves idle
+    (none in one process: no worker is idle there)."""
+    return run_jobs(partial(solve_one, bip, blas_threads=blas_threads), jobs, workers, progress=progress,
+                    name=lambda job: f"phase {job[1].name}", order=expected_longest_first, meanwhile=meanwhile,
+                    spare=spare)
 
 
 def run(specs, bip: BipModel, cfg, out_dir, progress=None, workers: int = 1, before_commit=None,

@@ -59,14 +59,14 @@ def project_to_closure(pieces, breaks, t, X, iterations: int = 4):
             continue
         n = piece.n
         q, p = X[sel, :n], X[sel, n:]
-        M = piece.kinematics(q)["M"]
+        M = piece.kinematics(q).M
         v = np.linalg.solve(M, p[..., None])[..., 0]
         for _ in range(iterations):
             C, Phi = piece.closure(q)
             q = q - np.einsum("kij,kj->ki", np.linalg.pinv(Phi), C)
         C, Phi = piece.closure(q)
         v = v - np.einsum("kij,kj->ki", np.linalg.pinv(Phi), np.einsum("kij,kj->ki", Phi, v))
-        M = piece.kinematics(q)["M"]
+        M = piece.kinematics(q).M
         X[sel, :n], X[sel, n:] = q, np.einsum("kij,kj->ki", M, v)
     return X
 

@@ -12,8 +12,8 @@ from dataclasses import replace
 
 import numpy as np
 from scipy.interpolate import CubicSpline
-from threadpoolctl import threadpool_limits
 
+from ...jobs import blas_threads as blas_threads_limited
 from ...model import BipModel
 from ...pmp import PhaseProblem, Tracking, phase_mesh
 from .accuracy import binding_note, project_to_closure
@@ -76,9 +76,7 @@ def solve_phase(bip: BipModel, cfg, spec: PhaseSpec, progress=None, chain=None,
         ``initial``.
     """
     args = (bip, cfg, spec, progress, chain, initial, error_control, fail_fast, end_state_hessian, keep_plan, resume)
-    if blas_threads is None:
-        return solve_with_fallback(*args)
-    with threadpool_limits(limits=blas_threads):
+    with blas_threads_limited(blas_threads):
         return solve_with_fallback(*args)
 
 

@@ -286,7 +286,7 @@ class _Distribution:
     def affine(self, kin, Q):
         """u0 (N, nu) and U1 (N, nu, nl): u = u0 + U1 xi satisfies B* u = Q."""
         piece = self.piece
-        Phi = kin["Phi"]
+        Phi = kin.Phi
         arm = Phi.sum(axis=2)  # (N, nh): moment of lambda about B1
         Bp = np.linalg.solve(piece.B_act.T @ piece.B_act, piece.B_act.T)  # (6, n)
 
@@ -526,16 +526,16 @@ def _sample(bip, prob: _Direct, sol, t, t0) -> WarmStart:
                 worst[name] = (float(col[j]), float(grp.t[j]))
         q, v, u = q[0::2], v[0::2], u[0::2]  # the mesh nodes
         kin = piece.kinematics(q)
-        p = np.einsum("kij,kj->ki", kin["M"], v)
+        p = np.einsum("kij,kj->ki", kin.M, v)
         xg = np.concatenate([q, p], axis=1)
         x[sel] = xg
         U[sel, : piece.nu] = u
         # costates: stationarity, then the w_p row of the adjoint
-        st = piece._state(np.concatenate([xg, np.zeros_like(xg)], axis=1))
-        Bstar = st["Bstar"]
+        st = piece.node_data(np.concatenate([xg, np.zeros_like(xg)], axis=1))
+        Bstar = st.Bstar
         wp = np.array([np.linalg.lstsq(Bstar[k].T, piece.D * u[k], rcond=None)[0] for k in range(sel.size)])
         wpd = CubicSpline(t[sel], wp, axis=0)(t[sel], 1)
-        wq = np.einsum("kij,kj->ki", kin["M"], np.einsum("kij,kj->ki", st["v_q"], wp) - wpd)
+        wq = np.einsum("kij,kj->ki", kin.M, np.einsum("kij,kj->ki", st.v_q, wp) - wpd)
         w_sum[sel] += np.concatenate([wq, wp], axis=1)
         count[sel] += 1
     w = w_sum / count[:, None]

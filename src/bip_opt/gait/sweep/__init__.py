@@ -41,16 +41,16 @@ The parts, one concept each:
 from .grid import AXES, Point, SweepGrid, build_point, load_sweep_file, parse_axis, point_id, sweep_identity, user_settings
 from .planner import NEIGHBOUR_RADIUS, Planner
 from .progress import ProgressDisplay, SweepProgress
-from .run import SweepInterrupted, SweepResult, check_scheduler_address, run_sweep
+from .run import SweepInterrupted, SweepResult, run_sweep
 from .store import (CERTIFIED, CSV_COLUMNS, PHASES, SweepDirectory, format_csv, infeasible_row, point_row, read_csv,
                     seed_arrays, seed_from_arrays)
-from .worker import (PhaseSolve, PointTask, SweepWorkerPlugin, continuation_configs, seed_of, solve_from_neighbour,
+from .worker import (PhaseSolve, PointTask, continuation_configs, seed_of, solve_from_neighbour,
                      solve_point, started_from_neighbour, worker_model)
 
 __all__ = [
     "AXES", "CERTIFIED", "CSV_COLUMNS", "NEIGHBOUR_RADIUS", "PHASES", "PhaseSolve", "Planner", "Point", "PointTask",
     "ProgressDisplay", "SweepDirectory", "SweepGrid", "SweepInterrupted", "SweepProgress", "SweepResult",
-    "SweepWorkerPlugin", "build_point", "check_scheduler_address", "continuation_configs", "format_csv",
+    "build_point", "continuation_configs", "format_csv",
     "infeasible_row", "load_sweep_file", "parse_axis", "point_id", "point_row", "read_csv", "run_sweep", "seed_arrays",
     "seed_from_arrays", "seed_of", "solve_from_neighbour", "solve_point", "started_from_neighbour", "sweep_identity",
     "user_settings", "worker_model",

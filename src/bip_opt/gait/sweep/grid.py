@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ...errors import ConfigError
+from ...errors import ConfigError, ParameterError
 from ..config import GaitConfig, load_config
 from ..sequence import cyclic_step_specs
 
@@ -121,15 +121,15 @@ def load_sweep_file(path) -> dict:
     from ...io import read_input_file
 
     p = Path(path)
-    raw = read_input_file(p, "--sweep")  # a regular file of at most 4 MiB
+    raw = read_input_file(p, "sweep_file")  # a regular file of at most 4 MiB
     try:
         data = tomllib.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError("--sweep", str(p), f"not valid UTF-8 TOML: {exc}") from None
+        raise ParameterError("sweep_file", str(p), f"not valid UTF-8 TOML: {exc}") from None
     other = sorted(set(data) - {"sweep"})
     if other or not isinstance(data.get("sweep"), dict):
-        raise ConfigError("--sweep", str(p), "must hold a [sweep] table and nothing else"
-                          + (f" (found {', '.join(other)}; gait settings go in --config)" if other else ""))
+        raise ParameterError("sweep_file", str(p), "must hold a [sweep] table and nothing else"
+                             + (f" (found {', '.join(other)}; gait settings go in the configuration)" if other else ""))
     table = data["sweep"]
     unknown = sorted(set(table) - set(AXES))
     if unknown:

@@ -11,7 +11,8 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-from ...errors import BipOptError
+from ...errors import BipOptError, ParameterError
+from ...jobs.cluster import DaskCluster, check_scheduler_address
 from ...io import DirectoryLock, make_dirs, new_run_id, not_ours, remove_dirs
 from ...io import warn as io_warn
 from ..config import GaitConfig
@@ -19,7 +20,7 @@ from .grid import SweepGrid, build_point, sweep_identity, user_settings
 from .planner import Planner
 from .progress import SweepProgress
 from .store import CERTIFIED, FORMAT, PHASES, SweepDirectory, infeasible_row, point_row, utc_now
-from .worker import PointTask, SweepWorkerPlugin, solve_point
+from .worker import PointTask, solve_point, worker_model
 
 
 #: seconds to wait for an external scheduler (``--scheduler``) before giving up
@@ -155,18 +156,19 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
     from ...model import BipModel
 
     if workers is not None and scheduler is not None:
-        raise BipOptError("--workers applies to the local cluster; with --scheduler the cluster's workers are used")
+        raise ParameterError("workers", workers, "applies to the local cluster; with {scheduler} the cluster's "
+                             "workers are used", refs=("scheduler",))
     if workers is not None and (not isinstance(workers, int) or workers < 1):
-        raise BipOptError(f"--workers = {workers}: must be an integer >= 1")
+        raise ParameterError("workers", workers, "must be an integer >= 1")
     if not (connect_timeout_s > 0):
-        raise BipOptError(f"--connect-timeout = {connect_timeout_s}: must be > 0 s")
+        raise ParameterError("connect_timeout_s", connect_timeout_s, "must be > 0 s")
     if scheduler is not None:
         check_scheduler_address(scheduler)
     else:  # our own cluster: as many workers as the cores and the memory hold, each mesh within its share
         from ...resources import cap_processes, check_mesh_fits, usable_cores
 
         check_mesh_fits(cfg.solver.max_nodes, cfg.solver.nodes)  # one solve must fit; then as many as fit
-        workers = cap_processes(workers or usable_cores(), "--workers", cfg.solver.max_nodes, warn or io_warn,
+        workers = cap_processes(workers or usable_cores(), "workers", cfg.solver.max_nodes, warn or io_warn,
                                 default=workers is None)
     t0 = time.perf_counter()
     bip = bip or BipModel()
@@ -184,7 +186,7 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
     except BaseException:
         remove_dirs(created)
         raise
-    client = cluster = None
+    cluster = None
     try:
         manifest = sd.read_manifest()  # under the lock: what a run that just ended wrote
         sd.check_configuration(manifest, identity)
@@ -200,7 +202,7 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
                 raise BipOptError(why)
         if feasible:
             try:
-                client, cluster = _connect(workers, scheduler, connect_timeout_s)
+                cluster = DaskCluster(workers, scheduler, connect_timeout_s, setup=worker_model)
             except BaseException:  # nothing written yet: leave no trace
                 lock.release()
                 remove_dirs(created)
@@ -209,7 +211,7 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
         manifest["grid"] = grid.to_dict()
         manifest["runs"].append({"run_id": run_id, "started_utc": utc_now(), "grid": grid.to_dict(),
                                  "continuation": continuation, "retry": retry,
-                                 "cluster": scheduler or f"LocalCluster({_nworkers(client) if client else 0} workers)",
+                                 "cluster": cluster.describe(scheduler) if cluster else "LocalCluster(0 workers)",
                                  "points_to_solve": len(feasible), "skipped": skipped})
         sd.write_manifest(manifest)
         for p in todo:
@@ -220,7 +222,7 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
         used = []
         try:
             if feasible:
-                _solve_all(client, sd, feasible, points, rows, grid, cfg, continuation, bip, tally, progress,
+                _solve_all(cluster, sd, feasible, points, rows, grid, cfg, continuation, bip, tally, progress,
                            used)
         except KeyboardInterrupt:
             result = _result(sd, points, rows, tally, used, run_id, t0)
@@ -230,8 +232,8 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
         _finish_manifest(sd, manifest, result, "finished")
         return result
     finally:
-        if client is not None:
-            _close(client, cluster)
+        if cluster is not None:
+            cluster.close()
         lock.release()
 
 
@@ -253,104 +255,7 @@ def _finish_manifest(sd, manifest, result: SweepResult, state: str) -> None:
     sd.write_manifest(manifest)
 
 
-def _nworkers(client) -> int:
-    return len(client.nthreads())
-
-
-#: address schemes of a Dask scheduler whose location is host:port
-_HOST_PORT_SCHEMES = ("tcp", "tls", "ws", "wss")
-
-
-def check_scheduler_address(address: str) -> None:
-    """Refuse at once a ``--scheduler`` address that no scheduler can have.
-
-    Dask's form is ``scheme://host:port`` (``tcp://`` when no scheme is given); a
-    malformed one would otherwise be found out only after the connect timeout.
-
-    Raises
-    ------
-    BipOptError
-        Naming the address and what is wrong with it.
-    """
-    from distributed.comm import registry
-    from distributed.comm.addressing import parse_address
-
-    form = "expected tcp://HOST:PORT (or tls://, ws://, wss://; a port in 1-65535)"
-    try:
-        scheme, loc = parse_address(address, strict=False)
-        registry.get_backend(scheme)
-    except ValueError as exc:
-        raise BipOptError(f"--scheduler = {address!r}: not a Dask scheduler address ({exc}); {form}") from None
-    if scheme not in _HOST_PORT_SCHEMES:
-        return  # inproc://, ucx://: their own location formats
-    host, sep, port = loc.rpartition(":")
-    if not sep or not host.strip("[]") or not port.isdigit() or not 1 <= int(port) <= 65535:
-        raise BipOptError(f"--scheduler = {address!r}: not a Dask scheduler address (location {loc!r}); {form}")
-
-
-def _connect(workers, scheduler, timeout_s):
-    """(client, cluster): a client of ``scheduler``, or of a new LocalCluster (cluster None
-    for an external scheduler, which is not ours to close)."""
-    import logging
-
-    from distributed import Client, LocalCluster
-
-    if scheduler is not None:
-        try:
-            client = Client(scheduler, timeout=timeout_s, set_as_default=False)
-        except (OSError, TimeoutError, ValueError) as exc:
-            raise BipOptError(f"cannot connect to the Dask scheduler --scheduler {scheduler}: "
-                              f"{exc or type(exc).__name__} (waited {timeout_s:g} s)") from None
-        client.register_plugin(SweepWorkerPlugin(ignore_sigint=False))
-        return client, None
-    import dask
-
-    from ...resources import usable_cores
-
-    n = workers or usable_cores()
-    # Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536, which makes glibc give
-    # memory back at nearly every free: the solver's many small arrays then run 1.6x slower
-    # (docs/sweep.md); the workers get the allocator's defaults instead.  Their logs are kept
-    # to CRITICAL: a worker stopped in the middle of a heartbeat (Ctrl-C) logs an ERROR with a
-    # traceback, and what goes wrong in a task is recorded in its row anyway
-    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                               silence_logs=logging.CRITICAL)
-    try:
-        client = Client(cluster, set_as_default=False)
-        client.register_plugin(SweepWorkerPlugin(ignore_sigint=True))
-    except BaseException:
-        cluster.close()
-        raise
-    return client, cluster
-
-
-def _close(client, cluster) -> None:
-    """Close the client; stop a local cluster's workers at once (a worker busy with a point
-    would otherwise be given seconds to finish it), then the cluster.  On an external
-    cluster, unregister the worker plugin (its workers keep the model they built)."""
-    import contextlib
-
-    if cluster is None:  # not our cluster: leave it as we found it
-        with contextlib.suppress(Exception):
-            client.unregister_worker_plugin(SweepWorkerPlugin.name)
-    with contextlib.suppress(Exception):
-        client.close(timeout=5)
-    if cluster is not None:
-        with contextlib.suppress(Exception):
-            cluster.sync(_stop_nannies, cluster, 0.5)
-        with contextlib.suppress(Exception):
-            cluster.close(timeout=10)
-
-
-async def _stop_nannies(cluster, timeout: float) -> None:
-    import asyncio
-
-    await asyncio.gather(*(w.close(timeout=timeout) for w in list(cluster.workers.values())),
-                         return_exceptions=True)
-
-
-def _solve_all(client, sd, feasible, points, rows, grid, cfg, continuation, bip, tally, progress, used):
+def _solve_all(cluster, sd, feasible, points, rows, grid, cfg, continuation, bip, tally, progress, used):
     """The client's loop: keep every worker busy, write each point as it finishes."""
     from distributed import as_completed
 
@@ -371,13 +276,14 @@ def _solve_all(client, sd, feasible, points, rows, grid, cfg, continuation, bip,
                     planner.add(pid, values, phase, _loader(sd, p, values, phase, bip, settings))
     mass, g = bip.total_mass, bip.gravity
     in_flight = {}
+    client = cluster.client
     done = as_completed(loop=client.loop)
     last_tick = 0.0
     say(tally.progress(0, len(feasible)))
     capacity, counted = 1, -math.inf
     while planner.pending or in_flight:
         if time.perf_counter() - counted > 1.0:  # the cluster may grow or shrink
-            capacity, counted = max(1, _nworkers(client)), time.perf_counter()
+            capacity, counted = max(1, cluster.nworkers), time.perf_counter()
         while len(in_flight) < capacity:
             nxt = planner.next()
             if nxt is None:

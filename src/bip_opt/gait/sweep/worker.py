@@ -10,8 +10,6 @@ import time
 import traceback
 from dataclasses import dataclass, replace
 
-from distributed.diagnostics.plugin import WorkerPlugin
-
 from ..config import GaitConfig
 from ..phase import PhaseResult, solve_phase
 from ..report import analyse
@@ -40,28 +38,6 @@ def worker_model():
             m = _MODELS[key] = (bip, PlanarChain(bip))
             MODEL_LOADS += 1
     return m
-
-
-class SweepWorkerPlugin(WorkerPlugin):
-    """Builds the model when a worker starts (:func:`worker_model`); in the workers of our
-    own LocalCluster (``ignore_sigint``) also ignores SIGINT: a Ctrl-C in the terminal
-    reaches the whole process group, and the client decides."""
-
-    name = "bip-opt-sweep"
-
-    def __init__(self, ignore_sigint: bool = False):
-        self.ignore_sigint = ignore_sigint
-
-    def setup(self, worker):
-        if self.ignore_sigint and threading.current_thread() is threading.main_thread():
-            import signal
-
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
-        executor = getattr(worker, "executors", {}).get("default")
-        if executor is not None:  # built by the thread that runs the tasks, before the first one
-            executor.submit(worker_model)
-        else:
-            worker_model()
 
 
 def continuation_configs(cfg: GaitConfig, kind: str) -> list:
