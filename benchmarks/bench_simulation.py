@@ -37,7 +37,7 @@ from bip_opt.model import BipModel
 from bip_opt.sim.model import SimModel, SimSettings
 from bip_opt.sim.report import run_config
 from bip_opt.sim.run import Kinematics, PlannedPhase, phase_metrics, planned_state, simulate_phase, simulate_results
-from bip_opt.viz._data import load
+from bip_opt.viz.results import load
 
 OUT = Path(__file__).parent / "results" / "simulation.json"
 

@@ -213,7 +213,7 @@ def test_export_columns_units_and_replay(walk, tmp_path, bip):
     exported torques (linear between the rows) within 1e-3 rad."""
     from bip_opt.gait.export import columns
     from bip_opt.gait.replay import replay_samples
-    from bip_opt.viz._data import load
+    from bip_opt.viz.results import load
 
     _, _, out = walk
     csv = tmp_path / "ref.csv"
@@ -281,7 +281,7 @@ def test_export_bad_input_exits_2(tmp_path, walk):
 def test_the_simulated_robot_in_meshcat_is_placed_as_the_plan(walk, bip):
     """A "simulated" motion that is the plan itself is drawn exactly where the plan's
     robot is drawn, frame by frame (frame times between and on its samples)."""
-    from bip_opt.viz._data import load
+    from bip_opt.viz.results import load
     from bip_opt.viz.meshcat_view import _simulated_poses, _visual_objects
 
     _, _, out = walk

@@ -53,6 +53,15 @@ from scipy.sparse.linalg import splu
 
 from .errors import BipOptError, DimensionError, check_shape
 
+
+def interval_index(edges, t, side: str = "right"):
+    """The interval of ``edges`` (sorted, m + 1 of them) that holds each time ``t``: k with
+    edges[k] <= t < edges[k+1] (``side="left"``: edges[k] < t <= edges[k+1]), clipped to
+    0 ... m - 1, so that the first and last intervals take the times beyond the ends.  An edge
+    time belongs to the interval it starts (``"right"``) or ends (``"left"``)."""
+    edges = np.asarray(edges)
+    return np.clip(np.searchsorted(edges, t, side=side) - 1, 0, edges.size - 2)
+
 __all__ = [
     "BVPResult",
     "FunctionProblem",
@@ -602,7 +611,7 @@ def _interval_defect(problem, t_left, h, pp, groups):
 ROUND_OFF_TOL_FACTOR = 10.0
 
 
-def _newton(problem, sys, y, p, tol, bc_tol, max_iter, sigma, min_step, history, verbose, timing=None,
+def _newton(problem, system, y, p, tol, bc_tol, max_iter, sigma, min_step, history, verbose, timing=None,
             xtol=None):
     """Damped Newton on one mesh.  Returns (y, p, status, niter, njev, rel, b); adds the
     seconds of the sparse factorizations and solves to ``timing["linear_solve"]``, and
@@ -610,12 +619,12 @@ def _newton(problem, sys, y, p, tol, bc_tol, max_iter, sigma, min_step, history,
     timing = {} if timing is None else timing
     timing.setdefault("linear_solve", 0.0)
     timing.setdefault("round_off_passes", 0)
-    Z = sys.join(y, p)
-    R, rel, b = sys.residual(problem, y, p)
+    Z = system.join(y, p)
+    R, rel, b = system.residual(problem, y, p)
     niter = njev = 0
 
     def out(status):
-        yy, pp = sys.split(Z)
+        yy, pp = system.split(Z)
         return yy, pp, status, niter, njev, rel, b
 
     while True:
@@ -630,7 +639,7 @@ def _newton(problem, sys, y, p, tol, bc_tol, max_iter, sigma, min_step, history,
             return out(0)
         if niter >= max_iter:
             return out(3)
-        _, _, _, J = sys.linearize(problem, *sys.split(Z))
+        _, _, _, J = system.linearize(problem, *system.split(Z))
         njev += 1
         t_lu = time.perf_counter()
         try:
@@ -656,7 +665,7 @@ def _newton(problem, sys, y, p, tol, bc_tol, max_iter, sigma, min_step, history,
         alpha = 1.0
         while True:
             Zn = Z + alpha * dZ
-            Rn, reln, bn = sys.residual(problem, *sys.split(Zn))
+            Rn, reln, bn = system.residual(problem, *system.split(Zn))
             if np.all(np.isfinite(Rn)) and np.linalg.norm(Rn) <= (1.0 - sigma * alpha) * r2:
                 break
             alpha *= 0.5
@@ -760,8 +769,8 @@ def arclength(problem_at: Callable, t, y, p, lam0: float, lam_target: float, *, 
     bc_tol = tol if bc_tol is None else bc_tol
     ny = y.shape[0]
     j_times, j_params = _junctions(problem_at(lam0))
-    sys = scheme(np.asarray(t, dtype=float), ny, (), junction_intervals(t, j_times), j_params)
-    Z = sys.join(y, np.asarray(p, dtype=float).ravel() if p is not None else np.zeros(0))
+    system = scheme(np.asarray(t, dtype=float), ny, (), junction_intervals(t, j_times), j_params)
+    Z = system.join(y, np.asarray(p, dtype=float).ravel() if p is not None else np.zeros(0))
     sZ = 1.0 + np.abs(Z)
     s_lam = abs(lam0 - lam_target) if lam_scale is None else float(lam_scale)
     lam_max = 10.0 * lam0 - 9.0 * lam_target if lam_max is None else lam_max
@@ -770,17 +779,17 @@ def arclength(problem_at: Callable, t, y, p, lam0: float, lam_target: float, *, 
 
     def point(u):
         """(y, p, lam) of the scaled unknowns u."""
-        yy, pp = sys.split(u[:-1] * sZ)
+        yy, pp = system.split(u[:-1] * sZ)
         return yy, pp, u[-1] * s_lam
 
     def residual(u):
         yy, pp, lam = point(u)
-        return sys.residual(problem_at(lam), yy, pp)
+        return system.residual(problem_at(lam), yy, pp)
 
     def bordered(u, row):
         yy, pp, lam = point(u)
-        R, rel, b, J = sys.linearize(problem_at(lam), yy, pp)
-        R_lam = sys.residual(problem_at(lam + s_lam), yy, pp)[0] - R
+        R, rel, b, J = system.linearize(problem_at(lam), yy, pp)
+        R_lam = system.residual(problem_at(lam + s_lam), yy, pp)[0] - R
         top = sp.hstack([J @ sp.diags(sZ), sp.csc_matrix(R_lam[:, None])])
         return R, rel, b, splu(sp.vstack([top, sp.csr_matrix(np.asarray(row)[None])]).tocsc())
 
@@ -906,18 +915,18 @@ def boundary_sensitivity(problem, t, y, p=(), dbc_dtheta=None, scheme=None):
     if dbc.ndim != 2 or dbc.shape[0] != ny:
         raise DimensionError("dbc_dtheta", (ny, "k"), dbc.shape)
     j_times, j_params = _junctions(problem)
-    sys = scheme(np.asarray(t, dtype=float), ny, (), junction_intervals(t, j_times), j_params)
-    _, _, _, J = sys.linearize(problem, y, np.asarray(p, dtype=float))
-    rhs = np.zeros((sys.size, dbc.shape[1]))
+    system = scheme(np.asarray(t, dtype=float), ny, (), junction_intervals(t, j_times), j_params)
+    _, _, _, J = system.linearize(problem, y, np.asarray(p, dtype=float))
+    rhs = np.zeros((system.size, dbc.shape[1]))
     rhs[(m - 1) * ny:m * ny] = dbc
     try:
         dZ = splu(J).solve(-rhs)
     except RuntimeError as exc:  # "Factor is exactly singular"
         raise BipOptError(f"boundary_sensitivity: the collocation Jacobian is singular ({exc})") from None
     k = dbc.shape[1]
-    parts = [sys.split(dZ[:, j]) for j in range(k)]
+    parts = [system.split(dZ[:, j]) for j in range(k)]
     return (np.array([a for a, _ in parts]).reshape(k, ny, m),
-            np.array([b for _, b in parts]).reshape(k, sys.np))
+            np.array([b for _, b in parts]).reshape(k, system.np))
 
 
 def _junctions(problem):
@@ -1100,15 +1109,15 @@ def solve_collocation(
     mesh_note = ""
     while True:
         n_pass += 1
-        sys = scheme(t, ny, _locate(t, fixed), junction_intervals(t, j_times), j_params)
+        system = scheme(t, ny, _locate(t, fixed), junction_intervals(t, j_times), j_params)
         y, p, status, niter, _, rel, b = _newton(
-            counter, sys, y, p, tol, bc_tol, max_iter, sigma, min_step, history, verbose, timing, xtol
+            counter, system, y, p, tol, bc_tol, max_iter, sigma, min_step, history, verbose, timing, xtol
         )
         niter_total += niter
         if status != 0:
             break
-        pp = sys.interpolant(counter, y)
-        grouped = sys.defect(counter, y, pp, groups)
+        pp = system.interpolant(counter, y)
+        grouped = system.defect(counter, y, pp, groups)
         defect = grouped.max(axis=0)
         if verbose >= 1:
             print(f"mesh pass {n_pass}: {t.size} nodes, {niter} Newton steps, "
@@ -1117,9 +1126,9 @@ def solve_collocation(
             progress(n_pass, t.size, niter, grouped.max(axis=1))
         if not refine or defect.max() <= mesh_tol:
             break
-        bad = np.flatnonzero((defect > mesh_tol) & sys.regular)
+        bad = np.flatnonzero((defect > mesh_tol) & system.regular)
         split = np.ones(defect.size, dtype=int)
-        split[bad] = np.clip(np.ceil((defect[bad] / mesh_tol) ** (1.0 / sys.defect_order)), 2, max_split)
+        split[bad] = np.clip(np.ceil((defect[bad] / mesh_tol) ** (1.0 / system.defect_order)), 2, max_split)
         # an interval whose defect comes from a switch inside it (an active set or a
         # penalty changing) is split at the switch instead: each side is then smooth
         at = np.full(defect.size, np.nan)
@@ -1127,7 +1136,7 @@ def solve_collocation(
             at[bad] = problem.switch_times(t, y, pp, bad)
             # a switch at an end (a node already placed on it, moved a little since) is
             # left to the uniform split, which halves the interval around it
-            inside = (at > t[:-1] + 0.05 * sys.h) & (at < t[1:] - 0.05 * sys.h) & sys.regular
+            inside = (at > t[:-1] + 0.05 * system.h) & (at < t[1:] - 0.05 * system.h) & system.regular
             at[~inside] = np.nan
         m_new = int(split[np.isnan(at)].sum() + 2 * np.isfinite(at).sum()) + 1
         if m_new > max_nodes or n_pass > max_refinements:
@@ -1142,15 +1151,15 @@ def solve_collocation(
             if np.isfinite(at[k]):
                 parts.append(np.array([t[k], at[k]]))
             else:
-                parts.append(t[k] + np.arange(split[k]) / split[k] * sys.h[k])
+                parts.append(t[k] + np.arange(split[k]) / split[k] * system.h[k])
         t = np.concatenate(parts + [t[-1:]])
         y = pp(t)
 
     # final figures on the final mesh
     defect_by_group = None
     if status in (0, 1):
-        pp = sys.interpolant(counter, y)
-        grouped = sys.defect(counter, y, pp, groups)
+        pp = system.interpolant(counter, y)
+        grouped = system.defect(counter, y, pp, groups)
         defect_by_group = [float(g.max()) for g in grouped]
         max_res = float(max(defect_by_group))
         res_label = "max defect"
@@ -1158,10 +1167,10 @@ def solve_collocation(
         # the iterate does not solve the discrete equations: report their residual
         res_label = "max_residual = max rel collocation residual"
         max_res = float(np.nanmax(rel)) if np.any(np.isfinite(rel)) else np.inf
-        fl, fr = sys.rhs(counter, y)
+        fl, fr = system.rhs(counter, y)
         # a failed iterate may make fun non-finite; fall back to linear then
         finite = np.all(np.isfinite(fl)) and np.all(np.isfinite(fr))
-        pp = _hermite(t, y, fl, fr, ~sys.regular) if finite else _linear(t, y)
+        pp = _hermite(t, y, fl, fr, ~system.regular) if finite else _linear(t, y)
     bc_res = float(np.max(np.abs(b))) if np.all(np.isfinite(b)) else np.inf
     seconds = time.perf_counter() - t_start
     figures = (

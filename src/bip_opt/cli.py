@@ -119,8 +119,10 @@ def _print_config(args) -> int:
     return EXIT_OK
 
 
-def _solve(args, build_specs) -> int:
-    """walk and step: configuration and feasibility checks, then the paths, then the solve."""
+def _solve(args, build_specs, optimized) -> int:
+    """walk and step: configuration and feasibility checks, then the paths, then the solve.
+    ``optimized``: the function of bip_opt.gait.optimize that solves this command with
+    ``--optimize-transitions`` (``optimized_walk``, ``optimized_step``)."""
     from .gait.config import load_config
 
     _check_jobs(args)
@@ -158,11 +160,7 @@ def _solve(args, build_specs) -> int:
     if args.optimize_transitions:
         from functools import partial
 
-        from .gait import optimize
-        from .gait.sequence import walk_specs
-
-        which = optimize.optimized_walk if build_specs is walk_specs else optimize.optimized_step
-        solve = partial(which, bip, cfg, progress, workers=args.jobs)
+        solve = partial(optimized, bip, cfg, progress, workers=args.jobs)
 
     summary = run(specs, bip, cfg, args.out, progress=progress, workers=args.jobs,
                   before_commit=before_commit, solve=solve)
@@ -195,15 +193,17 @@ def optimization_line(name: str, block: dict) -> str:
 def _cmd_step(args) -> int:
     if args.which != "cyclic":
         raise BipOptError(f"unknown step {args.which!r}; available: cyclic")
+    from .gait.optimize import optimized_step
     from .gait.sequence import cyclic_step_specs
 
-    return _solve(args, cyclic_step_specs)
+    return _solve(args, cyclic_step_specs, optimized_step)
 
 
 def _cmd_walk(args) -> int:
+    from .gait.optimize import optimized_walk
     from .gait.sequence import walk_specs
 
-    return _solve(args, walk_specs)
+    return _solve(args, walk_specs, optimized_walk)
 
 
 def _finish(args, summary, printed) -> int:

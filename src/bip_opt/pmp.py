@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .bvp import interval_index
 from .control import PointwiseQP, kkt_on_active_set, solve_qp_batch
 from .planar import PlanarChain
 from .errors import ArgumentError
@@ -81,7 +82,7 @@ class ClosureMultipliers:
     def at(self, t, nh: int) -> np.ndarray:
         """nu at times t (K,) of one piece, shape (K, nh)."""
         t = np.asarray(t, dtype=float)
-        k = int(np.clip(np.searchsorted(self.breaks, t[0], side="right") - 1, 0, len(self.tables) - 1))
+        k = int(interval_index(self.breaks, t[0]))
         times, values = self.tables[k]
         return np.stack([np.interp(t, times, values[:, i]) for i in range(nh)], axis=1)
 
@@ -1136,7 +1137,7 @@ class PhaseProblem:
 
     def piece_of(self, t):
         """Piece index of each time (a switch time belongs to the piece it starts)."""
-        return np.clip(np.searchsorted(self.breaks, t, side="right") - 1, 0, len(self.pieces) - 1)
+        return interval_index(self.breaks, t)
 
     def evaluate(self, t, y, jac=False):
         """NodeEval per piece and the piece of each node; y shape (ny, m)."""

@@ -91,7 +91,7 @@ def reference(bip: BipModel, phases: list, rate: float) -> tuple[np.ndarray, lis
     ----------
     bip : BipModel
     phases : list of dict
-        Phase arrays in sequence order (:func:`bip_opt.viz._data.load`).
+        Phase arrays in sequence order (:func:`bip_opt.viz.results.load`).
     rate : float
         Hz.
     """
@@ -180,7 +180,7 @@ def export_directory(directory, out, rate: float = 1000.0, fmt: str = "csv") -> 
         A directory without a converged run, a rate <= 0, an unknown format, an output
         path that cannot be written: before any work.
     """
-    from ..viz._data import check_playable, load
+    from ..viz.results import check_playable, load
 
     rate = check_rate(rate)
     if fmt not in FORMATS:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.interpolate import CubicHermiteSpline
 
-from ..bvp import HermiteSimpson
+from ..bvp import HermiteSimpson, interval_index
 
 
 class PhaseInterpolant:
@@ -66,7 +66,7 @@ class PhaseInterpolant:
     def _control(self, key: str, t, side: str = "right"):
         t = np.asarray(t, dtype=float)
         tk, u, um = self.t, self._u[key], self._mid[key]
-        k = np.clip(np.searchsorted(tk, t, side=side) - 1, 0, tk.size - 2)
+        k = interval_index(tk, t, side)
         h = tk[k + 1] - tk[k]
         s = np.where(h > 0, (t - tk[k]) / np.where(h > 0, h, 1.0), 0.0)[..., None]
         lin = (1 - s) * u[k] + s * u[k + 1]

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from ..bvp import HermiteSimpson
+from ..bvp import HermiteSimpson, interval_index
 from ..constraints import Closure
 from ..dynamics import HamiltonianDynamics
 
@@ -59,7 +59,7 @@ def _interpolator(tk, u_nodes, u_mid):
     """u(tau): linear between nodes, or the quadratic through (u_k, u_mid, u_k+1)."""
 
     def u(tau):
-        k = int(np.clip(np.searchsorted(tk, tau, side="right") - 1, 0, tk.size - 2))
+        k = int(interval_index(tk, tau))
         s = (tau - tk[k]) / (tk[k + 1] - tk[k])
         if u_mid is None:
             return (1 - s) * u_nodes[k] + s * u_nodes[k + 1]

@@ -31,7 +31,7 @@ import numpy as np
 from ..gait.config import load_config
 from ..io import StagedDirectory, atomic_write, write_summary
 from ..model import BipModel
-from ..viz._data import check_playable, load
+from ..viz.results import check_playable, load
 from .model import SimModel, SimSettings
 from .run import CRITERIA, SimulationResult, simulate_results
 

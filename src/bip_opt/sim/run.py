@@ -400,7 +400,7 @@ def simulate_results(sm: SimModel, phases: list, *, feedforward_only: bool = Fal
     ----------
     sm : SimModel
     phases : list of dict
-        The phase arrays of a results directory (:func:`bip_opt.viz._data.load`), in
+        The phase arrays of a results directory (:func:`bip_opt.viz.results.load`), in
         sequence order.
     feedforward_only : bool
         Play the planned torques alone, each phase from its planned start state.

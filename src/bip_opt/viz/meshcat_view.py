@@ -30,7 +30,7 @@ import pinocchio as pin
 from ..errors import BipOptError
 from ..io import STOP_SIGNALS, atomic_write, check_file_target, signals_deferred
 from ..model import BipModel
-from ._data import Results, load
+from .results import Results, load
 
 #: m of arrow per N of force: the robot's weight (~1050 N) is drawn 0.5 m long.
 FORCE_SCALE = 0.5 / 1000.0

@@ -17,7 +17,7 @@ from matplotlib.figure import Figure
 from ..errors import BipOptError
 from ..io import StagedDirectory, publish
 from ..model import PAPER_TORQUE_NAMES, BipModel
-from ._data import Results, load
+from .results import Results, load
 from .figures import check_formats, save_all, save_figure
 
 JOINT_RATE_NAMES = ("V(L2/L1)", "V(L3/L2)", "V(L7/L3)", "V(L4/L7)", "V(L5/L4)", "V(L6/L5)")

@@ -9,7 +9,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from ...bvp import junction_intervals, solve_collocation
+from ...bvp import interval_index, junction_intervals, solve_collocation
 from ...pmp import PhaseProblem
 from ..replay import forward_drift
 from .result import PlanOutcome, Stage
@@ -19,7 +19,7 @@ from .settings import CLOSURE_TOL_M, MIN_DEFECT_TOL, NEWTON_MAX_ITER, NEWTON_XTO
 def max_closure(pieces, breaks, t, Y) -> float | None:
     """Largest closure residual (m; the foot angle as the tip's displacement) over the mesh."""
     worst = None
-    k_of = np.clip(np.searchsorted(breaks, t, side="right") - 1, 0, len(pieces) - 1)
+    k_of = interval_index(breaks, t)
     for k, piece in enumerate(pieces):
         if not piece.nh:
             continue
@@ -52,7 +52,7 @@ def project_to_closure(pieces, breaks, t, X, iterations: int = 4):
     ndarray, shape (m, 2 n)
     """
     X = np.array(X, dtype=float)
-    k_of = np.clip(np.searchsorted(breaks, t, side="right") - 1, 0, len(pieces) - 1)
+    k_of = interval_index(breaks, t)
     for k, piece in enumerate(pieces):
         sel = np.flatnonzero(k_of == k)
         if not piece.nh or sel.size == 0:
@@ -132,10 +132,10 @@ def between_closure(problem: PhaseProblem, t, Y, scheme) -> float:
     of the solution's interpolant, over the pieces with a closure."""
     from ...bvp import DEFECT_POINTS
 
-    sys = scheme(t, problem.ny, (), junction_intervals(t, problem.junction_times), problem.junction_params)
-    pp = sys.interpolant(problem, Y)
-    reg = np.flatnonzero(sys.regular)
-    tau = np.concatenate([t, (t[reg, None] + DEFECT_POINTS[None, :] * sys.h[reg, None]).ravel()])
+    system = scheme(t, problem.ny, (), junction_intervals(t, problem.junction_times), problem.junction_params)
+    pp = system.interpolant(problem, Y)
+    reg = np.flatnonzero(system.regular)
+    tau = np.concatenate([t, (t[reg, None] + DEFECT_POINTS[None, :] * system.h[reg, None]).ravel()])
     return max_closure(problem.pieces, problem.breaks, tau, pp(tau))
 
 

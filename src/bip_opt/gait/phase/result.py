@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ...bvp import interval_index
 from ...model import BipModel
 from ...pmp import StageParams
 from .spec import PhaseSpec
@@ -178,7 +179,7 @@ class PlanState:
 def unstack(spec, breaks, t, Y):
     """Absolute times and per-node (x, w), each piece's nodes in turn (a switch node once
     per piece: the left copy t_s^- ends the piece before it, the right copy starts the next)."""
-    k_of = np.clip(np.searchsorted(breaks, t, side="right") - 1, 0, len(breaks) - 2)
+    k_of = interval_index(breaks, t)
     ts, ys, idx = [], [], []
     for k in range(len(breaks) - 1):
         sel = np.flatnonzero(k_of == k)
