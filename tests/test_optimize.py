@@ -208,7 +208,7 @@ def test_optimized_walk_assembles_both_optimizations(bip, monkeypatch):
         calls.append((sections, cfg.toe_off.hip_y_m, cfg.start.hip_y_m, cfg.decel_toe_off.hip_y_m))
         return Fake(cfg, sections, build_specs)
 
-    monkeypatch.setattr(O, "optimize_transitions", fake)
+    monkeypatch.setattr(O.run, "optimize_transitions", fake)
     cfg = load_config()
     specs, final, results, extra = O.optimized_walk(bip, cfg, workers=1)
     assert [c[0] for c in calls] == [O.CYCLIC_SECTIONS, O.END_SECTIONS]
@@ -263,7 +263,7 @@ def test_spare_solves_are_taken_only_for_the_same_values_phase_and_options(bip, 
                 spare.done(k, token(job))
         return [token(j) for j in jobs]
 
-    monkeypatch.setattr(O, "solve_jobs", fake_solve_jobs)
+    monkeypatch.setattr(O.problem, "solve_jobs", fake_solve_jobs)
     monkeypatch.setattr(O.TransitionProblem, "_assemble", lambda self, values, cfg, specs, results, side: results)
     v0 = O.current_values(cfg, params)
     vp = problem.from_z(problem.to_z(v0) + 1e-3)
@@ -300,7 +300,7 @@ def test_a_later_solve_at_the_same_values_goes_on_from_the_kept_plan(bip, monkey
         return [PhaseOutcome({"plan_resumed": "resume" in j[2]}, {}, plan=("plan", j[1].name, len(batches) - 1))
                 for j in jobs]
 
-    monkeypatch.setattr(O, "solve_jobs", fake_solve_jobs)
+    monkeypatch.setattr(O.problem, "solve_jobs", fake_solve_jobs)
     monkeypatch.setattr(O.TransitionProblem, "_assemble", lambda self, values, cfg, specs, results, side: results)
     v0 = O.current_values(cfg, params)
     vp = problem.from_z(problem.to_z(v0) + 1e-3)
@@ -408,14 +408,14 @@ def test_trust_region_newton_reaches_the_minimum_or_the_active_bound(c):
     prob = _Quadratic([1.0, 3000.0, 4.0], c, b=0.5)
     start = prob.evaluate(np.array([0.5, 0.2, 0.9]), hessian=True)
     history = []
-    point, status, message = O._minimize(prob, start, _options(), lambda m: None, history)
+    point, status, message = O.minimize(prob, start, _options(), lambda m: None, history)
     assert status == 0, message
     assert np.allclose(point.values, np.clip(c, 0.0, 1.0), atol=1e-4)
     assert history[-1]["max_scaled_projected_gradient"] <= 1e-6
 
 
 def test_the_presolve_leaves_convergence_to_the_error_controlled_search():
-    """O._search with the presolve: the fixed-mesh level goes to its own minimizer (c +
+    """O.presolve_and_search with the presolve: the fixed-mesh level goes to its own minimizer (c +
     shift) until its next step's predicted decrease is within the decrease test's
     allowance (NOISE of the start's J*; status 4), the error-controlled level goes on from
     there to the true one (c), which alone decides the status; it needs fewer
@@ -428,7 +428,7 @@ def test_the_presolve_leaves_convergence_to_the_error_controlled_search():
     for presolve in ("fixed_mesh", "none"):
         prob = _Quadratic([1.0, 300.0, 4.0], c, b=0.5, coarse_shift=shift)
         history = []
-        start, point, status, message, info = O._search(prob, v0, _options(presolve=presolve), lambda m: None,
+        start, point, status, message, info = O.presolve_and_search(prob, v0, _options(presolve=presolve), lambda m: None,
                                                          history)
         assert status == 0, message
         assert np.allclose(point.values, c, atol=1e-4) and start.values is v0 and start.cost == prob.evaluate(v0).cost
@@ -445,7 +445,7 @@ def test_the_presolve_leaves_convergence_to_the_error_controlled_search():
     # the presolve's optimum (z_0 = 0.32) cannot be solved with the error control
     prob = _Quadratic([1.0, 300.0, 4.0], c, b=0.5, coarse_shift=shift, fine_gap=(0.31, 0.33))
     history = []
-    start, point, status, message, info = O._search(prob, v0, _options(presolve="fixed_mesh"), lambda m: None,
+    start, point, status, message, info = O.presolve_and_search(prob, v0, _options(presolve="fixed_mesh"), lambda m: None,
                                                      history)
     assert info["status"] == 4 and "the search starts at the configured values" in info["message"]
     fine = [h for h in history if h["level"] == "error_control"]
@@ -459,7 +459,7 @@ def test_a_minimum_behind_unsolvable_points_ends_in_status_2():
     prob = _Quadratic([1.0, 30.0], (0.6, 0.9), wall=0.5)
     start = prob.evaluate(np.array([0.1, 0.1]), hessian=True)
     history = []
-    point, status, message = O._minimize(prob, start, _options(), lambda m: None, history)
+    point, status, message = O.minimize(prob, start, _options(), lambda m: None, history)
     assert status == 2 and "no step longer than" in message, message
     assert point.success and point.values[1] <= 0.5 and point.cost < start.cost
     assert history[-1]["max_scaled_projected_gradient"] > 1.0
@@ -475,7 +475,7 @@ def test_a_posture_condition_is_followed_to_a_kkt_point():
     prob = _Quadratic([1.0, 30.0], (0.9, 0.8), disc=(o, R))
     start = prob.evaluate(np.array([0.2, 0.1]), hessian=True)
     history = []
-    point, status, message = O._minimize(prob, start, _options(max_iterations=100), lambda m: None, history)
+    point, status, message = O.minimize(prob, start, _options(max_iterations=100), lambda m: None, history)
     assert status == 0 and "posture condition" in message, message
     r = point.values - o
     assert abs(R - np.linalg.norm(r)) <= 1e-5  # on the circle
@@ -486,7 +486,7 @@ def test_a_posture_condition_is_followed_to_a_kkt_point():
     # a minimum beyond both the disc and a bound: the value held at its bound stays exactly
     # there while the trial points are moved back onto the disc
     held = _Quadratic([1.0, 30.0], (0.9, 1.5), disc=((0.5, 0.9), R))
-    point, status, message = O._minimize(held, held.evaluate(np.array([0.5, 0.8]), hessian=True),
+    point, status, message = O.minimize(held, held.evaluate(np.array([0.5, 0.8]), hessian=True),
                                          _options(max_iterations=100), lambda m: None, [])
     assert status == 0, message
     assert point.values[1] == 1.0 and point.values[0] == pytest.approx(0.5 + np.sqrt(R ** 2 - 0.01), abs=1e-6)
@@ -496,13 +496,13 @@ def test_a_posture_condition_is_followed_to_a_kkt_point():
                                       margins=np.zeros(0), margin_jac=None)
     blind.evaluate = lambda v, _e=blind.evaluate, **kw: dataclasses.replace(
         _e(v, **kw), margin_names=(), margins=np.zeros(0), margin_jac=None)
-    _, status_blind, _ = O._minimize(blind, blind_start, _options(max_iterations=100), lambda m: None, [])
+    _, status_blind, _ = O.minimize(blind, blind_start, _options(max_iterations=100), lambda m: None, [])
     assert status_blind != 0
 
 
 def test_the_checks_take_the_spare_points_of_the_optimum_s_own_evaluation():
     """The error-controlled evaluations offer the checks' points as spare work for idle
-    workers (optimize._check_spares).  A later batch takes a spare solve only for equal
+    workers (optimize.check_spares).  A later batch takes a spare solve only for equal
     values, so those points must be the checks' own, bit for bit, but for the central
     differences' (picked by the gradient, not known yet).  At an optimum on a curved
     posture condition (perturbations moved back onto it) the checks take exactly the base
@@ -510,7 +510,7 @@ def test_the_checks_take_the_spare_points_of_the_optimum_s_own_evaluation():
     o, R = np.array([0.2, 0.2]), 0.25
     prob = _Quadratic([1.0, 30.0], (0.9, 0.8), disc=(o, R))
     opt = _options(max_iterations=100, central_differences=2, perturbations=3)
-    _, point, status, message, _ = O._search(prob, np.array([0.2, 0.1]), opt, lambda m: None, [])
+    _, point, status, message, _ = O.presolve_and_search(prob, np.array([0.2, 0.1]), opt, lambda m: None, [])
     assert status == 0 and "posture condition" in message, message
     out = O.optimality_checks(prob, point, opt, lambda m: None)
     assert len(out["central_difference"]) == 2 and len(out["perturbations"]) == 3
@@ -548,17 +548,17 @@ def test_box_step_with_rows_solves_the_constrained_model_problem():
     s_0 + s_1 <= 0.3 in a box that does not bind: s = (0.3 - mu, ...) from the Lagrange
     conditions s_i = (1 - mu) / b_i, so mu = 1 - 0.3 / 1.25 and s = (0.24, 0.06)."""
     B, g = np.diag([1.0, 4.0]), np.array([-1.0, -1.0])
-    s = O._box_step(g, B, -np.ones(2), np.ones(2), np.array([[-1.0, -1.0]]), np.array([-0.3]))
+    s = O.box_step(g, B, -np.ones(2), np.ones(2), np.array([[-1.0, -1.0]]), np.array([-0.3]))
     assert np.allclose(s, [0.24, 0.06], atol=1e-9)
     # rows that the box's minimizer meets leave it unchanged
-    s_box = O._box_step(g, B, -np.ones(2), np.ones(2))
-    s_rows = O._box_step(g, B, -np.ones(2), np.ones(2), np.array([[-1.0, -1.0]]), np.array([-5.0]))
+    s_box = O.box_step(g, B, -np.ones(2), np.ones(2))
+    s_rows = O.box_step(g, B, -np.ones(2), np.ones(2), np.array([[-1.0, -1.0]]), np.array([-5.0]))
     assert np.array_equal(s_box, s_rows) and np.allclose(s_box, [1.0, 0.25])
 
 
 def test_the_step_qp_falls_back_where_proxsuite_reports_a_feasible_problem_infeasible():
     """A step problem (B from a search, one linearized row, s = 0 feasible) that ProxSuite
-    0.8 reports PRIMAL_INFEASIBLE: O._qp still solves it (SciPy's SLSQP), and the answer
+    0.8 reports PRIMAL_INFEASIBLE: O.qp_step still solves it (SciPy's SLSQP), and the answer
     meets the KKT conditions: the row and the box hold, the free components' model
     gradient is the row's multiple, with a non-negative multiplier."""
     H = np.array([[0.09851044, 0.00152684, -0.01864835, -0.05079464],
@@ -569,7 +569,7 @@ def test_the_step_qp_falls_back_where_proxsuite_reports_a_feasible_problem_infea
     lo = np.array([-2.82859744e-03, -3.39811155e-02, -2.21699710e-05, -np.inf])
     hi = np.array([0.06080007, 0.00929905, 0.02420944, 0.08039918])
     C, d = np.array([[1.11894406, 0.76126376, -1.57687561, -0.47243416]]), np.array([-0.00066953])
-    s, mu = O._qp(H, g, lo, hi, C, d)
+    s, mu = O.qp_step(H, g, lo, hi, C, d)
     assert np.all(s >= lo - 1e-12) and np.all(s <= hi + 1e-12) and C[0] @ s >= d[0] - 1e-9
     r = g + H @ s - C[0] * mu[0]  # zero where a component is free, outward at its bound
     free = (s > lo + 1e-8) & (s < hi - 1e-8)
@@ -622,7 +622,7 @@ def test_box_step_solves_the_bounded_model_problem():
     B = A @ A.T + 0.1 * np.eye(6)
     g = rng.normal(size=6)
     lo, hi = -0.1 * np.ones(6), 0.2 * np.ones(6)
-    s = O._box_step(g, B, lo, hi)
+    s = O.box_step(g, B, lo, hi)
     r = g + B @ s
     inside = (s > lo + 1e-9) & (s < hi - 1e-9)
     assert inside.any() and (~inside).any()  # both kinds of components are checked
