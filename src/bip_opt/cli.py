@@ -263,7 +263,7 @@ def _cmd_sweep(args) -> int:
     try:
         result = run_sweep(grid, cfg, args.out, workers=args.workers, scheduler=args.scheduler,
                            continuation=not args.no_continuation, retry=args.retry, progress=display,
-                           connect_timeout_s=args.connect_timeout)
+                           connect_timeout_s=args.connect_timeout, optimize_transitions=args.optimize_transitions)
     except SweepInterrupted as exc:
         if display is not None:
             display.close()
@@ -284,15 +284,25 @@ def _cmd_sweep(args) -> int:
         print(f"lowest cost of transport {best['cost_of_transport']:.3f} at V = {best['speed_m_s']:g} m/s, "
               f"L = {best['step_length_m']:g} m, k = {best['dsp_fraction']:g} ({best['step_energy_J']:.1f} J per step, "
               f"{best['steady_power_W']:.0f} W)")
+    if args.optimize_transitions:
+        counts = ", ".join(f"{sum(r.get('opt_status') == s for r in result.rows)} {s}"
+                           for s in ("converged", "not converged", "no walkable start"))
+        print(f"optimized transitions: {counts}")
+        opt = [r for r in result.rows if r.get("opt_status") == "converged"]
+        if opt:
+            best = min(opt, key=lambda r: r["opt_cost_of_transport"])
+            print(f"lowest cost of transport with optimized transitions {best['opt_cost_of_transport']:.3f} at "
+                  f"V = {best['speed_m_s']:g} m/s, L = {best['step_length_m']:g} m, k = {best['dsp_fraction']:g} "
+                  f"({best['opt_step_energy_J']:.1f} J per step, {best['opt_steady_power_W']:.0f} W)")
     if args.plot:
         from .viz import plot_results
 
         for path in plot_results(args.out):
             print(path)
     if not result.success:
-        bad = [r for r in result.rows if r["status"] in ("not converged", "error")]
-        print(f"bip-opt: {len(bad)} points did not converge (first: {bad[0]['id']}: {bad[0]['message'][:300]})",
-              file=sys.stderr)
+        bad = [r for r in result.rows if r["status"] in ("not converged", "error") or r.get("opt_status") == "not converged"]
+        first = bad[0]["message"] if bad[0]["status"] != "converged" else bad[0]["opt_message"]
+        print(f"bip-opt: {len(bad)} points did not converge (first: {bad[0]['id']}: {first[:300]})", file=sys.stderr)
         return EXIT_NOT_CONVERGED
     return EXIT_OK
 
@@ -394,6 +404,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="use the Dask scheduler at ADDRESS (tcp://host:port) instead of a local cluster")
     sw.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
                     help="seconds to wait for --scheduler (default 10)")
+    sw.add_argument("--optimize-transitions", action="store_true",
+                    help="also optimize each point's transition states within the configuration's bounds "
+                         "(opt_ columns, points/<id>/optimized/; docs/sweep.md)")
     sw.add_argument("--no-continuation", action="store_true",
                     help="solve every point from the direct stage instead of from a solved neighbour")
     sw.add_argument("--retry", action="store_true", help="solve again the points that did not converge")

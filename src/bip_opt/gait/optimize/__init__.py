@@ -47,7 +47,7 @@ from .settings import (ACTIVE_MARGIN, ARMIJO, CURVATURE_FD_STEP, FEASIBILITY_TOL
                        STATE_FD_STEP)
 from .steps import box_step, criterion, linearized_rows, onto_conditions, projected_gradient, qp_step, stationarity
 from .values import (FreeParameter, bounds_arrays, current_values, free_parameters, on_bounds, scaled_values,
-                     with_values)
+                     start_config, with_values)
 
 __all__ = [
     "ACTIVE_MARGIN", "ARMIJO", "CURVATURE_FD_STEP", "CYCLIC_SECTIONS", "END_PHASES", "END_SECTIONS", "Evaluation",
@@ -55,5 +55,6 @@ __all__ = [
     "TransitionProblem", "bounds_arrays", "box_step", "check_spares", "criterion", "current_values",
     "decel_toe_off_from_cyclic", "free_parameters", "linearized_rows", "minimize", "on_bounds", "onto_conditions",
     "optimality_checks", "optimize_transitions", "optimized_step", "optimized_toml", "optimized_walk",
-    "presolve_and_search", "projected_gradient", "qp_step", "scaled_values", "solve_options", "stationarity", "with_values",
+    "presolve_and_search", "projected_gradient", "qp_step", "scaled_values", "solve_options", "start_config", "stationarity",
+    "with_values",
 ]

@@ -280,8 +280,10 @@ def presolve_and_search(problem, v0, opt, say, history: list) -> tuple:
     error-controlled solution at ``v0`` (solved in the same batch as the presolve's
     optimum); where the presolve fails, or its optimum cannot be solved with the error
     control, the search starts from ``start`` instead, as without the presolve (the
-    reason in ``presolve["message"]``; its ``seconds`` include that batch).  Status 3 when
-    ``v0`` itself cannot be solved."""
+    reason in ``presolve["message"]``; its ``seconds`` include that batch).  Where ``v0``
+    cannot be solved with the error control but the presolve's optimum can, the search starts
+    there (``start`` then failed: no initial J* with the error control).  Status 3 when
+    neither can be solved."""
     presolve = None
     coarse = None
     if opt.presolve == "fixed_mesh":
@@ -310,7 +312,10 @@ def presolve_and_search(problem, v0, opt, say, history: list) -> tuple:
             begin = start
     if presolve is not None:
         presolve["seconds"] = time.perf_counter() - t0
-    if not start.success:
+    if not start.success and begin is not start:  # the presolve's optimum solves: the search goes on from it
+        presolve["message"] += (f"; the configured values with the error control: {start.message[:200]} "
+                                "(the search starts at the presolve's optimum; no initial J* with the error control)")
+    elif not start.success:
         return start, start, 3, f"at the configured transition values: {start.message}", presolve
     point, status, message = minimize(problem, begin, opt, say, history)
     return start, point, status, message, presolve

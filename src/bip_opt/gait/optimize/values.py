@@ -75,3 +75,13 @@ def on_bounds(z) -> np.ndarray:
 def with_values(cfg, params, values):
     """The configuration with the free values set (:func:`bip_opt.gait.config.with_values`)."""
     return config_with_values(cfg, {p.name: float(v) for p, v in zip(params, values)})
+
+
+def start_config(cfg, sections, values: dict):
+    """The configuration at which a search of ``sections`` starts from the optimized values
+    of another gait (a neighbouring point of a map): each free value of ``cfg`` set to its
+    entry in ``values`` (name -> value, as :func:`free_parameters` names it), clipped to its
+    own range; values not in ``values`` stay as configured."""
+    params = free_parameters(cfg, sections)
+    chosen = {p.name: float(np.clip(values[p.name], p.lo, p.hi)) for p in params if p.name in values}
+    return config_with_values(cfg, chosen)

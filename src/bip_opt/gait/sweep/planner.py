@@ -32,6 +32,8 @@ class Planner:
         self.origin = np.asarray(origin, dtype=float)
         self.continuation = continuation
         self.seeds = {n: {} for n in PHASES}  # phase -> id -> (coords, seed or loader)
+        self.optimized = {}  # id -> (coords, optimized transition values or loader)
+        self.waiting = {}  # id -> (point, its first output, its neighbour ids, the neighbours tried)
 
     def _coords(self, values) -> np.ndarray:
         return np.asarray(values, dtype=float) / self.scales
@@ -40,6 +42,55 @@ class Planner:
         """A converged phase that may start its neighbours (``seed`` a PhaseResult or a
         callable returning one or None)."""
         self.seeds[phase][pid] = (self._coords(values), seed)
+
+    def add_optimized(self, pid: str, values, optimized) -> None:
+        """A point whose transition optimization converged: its optimized values (name ->
+        value, or a callable returning them or None) may start its neighbours' searches."""
+        self.optimized[pid] = (self._coords(values), optimized)
+
+    def optimized_start(self, p):
+        """(values, id) of the nearest point within NEIGHBOUR_RADIUS whose optimization
+        converged, or (None, "")."""
+        c = self._coords(p.values)
+        for d, pid in sorted((float(np.linalg.norm(cc - c)), pid) for pid, (cc, _) in self.optimized.items()):
+            if d > NEIGHBOUR_RADIUS:
+                break
+            v, _ = self._optimized_values(pid)
+            if v is not None:
+                return v, pid
+        return None, ""
+
+    def wait_for_optimum(self, p, first: dict, ids, tried=()) -> None:
+        """A point whose transition optimization had no walkable start: its search is started
+        again (:meth:`next_retry`) once a point within NEIGHBOUR_RADIUS that it has not tried
+        has converged.  ``first``: its solve's output, whose phases its row keeps."""
+        self.waiting[p.id] = (p, first, ids, tuple(tried))
+
+    def next_retry(self):
+        """(point, first output, neighbour ids, optimized values, their point's id, tried) of a
+        waiting point that now has an optimized neighbour it has not tried, or None."""
+        for pid, (p, first, ids, tried) in list(self.waiting.items()):
+            c = self._coords(p.values)
+            near = sorted((float(np.linalg.norm(cc - c)), nid) for nid, (cc, _) in self.optimized.items()
+                          if nid not in tried)
+            for d, nid in near:
+                if d > NEIGHBOUR_RADIUS:
+                    break
+                values, _ = self._optimized_values(nid)
+                if values is not None:
+                    del self.waiting[pid]
+                    return p, first, ids, values, nid, tried + (nid,)
+        return None
+
+    def _optimized_values(self, pid):
+        coords, v = self.optimized[pid]
+        if callable(v):
+            v = v()
+            if v is None:
+                del self.optimized[pid]
+                return None, pid
+            self.optimized[pid] = (coords, v)
+        return v, pid
 
     def _nearest(self, phase, c):
         best = None

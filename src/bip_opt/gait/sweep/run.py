@@ -19,7 +19,7 @@ from ..config import GaitConfig
 from .grid import SweepGrid, build_point, sweep_identity, user_settings
 from .planner import Planner
 from .progress import SweepProgress
-from .store import CERTIFIED, FORMAT, PHASES, SweepDirectory, infeasible_row, point_row, utc_now
+from .store import CERTIFIED, FORMAT, NO_START, PHASES, SweepDirectory, infeasible_row, point_row, utc_now
 from .worker import PointTask, solve_point, worker_model
 
 
@@ -65,8 +65,10 @@ class SweepResult:
 
     @property
     def success(self) -> bool:
-        """Every feasible point converged."""
-        return all(r["status"] in ("converged", "infeasible", CERTIFIED) for r in self.rows)
+        """Every feasible point converged; with ``--optimize-transitions`` also every search that
+        had a walkable start (``opt_status`` "converged", or empty or "no walkable start")."""
+        return all(r["status"] in ("converged", "infeasible", CERTIFIED)
+                   and r.get("opt_status") in (None, "", "converged", NO_START) for r in self.rows)
 
 
 class SweepInterrupted(KeyboardInterrupt):
@@ -106,7 +108,8 @@ class _Tally:
 
 def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None = None, scheduler: str | None = None,
               continuation: bool = True, retry: bool = False, progress=None,
-              connect_timeout_s: float = CONNECT_TIMEOUT_S, bip=None, warn=None) -> SweepResult:
+              connect_timeout_s: float = CONNECT_TIMEOUT_S, bip=None, warn=None,
+              optimize_transitions: bool = False) -> SweepResult:
     """Solve the cyclic step at every point of ``grid`` and write ``out_dir`` (module docstring).
 
     Everything that can be checked is checked before any solving: the grid, each
@@ -139,6 +142,11 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
     warn : callable(str), optional
         Where a warning goes (the cap of ``workers``); default: a line on stderr.
     bip : BipModel, optional
+    optimize_transitions : bool
+        Also optimize each point's transitions (:func:`bip_opt.gait.optimize.optimize_transitions`,
+        in the point's worker), from a solved neighbour's optimized values with ``continuation``;
+        the ``opt_`` columns, ``points/<id>/optimized/`` and ``optimized_gait.toml``.  A sweep
+        directory is of one kind: the other is refused.
 
     Returns
     -------
@@ -174,6 +182,8 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
     bip = bip or BipModel()
     settings = user_settings(cfg)
     identity = sweep_identity(cfg)
+    if optimize_transitions:  # absent otherwise: the directories of fixed-transition sweeps stay as they were
+        identity["optimize_transitions"] = True
     points = [build_point(bip, settings, *v) for v in grid.values()]
     sd = SweepDirectory(out_dir)
     manifest = sd.read_manifest()
@@ -192,7 +202,8 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
         sd.check_configuration(manifest, identity)
         rows = sd.read_rows()
         redo = ("not converged", "error", CERTIFIED) if retry else ()
-        todo = [p for p in points if p.id not in rows or rows[p.id]["status"] in redo]
+        todo = [p for p in points if p.id not in rows or rows[p.id]["status"] in redo
+                or (retry and optimize_transitions and rows[p.id].get("opt_status") in ("not converged", NO_START))]
         skipped = len(points) - len(todo)
         feasible = [p for p in todo if p.infeasible is None]
         for p in feasible:  # a point's folder is replaced when it is solved again: refuse now, not after the solve
@@ -223,7 +234,7 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
         try:
             if feasible:
                 _solve_all(cluster, sd, feasible, points, rows, grid, cfg, continuation, bip, tally, progress,
-                           used)
+                           used, optimize_transitions)
         except KeyboardInterrupt:
             result = _result(sd, points, rows, tally, used, run_id, t0)
             _finish_manifest(sd, manifest, result, "interrupted")
@@ -255,7 +266,8 @@ def _finish_manifest(sd, manifest, result: SweepResult, state: str) -> None:
     sd.write_manifest(manifest)
 
 
-def _solve_all(cluster, sd, feasible, points, rows, grid, cfg, continuation, bip, tally, progress, used):
+def _solve_all(cluster, sd, feasible, points, rows, grid, cfg, continuation, bip, tally, progress, used,
+               optimize: bool = False):
     """The client's loop: keep every worker busy, write each point as it finishes."""
     from distributed import as_completed
 
@@ -274,6 +286,9 @@ def _solve_all(cluster, sd, feasible, points, rows, grid, cfg, continuation, bip
                     values = (r["speed_m_s"], r["step_length_m"], r["dsp_fraction"])
                     p = by_id.get(pid)
                     planner.add(pid, values, phase, _loader(sd, p, values, phase, bip, settings))
+            if optimize and r.get("opt_status") == "converged" and by_id.get(pid) is not None:
+                planner.add_optimized(pid, (r["speed_m_s"], r["step_length_m"], r["dsp_fraction"]),
+                                      lambda p=by_id[pid]: sd.read_optimized_values(p))
     mass, g = bip.total_mass, bip.gravity
     in_flight = {}
     client = cluster.client
@@ -281,36 +296,52 @@ def _solve_all(cluster, sd, feasible, points, rows, grid, cfg, continuation, bip
     last_tick = 0.0
     say(tally.progress(0, len(feasible)))
     capacity, counted = 1, -math.inf
-    while planner.pending or in_flight:
+    retry = None  # a point whose search waits for a neighbour's optimum, ready to start
+    while planner.pending or in_flight or retry is not None or (retry := planner.next_retry()) is not None:
         if time.perf_counter() - counted > 1.0:  # the cluster may grow or shrink
             capacity, counted = max(1, cluster.nworkers), time.perf_counter()
         while len(in_flight) < capacity:
             nxt = planner.next()
-            if nxt is None:
-                break
-            p, seeds, ids = nxt
-            task = PointTask(p.id, p.cfg, p.specs, seeds, ids)
+            first, tried = None, ()
+            if nxt is not None:
+                p, seeds, ids = nxt
+                start_values, start_id = planner.optimized_start(p) if optimize and continuation else (None, "")
+                task = PointTask(p.id, p.cfg, p.specs, seeds, ids, optimize, start_values, start_id)
+            else:  # the search alone, from an optimized neighbour found since the point was solved
+                retry = retry or planner.next_retry()
+                if retry is None:
+                    break
+                p, first, ids, start_values, start_id, tried = retry
+                retry = None
+                task = PointTask(p.id, p.cfg, p.specs, (None, None), ids, True, start_values, start_id,
+                                 optimize_only=True)
             fut = client.submit(solve_point, task, key=f"bip-opt-{p.id}-{uuid.uuid4().hex[:8]}", pure=False)
-            in_flight[fut] = (p, ids)
+            in_flight[fut] = (p, ids, first, tried)
             done.add(fut)
         finished = done.next_batch(block=False)
         for fut in finished:
-            p, ids = in_flight.pop(fut)
+            p, ids, first, tried = in_flight.pop(fut)
             try:
                 out = fut.result()
             except Exception as exc:  # the task itself failed (a worker died: KilledWorker, ...)
                 out = {"id": p.id, "error": f"{type(exc).__name__}: {exc}", "seconds": None, "worker": ""}
+            if first is not None and "error" not in out:  # the point's phases are those of its first solve
+                out = dict(first, optimized=out["optimized"], seconds=first["seconds"] + out["seconds"])
             row = point_row(p, out, ids, mass, g)
             sd.write_point(p, out, row)
             rows[p.id] = row
             sd.write_rows(rows)
-            tally.solved += 1
+            tally.solved += first is None  # a search started again is the same point
             tally.task_seconds += out.get("seconds") or 0.0
             if out.get("worker"):
                 used.append(out["worker"])
             for phase, ph in zip(PHASES, out.get("phases", [])):
                 if ph["seed"] is not None:
                     planner.add(p.id, p.values, phase, ph["seed"])
+            if (out.get("optimized") or {}).get("values") is not None:
+                planner.add_optimized(p.id, p.values, out["optimized"]["values"])
+            elif optimize and continuation and row.get("opt_status") == NO_START and "error" not in out:
+                planner.wait_for_optimum(p, out, ids, tried)
             say(tally.progress(len(in_flight), len(planner.pending) + len(in_flight), capacity, last=row))
         if not finished:
             time.sleep(POLL_S)

@@ -47,7 +47,19 @@ CSV_COLUMNS = (
     "dsp_start", "ssp_start", "dsp_neighbour", "ssp_neighbour",
     "dsp_newton_iterations", "ssp_newton_iterations", "dsp_solve_seconds", "ssp_solve_seconds",
     "solve_seconds", "worker", "finished_utc",
+) + (
+    "opt_status", "opt_message", "opt_start", "opt_neighbour", "opt_total_cost", "opt_initial_total_cost",
+    "opt_step_energy_J", "opt_steady_power_W", "opt_cost_of_transport", "opt_max_abs_torque_Nm",
+    "opt_max_tangential_ratio", "opt_active_bounds", "opt_active_conditions", "opt_kkt", "opt_iterations",
+    "opt_evaluations", "opt_seconds",
 )  # fmt: skip
+#: the columns of a sweep.csv written before the ``opt_`` columns (read as such, the ``opt_``
+#: cells empty)
+FIXED_COLUMNS = CSV_COLUMNS[:CSV_COLUMNS.index("opt_status")]
+#: ``opt_status`` of a point whose transition optimization (``--optimize-transitions``)
+#: found no walkable start: neither the configured transitions nor a neighbour's optimized
+#: ones could be solved there (the search's status 3)
+NO_START = "no walkable start"
 
 
 # --------------------------------------------------------------------------------------
@@ -69,6 +81,35 @@ def infeasible_row(p: Point) -> dict:
     return row
 
 
+def _step_figures(entries, p: Point, mass_kg: float, gravity: float) -> dict:
+    """Step energy, steady power, cost of transport, largest torque and friction ratio of the
+    two phases' summary entries."""
+    E = sum(x["energy_J"] for x in entries)
+    T = p.step_length_m / p.speed_m_s
+    return {"step_energy_J": E, "period_s": T, "steady_power_W": E / T,
+            "cost_of_transport": E / (mass_kg * gravity * p.step_length_m),
+            "max_abs_torque_Nm": max(max(x["max_abs_torque_Nm"]) for x in entries),
+            "max_tangential_ratio": max(max(x["max_tangential_ratio"].values()) for x in entries)}
+
+
+def optimized_columns(opt: dict, p: Point, mass_kg: float, gravity: float) -> dict:
+    """The ``opt_`` cells of a point from the ``optimized`` block of :func:`solve_point`."""
+    block = opt["summary"]
+    status = "converged" if block["success"] else NO_START if block["status"] == 3 else "not converged"
+    row = {"opt_status": status, "opt_message": block["message"], "opt_start": opt["start"],
+           "opt_neighbour": opt.get("neighbour", ""), "opt_total_cost": block["total_cost"],
+           "opt_initial_total_cost": block["initial_total_cost"],
+           "opt_active_bounds": ";".join(f"{q['name']}={q['active_bound']}" for q in block["parameters"]
+                                         if q["active_bound"]),
+           "opt_active_conditions": ";".join(c["name"] for c in block["posture_conditions"] if c["active"]),
+           "opt_kkt": block["max_scaled_projected_gradient"], "opt_iterations": block["iterations"],
+           "opt_evaluations": block["evaluations"], "opt_seconds": opt["seconds"]}
+    if opt["entries"]:
+        f = _step_figures(opt["entries"], p, mass_kg, gravity)
+        row.update({f"opt_{k}": v for k, v in f.items() if k != "period_s"})
+    return row
+
+
 def point_row(p: Point, out: dict, neighbours, mass_kg: float, gravity: float) -> dict:
     """The CSV row of a solved point from :func:`solve_point`'s output.
 
@@ -80,11 +121,11 @@ def point_row(p: Point, out: dict, neighbours, mass_kg: float, gravity: float) -
     if "error" in out:
         row.update(status="error", converged=False, message=out["error"])
         return row
+    if out.get("optimized") is not None:
+        row.update(optimized_columns(out["optimized"], p, mass_kg, gravity))
     e = {ph["entry"]["name"]: ph["entry"] for ph in out["phases"]}
     dsp, ssp = e["cyclic_dsp"], e["cyclic_ssp"]
     ok = dsp["converged"] and ssp["converged"]
-    E = dsp["energy_J"] + ssp["energy_J"]
-    T = p.step_length_m / p.speed_m_s
     bad = [f"{n}: {x['message']}" for n, x in e.items() if not x["converged"]]
     # a phase that no path solved and whose feasibility NLP certifies no motion (docs/ocp.md)
     certified = any(x.get("infeasible") for x in e.values() if not x["converged"])
@@ -93,9 +134,7 @@ def point_row(p: Point, out: dict, neighbours, mass_kg: float, gravity: float) -
         message="; ".join(bad) or "converged",
         dsp_converged=dsp["converged"], ssp_converged=ssp["converged"],
         dsp_cost=dsp["cost"], dsp_energy_J=dsp["energy_J"], ssp_cost=ssp["cost"], ssp_energy_J=ssp["energy_J"],
-        step_energy_J=E, period_s=T, steady_power_W=E / T, cost_of_transport=E / (mass_kg * gravity * p.step_length_m),
-        max_abs_torque_Nm=max(max(x["max_abs_torque_Nm"]) for x in (dsp, ssp)),
-        max_tangential_ratio=max(max(x["max_tangential_ratio"].values()) for x in (dsp, ssp)),
+        **_step_figures((dsp, ssp), p, mass_kg, gravity),
         max_closure_residual_m=dsp["max_closure_residual_m"],
         dsp_start=dsp["start"], ssp_start=ssp["start"], dsp_neighbour=neighbours[0], ssp_neighbour=neighbours[1],
         dsp_newton_iterations=dsp["newton_iterations"], ssp_newton_iterations=ssp["newton_iterations"],
@@ -125,9 +164,10 @@ def format_csv(rows) -> str:
     return buf.getvalue()
 
 
-_INT_COLUMNS = {"dsp_newton_iterations", "ssp_newton_iterations"}
+_INT_COLUMNS = {"dsp_newton_iterations", "ssp_newton_iterations", "opt_iterations", "opt_evaluations"}
 _STR_COLUMNS = {"id", "status", "message", "dsp_start", "ssp_start", "dsp_neighbour", "ssp_neighbour",
-                "worker", "finished_utc"}
+                "worker", "finished_utc", "opt_status", "opt_message", "opt_start", "opt_neighbour",
+                "opt_active_bounds", "opt_active_conditions"}
 
 
 def read_csv(path) -> list:
@@ -136,7 +176,9 @@ def read_csv(path) -> list:
     Raises
     ------
     BipOptError
-        Unreadable, or not a sweep CSV (its header is not :data:`CSV_COLUMNS`).
+        Unreadable, or not a sweep CSV (its header is not :data:`CSV_COLUMNS`, or
+        :data:`FIXED_COLUMNS` for a table written before the ``opt_`` columns: their cells
+        are then empty).
     """
     path = Path(path)
     try:
@@ -145,15 +187,16 @@ def read_csv(path) -> list:
         raise BipOptError(f"cannot read {path}: {getattr(exc, 'strerror', None) or exc}") from None
     reader = csv.reader(_io.StringIO(text))
     header = next(reader, None)
-    if header is None or tuple(header) != CSV_COLUMNS:
+    if header is None or tuple(header) not in (CSV_COLUMNS, FIXED_COLUMNS):
         raise BipOptError(f"{path} is not a sweep table of this version (its header differs from "
                           f"bip_opt.gait.sweep.CSV_COLUMNS)")
+    columns = tuple(header)
     rows = []
     for n, cells in enumerate(reader, start=2):
-        if len(cells) != len(CSV_COLUMNS):
-            raise BipOptError(f"{path}, line {n}: {len(cells)} cells, expected {len(CSV_COLUMNS)}")
-        row = {}
-        for c, v in zip(CSV_COLUMNS, cells):
+        if len(cells) != len(columns):
+            raise BipOptError(f"{path}, line {n}: {len(cells)} cells, expected {len(columns)}")
+        row = {c: "" if c in _STR_COLUMNS else None for c in CSV_COLUMNS[len(columns):]}
+        for c, v in zip(columns, cells):
             if c in _STR_COLUMNS:
                 row[c] = v
             elif v == "":
@@ -269,7 +312,42 @@ class SweepDirectory:
                     if ph["seed"] is not None:
                         seeds.update(seed_arrays(ph["seed"]))
                 atomic_write(stage.path / "continuation.npz", lambda fh: np.savez(fh, **seeds))
+                if out.get("optimized") is not None:
+                    self._write_optimized(stage, p, out)
             stage.commit()
+
+    def _write_optimized(self, stage, p: Point, out: dict) -> None:
+        """``points/<id>/optimized_gait.toml`` and ``points/<id>/optimized/``: the cyclic step at
+        the optimized transitions, a results directory like ``bip-opt step``'s (its phase
+        files and summary.json with the ``transition_optimization`` block)."""
+        opt = out["optimized"]
+        if opt["toml"]:
+            text = opt["toml"].encode()
+            atomic_write(stage.path / "optimized_gait.toml", lambda fh: fh.write(text))
+        if not opt["entries"]:
+            return
+        with StagedDirectory(stage.path / "optimized", what="results directory") as inner:
+            for spec, arrays in zip(opt["specs"], opt["arrays"]):
+                write_phase_file(inner.path / f"{spec.name}.npz", spec, arrays, run_id=inner.run_id)
+            summary = run_summary(list(opt["specs"]), opt["entries"], opt["seconds"], 1, opt["cfg"], inner.run_id)
+            summary.update(success=bool(summary["success"] and opt["summary"]["success"]),
+                           transition_optimization={"cyclic": opt["summary"]},
+                           sweep_point={"id": p.id, "speed_m_s": p.speed_m_s, "step_length_m": p.step_length_m,
+                                        "dsp_fraction": p.dsp_fraction, "optimized": True})
+            write_summary(inner.path / "summary.json", summary)
+            inner.commit()
+
+    def read_optimized_values(self, p: Point) -> dict | None:
+        """The optimized transition values (name -> value) of a point solved with
+        ``--optimize-transitions`` whose search converged, or None."""
+        f = self.points / p.id / "optimized" / "summary.json"
+        try:
+            block = json.loads(f.read_text(encoding="utf-8"))["transition_optimization"]["cyclic"]
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+        if not block.get("success"):
+            return None
+        return {q["name"]: q["value"] for q in block["parameters"]}
 
     def read_seeds(self, p: Point) -> dict:
         """phase name -> seed (PhaseResult without pieces) from ``points/<id>/continuation.npz``."""

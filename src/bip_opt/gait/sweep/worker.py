@@ -123,6 +123,63 @@ class PointTask:
     specs: tuple
     seeds: tuple  # per phase: PhaseResult of a neighbour, or None
     neighbours: tuple  # per phase: the neighbour's id, or ""
+    #: ``--optimize-transitions``: optimize the point's transitions after its fixed-transition solve
+    optimize: bool = False
+    #: the optimized transition values (name -> value) of a solved neighbour to start the search
+    #: at, and its id; None: the configured values
+    start_values: dict | None = None
+    start_neighbour: str = ""
+    #: only the optimization, from ``start_values`` (a point whose fixed-transition step did not
+    #: converge, started again once a neighbour's optimum is known; its phases are the client's)
+    optimize_only: bool = False
+
+
+def no_start(task: PointTask) -> dict:
+    """The ``optimized`` block of a point whose search has no walkable start: its fixed-transition
+    step did not converge, and no solved neighbour's optimized values were given."""
+    block = {"success": False, "status": 3, "total_cost": None, "initial_total_cost": None,
+             "message": "no walkable start: the configured transitions' step did not converge, and no "
+                        "neighbour's optimized transitions were known",
+             "parameters": [], "posture_conditions": [], "max_scaled_projected_gradient": None,
+             "iterations": 0, "evaluations": 0}
+    return {"summary": block, "start": "", "neighbour": "", "specs": (), "entries": [], "arrays": [],
+            "cfg": task.cfg, "toml": "", "values": None, "seconds": 0.0}
+
+
+def optimize_point(bip, task: PointTask) -> dict:
+    """The transition optimization of a point's cyclic step (:func:`bip_opt.gait.optimize.optimize_transitions`,
+    in this process): from the neighbour's optimized values (clipped to the bounds) when the
+    task has them, else, or when no phase can be solved there, from the configured values.
+
+    Returns
+    -------
+    dict
+        ``summary`` (the search's summary.json block), ``start`` ("configured", "neighbour"
+        or "fallback": the neighbour's values could not be solved), ``neighbour``, ``specs``,
+        ``entries`` and ``arrays`` of the optimized phases (empty when none was solved),
+        ``cfg`` (the optimized configuration), ``toml`` (its optimized_gait.toml), ``seconds``.
+    """
+    from ..optimize import CYCLIC_SECTIONS, optimize_transitions, optimized_toml, start_config
+    from ..sequence import cyclic_step_specs
+
+    t0 = time.perf_counter()
+    start, res = "configured", None
+    if task.start_values is not None:
+        res = optimize_transitions(bip, start_config(task.cfg, CYCLIC_SECTIONS, task.start_values), CYCLIC_SECTIONS,
+                                   cyclic_step_specs)
+        start = "neighbour"
+        if res.status == 3 and not task.optimize_only:  # the neighbour's values cannot be solved here
+            res, start = None, "fallback"  # from the configured ones (which the fixed-transition step walked)
+    if res is None:
+        res = optimize_transitions(bip, task.cfg, CYCLIC_SECTIONS, cyclic_step_specs)
+    res.label = "cyclic step"
+    cfg = res.cfg or task.cfg
+    results = (res.point.results or []) if res.status != 3 else []  # status 3: no point of the search was solved
+    return {"summary": res.summary(), "start": start, "neighbour": task.start_neighbour if start in ("neighbour", "fallback") else "",
+            "specs": tuple(res.point.specs) if results else (), "entries": [r.entry for r in results],
+            "arrays": [r.arrays for r in results], "cfg": cfg, "toml": optimized_toml(cfg, "sweep point", [res]),
+            "values": {q.name: float(v) for q, v in zip(res.params, res.values)} if res.success else None,
+            "seconds": time.perf_counter() - t0}
 
 
 def solve_point(task: PointTask) -> dict:
@@ -143,7 +200,7 @@ def solve_point(task: PointTask) -> dict:
     try:
         bip, chain = worker_model()
         phases = []
-        for spec, seed in zip(task.specs, task.seeds):
+        for spec, seed in zip(() if task.optimize_only else task.specs, task.seeds):
             ph = solve_from_neighbour(bip, task.cfg, spec, seed, chain)
             outcome = analyse(bip, task.cfg, ph.result)
             entry, arrays = outcome.entry, outcome.arrays
@@ -152,6 +209,12 @@ def solve_point(task: PointTask) -> dict:
             phases.append({"entry": entry, "arrays": arrays, "start": ph.start,
                            "seed": seed_of(ph.result) if ph.result.success else None})
         out["phases"] = phases
+        if task.optimize_only:
+            out["optimized"] = optimize_point(bip, task)
+        elif task.optimize and (task.start_values is not None or all(ph["entry"]["converged"] for ph in phases)):
+            out["optimized"] = optimize_point(bip, task)
+        elif task.optimize:  # the configured transitions cannot be walked, and no neighbour's optimum is known
+            out["optimized"] = no_start(task)
     except Exception as exc:  # recorded in the point's row; the sweep goes on
         out["error"] = f"{type(exc).__name__}: {exc}"
         out["traceback"] = traceback.format_exc()
