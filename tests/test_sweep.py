@@ -530,3 +530,225 @@ def test_continuation_file_keeps_the_seeds_junction_multipliers(bip, tmp_path, s
     # a file of an earlier version, without the multipliers: a seed without them
     old = {k: v for k, v in arrays.items() if not k.endswith("junction_params")}
     assert seed_from_arrays(specs[0], old).junction_params is None
+
+
+def test_a_sweep_table_of_an_earlier_version_reads_with_empty_opt_cells(tmp_path):
+    """sweep.csv written before the ``opt_`` columns (its header FIXED_COLUMNS) is read, the
+    optimized cells empty (None, or "" for text); any other header is refused."""
+    import csv as csv_mod
+
+    from bip_opt.gait.sweep.store import FIXED_COLUMNS
+
+    row = {c: "" for c in FIXED_COLUMNS}
+    row.update(id="V0.7_L0.5_k0.25", speed_m_s="0.7", step_length_m="0.5", dsp_fraction="0.25",
+               status="converged", converged="true", step_energy_J="221.0")
+    with open(tmp_path / "old.csv", "w", newline="") as fh:
+        w = csv_mod.writer(fh, lineterminator="\n")
+        w.writerow(FIXED_COLUMNS)
+        w.writerow([row[c] for c in FIXED_COLUMNS])
+    back = read_csv(tmp_path / "old.csv")[0]
+    assert set(back) == set(CSV_COLUMNS) and back["step_energy_J"] == 221.0
+    assert back["opt_status"] == "" and back["opt_total_cost"] is None and back["opt_iterations"] is None
+    (tmp_path / "bad.csv").write_text(",".join(FIXED_COLUMNS[:-1]) + "\n")
+    with pytest.raises(Exception, match="not a sweep table of this version"):
+        read_csv(tmp_path / "bad.csv")
+
+
+def test_planner_hands_optimized_values_to_neighbours_and_retries_a_point_once_per_neighbour():
+    """The outer problem's continuation (--optimize-transitions): a point's search starts at
+    the nearest converged optimum within NEIGHBOUR_RADIUS; a point left with no walkable
+    start is handed out again (next_retry) for each new optimized neighbour it has not
+    tried, never for one it has, nor for one too far."""
+    pts = [_fake_point(V, 0.5) for V in (0.6, 0.7, 0.8, 0.9)]
+    pl = Planner(pts, (0.1, 0.05, 1.0), (0.7, 0.5, 0.25), continuation=True)
+    a, b, c, d = pts
+    assert pl.optimized_start(b) == (None, "")
+    pl.add_optimized(a.id, a.values, {"toe_off.hip_y_m": 0.85})
+    assert pl.optimized_start(b) == ({"toe_off.hip_y_m": 0.85}, a.id)
+    assert pl.optimized_start(c) == (None, "")  # two grid steps: too far
+    pl.wait_for_optimum(c, {"phases": []}, ("", ""))
+    assert pl.next_retry() is None  # no optimized neighbour of c yet
+    pl.add_optimized(d.id, d.values, lambda: {"toe_off.hip_y_m": 0.83})  # loaded when first needed
+    p, first, ids, values, nid, tried = pl.next_retry()
+    assert (p, first, nid, values, tried) == (c, {"phases": []}, d.id, {"toe_off.hip_y_m": 0.83}, (d.id,))
+    assert pl.next_retry() is None  # handed out: no longer waiting
+    pl.wait_for_optimum(c, first, ids, tried)  # failed from d: waits again, d already tried
+    assert pl.next_retry() is None
+    pl.add_optimized(b.id, b.values, {"toe_off.hip_y_m": 0.84})
+    assert pl.next_retry()[4] == b.id
+
+
+def test_optimized_map_continues_the_outer_problem_from_a_neighbours_optimum(tmp_path, capsys):
+    """bip-opt sweep --optimize-transitions on two adjacent points, one worker, two free values
+    (the others fixed by low = high) and no checks at the optima: the first point's search starts
+    at the configured values, the second's at the first's optimum (opt_start "neighbour");
+    both converge (KKT criterion within gtol) with J* below the fixed transitions' J*; each
+    point's optimized/ is a results directory whose search block and phases are the row's,
+    and optimized_gait.toml loads back to the optimum's values.  A second run skips both;
+    the same directory without --optimize-transitions is refused."""
+    from bip_opt.gait.config import load_config as load
+
+    cfg_path = tmp_path / "opt.toml"
+    cfg_path.write_text(OPT_MAP_CONFIG)
+    out = tmp_path / "map"
+    args = ("sweep", "--config", cfg_path, "--speed", "0.75:0.76:2", "--step-length", "0.5", "--workers", "1",
+            "--out", out, "--optimize-transitions", "--quiet")
+    code, stdout, err = in_process(capsys, *args)
+    assert code == 0, err
+    assert "optimized transitions: 2 converged, 0 not converged, 0 no walkable start" in stdout
+    rows = {r["id"]: r for r in read_csv(out / "sweep.csv")}
+    first, second = rows["V0.75_L0.5_k0.25"], rows["V0.76_L0.5_k0.25"]
+    assert (first["opt_start"], second["opt_start"], second["opt_neighbour"]) == ("configured", "neighbour",
+                                                                                  first["id"])
+    gtol = load(cfg_path).optimize.gtol
+    for r in (first, second):
+        assert r["status"] == "converged" and r["opt_status"] == "converged", r["opt_message"]
+        assert r["opt_kkt"] <= gtol
+        assert r["opt_total_cost"] < r["dsp_cost"] + r["ssp_cost"]
+        summary, phases = read_results(out / "points" / r["id"] / "optimized")
+        block = summary["transition_optimization"]["cyclic"]
+        assert block["success"] and block["total_cost"] == r["opt_total_cost"]
+        assert sum(p["augmented_cost"] for p in summary["phases"]) == pytest.approx(r["opt_total_cost"], rel=1e-12)
+        assert sum(p["energy_J"] for p in summary["phases"]) == pytest.approx(r["opt_step_energy_J"], rel=1e-12)
+        assert [p["name"] for p in summary["phases"]] == ["cyclic_dsp", "cyclic_ssp"]
+        optimum = load(out / "points" / r["id"] / "optimized_gait.toml")
+        for q in block["parameters"]:
+            section, key = q["name"].split(".")
+            assert getattr(optimum.table(section), key) == q["value"]
+        assert {q["name"] for q in block["parameters"]} == {"toe_off.hip_y_m", "toe_off.rear_foot_rate_rad_s"}
+    before = (out / "sweep.csv").read_bytes()
+    code, stdout, err = in_process(capsys, *args)
+    assert code == 0 and "0 solved in this run" in stdout and "2 already done" in stdout, stdout + err
+    assert (out / "sweep.csv").read_bytes() == before
+    code, _, err = in_process(capsys, *[a for a in args if a != "--optimize-transitions"])
+    one_line_error(code, err, "another configuration", "optimize_transitions")
+
+
+#: two free values (toe_off.hip_y_m, toe_off.rear_foot_rate_rad_s), the others fixed by
+#: low = high at explicit values, the short mesh, no checks at the optima
+OPT_MAP_CONFIG = """
+[solver]
+nodes = 21
+
+[optimize]
+central_differences = 0
+perturbations = 0
+
+[toe_off]
+hip_x_m = -0.36
+hip_vx_m_s = 0.75
+
+[heel_touch]
+hip_x_m = 0.015
+hip_vx_m_s = 0.75
+
+[toe_off_bounds]
+hip_x_m = [-0.36, -0.36]
+hip_vx_m_s = [0.75, 0.75]
+hip_vy_m_s = [0.0, 0.0]
+trunk_angle_deg = [90.0, 90.0]
+trunk_rate_rad_s = [0.0, 0.0]
+rear_heel_lift_deg = [30.0, 30.0]
+
+[heel_touch_bounds]
+hip_x_m = [0.015, 0.015]
+hip_y_m = [0.84, 0.84]
+hip_vx_m_s = [0.75, 0.75]
+hip_vy_m_s = [0.0, 0.0]
+trunk_angle_deg = [90.0, 90.0]
+trunk_rate_rad_s = [0.0, 0.0]
+front_toe_up_deg = [5.0, 5.0]
+"""
+
+
+def _cpu_seconds(pid: int) -> float:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+    except FileNotFoundError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+
+
+def test_a_worker_killed_mid_point_loses_only_that_point(tmp_path, short_config):
+    """SIGKILL to one of the two local workers while it solves: the scheduler runs its point
+    again, the sweep ends with exit 0, and every row equals that of the same sweep run without
+    the kill (solved from scratch: the same bits), the killed point's included."""
+    args = ["sweep", "--config", short_config, "--speed", "0.7,0.75", "--step-length", "0.5", "--workers", "2",
+            "--no-continuation", "--quiet"]
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(CLI + [str(a) for a in args] + ["--out", str(out)], stdin=subprocess.DEVNULL,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=sigint_as_in_a_terminal)
+    victim = None
+    try:
+        def busy_worker():
+            nonlocal victim
+            workers = [pid for pid, _ in descendants(proc.pid) if "spawn_main" in _cmdline(pid)]
+            busy = [pid for pid in workers if _cpu_seconds(pid) > 3.0]  # solving, past its start-up
+            victim = busy[0] if len(workers) == 2 and busy else None
+            return victim is not None
+
+        wait_for(busy_worker, 120, "a worker solving its point", proc=proc)
+        assert not solved_rows(out / "sweep.csv")  # killed before any point finished
+        os.kill(victim, signal.SIGKILL)
+        stdout, stderr = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr
+    assert "2 converged" in stdout
+    ref = run(*args, "--out", tmp_path / "reference")
+    assert ref.returncode == 0, ref.stderr
+    killed = {r["id"]: r for r in read_csv(out / "sweep.csv")}
+    clean = {r["id"]: r for r in read_csv(tmp_path / "reference" / "sweep.csv")}
+    varying = {"worker", "finished_utc", "solve_seconds", "dsp_solve_seconds", "ssp_solve_seconds"}
+    assert set(killed) == set(clean)
+    for pid in clean:
+        assert {k: v for k, v in killed[pid].items() if k not in varying} == \
+            {k: v for k, v in clean[pid].items() if k not in varying}, pid
+    for pid in killed:  # nothing half-written: each point directory whole, with its own file list
+        summary, phases = read_results(out / "points" / pid)
+        assert [p["name"] for p in phases] == ["cyclic_dsp", "cyclic_ssp"]
+        assert summary["sweep_point"]["row"]["step_energy_J"] == killed[pid]["step_energy_J"]
+    assert not [p for p in (out / "points").iterdir() if p.name.startswith(".")]  # no staging left
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            return fh.read().replace(b"\0", b" ").decode(errors="replace")
+    except FileNotFoundError:
+        return ""
+
+
+def test_cheapest_step_length_and_its_power_law_on_an_exact_parabola():
+    """maps.optimal_step_lengths and power_law_fit against a known answer: with a cost of
+    transport exactly quadratic in L about L*(V) = 0.6 V^0.5, the parabola through the cheapest
+    grid point and its neighbours has its vertex at L*(V), and the fit returns a = 0.6 and
+    beta = 0.5; a speed whose cheapest point lies on the grid's edge is marked and left out of
+    the fit; the optimized view takes the opt_ columns and the search's status."""
+    from bip_opt.viz.maps import optimal_step_lengths, optimized_rows, power_law_fit
+
+    Vs, Ls = (0.5, 0.6, 0.7, 0.8, 3.0), (0.30, 0.40, 0.45, 0.50, 0.55, 0.65)
+    rows = []
+    for V in Vs:
+        for L in Ls:
+            rows.append({"speed_m_s": V, "step_length_m": L, "status": "converged",
+                         "cost_of_transport": 0.3 + 2.0 * (L - 0.6 * V ** 0.5) ** 2})
+    pts = optimal_step_lengths(rows)
+    inner = [p for p in pts if not p["edge"]]
+    assert [p["V"] for p in inner] == [0.5, 0.6, 0.7, 0.8]
+    for p in inner:
+        assert p["L"] == pytest.approx(0.6 * p["V"] ** 0.5, rel=1e-9)
+        assert p["cost_of_transport"] == pytest.approx(0.3, abs=1e-9)
+    assert [p["edge"] for p in pts if p["V"] == 3.0] == [True]  # L* = 1.04 m lies beyond the grid
+    a, beta = power_law_fit(pts)
+    assert (a, beta) == (pytest.approx(0.6, rel=1e-9), pytest.approx(0.5, rel=1e-9))
+    assert power_law_fit(pts[:1]) is None
+    view = optimized_rows([{"speed_m_s": 0.7, "step_length_m": 0.5, "status": "not converged",
+                            "opt_status": "converged", "opt_cost_of_transport": 0.4, "opt_step_energy_J": 200.0,
+                            "opt_steady_power_W": 300.0, "cost_of_transport": 0.9},
+                           {"speed_m_s": 0.7, "step_length_m": 0.6, "status": "infeasible", "opt_status": ""}])
+    assert view[0]["status"] == "converged" and view[0]["cost_of_transport"] == 0.4
+    assert view[1]["status"] == "infeasible"

@@ -134,12 +134,13 @@ class PointTask:
     optimize_only: bool = False
 
 
-def no_start(task: PointTask) -> dict:
-    """The ``optimized`` block of a point whose search has no walkable start: its fixed-transition
-    step did not converge, and no solved neighbour's optimized values were given."""
-    block = {"success": False, "status": 3, "total_cost": None, "initial_total_cost": None,
-             "message": "no walkable start: the configured transitions' step did not converge, and no "
-                        "neighbour's optimized transitions were known",
+def no_start(task: PointTask, why: str = "", status: int = 3) -> dict:
+    """The ``optimized`` block of a point whose search did not run: by default (status 3) its
+    fixed-transition step did not converge and no solved neighbour's optimized values were
+    given; otherwise ``why`` (a configured value outside its range: status 1, not converged)."""
+    block = {"success": False, "status": status, "total_cost": None, "initial_total_cost": None,
+             "message": why or ("no walkable start: the configured transitions' step did not converge, and no "
+                                "neighbour's optimized transitions were known"),
              "parameters": [], "posture_conditions": [], "max_scaled_projected_gradient": None,
              "iterations": 0, "evaluations": 0}
     return {"summary": block, "start": "", "neighbour": "", "specs": (), "entries": [], "arrays": [],
@@ -159,6 +160,15 @@ def optimize_point(bip, task: PointTask) -> dict:
         ``entries`` and ``arrays`` of the optimized phases (empty when none was solved),
         ``cfg`` (the optimized configuration), ``toml`` (its optimized_gait.toml), ``seconds``.
     """
+    from ...errors import ConfigError
+
+    try:
+        return _optimize_point(bip, task)
+    except ConfigError as exc:  # a configured value outside its range at this point: no search
+        return no_start(task, f"the search cannot start: {exc}", status=1)
+
+
+def _optimize_point(bip, task: PointTask) -> dict:
     from ..optimize import CYCLIC_SECTIONS, optimize_transitions, optimized_toml, start_config
     from ..sequence import cyclic_step_specs
 
