@@ -179,8 +179,9 @@ def test_csv_round_trip_exact(tmp_path):
     row.update(id="V0.7_L0.5_k0.25", speed_m_s=0.7, step_length_m=0.5, dsp_fraction=0.25, status="converged",
                converged=True, message='a "quoted", message', step_energy_J=1 / 3, dsp_newton_iterations=12,
                worker="tcp://127.0.0.1:1", finished_utc="2026-01-01T00:00:00Z")
-    for c in ("dsp_start", "ssp_start", "dsp_neighbour", "ssp_neighbour"):
-        row[c] = ""
+    for c in ("dsp_start", "ssp_start", "dsp_neighbour", "ssp_neighbour", "opt_status", "opt_message", "opt_start",
+              "opt_neighbour", "opt_active_bounds", "opt_active_conditions"):
+        row[c] = ""  # text columns: empty, not missing
     (tmp_path / "s.csv").write_text(format_csv([row]))
     back = read_csv(tmp_path / "s.csv")[0]
     assert back == row  # floats exact (repr), booleans and ints typed, missing values None
@@ -578,47 +579,49 @@ def test_planner_hands_optimized_values_to_neighbours_and_retries_a_point_once_p
     assert pl.next_retry()[4] == b.id
 
 
-def test_optimized_map_continues_the_outer_problem_from_a_neighbours_optimum(tmp_path, capsys):
-    """bip-opt sweep --optimize-transitions on two adjacent points, one worker, two free values
-    (the others fixed by low = high) and no checks at the optima: the first point's search starts
-    at the configured values, the second's at the first's optimum (opt_start "neighbour");
-    both converge (KKT criterion within gtol) with J* below the fixed transitions' J*; each
-    point's optimized/ is a results directory whose search block and phases are the row's,
-    and optimized_gait.toml loads back to the optimum's values.  A second run skips both;
-    the same directory without --optimize-transitions is refused."""
+def test_optimized_map_point_its_files_and_where_a_neighbours_search_starts(tmp_path, capsys):
+    """bip-opt sweep --optimize-transitions on one point (two free values, the others fixed by
+    low = high, no checks at the optimum): the search converges (KKT criterion within gtol)
+    below the fixed transitions' J*; the point's optimized/ is a results directory whose search
+    block and phases are the row's, and optimized_gait.toml loads back to the optimum's values.
+    A neighbour's search would start at that optimum, clipped to its own ranges.  A second run
+    skips the point; the same directory without --optimize-transitions is refused."""
     from bip_opt.gait.config import load_config as load
 
     cfg_path = tmp_path / "opt.toml"
     cfg_path.write_text(OPT_MAP_CONFIG)
     out = tmp_path / "map"
-    args = ("sweep", "--config", cfg_path, "--speed", "0.75:0.76:2", "--step-length", "0.5", "--workers", "1",
+    args = ("sweep", "--config", cfg_path, "--speed", "0.75", "--step-length", "0.5", "--workers", "1",
             "--out", out, "--optimize-transitions", "--quiet")
     code, stdout, err = in_process(capsys, *args)
     assert code == 0, err
-    assert "optimized transitions: 2 converged, 0 not converged, 0 no walkable start" in stdout
-    rows = {r["id"]: r for r in read_csv(out / "sweep.csv")}
-    first, second = rows["V0.75_L0.5_k0.25"], rows["V0.76_L0.5_k0.25"]
-    assert (first["opt_start"], second["opt_start"], second["opt_neighbour"]) == ("configured", "neighbour",
-                                                                                  first["id"])
+    assert "optimized transitions: 1 converged, 0 not converged, 0 no walkable start" in stdout
+    (r,) = read_csv(out / "sweep.csv")
     gtol = load(cfg_path).optimize.gtol
-    for r in (first, second):
-        assert r["status"] == "converged" and r["opt_status"] == "converged", r["opt_message"]
-        assert r["opt_kkt"] <= gtol
-        assert r["opt_total_cost"] < r["dsp_cost"] + r["ssp_cost"]
-        summary, phases = read_results(out / "points" / r["id"] / "optimized")
-        block = summary["transition_optimization"]["cyclic"]
-        assert block["success"] and block["total_cost"] == r["opt_total_cost"]
-        assert sum(p["augmented_cost"] for p in summary["phases"]) == pytest.approx(r["opt_total_cost"], rel=1e-12)
-        assert sum(p["energy_J"] for p in summary["phases"]) == pytest.approx(r["opt_step_energy_J"], rel=1e-12)
-        assert [p["name"] for p in summary["phases"]] == ["cyclic_dsp", "cyclic_ssp"]
-        optimum = load(out / "points" / r["id"] / "optimized_gait.toml")
-        for q in block["parameters"]:
-            section, key = q["name"].split(".")
-            assert getattr(optimum.table(section), key) == q["value"]
-        assert {q["name"] for q in block["parameters"]} == {"toe_off.hip_y_m", "toe_off.rear_foot_rate_rad_s"}
+    assert r["status"] == "converged" and r["opt_status"] == "converged", r["opt_message"]
+    assert r["opt_start"] == "configured" and r["opt_kkt"] <= gtol
+    assert r["opt_total_cost"] < r["dsp_cost"] + r["ssp_cost"]
+    summary, _ = read_results(out / "points" / r["id"] / "optimized")
+    block = summary["transition_optimization"]["cyclic"]
+    assert block["success"] and block["total_cost"] == r["opt_total_cost"]
+    assert sum(p["augmented_cost"] for p in summary["phases"]) == pytest.approx(r["opt_total_cost"], rel=1e-12)
+    assert sum(p["energy_J"] for p in summary["phases"]) == pytest.approx(r["opt_step_energy_J"], rel=1e-12)
+    assert [p["name"] for p in summary["phases"]] == ["cyclic_dsp", "cyclic_ssp"]
+    assert [p["name"] for p in block["parameters"]] == ["toe_off.hip_y_m", "toe_off.rear_foot_rate_rad_s"]
+    q = block["parameters"][0]
+    optimum = load(out / "points" / r["id"] / "optimized_gait.toml")
+    assert [optimum.toe_off.hip_y_m, optimum.toe_off.rear_foot_rate_rad_s] == [p["value"] for p in block["parameters"]]
+    # where a neighbour's search starts (its values clipped to this point's ranges); the hand-over
+    # itself is the planner's (test above)
+    from bip_opt.gait.optimize import CYCLIC_SECTIONS, start_config
+
+    cfg = load(cfg_path, overrides={"gait": {"speed_m_s": 0.76}})
+    assert start_config(cfg, CYCLIC_SECTIONS, {q["name"]: q["value"]}).toe_off.hip_y_m == q["value"]
+    lo, hi = cfg.toe_off_bounds.hip_y_m
+    assert start_config(cfg, CYCLIC_SECTIONS, {q["name"]: hi + 1.0}).toe_off.hip_y_m == hi
     before = (out / "sweep.csv").read_bytes()
     code, stdout, err = in_process(capsys, *args)
-    assert code == 0 and "0 solved in this run" in stdout and "2 already done" in stdout, stdout + err
+    assert code == 0 and "0 solved in this run" in stdout and "1 already done" in stdout, stdout + err
     assert (out / "sweep.csv").read_bytes() == before
     code, _, err = in_process(capsys, *[a for a in args if a != "--optimize-transitions"])
     one_line_error(code, err, "another configuration", "optimize_transitions")
