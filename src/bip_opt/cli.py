@@ -100,11 +100,17 @@ def _check_jobs(args):
 def _check_machine(args, cfg) -> None:
     """The processes capped at what the machine holds, and the mesh limit checked against
     its memory (bip_opt.resources), before any solving."""
+    args.jobs = _capped_processes(cfg, args.jobs, "--jobs")
+
+
+def _capped_processes(cfg, requested: int, flag: str, default: bool = False) -> int:
+    """The mesh limit checked against the memory, then ``requested`` processes capped at what
+    the machine holds, with a warning naming ``flag`` (bip_opt.resources)."""
     from .io import warn
     from .resources import cap_processes, check_mesh_fits
 
     check_mesh_fits(cfg.solver.max_nodes, cfg.solver.nodes)  # one solve must fit; then as many as fit
-    args.jobs = cap_processes(args.jobs, "--jobs", cfg.solver.max_nodes, warn)
+    return cap_processes(requested, flag, cfg.solver.max_nodes, warn, default=default)
 
 
 def _print_config(args) -> int:
@@ -253,12 +259,10 @@ def _cmd_sweep(args) -> int:
     if args.scheduler is None and (args.workers is None or args.workers >= 1):
         # the local cluster's workers, capped here so that the warning names the flag (run_sweep
         # refuses a bad number)
-        from .io import warn
-        from .resources import cap_processes, check_mesh_fits, usable_cores
+        from .resources import usable_cores
 
-        check_mesh_fits(cfg.solver.max_nodes, cfg.solver.nodes)
-        args.workers = cap_processes(args.workers or usable_cores(), "--workers", cfg.solver.max_nodes, warn,
-                                     default=args.workers is None)
+        args.workers = _capped_processes(cfg, args.workers or usable_cores(), "--workers",
+                                         default=args.workers is None)
     display = ProgressDisplay(sys.stderr) if not args.quiet else None
     try:
         result = run_sweep(grid, cfg, args.out, workers=args.workers, scheduler=args.scheduler,

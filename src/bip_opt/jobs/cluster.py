@@ -98,6 +98,7 @@ class DaskCluster:
         from distributed import Client, LocalCluster
 
         self._cluster = None
+        self.scheduler = scheduler
         if scheduler is not None:
             try:
                 self.client = Client(scheduler, timeout=timeout_s, set_as_default=False)
@@ -131,8 +132,9 @@ class DaskCluster:
     def nworkers(self) -> int:
         return len(self.client.nthreads())
 
-    def describe(self, scheduler: str | None = None) -> str:
-        return scheduler if not self.local else f"LocalCluster({self.nworkers} workers)"
+    def describe(self) -> str:
+        """The scheduler's address, or "LocalCluster(N workers)"."""
+        return self.scheduler if not self.local else f"LocalCluster({self.nworkers} workers)"
 
     def close(self) -> None:
         """Close the client; stop a local cluster's workers at once (a worker busy with a task

@@ -48,14 +48,16 @@ class Planner:
         value, or a callable returning them or None) may start its neighbours' searches."""
         self.optimized[pid] = (self._coords(values), optimized)
 
-    def optimized_start(self, p):
+    def optimized_start(self, p, tried=()):
         """(values, id) of the nearest point within NEIGHBOUR_RADIUS whose optimization
-        converged, or (None, "")."""
+        converged, other than those ``tried``, or (None, "")."""
         c = self._coords(p.values)
-        for d, pid in sorted((float(np.linalg.norm(cc - c)), pid) for pid, (cc, _) in self.optimized.items()):
+        near = sorted((float(np.linalg.norm(cc - c)), pid) for pid, (cc, _) in self.optimized.items()
+                      if pid not in tried)
+        for d, pid in near:
             if d > NEIGHBOUR_RADIUS:
                 break
-            v, _ = self._optimized_values(pid)
+            v = _loaded(self.optimized, pid)
             if v is not None:
                 return v, pid
         return None, ""
@@ -70,27 +72,11 @@ class Planner:
         """(point, first output, neighbour ids, optimized values, their point's id, tried) of a
         waiting point that now has an optimized neighbour it has not tried, or None."""
         for pid, (p, first, ids, tried) in list(self.waiting.items()):
-            c = self._coords(p.values)
-            near = sorted((float(np.linalg.norm(cc - c)), nid) for nid, (cc, _) in self.optimized.items()
-                          if nid not in tried)
-            for d, nid in near:
-                if d > NEIGHBOUR_RADIUS:
-                    break
-                values, _ = self._optimized_values(nid)
-                if values is not None:
-                    del self.waiting[pid]
-                    return p, first, ids, values, nid, tried + (nid,)
+            values, nid = self.optimized_start(p, tried)
+            if values is not None:
+                del self.waiting[pid]
+                return p, first, ids, values, nid, tried + (nid,)
         return None
-
-    def _optimized_values(self, pid):
-        coords, v = self.optimized[pid]
-        if callable(v):
-            v = v()
-            if v is None:
-                del self.optimized[pid]
-                return None, pid
-            self.optimized[pid] = (coords, v)
-        return v, pid
 
     def _nearest(self, phase, c):
         best = None
@@ -101,14 +87,7 @@ class Planner:
         return best
 
     def _seed(self, phase, pid):
-        coords, s = self.seeds[phase][pid]
-        if callable(s):
-            s = s()
-            if s is None:
-                del self.seeds[phase][pid]
-                return None
-            self.seeds[phase][pid] = (coords, s)
-        return s
+        return _loaded(self.seeds[phase], pid)
 
     def next(self):
         """(point, seeds, neighbour ids) of the next point to solve, or None."""
@@ -147,3 +126,16 @@ class Planner:
                 continue
             self.pending.remove(p)
             return p, tuple(seeds), tuple(ids)
+
+
+def _loaded(table: dict, pid: str):
+    """The value ``table[pid]`` holds beside its coordinates, loaded if it is a loader (then
+    kept); a loader that gives None (a file that cannot be read) is dropped, and None returned."""
+    coords, v = table[pid]
+    if callable(v):
+        v = v()
+        if v is None:
+            del table[pid]
+            return None
+        table[pid] = (coords, v)
+    return v

@@ -222,7 +222,7 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
         manifest["grid"] = grid.to_dict()
         manifest["runs"].append({"run_id": run_id, "started_utc": utc_now(), "grid": grid.to_dict(),
                                  "continuation": continuation, "retry": retry,
-                                 "cluster": cluster.describe(scheduler) if cluster else "LocalCluster(0 workers)",
+                                 "cluster": cluster.describe() if cluster else "LocalCluster(0 workers)",
                                  "points_to_solve": len(feasible), "skipped": skipped})
         sd.write_manifest(manifest)
         for p in todo:

@@ -219,9 +219,8 @@ def solve_point(task: PointTask) -> dict:
             phases.append({"entry": entry, "arrays": arrays, "start": ph.start,
                            "seed": seed_of(ph.result) if ph.result.success else None})
         out["phases"] = phases
-        if task.optimize_only:
-            out["optimized"] = optimize_point(bip, task)
-        elif task.optimize and (task.start_values is not None or all(ph["entry"]["converged"] for ph in phases)):
+        walkable = task.start_values is not None or all(ph["entry"]["converged"] for ph in phases)
+        if task.optimize_only or (task.optimize and walkable):
             out["optimized"] = optimize_point(bip, task)
         elif task.optimize:  # the configured transitions cannot be walked, and no neighbour's optimum is known
             out["optimized"] = no_start(task)
