@@ -64,6 +64,47 @@ def test_costate_gradient_and_hessian_match_central_differences_on_a_short_mesh(
         assert np.abs(fd_col - Hz[:, i]).max() <= HESS_REL_TOL * np.abs(fd_col).max(), (name, Hz[:, i], fd_col)
 
 
+def test_timing_gradient_from_the_hamiltonian_and_its_hessian_match_central_differences(bip):
+    """Free timing (docs/ocp.md, "Free timing"): dJ*/dk and dJ*/d(epsilon) from the
+    Hamiltonian at the pieces' ends (dJ*/db_j = H(b_j+) - H(b_j-), dJ*/dT = -H(T-)) against
+    central differences of J*, and the Hessian's columns (the costates' and the
+    Hamiltonian's sensitivities to the mesh's times) against central differences of that
+    gradient; the cyclic step on fixed 21-node meshes, the double support with the exact
+    closure (free timing requires it).  The hips are given as numbers (their "auto" values
+    at the defaults), so that k moves the timing alone."""
+    cfg = load_config(overrides={"solver": {"nodes": 21, "closure": "exact"}, "optimize": {"closure": "exact"},
+                                 "toe_off": {"hip_x_m": -0.36}, "heel_touch": {"hip_x_m": 0.015},
+                                 "gait_bounds": {"dsp_fraction": [0.2, 0.3], "heel_rocker_s": [0.03, 0.07]}})
+    params = O.free_parameters(cfg, ("gait",))
+    assert [p.name for p in params] == ["gait.dsp_fraction", "gait.heel_rocker_s"]
+    problem = O.TransitionProblem(bip, cfg, params, cyclic_step_specs, workers=2)
+    assert problem.timing
+    v0 = O.current_values(cfg, params)
+    z = problem.to_z(v0)
+    h = 1e-3
+    points = [v0] + [problem.from_z(z + sign * h * np.eye(2)[i]) for i in range(2) for sign in (1.0, -1.0)]
+    base, *pairs = problem.evaluate_many(points, error_control=False, hessian=True)
+    assert base.success and all(e.success for e in pairs), [e.message for e in [base] + pairs]
+    assert [Hx.shape for Hx in base.end_state_hessians] == [(30, 30), (25, 25)]  # (x0, x1, b), b: 2 and 1 times
+    g = base.grad * problem.span
+    Hz = base.hess * np.outer(problem.span, problem.span)
+    for i, p in enumerate(params):
+        a, b = pairs[2 * i], pairs[2 * i + 1]
+        fd = (a.cost - b.cost) / (2 * h)
+        assert abs(fd) > 500.0  # far from zero: the check is not 0 = 0
+        assert abs(g[i] - fd) <= TIMING_REL_TOL * abs(fd), (p.name, g[i], fd)
+        col = (a.grad - b.grad) * problem.span / (2 * h)
+        assert np.abs(col - Hz[:, i]).max() <= HESS_REL_TOL * np.abs(col).max(), (p.name, Hz[:, i], col)
+    # the Hamiltonian is constant on each piece of this autonomous problem, to the mesh's accuracy
+    for r in base.results:
+        for lo, hi in r.entry["hamiltonian_range_per_piece_J_s"]:
+            assert hi - lo <= 1e-3 * abs(hi)
+
+
+#: measured 2026-12-24: 1.9e-2 (gait.dsp_fraction) and 2.2e-2 (gait.heel_rocker_s)
+#: relative, the Hessian's columns 5e-4 and 1e-2 (docs/ocp.md, "Free timing"); the issue's
+#: bound is 3 %
+TIMING_REL_TOL = 0.03
 #: measured 2026-12-16 (docs/ocp.md): 5e-4 (toe_off.hip_x_m) and 4e-3
 #: (heel_touch.trunk_angle_deg) relative, 2e-2 on toe_off.hip_vx_m_s; the costates of the
 #: 21-node Hermite-Simpson solution approximate the continuous ones, they are not the
@@ -236,6 +277,9 @@ def test_the_ends_search_starts_at_the_cyclic_toe_off_within_its_own_bounds():
     assert out.decel_toe_off.hip_vx_m_s == 1.0 and out.decel_toe_off.hip_y_m == 0.85
     for key in O.FREE_KEYS["decel_toe_off"]:
         lo, hi = getattr(cfg.decel_toe_off_bounds, key)
+        if key == "dsp_duration_s":  # not a toe-off value: the decelerating double support's own
+            assert out.decel_toe_off.dsp_duration_s == cfg.decel_toe_off.dsp_duration_s
+            continue
         assert getattr(out.decel_toe_off, key) == min(max(getattr(cfg.toe_off, key), lo), hi)
     assert out.toe_off == cfg.toe_off and out.start == cfg.start and out.stop == cfg.stop
 

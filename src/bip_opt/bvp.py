@@ -874,14 +874,16 @@ def junction_intervals(t, j_times) -> np.ndarray:
     return np.array([int(np.flatnonzero(t == np.nextafter(ts, -np.inf))[0]) for ts in j_times], dtype=int)
 
 
-def boundary_sensitivity(problem, t, y, p=(), dbc_dtheta=None, scheme=None):
+def boundary_sensitivity(problem, t, y, p=(), dbc_dtheta=None, scheme=None, dR_dtheta=None):
     """Derivatives of a solution of the collocation equations with respect to
-    parameters theta that enter only its boundary conditions.
+    parameters theta that enter its boundary conditions (and, with ``dR_dtheta``, any
+    other rows, such as a mesh's times).
 
     At a solution Z = (y, p) of R(Z, theta) = 0 on the mesh ``t`` (as returned by
     :func:`solve_collocation`), dZ/dtheta = -(dR/dZ)^-1 dR/dtheta, where dR/dtheta is
-    zero but in the ny rows of ``bc``.  The Jacobian is the one Newton uses (one
-    linearization and one sparse LU, whatever the number of parameters).
+    zero but in the ny rows of ``bc`` for the first k parameters.  The Jacobian is the
+    one Newton uses (one linearization and one sparse LU, whatever the number of
+    parameters).
 
     Parameters
     ----------
@@ -897,11 +899,14 @@ def boundary_sensitivity(problem, t, y, p=(), dbc_dtheta=None, scheme=None):
         d bc(y_a, y_b; theta) / d theta at the solution.
     scheme : class, optional
         The collocation scheme the solution solves (default :class:`Trapezoid`).
+    dR_dtheta : ndarray, shape (n_Z, k2), optional
+        dR/dtheta of k2 more parameters, every row of the residual (the scheme's order
+        of rows: intervals, bc, junctions' extra rows).
 
     Returns
     -------
-    dy_dtheta : ndarray, shape (k, ny, m)
-    dp_dtheta : ndarray, shape (k, n_p)
+    dy_dtheta : ndarray, shape (k + k2, ny, m)
+    dp_dtheta : ndarray, shape (k + k2, n_p)
 
     Raises
     ------
@@ -919,11 +924,14 @@ def boundary_sensitivity(problem, t, y, p=(), dbc_dtheta=None, scheme=None):
     _, _, _, J = system.linearize(problem, y, np.asarray(p, dtype=float))
     rhs = np.zeros((system.size, dbc.shape[1]))
     rhs[(m - 1) * ny:m * ny] = dbc
+    if dR_dtheta is not None:
+        check_shape("dR_dtheta", np.asarray(dR_dtheta), (system.size, np.asarray(dR_dtheta).shape[1]))
+        rhs = np.hstack([rhs, np.asarray(dR_dtheta, dtype=float)])
     try:
         dZ = splu(J).solve(-rhs)
     except RuntimeError as exc:  # "Factor is exactly singular"
         raise BipOptError(f"boundary_sensitivity: the collocation Jacobian is singular ({exc})") from None
-    k = dbc.shape[1]
+    k = rhs.shape[1]
     parts = [system.split(dZ[:, j]) for j in range(k)]
     return (np.array([a for a, _ in parts]).reshape(k, ny, m),
             np.array([b for _, b in parts]).reshape(k, system.np))

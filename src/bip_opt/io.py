@@ -59,8 +59,9 @@ PHASE_ARRAYS = (
     "t", "theta", "theta_dot", "q", "qdot", "p", "w", "tau", "tau_paper", "joint_rates",
     "lam", "contact_rear", "contact_front",
 )  # fmt: skip
-#: written by the Hermite–Simpson scheme only (its controls at the interval midpoints)
-OPTIONAL_PHASE_ARRAYS = ("tau_mid", "contact_rear_mid", "contact_front_mid")
+#: written by the Hermite–Simpson scheme only (its controls at the interval midpoints), and
+#: the maximized Hamiltonian at the nodes (J/s; files of earlier versions lack it)
+OPTIONAL_PHASE_ARRAYS = ("tau_mid", "contact_rear_mid", "contact_front_mid", "hamiltonian")
 
 
 def _current_umask() -> int:

@@ -1041,6 +1041,17 @@ class PhaseProblem:
         """d(C, dC/dt)/dx (2 nc, nx) of the last piece's closure at a state x (complex step)."""
         return closure_gradients(self.pieces[-1], x)
 
+    def with_breaks(self, breaks) -> "PhaseProblem":
+        """The same problem with its pieces on other intervals ``breaks`` (the end
+        states, parameters and landing unchanged): the mesh-time derivatives of
+        :func:`bip_opt.gait.phase.end_state_hessian`."""
+        out = PhaseProblem.__new__(PhaseProblem)
+        out.__dict__.update(self.__dict__)
+        out.breaks = np.asarray(breaks, dtype=float)
+        out.junction_times = tuple(out.breaks[1:-1])
+        out.stats = dict(nodes=0, jacobian_nodes=0, rhs_seconds=0.0, qp_seconds=0.0, jacobian_seconds=0.0)
+        return out
+
     def with_params(self, params: StageParams) -> "PhaseProblem":
         out = PhaseProblem.__new__(PhaseProblem)
         out.__dict__.update(self.__dict__)

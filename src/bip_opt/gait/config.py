@@ -100,9 +100,10 @@ AUTO_RULES = {
                            ("gait.hip_travel_centre_m", "gait.dsp_fraction", "gait.step_length_m")),
     "toe_off.hip_vx_m_s": ("gait.speed_m_s", ("gait.speed_m_s",)),
     "heel_touch.hip_vx_m_s": ("gait.speed_m_s", ("gait.speed_m_s",)),
-    "decel_toe_off.hip_x_m": ("heel_touch.hip_x_m + (V + decel_toe_off.hip_vx_m_s) k L / (2 V) - L",
-                              ("heel_touch.hip_x_m", "gait.dsp_fraction", "gait.step_length_m",
-                               "gait.speed_m_s", "decel_toe_off.hip_vx_m_s")),
+    "decel_toe_off.hip_x_m": ("heel_touch.hip_x_m + (V + decel_toe_off.hip_vx_m_s) T_DS' / 2 - L",
+                              ("heel_touch.hip_x_m", "decel_toe_off.dsp_duration_s", "gait.step_length_m",
+                               "decel_toe_off.hip_vx_m_s")),
+    "decel_toe_off.dsp_duration_s": ("k L / V", ("gait.dsp_fraction", "gait.step_length_m", "gait.speed_m_s")),
 }
 
 
@@ -171,8 +172,11 @@ def _resolve_auto(cfg: dict) -> dict:
             out[section][key] = float(f())
             auto.add(f"{section}.{key}")
     d = out["decel_toe_off"]
+    if d["dsp_duration_s"] == AUTO:
+        d["dsp_duration_s"] = float(k * L / V)
+        auto.add("decel_toe_off.dsp_duration_s")
     if d["hip_x_m"] == AUTO:  # travel over the decelerating DSP at the mean speed, next stance frame
-        T_ds = k * L / V
+        T_ds = d["dsp_duration_s"]
         d["hip_x_m"] = float(out["heel_touch"]["hip_x_m"] + 0.5 * (V + d["hip_vx_m_s"]) * T_ds - L)
         auto.add("decel_toe_off.hip_x_m")
     for section, table in out.items():
@@ -255,6 +259,11 @@ def validate(cfg: dict, given=frozenset(), auto=frozenset()) -> dict:
                           f"must be an integer in [solver.nlp_intervals = {s['nlp_intervals']}, 2000]")
     for section in ("start", "stop"):
         _positive(cfg, section, "duration_s")
+    if not cfg["decel_toe_off"]["dsp_duration_s"] > g["heel_rocker_s"]:
+        key, value, note = blame(cfg, ("decel_toe_off.dsp_duration_s", "gait.heel_rocker_s"), given, auto)
+        raise ConfigError(key, value, f"{note + ': ' if note else ''}the decelerating double support lasts "
+                          f"decel_toe_off.dsp_duration_s = {cfg['decel_toe_off']['dsp_duration_s']:.4g} s, which must "
+                          f"exceed gait.heel_rocker_s = {g['heel_rocker_s']:g} s (the heel rocker lies inside it)")
     _validate_bounds(cfg)
     _validate_simulation(cfg)
     return cfg
@@ -276,7 +285,7 @@ def _validate_simulation(cfg: dict) -> None:
 
 
 #: the tables of bounds of --optimize-transitions and the transition each one bounds
-BOUND_TABLES = {f"{name}_bounds": name for name in ("toe_off", "heel_touch", "start", "decel_toe_off", "stop")}
+BOUND_TABLES = {f"{name}_bounds": name for name in ("gait", "toe_off", "heel_touch", "start", "decel_toe_off", "stop")}
 #: angles that must stay in [0, 90) degrees wherever they move (transitions._angle_param)
 _ANGLE_KEYS = ("rear_heel_lift_deg", "front_toe_up_deg")
 
@@ -294,6 +303,7 @@ def _validate_bounds(cfg: dict) -> None:
                 raise ConfigError(name, v, f"low = {lo:g} must not exceed high = {hi:g}")
             if key in _ANGLE_KEYS and not (0.0 <= lo and hi < 90.0):
                 raise ConfigError(name, v, "must lie in [0, 90) degrees")
+    _validate_timing_bounds(cfg)
     o = cfg["optimize"]
     if o["closure"] not in ("exact", "penalty"):
         raise ConfigError("optimize.closure", o["closure"], 'must be "exact" or "penalty"')
@@ -310,6 +320,40 @@ def _validate_bounds(cfg: dict) -> None:
     for key, low in (("max_iterations", 1), ("central_differences", 0), ("perturbations", 0), ("seed", 0)):
         if o[key] < low:
             raise ConfigError(f"optimize.{key}", o[key], f"must be an integer >= {low}")
+
+
+def _free_range(cfg: dict, name: str) -> tuple:
+    """(low, high) of a value of --optimize-transitions: its ``_bounds`` range where free
+    (low < high), else (value, value)."""
+    table, key = name.split(".")
+    lo, hi = (float(v) for v in cfg[f"{table}_bounds"][key])
+    v = cfg[table][key]
+    return (lo, hi) if hi > lo else (v, v)
+
+
+def _validate_timing_bounds(cfg: dict) -> None:
+    """The ranges of the free durations: k within (0, 1), durations > 0, and the heel rocker
+    inside both double supports over the whole box (every trial point of the search is
+    then a valid gait, docs/ocp.md, "Free timing")."""
+    for name, (low, high) in (("gait_bounds.dsp_fraction", (0.0, 1.0)), ("gait_bounds.heel_rocker_s", (0.0, None)),
+                              ("start_bounds.duration_s", (0.0, None)), ("stop_bounds.duration_s", (0.0, None))):
+        table, key = name.split(".")
+        lo, hi = cfg[table][key]
+        if lo < hi and not (lo > low and (high is None or hi < high)):
+            raise ConfigError(name, cfg[table][key], f"must lie in ({low:g}, {'inf' if high is None else high})")
+    g = cfg["gait"]
+    k_lo, _ = _free_range(cfg, "gait.dsp_fraction")
+    _, eps_hi = _free_range(cfg, "gait.heel_rocker_s")
+    t_ds = k_lo * g["step_length_m"] / g["speed_m_s"]
+    if eps_hi >= t_ds:  # (with both fixed, validate has said so already)
+        raise ConfigError("gait_bounds.heel_rocker_s", cfg["gait_bounds"]["heel_rocker_s"],
+                          f"its largest value {eps_hi:g} s must stay below the shortest double support, "
+                          f"T_DS = {k_lo:g} * {g['step_length_m']:g} / {g['speed_m_s']:g} = {t_ds:.4g} s "
+                          "(gait_bounds.dsp_fraction low)")
+    d_lo, d_hi = _free_range(cfg, "decel_toe_off.dsp_duration_s")
+    if d_hi > d_lo and not d_lo > eps_hi:
+        raise ConfigError("decel_toe_off_bounds.dsp_duration_s", cfg["decel_toe_off_bounds"]["dsp_duration_s"],
+                          f"its low must exceed the largest heel rocker, {eps_hi:g} s")
 
 
 def _read_toml(path: Path) -> dict:
@@ -389,6 +433,13 @@ class ToeOff(_HipAndTrunk):
 
 
 @dataclass(frozen=True)
+class DecelToeOff(ToeOff):
+    """The toe-off that ends the decelerating double support, and that support's duration."""
+
+    dsp_duration_s: float
+
+
+@dataclass(frozen=True)
 class HeelTouch(_HipAndTrunk):
     front_toe_up_deg: float
     front_foot_rate_rad_s: float
@@ -451,8 +502,15 @@ ToeOffBounds = _bounds_class("ToeOffBounds", _HIP_AND_TRUNK + ("rear_heel_lift_d
 HeelTouchBounds = _bounds_class("HeelTouchBounds", _HIP_AND_TRUNK + ("front_toe_up_deg",),
                                 "[low, high] of each free value of the heel-touch (the foot's rate stays 0: "
                                 "impactless).")
-StandingBounds = _bounds_class("StandingBounds", ("hip_x_m", "hip_y_m", "trunk_angle_deg"),
-                               "[low, high] of each free value of a standing posture (its duration stays fixed).")
+DecelToeOffBounds = _bounds_class("DecelToeOffBounds", tuple(f.name for f in dataclasses.fields(ToeOffBounds))
+                                  + ("dsp_duration_s",),
+                                  "[low, high] of each free value of the decelerated toe-off and of its double "
+                                  "support's duration.")
+StandingBounds = _bounds_class("StandingBounds", ("hip_x_m", "hip_y_m", "trunk_angle_deg", "duration_s"),
+                               "[low, high] of each free value of a standing posture and of its step's duration.")
+GaitBounds = _bounds_class("GaitBounds", ("dsp_fraction", "heel_rocker_s"),
+                           "[low, high] of the cyclic step's double-support fraction k and heel rocker epsilon "
+                           "(V and L fixed: T_DS = k L / V, T_SS = (1 - k) L / V).")
 
 
 @dataclass(frozen=True)
@@ -491,16 +549,17 @@ class GaitConfig:
     toe_off: ToeOff
     heel_touch: HeelTouch
     start: Standing
-    decel_toe_off: ToeOff
+    decel_toe_off: DecelToeOff
     stop: Standing
     limits: Limits
     clearance: Clearance
     weights: Weights
     solver: Solver
+    gait_bounds: GaitBounds
     toe_off_bounds: ToeOffBounds
     heel_touch_bounds: HeelTouchBounds
     start_bounds: StandingBounds
-    decel_toe_off_bounds: ToeOffBounds
+    decel_toe_off_bounds: DecelToeOffBounds
     stop_bounds: StandingBounds
     optimize: Optimize
     simulation: Simulation
@@ -543,10 +602,10 @@ class GaitConfig:
 
 #: the configuration's tables by name: their frozen dataclasses
 TABLES = {"gait": Gait, "toe_off": ToeOff, "heel_touch": HeelTouch, "start": Standing,
-          "decel_toe_off": ToeOff, "stop": Standing, "limits": Limits, "clearance": Clearance,
-          "weights": Weights, "solver": Solver, "toe_off_bounds": ToeOffBounds,
+          "decel_toe_off": DecelToeOff, "stop": Standing, "limits": Limits, "clearance": Clearance,
+          "weights": Weights, "solver": Solver, "gait_bounds": GaitBounds, "toe_off_bounds": ToeOffBounds,
           "heel_touch_bounds": HeelTouchBounds, "start_bounds": StandingBounds,
-          "decel_toe_off_bounds": ToeOffBounds, "stop_bounds": StandingBounds, "optimize": Optimize,
+          "decel_toe_off_bounds": DecelToeOffBounds, "stop_bounds": StandingBounds, "optimize": Optimize,
           "simulation": Simulation}
 
 

@@ -17,7 +17,7 @@ from ..constraints import contact_forces_from_lambda, energy
 from ..control import QPResult, kkt_residual
 from ..io import write_phase
 from ..model import BipModel
-from .phase import PhaseResult, PhaseSpec
+from .phase import PhaseResult, PhaseSpec, break_gradient
 from .transitions import point_velocity, TransitionState
 
 if TYPE_CHECKING:  # annotations only: no import at run time
@@ -279,6 +279,13 @@ def analyse(bip: BipModel, cfg: GaitConfig, res: PhaseResult) -> PhaseOutcome:
         "max_clearance_violation_m": max(cv, 0.0) if kind == "ssp" else None,
         "max_impact_velocity_m_s": impact,
         "max_hamiltonian_kkt_residual": kkt,
+        # dJ*/db of the pieces' end times (the last: the duration), from the Hamiltonian
+        # (phase.break_gradient), and the range of H on each piece (constant on an extremal
+        # of this autonomous problem, to the discretization's accuracy)
+        "dJ_dbreaks_J_s": break_gradient(t, outs["hamiltonian"]).tolist(),
+        "hamiltonian_range_per_piece_J_s": [[float(outs["hamiltonian"][res.piece_index == k].min()),
+                                             float(outs["hamiltonian"][res.piece_index == k].max())]
+                                            for k in range(len(res.pieces))],
         "forward_sim_drift": drift,
         "x_start": np.concatenate([theta[0], theta_dot[0]]).tolist(),
         "x_end": np.concatenate([theta[-1], theta_dot[-1]]).tolist(),
@@ -307,7 +314,7 @@ def analyse(bip: BipModel, cfg: GaitConfig, res: PhaseResult) -> PhaseOutcome:
     arrays = dict(
         t=t, theta=theta, theta_dot=theta_dot, q=X[:, :n], qdot=qdot, p=X[:, n:], w=W,
         tau=U, tau_paper=bip.paper_torques(U), joint_rates=rel_rates, lam=lam,
-        contact_rear=rear, contact_front=front,
+        contact_rear=rear, contact_front=front, hamiltonian=outs["hamiltonian"],
     )
     if cfg.solver.scheme == "hermite-simpson":
         arrays.update(midpoint_outputs(bip, res))

@@ -45,7 +45,6 @@ def walk_specs(bip: BipModel, cfg: GaitConfig):
     g = cfg.gait
     L = g.step_length_m
     ell = bip.foot.sole_length
-    T_ds = g.dsp_fraction * L / g.speed_m_s
     stand0 = standing_state(bip, cfg, "start")
     stand1 = standing_state(bip, cfg, "stop")
     x_t = heel_touch_state(bip, cfg)
@@ -56,9 +55,9 @@ def walk_specs(bip: BipModel, cfg: GaitConfig):
     t0 += start.duration
     dsp, ssp = cyclic_step_specs(bip, cfg, t0=t0, origin_x=0.0)
     t0 = ssp.t0 + ssp.duration
-    decel = PhaseSpec("decel_dsp", "dsp", t0, T_ds, x_t, swap_legs(bip, x_d, "decel_end"),
+    decel = PhaseSpec("decel_dsp", "dsp", t0, cfg.decel_toe_off.dsp_duration_s, x_t, swap_legs(bip, x_d, "decel_end"),
                       heel_x=L - ell, heel_rocker=g.heel_rocker_s, origin_x=L)
-    t0 += T_ds
+    t0 += decel.duration
     stop = PhaseSpec("stop_ssp", "ssp", t0, cfg.stop.duration_s, x_d, stand1,
                      origin_x=2 * L, curve=(-L, -ell))
     check_contact_momentum(bip, cfg, [start, decel, stop])  # the cyclic phases were checked above

@@ -9,10 +9,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ...errors import BipOptError, ConfigError
-from ..phase import phase_dynamics
+from ..phase import break_gradient, phase_dynamics, piece_end_times
 from ..sequence import solve_jobs
 from ..transitions import posture_margins
-from .settings import CURVATURE_FD_STEP, STATE_FD_STEP
+from .settings import CURVATURE_FD_STEP, STATE_FD_STEP, TIMING_KEYS
 from .values import bounds_arrays, scaled_values, with_values
 
 
@@ -48,13 +48,14 @@ class Evaluation:
                 if any(st["label"] == "arclength" for st in r.entry["stages"])]
 
 
-def solve_options(error_control: bool, fail_fast: bool, hessian: bool) -> dict:
+def solve_options(error_control: bool, fail_fast: bool, hessian: bool, timing: bool = False) -> dict:
     """The keywords of :func:`bip_opt.gait.phase.solve_phase` of an evaluation's phase
     solves; part of the key under which :meth:`TransitionProblem.evaluate_many` keeps a
     spare solve, so built here only (every solve keeps its plan; ``resume`` is added
-    per job, outside the key: it does not change the solve)."""
-    return {"error_control": bool(error_control), "fail_fast": bool(fail_fast), "end_state_hessian": bool(hessian),
-            "keep_plan": True}
+    per job, outside the key: it does not change the solve).  ``timing``: a duration is
+    free, the Hessians are taken in the pieces' end times too."""
+    return {"error_control": bool(error_control), "fail_fast": bool(fail_fast),
+            "end_state_hessian": ("breaks" if timing else True) if hessian else False, "keep_plan": True}
 
 
 class TransitionProblem:
@@ -78,8 +79,14 @@ class TransitionProblem:
         #: nodes per piece of the fixed meshes (evaluations without error control)
         self.nodes = cfg.solver.nodes
         self.lo, self.span = bounds_arrays(self.params)
-        #: the transition tables whose postures the free values move
-        self.sections = tuple(dict.fromkeys(p.section for p in self.params))
+        #: the transition tables whose postures the free values move (the cyclic step's
+        #: timing moves the toe-off and heel-touch hips that follow it, "auto")
+        tables = [p.section for p in self.params]
+        tables = [t for t in tables for t in (("toe_off", "heel_touch") if t == "gait" else (t,))]
+        self.sections = tuple(dict.fromkeys(tables))
+        #: a duration is free (docs/ocp.md, "Free timing"): the phases' Hessians are then
+        #: taken in their pieces' end times too
+        self.timing = any(p.name in TIMING_KEYS for p in self.params)
         self._dyn = {kind: phase_dynamics(bip, kind) for kind in ("ssp", "dsp")}
         self.evaluations = 0
         self.phase_solves = 0
@@ -94,12 +101,15 @@ class TransitionProblem:
 
     # -- end states ------------------------------------------------------------------
     def end_states(self, specs) -> list:
-        """(x0, x1) of each phase in its own coordinates (q, p)."""
-        return [(s.start.phase_x(self._dyn[s.kind]), s.end.phase_x(self._dyn[s.kind])) for s in specs]
+        """(x0, x1, b) of each phase: its end states in its own coordinates (q, p) and its
+        pieces' end times from its start (s)."""
+        return [(s.start.phase_x(self._dyn[s.kind]), s.end.phase_x(self._dyn[s.kind]), piece_end_times(s))
+                for s in specs]
 
     def state_jacobians(self, values) -> list:
-        """(dx0/dpi, dx1/dpi), each (nx, n_free), of every phase: central differences of the
-        posture equations, one-sided where one side is not a feasible posture."""
+        """(dx0/dpi, dx1/dpi, db/dpi), (nx, n_free), (nx, n_free) and (n_b, n_free), of every
+        phase: central differences of the posture equations and of the durations (linear
+        in the free values), one-sided where one side is not a feasible posture."""
         def states_at(v):
             try:
                 return self.end_states(self.build_specs(self.bip, with_values(self.cfg, self.params, v)))
@@ -118,10 +128,9 @@ class TransitionProblem:
             if a is None or b is None:
                 mid = mid or states_at(values)
                 a, b, div = (a or mid), (b or mid), h
-            cols.append([((x0a - x0b) / div, (x1a - x1b) / div) for (x0a, x1a), (x0b, x1b) in zip(a, b)])
+            cols.append([tuple((ea - eb) / div for ea, eb in zip(pa, pb)) for pa, pb in zip(a, b)])
         n_ph = len(cols[0])
-        return [(np.stack([c[k][0] for c in cols], axis=1), np.stack([c[k][1] for c in cols], axis=1))
-                for k in range(n_ph)]
+        return [tuple(np.stack([c[k][i] for c in cols], axis=1) for i in range(3)) for k in range(n_ph)]
 
     # -- posture conditions ------------------------------------------------------------
     def margins(self, values):
@@ -213,7 +222,7 @@ class TransitionProblem:
         for k, (values, ec_k) in enumerate(zip(points, ec)):
             self.evaluations += 1
             try:
-                cfg, specs, jobs = self._jobs(values, solve_options(ec_k, fail_fast, hessian))
+                cfg, specs, jobs = self._jobs(values, solve_options(ec_k, fail_fast, hessian, self.timing))
             except ConfigError as exc:
                 out[k] = Evaluation(values, False, f"infeasible transition: {exc}")
                 continue
@@ -231,7 +240,7 @@ class TransitionProblem:
         def make():  # with the options of a later call's defaults (fail_fast, no Hessian)
             for values, ec_k in spare():
                 try:
-                    offered.extend(job for job in self._jobs(values, solve_options(ec_k, True, False))[2]
+                    offered.extend(job for job in self._jobs(values, solve_options(ec_k, True, False, self.timing))[2]
                                    if job[0] not in self._spare_results)
                 except ConfigError:
                     continue
@@ -358,8 +367,14 @@ class TransitionProblem:
         jac = self.state_jacobians(values) if jac is None else jac
         n = len(self.params)
         H = np.zeros((n, n))
-        for Hx, (dx0, dx1) in zip(end_state_hessians, jac):
-            X = np.vstack([dx0, dx1])
+        for Hx, (dx0, dx1, db) in zip(end_state_hessians, jac):
+            if Hx.shape[0] == dx0.shape[0] + dx1.shape[0] + db.shape[0]:  # in the end times too
+                X = np.vstack([dx0, dx1, db])
+            elif np.any(db):
+                raise BipOptError("a phase's duration moves with the free values, but its Hessian was taken in "
+                                  "its end states alone (solve_options(timing=True))")
+            else:
+                X = np.vstack([dx0, dx1])
             H += X.T @ Hx @ X
 
         shifted = self.shifted_jacobians(values) if shifted is None else shifted
@@ -391,5 +406,12 @@ def _difference(a, b, mid, h: float, what: str) -> np.ndarray:
 
 
 def _gradient(results, jac) -> np.ndarray:
-    """dJ*/dpi = sum over phases of w(t1)^T dx1/dpi - w(t0)^T dx0/dpi (module docstring)."""
-    return sum(r.arrays["w"][-1] @ dx1 - r.arrays["w"][0] @ dx0 for r, (dx0, dx1) in zip(results, jac))
+    """dJ*/dpi = sum over phases of w(t1)^T dx1/dpi - w(t0)^T dx0/dpi, plus dJ*/db db/dpi
+    where the free values move the pieces' end times b (dJ*/db from the Hamiltonian,
+    :func:`bip_opt.gait.phase.break_gradient`; module docstring)."""
+    out = 0.0
+    for r, (dx0, dx1, db) in zip(results, jac):
+        out = out + (r.arrays["w"][-1] @ dx1 - r.arrays["w"][0] @ dx0)
+        if np.any(db):
+            out = out + break_gradient(r.arrays["t"], r.arrays["hamiltonian"]) @ db
+    return out

@@ -14,7 +14,7 @@ from .search import optimize_transitions
 from .settings import FREE_KEYS
 
 
-CYCLIC_SECTIONS = ("toe_off", "heel_touch")
+CYCLIC_SECTIONS = ("toe_off", "heel_touch", "gait")
 END_SECTIONS = ("start", "decel_toe_off", "stop")
 END_PHASES = ("start_ssp", "decel_dsp", "stop_ssp")
 
@@ -59,7 +59,7 @@ def decel_toe_off_from_cyclic(cfg):
     values = {}
     for key in FREE_KEYS["decel_toe_off"]:
         lo, hi = getattr(bounds, key)
-        if hi > lo:
+        if hi > lo and hasattr(cfg.toe_off, key):  # (its duration is not the toe-off's)
             values[f"decel_toe_off.{key}"] = float(np.clip(getattr(cfg.toe_off, key), lo, hi))
     return config_with_values(cfg, values)
 

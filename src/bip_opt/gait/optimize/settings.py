@@ -9,6 +9,10 @@ from ..config import BOUND_TABLES, TABLES
 
 #: the free values of each transition table: the keys of its ``<table>_bounds`` table
 FREE_KEYS = {table: tuple(f.name for f in dataclasses.fields(TABLES[bounds])) for bounds, table in BOUND_TABLES.items()}
+#: the free values that are durations (docs/ocp.md, "Free timing"): they move the phases'
+#: pieces' end times, whose gradient is the Hamiltonian's (-H(t1) at an end)
+TIMING_KEYS = frozenset({"gait.dsp_fraction", "gait.heel_rocker_s", "start.duration_s", "stop.duration_s",
+                         "decel_toe_off.dsp_duration_s"})
 #: relative step of the central differences of the end states (fraction of each range)
 STATE_FD_STEP = 1e-6
 #: Armijo's sufficient-decrease factor

@@ -9,7 +9,7 @@ import numpy as np
 
 from ...errors import ConfigError
 from ..config import with_values as config_with_values
-from .settings import FREE_KEYS
+from .settings import FREE_KEYS, TIMING_KEYS
 
 
 @dataclass(frozen=True)
@@ -31,7 +31,9 @@ class FreeParameter:
 
 
 def free_parameters(cfg, sections) -> tuple:
-    """The free values of the transition tables ``sections`` (a range with low < high)."""
+    """The free values of the transition tables ``sections`` (a range with low < high).
+    Raises ConfigError where none is free, or where a duration is free (TIMING_KEYS) with
+    ``optimize.closure`` other than "exact"."""
     out = []
     for section in sections:
         bounds = cfg.table(f"{section}_bounds")
@@ -41,6 +43,12 @@ def free_parameters(cfg, sections) -> tuple:
                 out.append(FreeParameter(section, key, float(lo), float(hi)))
     if not out:
         raise ConfigError(f"{sections[0]}_bounds", None, "no free transition value: every range has low = high")
+    timing = [p.name for p in out if p.name in TIMING_KEYS]
+    if timing and cfg.optimize.closure != "exact":
+        raise ConfigError("optimize.closure", cfg.optimize.closure,
+                          f"must be \"exact\" where a duration is free ({', '.join(timing)}): the gradient in a "
+                          "duration is the Hamiltonian's, and the penalty closure's multiplier estimates, which "
+                          "each solve makes anew, move with the duration too (docs/ocp.md, \"Free timing\")")
     return tuple(out)
 
 

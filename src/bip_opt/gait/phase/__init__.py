@@ -36,17 +36,18 @@ The parts, one concept each:
 from .accuracy import between_closure, check_accuracy, max_closure, project_to_closure
 from .plan import homotopy_plan, intermediate_stage
 from .result import PhaseResult, PlanState, Stage, plan_fingerprint
-from .sensitivity import end_state_hessian
+from .sensitivity import break_gradient, end_state_hessian, piece_ends
 from .settings import (CLOSURE_TOL_M, FAIL_FAST_INSERTED_STAGES, MAX_INSERTED_STAGES, NEWTON_MAX_ITER, NEWTON_XTOL,
                        SCHEMES)
 from .solve import solve_phase
-from .spec import PhaseSpec, lands_flat, make_pieces, phase_dynamics, piece_spec, pieces_and_ends
+from .spec import PhaseSpec, lands_flat, make_pieces, phase_dynamics, piece_end_times, piece_spec, pieces_and_ends
 from .starts import direct_solution, mark_infeasible, neighbour_guess, resolve_phase, solve_from_nlp
 
 __all__ = [
     "CLOSURE_TOL_M", "FAIL_FAST_INSERTED_STAGES", "MAX_INSERTED_STAGES", "NEWTON_MAX_ITER", "NEWTON_XTOL", "SCHEMES",
     "PhaseResult", "PhaseSpec", "PlanState", "Stage", "between_closure", "check_accuracy", "direct_solution",
-    "end_state_hessian", "homotopy_plan", "intermediate_stage", "lands_flat", "make_pieces", "mark_infeasible",
+    "break_gradient", "end_state_hessian", "homotopy_plan", "intermediate_stage", "lands_flat", "make_pieces",
+    "mark_infeasible", "piece_end_times", "piece_ends",
     "max_closure", "neighbour_guess", "phase_dynamics", "piece_spec", "pieces_and_ends", "plan_fingerprint",
     "project_to_closure", "resolve_phase", "solve_from_nlp", "solve_phase",
 ]

@@ -26,8 +26,9 @@ def finish(bip, cfg, spec: PhaseSpec, problem: PhaseProblem, out: PlanOutcome, s
     error_control : bool
         Refine and check (:func:`check_accuracy`); without it a converged plan is the
         solution of the discrete equations on its mesh (``accuracy`` None).
-    hessian : bool
-        Compute d^2 J* / d(x0, x1)^2 of a converged solution (:func:`end_state_hessian`).
+    hessian : bool or "breaks"
+        Compute d^2 J* / d(x0, x1)^2 of a converged solution (:func:`end_state_hessian`);
+        "breaks": d^2 J* / d(x0, x1, b)^2, b the pieces' end times (free timing).
     seconds_before : float
         Seconds (wall) spent before, the plan's; the result's ``seconds`` add this call's.
     last_params : StageParams, optional
@@ -51,7 +52,8 @@ def finish(bip, cfg, spec: PhaseSpec, problem: PhaseProblem, out: PlanOutcome, s
     params = out.params if out.params is not None else last_params
     hess = None
     if hessian and success:
-        hess = end_state_hessian(problem.with_params(params), out.t, out.Y, out.p, SCHEMES[solver.scheme])
+        hess = end_state_hessian(problem.with_params(params), out.t, out.Y, out.p, SCHEMES[solver.scheme],
+                                 breaks=hessian == "breaks")
     t_abs, y, idx = unstack(spec, problem.breaks, out.t, out.Y)
     w_cost, w_objective, w_seconds, w_converged, w_evaluations = warm or (math.nan, math.nan, 0.0, None, 0)
     return PhaseResult(spec=spec, success=success, paper_level_converged=out.paper_ok, message=message,

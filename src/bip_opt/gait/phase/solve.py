@@ -29,7 +29,7 @@ from .warmstart import warm_start
 def solve_phase(bip: BipModel, cfg, spec: PhaseSpec, progress=None, chain=None,
                 blas_threads: int | None = 1, initial: PhaseResult | None = None,
                 error_control: bool = True, fail_fast: bool = False,
-                end_state_hessian: bool = False, keep_plan: bool = False,
+                end_state_hessian: bool | str = False, keep_plan: bool = False,
                 resume: PlanState | None = None) -> PhaseResult:
     """Solve one phase by the homotopy plan of the module docstring.
 
@@ -63,9 +63,10 @@ def solve_phase(bip: BipModel, cfg, spec: PhaseSpec, progress=None, chain=None,
         Give up sooner: at most FAIL_FAST_INSERTED_STAGES smaller continuation steps, no
         fallback to the penalty (the outer optimization's trial points: a failure there
         shortens the step, and the closure treatment stays that of the start).
-    end_state_hessian : bool
+    end_state_hessian : bool or "breaks"
         Also the Hessian of J* with respect to the end states of a converged solution
-        (:func:`end_state_hessian`, into ``PhaseResult.end_state_hessian``).
+        (:func:`end_state_hessian`, into ``PhaseResult.end_state_hessian``); "breaks":
+        with respect to the end states and the pieces' end times (free timing).
     keep_plan : bool
         Keep the converged plan, before the error control, in ``PhaseResult.plan``.
     resume : PlanState, optional

@@ -54,15 +54,21 @@ def piece_spec(bip: BipModel, cfg: GaitConfig, kind: str, nh: int = 0, heel_x: f
     )
 
 
+def piece_end_times(spec: PhaseSpec) -> np.ndarray:
+    """The end times of the phase's pieces from its start (s): (duration,) of a single
+    support, (heel rocker, duration) of a double support."""
+    return np.array([spec.duration] if spec.kind == "ssp" else [spec.heel_rocker, spec.duration])
+
+
 def make_pieces(bip: BipModel, cfg: GaitConfig, spec: PhaseSpec, chain: PlanarChain | None = None):
     """(pieces, breaks) of a phase: the single support, or heel rocker then foot flat."""
     chain = chain or PlanarChain(bip)
     if spec.kind == "ssp":
         L = cfg.gait.step_length_m
         curve = spec.curve or (-L, L - bip.foot.sole_length)
-        return [Piece(bip, chain, piece_spec(bip, cfg, "ssp", curve=curve))], np.array([0.0, spec.duration])
+        return [Piece(bip, chain, piece_spec(bip, cfg, "ssp", curve=curve))], np.r_[0.0, piece_end_times(spec)]
     pieces = [Piece(bip, chain, piece_spec(bip, cfg, "dsp", nh, spec.heel_x)) for nh in (2, 3)]
-    return pieces, np.array([0.0, spec.heel_rocker, spec.duration])
+    return pieces, np.r_[0.0, piece_end_times(spec)]
 
 
 def pieces_and_ends(bip: BipModel, cfg, spec: PhaseSpec, chain: PlanarChain | None = None) -> tuple:

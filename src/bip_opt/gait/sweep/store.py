@@ -17,6 +17,7 @@ import numpy as np
 
 from ...errors import BipOptError
 from ...io import StagedDirectory, atomic_write, write_summary
+from ..config import defaults
 from ..nlp import motion_arrays, motion_from_arrays
 from ..phase import PhaseResult
 from ..report import write_phase_file
@@ -215,13 +216,22 @@ def read_csv(path) -> list:
 # --------------------------------------------------------------------------------------
 # the sweep directory
 # --------------------------------------------------------------------------------------
-def _differences(a, b, prefix="") -> list:
-    """Keys whose values differ between two nested dicts, as "key: a -> b"."""
+def _differences(a, b, prefix="", added=None) -> list:
+    """Keys whose values differ between two nested dicts, as "key: a -> b".  A key
+    absent from ``a`` (the directory's) that holds in ``b`` its value of ``added`` (the
+    shipped defaults) is not a difference: it was added to the configuration after the
+    directory was made, and its default is what the earlier version did (the free
+    timing's ranges, fixed; the decelerating double support's "auto" duration)."""
     out = []
     for k in sorted(set(a) | set(b)):
         x, y = a.get(k, "(absent)"), b.get(k, "(absent)")
+        ref = added.get(k) if isinstance(added, dict) else None
         if isinstance(x, dict) and isinstance(y, dict):
-            out += _differences(x, y, f"{prefix}{k}.")
+            out += _differences(x, y, f"{prefix}{k}.", ref)
+        elif x == "(absent)" and ref is not None and y == ref:
+            continue
+        elif x == "(absent)" and isinstance(y, dict) and isinstance(ref, dict) and not _differences({}, y, "", ref):
+            continue
         elif x != y:
             out.append(f"{prefix}{k}: {x!r} in the directory, {y!r} now")
     return out
@@ -265,7 +275,7 @@ class SweepDirectory:
         """Refuse a directory made with another configuration (the keys that differ named)."""
         if manifest is None:
             return
-        diff = _differences(manifest.get("configuration", {}), identity)
+        diff = _differences(manifest.get("configuration", {}), identity, added=defaults())
         if diff:
             more = f" and {len(diff) - 3} more" if len(diff) > 3 else ""
             raise BipOptError(
