@@ -579,6 +579,37 @@ def test_planner_hands_optimized_values_to_neighbours_and_retries_a_point_once_p
     assert pl.next_retry()[4] == b.id
 
 
+def test_a_failed_neighbour_start_falls_back_only_where_the_configured_step_walks(monkeypatch):
+    """A point's search from a neighbour's optimum that cannot be solved there (status 3)
+    starts again from the configured values only where the point's fixed-transition step
+    converged; where it did not, that search could not start either: the point waits for
+    another neighbour (no second search)."""
+    from types import SimpleNamespace
+
+    from bip_opt.gait import optimize as O
+    from bip_opt.gait.sweep import worker
+
+    calls = []
+
+    def search(bip, cfg, sections, build_specs, *args):  # a stand-in: status 3 from the neighbour's values
+        calls.append(cfg)
+        status = 3 if len(calls) == 1 else 0
+        point = SimpleNamespace(results=[], specs=(), cfg=cfg)
+        return SimpleNamespace(status=status, success=status == 0, cfg=cfg, point=point, params=(), values=(),
+                               summary=lambda: {"status": status}, label="", message="", initial_cost=0.0,
+                               cost=0.0)
+
+    monkeypatch.setattr(O, "optimize_transitions", search)
+    monkeypatch.setattr(O, "optimized_toml", lambda *a: "")
+    cfg = load_config()
+    task = worker.PointTask("p", cfg, (), (None, None), ("", ""), True, {"toe_off.hip_y_m": 0.85}, "q")
+    out = worker.optimize_point(None, task, configured_walks=False)
+    assert len(calls) == 1 and out["start"] == "neighbour" and out["summary"]["status"] == 3
+    calls.clear()
+    out = worker.optimize_point(None, task, configured_walks=True)
+    assert len(calls) == 2 and calls[1] is cfg and out["start"] == "fallback" and out["summary"]["status"] == 0
+
+
 def test_optimized_map_point_its_files_and_where_a_neighbours_search_starts(tmp_path, capsys):
     """bip-opt sweep --optimize-transitions on one point (two free values, the others fixed by
     low = high, no checks at the optimum): the search converges (KKT criterion within gtol)

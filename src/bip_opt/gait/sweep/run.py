@@ -307,6 +307,7 @@ def _solve_all(cluster, sd, feasible, points, rows, grid, cfg, continuation, bip
                 p, seeds, ids = nxt
                 start_values, start_id = planner.optimized_start(p) if optimize and continuation else (None, "")
                 task = PointTask(p.id, p.cfg, p.specs, seeds, ids, optimize, start_values, start_id)
+                tried = (start_id,) if start_values is not None else ()  # not tried again should it fail
             else:  # the search alone, from an optimized neighbour found since the point was solved
                 retry = retry or planner.next_retry()
                 if retry is None:

@@ -147,10 +147,12 @@ def no_start(task: PointTask, why: str = "", status: int = 3) -> dict:
             "cfg": task.cfg, "toml": "", "values": None, "seconds": 0.0}
 
 
-def optimize_point(bip, task: PointTask) -> dict:
+def optimize_point(bip, task: PointTask, configured_walks: bool = True) -> dict:
     """The transition optimization of a point's cyclic step (:func:`bip_opt.gait.optimize.optimize_transitions`,
     in this process): from the neighbour's optimized values (clipped to the bounds) when the
-    task has them, else, or when no phase can be solved there, from the configured values.
+    task has them, else, or when no phase can be solved there, from the configured values
+    (only where ``configured_walks``: the fixed-transition step converged at this point; a
+    search from values whose step cannot be solved stops at once, status 3).
 
     Returns
     -------
@@ -163,12 +165,12 @@ def optimize_point(bip, task: PointTask) -> dict:
     from ...errors import ConfigError
 
     try:
-        return _optimize_point(bip, task)
+        return _optimize_point(bip, task, configured_walks)
     except ConfigError as exc:  # a configured value outside its range at this point: no search
         return no_start(task, f"the search cannot start: {exc}", status=1)
 
 
-def _optimize_point(bip, task: PointTask) -> dict:
+def _optimize_point(bip, task: PointTask, configured_walks: bool) -> dict:
     from ..optimize import CYCLIC_SECTIONS, optimize_transitions, optimized_toml, start_config
     from ..sequence import cyclic_step_specs
 
@@ -178,7 +180,7 @@ def _optimize_point(bip, task: PointTask) -> dict:
         res = optimize_transitions(bip, start_config(task.cfg, CYCLIC_SECTIONS, task.start_values), CYCLIC_SECTIONS,
                                    cyclic_step_specs)
         start = "neighbour"
-        if res.status == 3 and not task.optimize_only:  # the neighbour's values cannot be solved here
+        if res.status == 3 and configured_walks and not task.optimize_only:  # the neighbour's values fail here
             res, start = None, "fallback"  # from the configured ones (which the fixed-transition step walked)
     if res is None:
         res = optimize_transitions(bip, task.cfg, CYCLIC_SECTIONS, cyclic_step_specs)
@@ -221,7 +223,7 @@ def solve_point(task: PointTask) -> dict:
         out["phases"] = phases
         walkable = task.start_values is not None or all(ph["entry"]["converged"] for ph in phases)
         if task.optimize_only or (task.optimize and walkable):
-            out["optimized"] = optimize_point(bip, task)
+            out["optimized"] = optimize_point(bip, task, all(ph["entry"]["converged"] for ph in phases))
         elif task.optimize:  # the configured transitions cannot be walked, and no neighbour's optimum is known
             out["optimized"] = no_start(task)
     except Exception as exc:  # recorded in the point's row; the sweep goes on
