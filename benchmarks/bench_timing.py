@@ -6,7 +6,8 @@ free timing beside the same optimizations with the timing fixed (JSON).
     python benchmarks/bench_timing.py --part step [--workers 2] [--out FILE]
     python benchmarks/bench_timing.py --part walk [--workers 2] [--out FILE]
 
-``gradients``: on fixed 21-node meshes (the double supports with the exact closure), dJ*/dz
+``gradients``: on fixed 21-node meshes (the polynomial direct stage, whose fixed meshes are
+``solver.nodes`` per piece; the double supports with the exact closure), dJ*/dz
 from the Hamiltonian at the pieces' ends against (J*(z + h) - J*(z - h)) / 2h, h = 1e-3 of
 each range, for k and epsilon (the cyclic step; with the hips given as numbers, so that k
 moves the timing alone, and with the "auto" hips that follow k) and for the start's, the
@@ -49,7 +50,7 @@ def fixed_timing():
 
 
 def gradient_rows(bip, cfg, sections, build_specs, only_timing: bool, workers: int, label: str,
-                  params=None) -> list:
+                  params=None, error_control: bool = False, h: float = 1e-3) -> list:
     if params is None:
         params = O.free_parameters(cfg, sections)
     if only_timing:
@@ -57,11 +58,10 @@ def gradient_rows(bip, cfg, sections, build_specs, only_timing: bool, workers: i
     problem = O.TransitionProblem(bip, cfg, params, build_specs, workers)
     v0 = O.current_values(cfg, params)
     z = problem.to_z(v0)
-    h = 1e-3
     n = len(params)
     points = [v0] + [problem.from_z(z + s * h * np.eye(n)[i]) for i in range(n) for s in (1.0, -1.0)]
     t0 = time.perf_counter()
-    base, *pairs = problem.evaluate_many(points, error_control=False)
+    base, *pairs = problem.evaluate_many(points, error_control=error_control)
     seconds = time.perf_counter() - t0
     if not base.success or not all(e.success for e in pairs):
         raise SystemExit(f"{label}: " + "; ".join(e.message for e in [base] + pairs if not e.success))
@@ -78,7 +78,8 @@ def gradient_rows(bip, cfg, sections, build_specs, only_timing: bool, workers: i
                      "double_support_r_h_of_the_three_solves": r_h,
                      "difference": f"one-sided (at the {side} bound)" if side else "central",
                      "hamiltonian_dJ_dz": float(g[i]), "central_difference_dJ_dz": float(fd),
-                     "relative_difference": float(abs(g[i] - fd) / abs(fd)), "step_z": h})
+                     "relative_difference": float(abs(g[i] - fd) / abs(fd)), "step_z": h,
+                     "error_control": error_control})
         print(f"{label}: {p.name}: {g[i]:.4g} against {fd:.4g} ({rows[-1]['relative_difference']:.2%})", flush=True)
     for r in base.results:
         print(f"  {r.entry['name']}: dJ*/db {r.entry['dJ_dbreaks_J_s']}, H per piece "
@@ -88,25 +89,37 @@ def gradient_rows(bip, cfg, sections, build_specs, only_timing: bool, workers: i
 
 
 def part_gradients(bip, workers):
-    base = load_config(EXAMPLE, overrides={"solver": {"nodes": 21}})
+    # the polynomial direct stage: its fixed meshes are solver.nodes per piece (the NLP start's
+    # are the NLP's own, solver.nlp_intervals over the phase, whatever solver.nodes says)
+    mesh = {"direct": "polynomial"}
+    base = load_config(EXAMPLE, overrides={"solver": {"nodes": 21} | mesh})
     numeric = with_values(base, {"toe_off.hip_x_m": base.toe_off.hip_x_m, "heel_touch.hip_x_m": base.heel_touch.hip_x_m})
     rows = []
     rows += gradient_rows(bip, numeric, ("gait",), cyclic_step_specs, True, workers, "cyclic step, hips as numbers")
     rows += gradient_rows(bip, base, ("gait",), cyclic_step_specs, True, workers, 'cyclic step, "auto" hips')
-    fine = load_config(EXAMPLE, overrides={"solver": {"nodes": 41}})  # the same, its discretization error halved
+    fine = load_config(EXAMPLE, overrides={"solver": {"nodes": 41} | mesh})  # the same, its discretization error halved
     rows += gradient_rows(bip, fine, ("gait",), cyclic_step_specs, True, workers, 'cyclic step, "auto" hips, 41 nodes')
     rows += gradient_rows(bip, base, O.END_SECTIONS, end_specs, True, workers, "walk's end phases")
+    rows += gradient_rows(bip, fine, O.END_SECTIONS, end_specs, True, workers, "walk's end phases, 41 nodes")
+    # the error-controlled solves (every switch of the active sets a mesh node, the defect held to
+    # solver.tol): J* of the continuous problem, its central difference at a step 10 times longer
+    # (the refined meshes' noise, about 1e-5 of J*, then stays below 0.1 % of the difference)
+    for what, sections, build in (("cyclic step, hips as numbers", ("gait",), cyclic_step_specs),
+                                  ("walk's end phases", O.END_SECTIONS, end_specs)):
+        cfg = numeric if sections == ("gait",) else load_config(EXAMPLE, overrides={"solver": mesh})
+        rows += gradient_rows(bip, cfg, sections, build, True, workers, f"{what}, error-controlled",
+                              error_control=True, h=1e-2)
     # why free timing requires the exact closure: the same check with the penalty closure
     # (free_parameters refuses it, so the values are given here)
-    pen = with_values(load_config(EXAMPLE, overrides={"solver": {"nodes": 21, "closure": "penalty"},
+    pen = with_values(load_config(EXAMPLE, overrides={"solver": {"nodes": 21, "closure": "penalty"} | mesh,
                                                       "optimize": {"closure": "penalty"}}),
                       {"toe_off.hip_x_m": base.toe_off.hip_x_m, "heel_touch.hip_x_m": base.heel_touch.hip_x_m})
     timing = tuple(O.FreeParameter("gait", k, *getattr(pen.gait_bounds, k)) for k in ("dsp_fraction", "heel_rocker_s"))
     rows += gradient_rows(bip, pen, ("gait",), cyclic_step_specs, True, workers,
                           "cyclic step, hips as numbers, penalty closure (refused by --optimize-transitions)", timing)
     return {"mesh_nodes_per_piece": 21, "closure": "exact (but the penalty case)", "rows": rows,
-            "max_relative_difference_hips_as_numbers_and_ends": max(
-                r["relative_difference"] for r in rows if "auto" not in r["case"] and "penalty" not in r["case"])}
+            "max_relative_difference": {case: max(r["relative_difference"] for r in rows if r["case"] == case)
+                                        for case in dict.fromkeys(r["case"] for r in rows)}}
 
 
 def step_block(res, seconds) -> dict:
@@ -131,7 +144,7 @@ def part_step(bip, workers):
         out[label] = step_block(res, time.perf_counter() - t0)
         print(f"{label}: {out[label]['message']}; J* {res.cost:.3f}, k {res.cfg.gait.dsp_fraction:.4f}", flush=True)
         if label == "free_timing" and res.success:  # dJ*/dk and dJ*/d(epsilon) at the optimum, fixed meshes
-            at = with_values(load_config(EXAMPLE, overrides={"solver": {"nodes": 21}}),
+            at = with_values(load_config(EXAMPLE, overrides={"solver": {"nodes": 21, "direct": "polynomial"}}),
                              {p["name"]: p["value"] for p in out[label]["parameters"]})
             out["timing_check_at_optimum"] = gradient_rows(bip, at, ("gait",), cyclic_step_specs, True, workers,
                                                            "at the optimum")

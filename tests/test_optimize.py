@@ -208,6 +208,29 @@ def test_bounds_are_checked_with_the_key_the_value_and_the_limit():
         O.current_values(cfg, O.free_parameters(cfg, O.CYCLIC_SECTIONS))
 
 
+def test_the_free_timing_example_and_the_timing_ranges_checked_before_any_solve():
+    """examples/free_timing.toml frees the five durations; a free duration with the penalty
+    closure, a heel rocker that could outlast the shortest double support, and k outside
+    (0, 1) are refused at load or before the search, each naming its key."""
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[1] / "examples" / "free_timing.toml"
+    cfg = load_config(example)
+    names = {p.name for p in O.free_parameters(cfg, O.CYCLIC_SECTIONS) + O.free_parameters(cfg, O.END_SECTIONS)}
+    assert O.TIMING_KEYS <= names
+    assert cfg.decel_toe_off.dsp_duration_s == pytest.approx(0.25 * 0.5 / 0.75) and "decel_toe_off.dsp_duration_s" in cfg.auto
+    penalty = load_config(example, overrides={"optimize": {"closure": "penalty"}})
+    with pytest.raises(ConfigError, match=r"optimize\.closure.*'penalty'.*exact.*gait\.dsp_fraction"):
+        O.free_parameters(penalty, O.CYCLIC_SECTIONS)
+    with pytest.raises(ConfigError, match=r"gait_bounds\.heel_rocker_s.*0\.09 s must stay below the shortest double "
+                                          r"support.*0\.08 s"):
+        load_config(example, overrides={"gait_bounds": {"heel_rocker_s": [0.02, 0.09]}})
+    with pytest.raises(ConfigError, match=r"gait_bounds\.dsp_fraction.*must lie in \(0, 1"):
+        load_config(example, overrides={"gait_bounds": {"dsp_fraction": [0.2, 1.0]}})
+    with pytest.raises(ConfigError, match=r"decel_toe_off\.dsp_duration_s.*must exceed gait\.heel_rocker_s"):
+        load_config(overrides={"decel_toe_off": {"dsp_duration_s": 0.04}})
+
+
 def test_fixed_values_and_auto_values():
     """low = high fixes a value; setting a value resolves the "auto" ones that follow it."""
     cfg = load_config(overrides={"toe_off_bounds": {"hip_vy_m_s": [0.0, 0.0]}})
@@ -672,3 +695,18 @@ def test_box_step_solves_the_bounded_model_problem():
     assert inside.any() and (~inside).any()  # both kinds of components are checked
     assert np.allclose(r[inside], 0.0, atol=1e-8)
     assert np.all(r[np.isclose(s, lo)] >= -1e-8) and np.all(r[np.isclose(s, hi)] <= 1e-8)
+
+
+def test_break_gradient_reads_the_hamiltonian_on_either_side_of_each_switch():
+    """dJ*/db_j = H(b_j+) - H(b_j-) at a switch (its two copies, equal or one ulp apart),
+    dJ*/dT = -H(T-) at the end (docs/ocp.md, "Free timing")."""
+    from bip_opt.gait.phase import break_gradient, piece_ends
+
+    b = 0.05
+    t = np.array([0.0, 0.02, np.nextafter(b, -np.inf), b, 0.1, 0.15])
+    H = np.array([7.0, 7.0, 7.0, 3.0, 3.0, 3.5])
+    assert piece_ends(t).tolist() == [2, 5]
+    assert break_gradient(t, H).tolist() == [3.0 - 7.0, -3.5]
+    t_abs = 1.0 + t  # phase files: absolute times, the copies may coincide after the shift
+    assert piece_ends(t_abs).tolist() == [2, 5] and break_gradient(t_abs, H).tolist() == [-4.0, -3.5]
+    assert break_gradient(np.array([0.0, 0.3, 0.6]), np.array([2.0, 2.0, 2.5])).tolist() == [-2.5]

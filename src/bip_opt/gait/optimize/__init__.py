@@ -1,10 +1,12 @@
 """Optimized transition states: the end states of the phases become outputs of the
 optimization (Sections 7.4 and 8 of the paper; docs/ocp.md, "Optimized transitions").
 
-The speed, the step length and the double-support fraction stay fixed; the values of
-the transition tables (hip position and velocity, trunk angle and rate, rear-foot lift
-and rate at toe-off, front-foot angle at heel-touch, standing postures) that have a
-range ``[low, high]`` with low < high in the ``<table>_bounds`` tables are free.
+The speed and the step length stay fixed; the values of the transition tables (hip
+position and velocity, trunk angle and rate, rear-foot lift and rate at toe-off,
+front-foot angle at heel-touch, standing postures) and the durations (the double-support
+fraction k and the heel rocker of ``gait``, the start's and the stop's, the decelerating
+double support's: docs/ocp.md, "Free timing") that have a range ``[low, high]`` with
+low < high in the ``<table>_bounds`` tables are free.
 Each phase stays the two-point problem it is in the fixed-transition solves (end states
 built by :mod:`bip_opt.gait.transitions`, the swap map of eqs (21)-(22) closing the
 cycle), so impactless heel-touch, closure and the static checks hold as they do there.
@@ -13,11 +15,12 @@ The total criterion J*(pi) = sum of the phases' optimal augmented criteria is mi
 over the free values pi by an outer trust-region Newton method with bounds.  Its
 gradient comes from the costates (dJ*/dx1 = w(t1), dJ*/dx0 = -w(t0): the value function's sensitivity to the end states, docs/ocp.md):
 
-    dJ*/dpi = sum over phases of  w(t1)^T dx1/dpi - w(t0)^T dx0/dpi,
+    dJ*/dpi = sum over phases of  w(t1)^T dx1/dpi - w(t0)^T dx0/dpi  [+ dJ*/db db/dpi],
 
 where x0(pi), x1(pi) are the phase's end states (q, p) and their derivatives are central
 differences of the posture equations (algebraic, solved to 1e-13; no BVP is
-differentiated numerically).  Each trial point is solved from the direct stage with
+differentiated numerically); b are the pieces' end times of a phase, whose gradient
+dJ*/db is the Hamiltonian's (:func:`bip_opt.gait.phase.break_gradient`).  Each trial point is solved from the direct stage with
 the error control (:func:`bip_opt.gait.sequence.solve_phases`): Newton from the last
 accepted solution fails at the penalties' switches (docs/design.md).  Its Hessian comes from the costates'
 sensitivities to the end states (:meth:`TransitionProblem.hessian`): the Newton

@@ -81,8 +81,9 @@ class TransitionProblem:
         self.lo, self.span = bounds_arrays(self.params)
         #: the transition tables whose postures the free values move (the cyclic step's
         #: timing moves the toe-off and heel-touch hips that follow it, "auto")
-        tables = [p.section for p in self.params]
-        tables = [t for t in tables for t in (("toe_off", "heel_touch") if t == "gait" else (t,))]
+        tables = []
+        for p in self.params:
+            tables.extend(("toe_off", "heel_touch") if p.section == "gait" else (p.section,))
         self.sections = tuple(dict.fromkeys(tables))
         #: a duration is free (docs/ocp.md, "Free timing"): the phases' Hessians are then
         #: taken in their pieces' end times too

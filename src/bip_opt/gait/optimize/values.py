@@ -46,9 +46,9 @@ def free_parameters(cfg, sections) -> tuple:
     timing = [p.name for p in out if p.name in TIMING_KEYS]
     if timing and cfg.optimize.closure != "exact":
         raise ConfigError("optimize.closure", cfg.optimize.closure,
-                          f"must be \"exact\" where a duration is free ({', '.join(timing)}): the gradient in a "
-                          "duration is the Hamiltonian's, and the penalty closure's multiplier estimates, which "
-                          "each solve makes anew, move with the duration too (docs/ocp.md, \"Free timing\")")
+                          f"must be \"exact\" where a duration is free ({', '.join(timing)}): with the penalty "
+                          "closure the Hamiltonian's gradient in the heel rocker was measured 33 % off a central "
+                          "difference of J*, against 2 % with the exact closure (docs/ocp.md, \"Free timing\")")
     return tuple(out)
 
 
