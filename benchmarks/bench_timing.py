@@ -4,6 +4,7 @@ free timing beside the same optimizations with the timing fixed (JSON).
 
     python benchmarks/bench_timing.py --part gradients [--out FILE]
     python benchmarks/bench_timing.py --part step [--workers 2] [--out FILE]
+    python benchmarks/bench_timing.py --part step_wide [--workers 2] [--out FILE]
     python benchmarks/bench_timing.py --part walk [--workers 2] [--out FILE]
 
 ``gradients``: on fixed 21-node meshes (the polynomial direct stage, whose fixed meshes are
@@ -12,6 +13,9 @@ from the Hamiltonian at the pieces' ends against (J*(z + h) - J*(z - h)) / 2h, h
 each range, for k and epsilon (the cyclic step; with the hips given as numbers, so that k
 moves the timing alone, and with the "auto" hips that follow k) and for the start's, the
 decelerating double support's and the stop's durations (the walk's three end phases).
+
+``step_wide``: the free-timing cyclic step with k in [0.05, 0.40] and epsilon in [0.02,
+0.10] (the heel rocker within the double support held by the search's condition).
 
 ``step`` and ``walk``: ``bip-opt step cyclic`` / ``bip-opt walk --optimize-transitions
 --config examples/free_timing.toml``, and the same configuration with every duration fixed
@@ -24,6 +28,7 @@ dJ*/dk at the optimum against a central difference of J* on the fixed meshes.
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -101,6 +106,8 @@ def part_gradients(bip, workers):
     rows += gradient_rows(bip, fine, ("gait",), cyclic_step_specs, True, workers, 'cyclic step, "auto" hips, 41 nodes')
     rows += gradient_rows(bip, base, O.END_SECTIONS, end_specs, True, workers, "walk's end phases")
     rows += gradient_rows(bip, fine, O.END_SECTIONS, end_specs, True, workers, "walk's end phases, 41 nodes")
+    finer = load_config(EXAMPLE, overrides={"solver": {"nodes": 81} | mesh})  # the fixed meshes' difference converging
+    rows += gradient_rows(bip, finer, O.END_SECTIONS, end_specs, True, workers, "walk's end phases, 81 nodes")
     # the error-controlled solves (every switch of the active sets a mesh node, the defect held to
     # solver.tol): J* of the continuous problem, its central difference at a step 10 times longer
     # (the refined meshes' noise, about 1e-5 of J*, then stays below 0.1 % of the difference)
@@ -136,15 +143,25 @@ def step_block(res, seconds) -> dict:
             "checks": block["checks"]}
 
 
-def part_step(bip, workers):
+#: ``step_wide``: the cyclic step's timing in a box that does not bind before the double support
+#: does (the heel rocker within it is a condition of the search, MIN_FOOT_FLAT_S)
+WIDE = {"gait_bounds": {"dsp_fraction": [0.05, 0.40], "heel_rocker_s": [0.02, 0.10]}}
+
+
+def part_step_wide(bip, workers):
+    return part_step(bip, workers, cases=(("free_timing_wide", load_config(EXAMPLE, overrides=WIDE)),)) | {
+        "overrides": WIDE}
+
+
+def part_step(bip, workers, cases=None):
     out = {}
-    for label, cfg in (("free_timing", load_config(EXAMPLE)), ("fixed_timing", fixed_timing())):
+    for label, cfg in cases or (("free_timing", load_config(EXAMPLE)), ("fixed_timing", fixed_timing())):
         t0 = time.perf_counter()
         res = O.optimize_transitions(bip, cfg, O.CYCLIC_SECTIONS, cyclic_step_specs, print, workers)
         out[label] = step_block(res, time.perf_counter() - t0)
         print(f"{label}: {out[label]['message']}; J* {res.cost:.3f}, k {res.cfg.gait.dsp_fraction:.4f}", flush=True)
-        if label == "free_timing" and res.success:  # dJ*/dk and dJ*/d(epsilon) at the optimum, fixed meshes
-            at = with_values(load_config(EXAMPLE, overrides={"solver": {"nodes": 21, "direct": "polynomial"}}),
+        if label.startswith("free_timing") and res.success:  # dJ*/dk and d(epsilon) at the optimum, fixed meshes
+            at = with_values(replace(cfg, solver=replace(cfg.solver, nodes=21, direct="polynomial")),
                              {p["name"]: p["value"] for p in out[label]["parameters"]})
             out["timing_check_at_optimum"] = gradient_rows(bip, at, ("gait",), cyclic_step_specs, True, workers,
                                                            "at the optimum")
@@ -187,13 +204,14 @@ def part_walk(bip, workers):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--part", choices=("gradients", "step", "walk"), required=True)
+    ap.add_argument("--part", choices=("gradients", "step", "step_wide", "walk"), required=True)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     bip = BipModel()
     t0 = time.perf_counter()
-    body = {"gradients": part_gradients, "step": part_step, "walk": part_walk}[a.part](bip, a.workers)
+    body = {"gradients": part_gradients, "step": part_step, "step_wide": part_step_wide,
+            "walk": part_walk}[a.part](bip, a.workers)
     out = {"benchmark": f"free timing ({a.part})", "date": time.strftime("%Y-%m-%d"), "workers": a.workers,
            "config": str(EXAMPLE.relative_to(EXAMPLE.parents[1])), "seconds": time.perf_counter() - t0} | body
     path = Path(a.out or f"benchmarks/results/timing_{a.part}.json")

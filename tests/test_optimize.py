@@ -208,7 +208,7 @@ def test_bounds_are_checked_with_the_key_the_value_and_the_limit():
         O.current_values(cfg, O.free_parameters(cfg, O.CYCLIC_SECTIONS))
 
 
-def test_the_free_timing_example_and_the_timing_ranges_checked_before_any_solve():
+def test_the_free_timing_example_and_the_timing_ranges_checked_before_any_solve(bip):
     """examples/free_timing.toml frees the five durations; a free duration with the penalty
     closure, a heel rocker that could outlast the shortest double support, and k outside
     (0, 1) are refused at load or before the search, each naming its key."""
@@ -222,9 +222,17 @@ def test_the_free_timing_example_and_the_timing_ranges_checked_before_any_solve(
     penalty = load_config(example, overrides={"optimize": {"closure": "penalty"}})
     with pytest.raises(ConfigError, match=r"optimize\.closure.*'penalty'.*exact.*gait\.dsp_fraction"):
         O.free_parameters(penalty, O.CYCLIC_SECTIONS)
-    with pytest.raises(ConfigError, match=r"gait_bounds\.heel_rocker_s.*0\.09 s must stay below the shortest double "
-                                          r"support.*0\.08 s"):
-        load_config(example, overrides={"gait_bounds": {"heel_rocker_s": [0.02, 0.09]}})
+    # the heel rocker within the double support: a linear condition of the search, its margin
+    # (T_DS - epsilon - MIN_FOOT_FLAT_S) / T_DS with T_DS = k L / V, and its derivatives
+    wide = load_config(example, overrides={"gait_bounds": {"heel_rocker_s": [0.02, 0.09]}})
+    params = O.free_parameters(wide, ("gait",))
+    problem = O.TransitionProblem(bip, wide, params, cyclic_step_specs)
+    names, c, C = problem.margin_jacobian(np.array([0.25, 0.05]))
+    i = names.index("gait.foot_flat_in_cyclic_dsp")
+    T = 0.25 * 0.5 / 0.75
+    assert c[i] == pytest.approx((T - 0.05 - O.MIN_FOOT_FLAT_S) / T)
+    dk, deps = (0.05 + O.MIN_FOOT_FLAT_S) / T / 0.25 * 0.28, -1.0 / T * 0.07  # d c / dz: spans 0.28 and 0.07
+    assert C[i] == pytest.approx([dk, deps], rel=1e-6)
     with pytest.raises(ConfigError, match=r"gait_bounds\.dsp_fraction.*must lie in \(0, 1"):
         load_config(example, overrides={"gait_bounds": {"dsp_fraction": [0.2, 1.0]}})
     with pytest.raises(ConfigError, match=r"decel_toe_off\.dsp_duration_s.*must exceed gait\.heel_rocker_s"):

@@ -322,38 +322,16 @@ def _validate_bounds(cfg: dict) -> None:
             raise ConfigError(f"optimize.{key}", o[key], f"must be an integer >= {low}")
 
 
-def _free_range(cfg: dict, name: str) -> tuple:
-    """(low, high) of a value of --optimize-transitions: its ``_bounds`` range where free
-    (low < high), else (value, value)."""
-    table, key = name.split(".")
-    lo, hi = (float(v) for v in cfg[f"{table}_bounds"][key])
-    v = cfg[table][key]
-    return (lo, hi) if hi > lo else (v, v)
-
-
 def _validate_timing_bounds(cfg: dict) -> None:
-    """The ranges of the free durations: k within (0, 1), durations > 0, and the heel rocker
-    inside both double supports over the whole box (every trial point of the search is
-    then a valid gait, docs/ocp.md, "Free timing")."""
+    """The ranges of the free durations: k within (0, 1), durations > 0 (the heel rocker
+    within each double support is a condition of the search, docs/ocp.md, "Free timing")."""
     for name, (low, high) in (("gait_bounds.dsp_fraction", (0.0, 1.0)), ("gait_bounds.heel_rocker_s", (0.0, None)),
-                              ("start_bounds.duration_s", (0.0, None)), ("stop_bounds.duration_s", (0.0, None))):
+                              ("start_bounds.duration_s", (0.0, None)), ("stop_bounds.duration_s", (0.0, None)),
+                              ("decel_toe_off_bounds.dsp_duration_s", (0.0, None))):
         table, key = name.split(".")
         lo, hi = cfg[table][key]
         if lo < hi and not (lo > low and (high is None or hi < high)):
             raise ConfigError(name, cfg[table][key], f"must lie in ({low:g}, {'inf' if high is None else high})")
-    g = cfg["gait"]
-    k_lo, _ = _free_range(cfg, "gait.dsp_fraction")
-    _, eps_hi = _free_range(cfg, "gait.heel_rocker_s")
-    t_ds = k_lo * g["step_length_m"] / g["speed_m_s"]
-    if eps_hi >= t_ds:  # (with both fixed, validate has said so already)
-        raise ConfigError("gait_bounds.heel_rocker_s", cfg["gait_bounds"]["heel_rocker_s"],
-                          f"its largest value {eps_hi:g} s must stay below the shortest double support, "
-                          f"T_DS = {k_lo:g} * {g['step_length_m']:g} / {g['speed_m_s']:g} = {t_ds:.4g} s "
-                          "(gait_bounds.dsp_fraction low)")
-    d_lo, d_hi = _free_range(cfg, "decel_toe_off.dsp_duration_s")
-    if d_hi > d_lo and not d_lo > eps_hi:
-        raise ConfigError("decel_toe_off_bounds.dsp_duration_s", cfg["decel_toe_off_bounds"]["dsp_duration_s"],
-                          f"its low must exceed the largest heel rocker, {eps_hi:g} s")
 
 
 def _read_toml(path: Path) -> dict:

@@ -42,11 +42,11 @@ The parts: :mod:`.settings` (constants), :mod:`.values` (the free values and the
 from __future__ import annotations
 
 from .checks import check_spares, optimality_checks
-from .problem import Evaluation, TransitionProblem, solve_options
+from .problem import Evaluation, TransitionProblem, solve_options, timing_margins
 from .run import (CYCLIC_SECTIONS, END_PHASES, END_SECTIONS, decel_toe_off_from_cyclic, optimized_step,
                   optimized_walk, optimized_toml)
 from .search import OptimizationResult, minimize, optimize_transitions, presolve_and_search
-from .settings import (ACTIVE_MARGIN, ARMIJO, CURVATURE_FD_STEP, FEASIBILITY_TOL, FREE_KEYS, MIN_STEP, NOISE,
+from .settings import (ACTIVE_MARGIN, ARMIJO, CURVATURE_FD_STEP, FEASIBILITY_TOL, FREE_KEYS, MIN_FOOT_FLAT_S, MIN_STEP, NOISE,
                        STATE_FD_STEP, TIMING_KEYS)
 from .steps import box_step, criterion, linearized_rows, onto_conditions, projected_gradient, qp_step, stationarity
 from .values import (FreeParameter, bounds_arrays, current_values, free_parameters, on_bounds, scaled_values,
@@ -54,10 +54,10 @@ from .values import (FreeParameter, bounds_arrays, current_values, free_paramete
 
 __all__ = [
     "ACTIVE_MARGIN", "ARMIJO", "CURVATURE_FD_STEP", "CYCLIC_SECTIONS", "END_PHASES", "END_SECTIONS", "Evaluation",
-    "FEASIBILITY_TOL", "FREE_KEYS", "FreeParameter", "MIN_STEP", "NOISE", "OptimizationResult", "STATE_FD_STEP", "TIMING_KEYS",
+    "FEASIBILITY_TOL", "FREE_KEYS", "FreeParameter", "MIN_FOOT_FLAT_S", "MIN_STEP", "NOISE", "OptimizationResult", "STATE_FD_STEP", "TIMING_KEYS",
     "TransitionProblem", "bounds_arrays", "box_step", "check_spares", "criterion", "current_values",
     "decel_toe_off_from_cyclic", "free_parameters", "linearized_rows", "minimize", "on_bounds", "onto_conditions",
     "optimality_checks", "optimize_transitions", "optimized_step", "optimized_toml", "optimized_walk",
-    "presolve_and_search", "projected_gradient", "qp_step", "scaled_values", "solve_options", "start_config", "stationarity",
+    "presolve_and_search", "projected_gradient", "qp_step", "scaled_values", "solve_options", "start_config", "stationarity", "timing_margins",
     "with_values",
 ]

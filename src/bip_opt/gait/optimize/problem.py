@@ -12,7 +12,7 @@ from ...errors import BipOptError, ConfigError
 from ..phase import break_gradient, phase_dynamics, piece_end_times
 from ..sequence import solve_jobs
 from ..transitions import posture_margins
-from .settings import CURVATURE_FD_STEP, STATE_FD_STEP, TIMING_KEYS
+from .settings import CURVATURE_FD_STEP, MIN_FOOT_FLAT_S, STATE_FD_STEP, TIMING_KEYS
 from .values import bounds_arrays, scaled_values, with_values
 
 
@@ -136,13 +136,15 @@ class TransitionProblem:
     # -- posture conditions ------------------------------------------------------------
     def margins(self, values):
         """{name: scaled margin} of the posture conditions of the free tables at ``values``
-        (:func:`bip_opt.gait.transitions.posture_margins`), None where a posture or the
-        configuration cannot be built there."""
+        (:func:`bip_opt.gait.transitions.posture_margins`) and of the heel rocker within its
+        double support where a duration is free (:func:`timing_margins`), None where a
+        posture or the configuration cannot be built there."""
         try:
             cfg = with_values(self.cfg, self.params, values)
             out = {}
             for section in self.sections:
                 out.update(posture_margins(self.bip, cfg, section))
+            out.update(timing_margins(cfg, {p.name for p in self.params}))
             return out
         except (ConfigError, BipOptError):
             return None
@@ -392,6 +394,23 @@ class TransitionProblem:
 
     def from_z(self, z):
         return self.lo + self.span * np.clip(z, 0.0, 1.0)
+
+
+def timing_margins(cfg, free: set) -> dict:
+    """The heel rocker within its double support, a condition of the search where the
+    double support's duration or epsilon is free (docs/ocp.md, "Free timing"):
+    ``gait.foot_flat_in_cyclic_dsp`` = (T_DS - epsilon - MIN_FOOT_FLAT_S) / T_DS with
+    T_DS = k L / V, and ``decel_toe_off.foot_flat_in_decel_dsp`` likewise for the
+    decelerating double support; >= 0 where met (linear in the durations)."""
+    eps = cfg.gait.heel_rocker_s
+    out = {}
+    if free & {"gait.dsp_fraction", "gait.heel_rocker_s"}:
+        T = cfg.gait.dsp_duration_s
+        out["gait.foot_flat_in_cyclic_dsp"] = (T - eps - MIN_FOOT_FLAT_S) / T
+    if "decel_toe_off.dsp_duration_s" in free:
+        T = cfg.decel_toe_off.dsp_duration_s
+        out["decel_toe_off.foot_flat_in_decel_dsp"] = (T - eps - MIN_FOOT_FLAT_S) / T
+    return out
 
 
 def _difference(a, b, mid, h: float, what: str) -> np.ndarray:

@@ -13,6 +13,11 @@ FREE_KEYS = {table: tuple(f.name for f in dataclasses.fields(TABLES[bounds])) fo
 #: pieces' end times, whose gradient is the Hamiltonian's (-H(t1) at an end)
 TIMING_KEYS = frozenset({"gait.dsp_fraction", "gait.heel_rocker_s", "start.duration_s", "stop.duration_s",
                          "decel_toe_off.dsp_duration_s"})
+#: the shortest foot-flat part of a double support the search may reach where its duration
+#: or the heel rocker epsilon is free (:func:`~bip_opt.gait.optimize.problem.timing_margins`):
+#: the foot-flat part is a piece of the mesh (solver.nodes nodes); 5 ms is 3 % of the
+#: default double support, a choice (docs/ocp.md, "Free timing")
+MIN_FOOT_FLAT_S = 0.005
 #: relative step of the central differences of the end states (fraction of each range)
 STATE_FD_STEP = 1e-6
 #: Armijo's sufficient-decrease factor
