@@ -50,8 +50,11 @@ TIMING_BOUNDS = {"gait_bounds": ("dsp_fraction", "heel_rocker_s"), "start_bounds
 
 def fixed_timing():
     """The example's configuration with the ranges of the durations collapsed (low = high:
-    fixed at their configured values)."""
-    return load_config(EXAMPLE, overrides={t: {k: [0.0, 0.0] for k in keys} for t, keys in TIMING_BOUNDS.items()})
+    fixed) and the durations the shipped configuration's (the example's start is 0.75 s, the
+    middle of its range, where its search begins)."""
+    shipped = load_config()
+    return load_config(EXAMPLE, overrides={t: {k: [0.0, 0.0] for k in keys} for t, keys in TIMING_BOUNDS.items()}
+                       | {"start": {"duration_s": shipped.start.duration_s}})
 
 
 def gradient_rows(bip, cfg, sections, build_specs, only_timing: bool, workers: int, label: str,
@@ -68,8 +71,11 @@ def gradient_rows(bip, cfg, sections, build_specs, only_timing: bool, workers: i
     t0 = time.perf_counter()
     base, *pairs = problem.evaluate_many(points, error_control=error_control)
     seconds = time.perf_counter() - t0
-    if not base.success or not all(e.success for e in pairs):
-        raise SystemExit(f"{label}: " + "; ".join(e.message for e in [base] + pairs if not e.success))
+    if not base.success or not all(e.success for e in pairs):  # recorded (the other parts still written)
+        why = "; ".join(e.message[:300] for e in [base] + pairs if not e.success)
+        print(f"{label}: not every solve converged: {why}", flush=True)
+        return [{"case": label, "values": [p.name for p in params], "at": v0.tolist(), "failed": why,
+                 "seconds_for_case": seconds}]
     g = base.grad * problem.span
     rows = []
     for i, p in enumerate(params):
@@ -125,7 +131,8 @@ def part_gradients(bip, workers):
     rows += gradient_rows(bip, pen, ("gait",), cyclic_step_specs, True, workers,
                           "cyclic step, hips as numbers, penalty closure (refused by --optimize-transitions)", timing)
     return {"mesh_nodes_per_piece": 21, "closure": "exact (but the penalty case)", "rows": rows,
-            "max_relative_difference": {case: max(r["relative_difference"] for r in rows if r["case"] == case)
+            "max_relative_difference": {case: max(r.get("relative_difference", float("nan")) for r in rows
+                                                  if r["case"] == case)
                                         for case in dict.fromkeys(r["case"] for r in rows)}}
 
 
@@ -175,17 +182,21 @@ def breakdowns(bip, cfg, results) -> dict:
                                              bip.total_mass * bip.gravity) for r in results}
 
 
-def part_walk(bip, workers):
+def part_walk(bip, workers, only=None):
     out = {"paper_energy_J": PAPER}
     t0 = time.perf_counter()
     fixed_cfg = load_config()
-    results = solve_phases(bip, fixed_cfg, walk_specs(bip, fixed_cfg), workers=workers)
+    results = solve_phases(bip, fixed_cfg, walk_specs(bip, fixed_cfg), workers=workers) if not only else []
     out["fixed_walk"] = {"seconds": time.perf_counter() - t0,
                          "energy_J": {r.entry["name"]: r.entry["energy_J"] for r in results},
                          "durations_s": {r.entry["name"]: r.entry["t1"] - r.entry["t0"] for r in results},
                          "converged": all(r.converged for r in results),
                          "breakdown": breakdowns(bip, fixed_cfg, results)}
+    if only:
+        del out["fixed_walk"]
     for label, cfg in (("free_timing", load_config(EXAMPLE)), ("fixed_timing", fixed_timing())):
+        if only and label not in only:
+            continue
         t0 = time.perf_counter()
         specs, final, results, extra = O.optimized_walk(bip, cfg, print, workers)
         summ = extra["summary"]
@@ -207,14 +218,19 @@ def main():
     ap.add_argument("--part", choices=("gradients", "step", "step_wide", "walk"), required=True)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--only", nargs="+", default=None, help="walk: these cases alone (free_timing, fixed_timing), "
+                    "merged into the existing --out file")
     a = ap.parse_args()
     bip = BipModel()
     t0 = time.perf_counter()
-    body = {"gradients": part_gradients, "step": part_step, "step_wide": part_step_wide,
-            "walk": part_walk}[a.part](bip, a.workers)
+    parts = {"gradients": part_gradients, "step": part_step, "step_wide": part_step_wide, "walk": part_walk}
+    body = parts[a.part](bip, a.workers, a.only) if a.only else parts[a.part](bip, a.workers)
+    path = Path(a.out or f"benchmarks/results/timing_{a.part}.json")
     out = {"benchmark": f"free timing ({a.part})", "date": time.strftime("%Y-%m-%d"), "workers": a.workers,
            "config": str(EXAMPLE.relative_to(EXAMPLE.parents[1])), "seconds": time.perf_counter() - t0} | body
-    path = Path(a.out or f"benchmarks/results/timing_{a.part}.json")
+    if a.only and path.exists():  # the other cases as they were
+        out = json.loads(path.read_text()) | body | {"rerun": {"cases": a.only, "seconds": out["seconds"],
+                                                               "date": out["date"]}}
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(out, indent=1, default=float))
