@@ -173,7 +173,7 @@ def _resolve_auto(cfg: dict) -> dict:
             auto.add(f"{section}.{key}")
     d = out["decel_toe_off"]
     if d["dsp_duration_s"] == AUTO:
-        d["dsp_duration_s"] = float(k * L / V)
+        d["dsp_duration_s"] = float(k * (L / V))  # as the cyclic T_DS = k T, to the bit
         auto.add("decel_toe_off.dsp_duration_s")
     if d["hip_x_m"] == AUTO:  # travel over the decelerating DSP at the mean speed, next stance frame
         T_ds = d["dsp_duration_s"]
