@@ -53,10 +53,13 @@ def free_parameters(cfg, sections) -> tuple:
 
 
 def current_values(cfg, params) -> np.ndarray:
-    """The configured values of ``params``, each checked within its range (ConfigError)."""
+    """The configured values of ``params``, each checked within its range (ConfigError); a
+    value within 1e-12 of the range outside it is on its bound (round-off: the decelerating
+    double support's "auto" k L / V at the bound of its range, :func:`scaled_values`)."""
     vals = np.array([getattr(cfg.table(p.section), p.key) for p in params], dtype=float)
     for p, v in zip(params, vals):
-        if not p.lo <= v <= p.hi:
+        tol = 1e-12 * max(p.span, abs(p.lo), abs(p.hi))
+        if not p.lo - tol <= v <= p.hi + tol:
             raise ConfigError(p.name, float(v), f"outside its range {p.section}_bounds.{p.key} = "
                               f"[{p.lo:g}, {p.hi:g}], where --optimize-transitions starts from it")
     return vals
