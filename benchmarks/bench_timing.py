@@ -44,17 +44,17 @@ from bip_opt.urdf import ACTUATED_JOINTS
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "free_timing.toml"
 #: the paper's energies (Table 2 of docs/results.md)
 PAPER = {"start_ssp": 81.9, "cyclic_dsp": 96.3, "cyclic_ssp": 109.5, "decel_dsp": 112.1, "stop_ssp": 105.1}
-TIMING_BOUNDS = {"gait_bounds": ("dsp_fraction", "heel_rocker_s"), "start_bounds": ("duration_s",),
-                 "stop_bounds": ("duration_s",), "decel_toe_off_bounds": ("dsp_duration_s",)}
 
 
 def fixed_timing():
     """The example's configuration with the ranges of the durations collapsed (low = high:
     fixed) and the durations the shipped configuration's (the example's start is 0.75 s, the
     middle of its range, where its search begins)."""
-    shipped = load_config()
-    return load_config(EXAMPLE, overrides={t: {k: [0.0, 0.0] for k in keys} for t, keys in TIMING_BOUNDS.items()}
-                       | {"start": {"duration_s": shipped.start.duration_s}})
+    collapsed = {}
+    for name in O.TIMING_KEYS:
+        table, key = name.split(".")
+        collapsed.setdefault(f"{table}_bounds", {})[key] = [0.0, 0.0]
+    return load_config(EXAMPLE, overrides=collapsed | {"start": {"duration_s": load_config().start.duration_s}})
 
 
 def gradient_rows(bip, cfg, sections, build_specs, only_timing: bool, workers: int, label: str,

@@ -925,8 +925,9 @@ def boundary_sensitivity(problem, t, y, p=(), dbc_dtheta=None, scheme=None, dR_d
     rhs = np.zeros((system.size, dbc.shape[1]))
     rhs[(m - 1) * ny:m * ny] = dbc
     if dR_dtheta is not None:
-        check_shape("dR_dtheta", np.asarray(dR_dtheta), (system.size, np.asarray(dR_dtheta).shape[1]))
-        rhs = np.hstack([rhs, np.asarray(dR_dtheta, dtype=float)])
+        dR = np.asarray(dR_dtheta, dtype=float)
+        check_shape("dR_dtheta", dR, (system.size, dR.shape[-1]))
+        rhs = np.hstack([rhs, dR])
     try:
         dZ = splu(J).solve(-rhs)
     except RuntimeError as exc:  # "Factor is exactly singular"

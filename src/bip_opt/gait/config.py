@@ -322,16 +322,22 @@ def _validate_bounds(cfg: dict) -> None:
             raise ConfigError(f"optimize.{key}", o[key], f"must be an integer >= {low}")
 
 
+#: the values of --optimize-transitions that are durations (docs/ocp.md, "Free timing"):
+#: they move the phases' pieces' end times, whose gradient is the Hamiltonian's
+TIMING_KEYS = frozenset({"gait.dsp_fraction", "gait.heel_rocker_s", "start.duration_s", "stop.duration_s",
+                         "decel_toe_off.dsp_duration_s"})
+
+
 def _validate_timing_bounds(cfg: dict) -> None:
     """The ranges of the free durations: k within (0, 1), durations > 0 (the heel rocker
     within each double support is a condition of the search, docs/ocp.md, "Free timing")."""
-    for name, (low, high) in (("gait_bounds.dsp_fraction", (0.0, 1.0)), ("gait_bounds.heel_rocker_s", (0.0, None)),
-                              ("start_bounds.duration_s", (0.0, None)), ("stop_bounds.duration_s", (0.0, None)),
-                              ("decel_toe_off_bounds.dsp_duration_s", (0.0, None))):
-        table, key = name.split(".")
-        lo, hi = cfg[table][key]
+    for value in sorted(TIMING_KEYS):
+        table, key = value.split(".")
+        name = f"{table}_bounds.{key}"
+        low, high = 0.0, (1.0 if value == "gait.dsp_fraction" else None)
+        lo, hi = cfg[f"{table}_bounds"][key]
         if lo < hi and not (lo > low and (high is None or hi < high)):
-            raise ConfigError(name, cfg[table][key], f"must lie in ({low:g}, {'inf' if high is None else high})")
+            raise ConfigError(name, cfg[f"{table}_bounds"][key], f"must lie in ({low:g}, {'inf' if high is None else high})")
 
 
 def _read_toml(path: Path) -> dict:

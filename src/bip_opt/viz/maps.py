@@ -21,6 +21,7 @@ from matplotlib.patches import Patch, Rectangle
 from matplotlib.patheffects import withStroke
 
 from ..errors import BipOptError
+from ..gait.sweep.store import NO_START
 from ..io import StagedDirectory
 from .figures import check_formats, save_all
 
@@ -94,10 +95,6 @@ def optimized_rows(rows) -> list:
             v[c] = r.get(f"opt_{c}")
         out.append(v)
     return out
-
-
-#: the status of a search that found no walkable start (bip_opt.gait.sweep.store.NO_START)
-NO_START = "no walkable start"
 
 
 def _grid(rows, column):

@@ -57,9 +57,9 @@ def decel_toe_off_from_cyclic(cfg):
     cyclic one, whose solution exists at the cyclic optimum (docs/ocp.md)."""
     bounds = cfg.table("decel_toe_off_bounds")
     values = {}
-    for key in FREE_KEYS["decel_toe_off"]:
+    for key in FREE_KEYS["toe_off"]:  # the decelerated toe-off's own duration is not a toe-off value
         lo, hi = getattr(bounds, key)
-        if hi > lo and hasattr(cfg.toe_off, key):  # (its duration is not the toe-off's)
+        if hi > lo:
             values[f"decel_toe_off.{key}"] = float(np.clip(getattr(cfg.toe_off, key), lo, hi))
     return config_with_values(cfg, values)
 

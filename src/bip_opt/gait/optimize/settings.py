@@ -6,13 +6,14 @@ from __future__ import annotations
 import dataclasses
 
 from ..config import BOUND_TABLES, TABLES
+from ..config import TIMING_KEYS as _TIMING_KEYS
 
 #: the free values of each transition table: the keys of its ``<table>_bounds`` table
 FREE_KEYS = {table: tuple(f.name for f in dataclasses.fields(TABLES[bounds])) for bounds, table in BOUND_TABLES.items()}
 #: the free values that are durations (docs/ocp.md, "Free timing"): they move the phases'
-#: pieces' end times, whose gradient is the Hamiltonian's (-H(t1) at an end)
-TIMING_KEYS = frozenset({"gait.dsp_fraction", "gait.heel_rocker_s", "start.duration_s", "stop.duration_s",
-                         "decel_toe_off.dsp_duration_s"})
+#: pieces' end times, whose gradient is the Hamiltonian's (-H(t1) at an end); defined with
+#: the tables they belong to (bip_opt.gait.config), whose load checks their ranges
+TIMING_KEYS = _TIMING_KEYS
 #: the shortest foot-flat part of a double support the search may reach where its duration
 #: or the heel rocker epsilon is free (:func:`~bip_opt.gait.optimize.problem.timing_margins`):
 #: the foot-flat part is a piece of the mesh (solver.nodes nodes); 5 ms is 3 % of the

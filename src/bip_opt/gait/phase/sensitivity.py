@@ -111,8 +111,8 @@ def piece_ends(t) -> np.ndarray:
 
 def break_gradient(t, hamiltonian) -> np.ndarray:
     """dJ*/db (m,) of a phase whose pieces end at the times b_1 < ... < b_m (phase time
-    from its start; the last is its duration), each b_j moved alone (the pieces after it
-    start later by as much; the end states fixed).
+    from its start; the last is its duration), each b_j moved alone (piece j + 1, if any,
+    shorter by as much; the end states fixed).
 
     With H = w^T F - L the maximized Hamiltonian, an end time's sensitivity is
     dJ*/dt1 = -H(t1) and a start time's dJ*/dt0 = +H(t0) (../shared/notes,

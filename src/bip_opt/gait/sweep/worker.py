@@ -221,9 +221,9 @@ def solve_point(task: PointTask) -> dict:
             phases.append({"entry": entry, "arrays": arrays, "start": ph.start,
                            "seed": seed_of(ph.result) if ph.result.success else None})
         out["phases"] = phases
-        walkable = task.start_values is not None or all(ph["entry"]["converged"] for ph in phases)
-        if task.optimize_only or (task.optimize and walkable):
-            out["optimized"] = optimize_point(bip, task, all(ph["entry"]["converged"] for ph in phases))
+        configured_walks = all(ph["entry"]["converged"] for ph in phases)
+        if task.optimize_only or (task.optimize and (configured_walks or task.start_values is not None)):
+            out["optimized"] = optimize_point(bip, task, configured_walks)
         elif task.optimize:  # the configured transitions cannot be walked, and no neighbour's optimum is known
             out["optimized"] = no_start(task)
     except Exception as exc:  # recorded in the point's row; the sweep goes on
