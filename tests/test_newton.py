@@ -183,3 +183,78 @@ def test_exact_closure_failure_falls_back_to_the_penalty(bip, monkeypatch):
     res = solve_phase(bip, cfg, dsp, fail_fast=True)
     assert calls == ["exact"] and not res.success and res.closure == "exact" and res.closure_fallback is None
     assert adapts == [phase.FAIL_FAST_INSERTED_STAGES]
+
+
+def _solution_problem(solved):
+    _, spec, res = solved
+    t = res.t - spec.t0
+    Y = res.y.T.copy()
+    nx = res.pieces[0].nx
+    return PhaseProblem(res.pieces, res.breaks, Y[:nx, 0], Y[:nx, -1], res.params), t, Y
+
+
+def test_segmented_replay(solved, bip):
+    """The replay in segments of bounded amplification (replay.segmented_drift).  With no
+    limit on the growth it is the open-loop replay: one segment, the same drift to 1e-9
+    rad (the integrators' tolerance 1e-10, on a differently stacked system).  Its
+    amplification is the growth of an angle error: each angle of the start state
+    perturbed by 1e-5 rad and replayed open loop (replay.forward_drift, a separate
+    integration) grows to amplification x 1e-5 within 2 %.  With a limit of 2 the replay
+    restarts more often than once (the phase amplifies about 28x) and drifts less."""
+    from bip_opt.gait.phase import SCHEMES
+    from bip_opt.gait.replay import forward_drift, segmented_drift
+
+    cfg, _, res = solved
+    scheme = SCHEMES[cfg.solver.scheme]
+    problem, t, Y = _solution_problem(solved)
+    n = res.pieces[0].n
+    open_loop = forward_drift(bip, problem, t, Y, scheme)["max_angle_deviation_rad"]
+    whole = segmented_drift(bip, problem, t, Y, scheme, gain_limit=np.inf)
+    assert whole["segments"] == 1
+    assert whole["max_angle_deviation_rad"] == pytest.approx(open_loop, abs=1e-9)
+    delta = 1e-5
+    grown = []
+    for k in range(n):
+        Yp = Y.copy()
+        Yp[k, 0] += delta
+        grown.append(forward_drift(bip, problem, t, Yp, scheme)["max_angle_deviation_rad"] / delta)
+    assert whole["amplification"][0] == pytest.approx(max(grown), rel=2e-2)
+    assert whole["amplification"][0] > 4
+    short = segmented_drift(bip, problem, t, Y, scheme, gain_limit=2.0)
+    assert short["segments"] >= 3
+    assert short["max_angle_deviation_rad"] < open_loop
+    assert short["amplification"] == pytest.approx(whole["amplification"], rel=1e-6)
+
+
+def test_the_tolerance_ladder_ends_in_the_segmented_replay(solved, bip, monkeypatch):
+    """Where the error control can tighten no further and only the open-loop drift is
+    too large, the last solution that met its tolerance is checked in segments: the
+    phase converges exactly when that drift is within the limit, keeps the open loop's
+    drift beside it, and a failure names both.  Forced on the default cyclic single
+    support by a smallest tolerance of 1e-3 (no tightening) and two drift limits below
+    its open-loop drift: one above its segmented drift (converged) and one below it (not)."""
+    from dataclasses import replace as dc_replace
+
+    from bip_opt.gait.phase import SCHEMES, accuracy
+    from bip_opt.gait.phase.result import PlanOutcome
+    from bip_opt.gait.replay import forward_drift, segmented_drift
+
+    cfg, _, res = solved
+    problem, t, Y = _solution_problem(solved)
+    scheme = SCHEMES[cfg.solver.scheme]
+    open_loop = forward_drift(bip, problem, t, Y, scheme)["max_angle_deviation_rad"]
+    segmented = segmented_drift(bip, problem, t, Y, scheme)["max_angle_deviation_rad"]
+    assert segmented < open_loop  # measured 2.5e-7 against 3.3e-7 rad (2 segments)
+    monkeypatch.setattr(accuracy, "MIN_DEFECT_TOL", cfg.solver.tol)
+    for limit, converges in ((0.5 * (segmented + open_loop), True), (0.5 * segmented, False)):
+        solver = dc_replace(cfg.solver, drift_tol_rad=limit)
+        out = PlanOutcome([], True, True, "converged", t.copy(), Y.copy(), res.params, None)
+        ok, message, acc = accuracy.check_accuracy(bip, problem, out, solver, "cyclic_ssp", lambda s: None)
+        drift = acc["forward_drift"]
+        assert drift["max_angle_deviation_rad"] == pytest.approx(open_loop, rel=1e-9)  # the open loop, kept
+        assert drift["check"] == "segments"
+        assert drift["segmented"]["max_angle_deviation_rad"] == pytest.approx(segmented, rel=1e-9)
+        assert ok is converges and acc["converged"] is converges, message
+        assert acc["defect_tol_used"] == cfg.solver.tol
+        if not converges:
+            assert "open-loop replay drifts" in message and "in segments" in message, message

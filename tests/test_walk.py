@@ -15,6 +15,7 @@ from bip_opt.gait.config import load_config
 from bip_opt.gait.sequence import cyclic_step_specs, run
 from bip_opt.gait.transitions import TransitionState, static_reactions, swap_legs
 from bip_opt.io import read_results
+from bip_opt.gait.replay import checked_drift
 from bip_opt.gait.phase.warmstart import DIRECT_MAX_NFEV
 
 NAMES = ["start_ssp", "cyclic_dsp", "cyclic_ssp", "decel_dsp", "stop_ssp"]
@@ -96,7 +97,8 @@ def test_error_control_every_phase(walk):
         assert sum(ph["mesh_nodes_per_piece"]) == ph["mesh_nodes"] <= cfg.solver.max_nodes
         drift = ph["forward_sim_drift"]
         assert "failed" not in drift, drift
-        assert drift["max_angle_deviation_rad"] <= cfg.solver.drift_tol_rad
+        assert drift["check"] == "open loop"  # the default walk's phases meet the open-loop check
+        assert checked_drift(drift) == drift["max_angle_deviation_rad"] <= cfg.solver.drift_tol_rad
         assert max(drift["per_piece"]) == drift["max_angle_deviation_rad"]
 
 

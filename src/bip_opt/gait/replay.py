@@ -6,10 +6,12 @@ where the collocation polynomial is evaluated).  Between them the scheme's own
 interpolation applies: linear for the trapezoid, the quadratic through (u_k, u_mid,
 u_k+1) for Hermite–Simpson.  The replay integrates xdot = F(x, u(t)) with Pinocchio's
 dynamics (independent of the closed forms the solver used) from the phase's start
-state through all its pieces (DOP853, rtol = atol = 1e-10), and reports the largest
-deviation of the angles from the solution at the nodes.  The open loop is unstable
-(single support especially), so the drift measures the solution's accuracy as seen
-by a robot that plays the torques: docs/results.md.
+state through all its pieces (DOP853, rtol = atol = 1e-10, restarted at every node,
+where the interpolant has kinks), and reports the largest deviation of the angles
+from the solution at the nodes.  The open loop is unstable (single support
+especially), so the drift measures the solution's accuracy as seen by a robot that
+plays the torques; :func:`segmented_drift` measures that amplification and replays in
+segments where it bounds it (docs/ocp.md, "The replay check").
 """
 
 from __future__ import annotations
@@ -68,6 +70,32 @@ def _interpolator(tk, u_nodes, u_mid):
     return u
 
 
+def _across(rhs, tk, x, i, j):
+    """Integrate ``rhs`` from node i (state ``x``) to node j, one interval at a time.
+
+    The controls' interpolant is smooth within an interval and only continuous at the
+    nodes; an integrator run across the nodes meets those kinks inside its steps, and its
+    error estimate does not see them (on the default cyclic single support: 5.7e-7 rad
+    of drift instead of 3.3e-7, the value at rtol 1e-10 and 1e-12 alike node to node).
+
+    Returns the states at nodes i..j, shape (j - i + 1, len(x)), or the integrator's
+    message (str) on failure.
+    """
+    out = [np.asarray(x, dtype=float)]
+    for k in range(i, j):
+        sol = solve_ivp(rhs, (tk[k], tk[k + 1]), out[-1], method="DOP853", rtol=RTOL, atol=ATOL)
+        if not sol.success:
+            return str(sol.message)
+        out.append(sol.y[:, -1].copy())
+    return np.array(out)
+
+
+def _piece_dynamics(bip, kind, piece):
+    closure = Closure(bip, piece.spec.heel_x, piece.nh) if kind == "dsp" else None
+    dyn = HamiltonianDynamics(bip, kind, closure)
+    return dyn, dyn.create_data()
+
+
 def forward_drift(bip, problem, t, Y, scheme) -> dict:
     """Replay the phase open loop from its start state; the angles' largest deviation.
 
@@ -83,31 +111,120 @@ def forward_drift(bip, problem, t, Y, scheme) -> dict:
     controls = scheme_controls(problem, t, Y, scheme)
     label = ("quadratic through the nodes and midpoints" if scheme is HermiteSimpson
              else "linear between the nodes")
-    out = {"integrator": f"DOP853 rtol={RTOL:g} atol={ATOL:g} from the phase's start state, through its pieces",
+    out = {"integrator": f"DOP853 rtol={RTOL:g} atol={ATOL:g} from the phase's start state, through its pieces, "
+                         "restarted at every node (the controls' kinks)",
            "controls": f"the pointwise QP's u* at the collocation points, {label}"}
     x = Y[:nx, 0].copy()
+    k_of = problem.piece_of(t)
     worst, per_piece = 0.0, []
-    for piece, (tk, u_nodes, u_mid) in zip(problem.pieces, controls):
-        closure = Closure(bip, piece.spec.heel_x, piece.nh) if kind == "dsp" else None
-        dyn = HamiltonianDynamics(bip, kind, closure)
-        data = dyn.create_data()
+    for k, (piece, (tk, u_nodes, u_mid)) in enumerate(zip(problem.pieces, controls)):
+        dyn, data = _piece_dynamics(bip, kind, piece)
         u_of = _interpolator(tk, u_nodes, u_mid)
 
         def rhs(tau, xx, dyn=dyn, data=data, u_of=u_of):
             return dyn.calc(data, xx, u_of(tau)).copy()
 
-        sol = solve_ivp(rhs, (tk[0], tk[-1]), x, method="DOP853", t_eval=tk, rtol=RTOL, atol=ATOL)
-        if not sol.success:
-            out["failed"] = str(sol.message)
+        X = _across(rhs, tk, x, 0, tk.size - 1)
+        if isinstance(X, str):
+            out["failed"] = X
             return out
-        sel = np.flatnonzero(problem.piece_of(t) == problem.pieces.index(piece))
-        dev = float(np.abs(sol.y[:n] - Y[:n, sel]).max())
+        dev = float(np.abs(X[:, :n] - Y[:n, k_of == k].T).max())
         per_piece.append(dev)
         worst = max(worst, dev)
-        x = sol.y[:, -1].copy()
+        x = X[-1].copy()
     out["max_angle_deviation_rad"] = worst
     out["per_piece"] = per_piece
     return out
+
+
+def checked_drift(drift: dict) -> float:
+    """The drift the error control checked (rad): the open loop's, or the segments' where
+    the open loop's amplification ended the tolerance ladder (``check == "segments"``)."""
+    if drift.get("check") == "segments":
+        return drift["segmented"]["max_angle_deviation_rad"]
+    return drift["max_angle_deviation_rad"]
+
+
+#: a segment of :func:`segmented_drift` ends where an angle error at its start has grown this much
+SEGMENT_GAIN = 10.0
+#: the angle perturbation (rad) whose growth measures the open loop's amplification
+GAIN_PERTURBATION_RAD = 1e-8
+
+
+def segmented_drift(bip, problem, t, Y, scheme, gain_limit: float = SEGMENT_GAIN) -> dict:
+    """Replay in segments of bounded open-loop amplification, and measure that amplification.
+
+    The open-loop replay of :func:`forward_drift` multiplies the solution's own error by
+    the open loop's amplification, which grows exponentially in an unstable single
+    support (about 1e6 over a 0.75 s start, docs/ocp.md, "The replay check").  Here the
+    replay restarts from the solution's state at the last node before an angle error at
+    the segment's start has grown more than ``gain_limit`` times (each angle perturbed
+    by ``GAIN_PERTURBATION_RAD`` in a copy of the replay, integrated with it), so a
+    segment's drift is at most about ``gain_limit`` times the solution's consistency with
+    the dynamics over it.  An interval that alone grows an error more is one segment.
+
+    Parameters
+    ----------
+    bip : BipModel
+    problem : PhaseProblem
+        At the solution's stage parameters.
+    t : ndarray, shape (m,)
+    Y : ndarray, shape (ny, m)
+    scheme : class
+        The collocation scheme of the solution.
+    gain_limit : float
+        Largest growth of an angle error within a segment.
+
+    Returns
+    -------
+    dict
+        ``max_angle_deviation_rad`` over the segments' nodes, ``segments`` (count),
+        ``gain_limit``, ``amplification`` (per piece: the largest growth of an angle error
+        from the piece's start to any of its nodes), or ``failed``.
+    """
+    kind = problem.pieces[0].kind
+    n = problem.pieces[0].n
+    nx = 2 * n
+    eps = GAIN_PERTURBATION_RAD
+    controls = scheme_controls(problem, t, Y, scheme)
+    k_of = problem.piece_of(t)
+
+    def copies(x0):
+        return np.concatenate([x0, (x0[None, :] + eps * np.eye(nx)[:n]).ravel()])
+
+    def gain(z):
+        Z = z.reshape(-1, nx)
+        return float(np.abs(Z[1:, :n] - Z[0, :n]).max() / eps)
+
+    worst, segments, amplification = 0.0, 0, []
+    for k, (piece, (tk, u_nodes, u_mid)) in enumerate(zip(problem.pieces, controls)):
+        dyn, data = _piece_dynamics(bip, kind, piece)
+        u_of = _interpolator(tk, u_nodes, u_mid)
+
+        def rhs(tau, z, dyn=dyn, data=data, u_of=u_of):
+            u = u_of(tau)
+            return np.concatenate([dyn.calc(data, zz, u).copy() for zz in z.reshape(-1, nx)])
+
+        Yk = Y[:nx, k_of == k]
+        Z = _across(rhs, tk, copies(Yk[:, 0]), 0, tk.size - 1)
+        if isinstance(Z, str):
+            return {"failed": Z}
+        amplification.append(max(gain(z) for z in Z))
+        i = 0
+        while i < tk.size - 1:
+            z, j = copies(Yk[:, i]), i
+            while j < tk.size - 1:
+                step = _across(rhs, tk, z, j, j + 1)
+                if isinstance(step, str):
+                    return {"failed": step}
+                if gain(step[-1]) > gain_limit and j > i:
+                    break  # the segment ends at node j; the next restarts there
+                j, z = j + 1, step[-1]
+                worst = max(worst, float(np.abs(z[:n] - Yk[:n, j]).max()))
+            segments += 1
+            i = j
+    return {"max_angle_deviation_rad": worst, "segments": segments, "gain_limit": gain_limit,
+            "amplification": amplification}
 
 
 def replay_samples(bip, arrays: dict, t, tau, contact_front) -> dict:

@@ -259,7 +259,10 @@ def analyse(bip: BipModel, cfg: GaitConfig, res: PhaseResult) -> PhaseOutcome:
         "max_defect_costates": acc.get("max_defect_costates"),
         "drift_tol_rad": acc.get("drift_tol_rad"),
         "max_closure_between_nodes_m": acc.get("max_closure_between_nodes_m"),
-        "max_bvp_residual": float(res.stages[-1].max_residual) if res.stages else None,
+        # of the last stage that met its tolerance (a failed tightening of the error control
+        # may follow it: check_accuracy)
+        "max_bvp_residual": (float(next((s for s in reversed(res.stages) if s.success), res.stages[-1]).max_residual)
+                             if res.stages else None),
         "stages": [s.__dict__ for s in res.stages],
         "cost": J,
         "augmented_cost": J_aug,

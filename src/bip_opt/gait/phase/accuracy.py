@@ -11,7 +11,7 @@ import numpy as np
 
 from ...bvp import interval_index, junction_intervals, solve_collocation
 from ...pmp import PhaseProblem
-from ..replay import forward_drift
+from ..replay import forward_drift, segmented_drift
 from .result import PlanOutcome, Stage
 from .settings import CLOSURE_TOL_M, MIN_DEFECT_TOL, NEWTON_MAX_ITER, NEWTON_XTOL, SCHEMES
 
@@ -76,8 +76,13 @@ def check_accuracy(bip, problem: PhaseProblem, out: PlanOutcome, solver, name: s
     the continuous defect of every interval, states and costates, is <= ``solver.tol``;
     then replay the controls open loop (``replay.forward_drift``) and measure the
     closure between the nodes; while the drift exceeds ``solver.drift_tol_rad`` (or the
-    closure 0.01 mm), divide the defect tolerance by ten and refine on.  Fails when
-    the mesh limit ``solver.max_nodes`` comes first.
+    closure 0.01 mm), divide the defect tolerance by ten and refine on.  Where that
+    ladder ends (Newton cannot meet a tightened tolerance, its round-off floor, or the
+    tolerance would go below ``MIN_DEFECT_TOL``) with the closure met and only the
+    open-loop drift too large, the last solution that met its tolerance is replayed in
+    segments of bounded amplification (``replay.segmented_drift``): converged when that
+    drift is within ``solver.drift_tol_rad`` (docs/ocp.md, "The replay check").  Fails
+    when the mesh limit ``solver.max_nodes`` comes first.
 
     Updates ``out`` (t, Y, p, stages); returns (success, message, accuracy dict).
     """
@@ -86,8 +91,9 @@ def check_accuracy(bip, problem: PhaseProblem, out: PlanOutcome, solver, name: s
     tol = solver.tol
     acc = {"scheme": solver.scheme, "order": scheme.order, "tol": solver.tol, "drift_tol_rad": solver.drift_tol_rad,
            "closure_tol_m": CLOSURE_TOL_M if final.pieces[-1].nc else None, "max_nodes": solver.max_nodes}
+    last = None  # (tolerance, open-loop drift, closure) of the last pass that met its tolerance
+    stage_problem = final.with_params(replace(out.params, label="refine"))
     while True:
-        stage_problem = final.with_params(replace(out.params, label="refine"))
 
         def report(n_pass, nodes, niter, d):
             say(f"{name}: refine   mesh {nodes} nodes, {niter} Newton steps, defect states {d[0]:.1e} "
@@ -101,15 +107,19 @@ def check_accuracy(bip, problem: PhaseProblem, out: PlanOutcome, solver, name: s
         out.stages.append(Stage(f"refine {tol:.0e}", out.params.r_S, out.params.r_h, 0.0, res.success, res.niter,
                                 res.n_nodes, res.max_residual, res.seconds, res.message, closure,
                                 [float(r) for r in res.residual_history], work))
-        acc["defect_tol_used"] = tol
         if not res.success:
+            failed = f"error control at defect tolerance {tol:.0e} did not converge: {res.message}"
+            if last is not None and (last[2] is None or last[2] <= CLOSURE_TOL_M):
+                return _segmented_check(bip, stage_problem, out, solver, name, say, acc, last, failed)
+            acc["defect_tol_used"] = tol
             acc["converged"] = False
-            return False, f"error control at defect tolerance {tol:.0e} did not converge: {res.message}", acc
+            return False, failed, acc
+        acc["defect_tol_used"] = tol
         out.t, out.Y, out.p = res.t, res.y, res.p
         k_of = final.piece_of(res.t)
         acc["nodes_per_piece"] = [int(np.sum(k_of == k)) for k in range(len(final.pieces))]
         acc["max_defect_states"], acc["max_defect_costates"] = res.defect_by_group
-        drift = forward_drift(bip, stage_problem, res.t, res.y, scheme)
+        drift = dict(forward_drift(bip, stage_problem, res.t, res.y, scheme), check="open loop")
         acc["forward_drift"] = drift
         dev = drift.get("max_angle_deviation_rad", np.inf)
         cl = between_closure(final, res.t, res.y, scheme) if final.pieces[-1].nc else None
@@ -119,12 +129,38 @@ def check_accuracy(bip, problem: PhaseProblem, out: PlanOutcome, solver, name: s
         if dev <= solver.drift_tol_rad and (cl is None or cl <= CLOSURE_TOL_M):
             acc["converged"] = True
             return True, "converged", acc
+        what = (f"the open-loop replay drifts {dev:.2e} rad (limit {solver.drift_tol_rad:g})"
+                if dev > solver.drift_tol_rad else f"the closure reaches {1e3 * cl:.4f} mm")
+        last = (tol, drift, cl)
         if tol / 10 < MIN_DEFECT_TOL:
+            failed = f"{what} with the defect at {tol:.0e}, the smallest tolerance tried"
+            if cl is None or cl <= CLOSURE_TOL_M:
+                return _segmented_check(bip, stage_problem, out, solver, name, say, acc, last, failed)
             acc["converged"] = False
-            what = (f"the open-loop replay drifts {dev:.2e} rad (limit {solver.drift_tol_rad:g})"
-                    if dev > solver.drift_tol_rad else f"the closure reaches {1e3 * cl:.4f} mm")
-            return False, f"{what} with the defect at {tol:.0e}, the smallest tolerance tried", acc
+            return False, failed, acc
         tol /= 10
+
+
+def _segmented_check(bip, problem, out: PlanOutcome, solver, name, say, acc, last, failed):
+    """The end of the tolerance ladder: the last solution that met its defect tolerance
+    (``out``), with its closure met, replayed in segments of bounded amplification."""
+    tol, drift, _ = last
+    seg = segmented_drift(bip, problem, out.t, out.Y, SCHEMES[solver.scheme])
+    acc["defect_tol_used"] = tol
+    acc["forward_drift"] = dict(drift, check="segments", segmented=seg)
+    if "failed" in seg:
+        acc["converged"] = False
+        return False, f"{failed}; the replay in segments failed: {seg['failed']}", acc
+    dev = seg["max_angle_deviation_rad"]
+    say(f"{name}: replay   in {seg['segments']} segments (an angle error grows at most {seg['gain_limit']:g}x "
+        f"in each; {max(seg['amplification']):.2g}x over the phase): drift {dev:.2e} rad "
+        f"(limit {solver.drift_tol_rad:g}) at the defect {tol:.0e}")
+    if dev <= solver.drift_tol_rad:
+        acc["converged"] = True
+        return True, "converged", acc
+    acc["converged"] = False
+    return False, (f"{failed}; in segments of at most {seg['gain_limit']:g}x amplification it drifts {dev:.2e} rad "
+                   f"(limit {solver.drift_tol_rad:g})"), acc
 
 
 def between_closure(problem: PhaseProblem, t, Y, scheme) -> float:
