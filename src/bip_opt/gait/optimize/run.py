@@ -80,7 +80,13 @@ def optimized_walk(bip, cfg, progress=None, workers: int = 1):
     ends_cfg = cyc.cfg
     if cfg.optimize.ends_start == "cyclic":
         ends_cfg = decel_toe_off_from_cyclic(cyc.cfg)
-        say("optimize: the decelerated toe-off starts at the optimized cyclic toe-off (optimize.ends_start)")
+        clipped = [f"{key} {getattr(cyc.cfg.toe_off, key):.6g} -> {getattr(ends_cfg.decel_toe_off, key):.6g}"
+                   for key in FREE_KEYS["toe_off"]
+                   if getattr(ends_cfg.decel_toe_off, key) != getattr(cyc.cfg.toe_off, key)
+                   and getattr(ends_cfg.decel_toe_off_bounds, key)[1] > getattr(ends_cfg.decel_toe_off_bounds, key)[0]]
+        say("optimize: the decelerated toe-off starts at the optimized cyclic toe-off (optimize.ends_start)"
+            + (f"; clipped to decel_toe_off_bounds: {', '.join(clipped)} (so the decelerating double support "
+               "is not the cyclic one)" if clipped else ""))
     ends = optimize_transitions(bip, ends_cfg, END_SECTIONS, end_specs, progress, workers)
     ends.label = "start, deceleration and stop"
     runs.append(ends)
