@@ -123,6 +123,7 @@ def optimality_checks(problem: TransitionProblem, point: Evaluation, opt, say) -
     out["lowered"] = int(sum(x < 0 for x in d))
     out["seconds"] = time.perf_counter() - t_start
     if opt.perturbations:
-        say(f"optimize: {len(d)} random perturbations of {s:g} of each range: J* rises by at least "
-            f"{out['min_delta_cost'] if d else float('nan'):.4g}, lowered {out['lowered']} times")
+        n = len(out["perturbations"])
+        say(f"optimize: {len(d)} of {n} random perturbations of {s:g} of each range solved"
+            + (f": J* rises by at least {out['min_delta_cost']:.4g}, lowered {out['lowered']} times" if d else ""))
     return out
