@@ -435,7 +435,7 @@ class _Quadratic:
 
     nodes = 0  # the fixed meshes of the checks: the stand-in has none
 
-    def evaluate_many(self, points, error_control=True, fail_fast=True, hessian=False, spare=None):
+    def evaluate_many(self, points, error_control=True, fail_fast=True, hessian=False, spare=None, mesh_at=None):
         ec = [error_control] * len(points) if isinstance(error_control, bool) else error_control
         keys = [(np.asarray(v, float).tobytes(), bool(e)) for v, e in zip(points, ec)]
         if fail_fast and not hessian:  # the options of the spare points
@@ -718,3 +718,39 @@ def test_break_gradient_reads_the_hamiltonian_on_either_side_of_each_switch():
     t_abs = 1.0 + t  # phase files: absolute times, the copies may coincide after the shift
     assert piece_ends(t_abs).tolist() == [2, 5] and break_gradient(t_abs, H).tolist() == [-4.0, -3.5]
     assert break_gradient(np.array([0.0, 0.3, 0.6]), np.array([2.0, 2.0, 2.5])).tolist() == [-2.5]
+
+
+def test_a_difference_in_a_duration_keeps_the_nlp_intervals_of_its_base_point(bip):
+    """With the NLP start a double support's intervals are shared by its pieces' durations
+    and rounded: in the free-timing cycle (k = 0.12, eps = 0.07 s) the heel rocker gets 18
+    of 20 (17.5), at k = 0.12028 17 (17.46), so a fixed-mesh difference of J* in k would
+    compare two meshes.  The points of a difference (``mesh_at`` the base) keep the base's
+    18 + 4, in their options and their key; a point whose counts agree, or one with the
+    error control, is left as it was.  The solve then has the base's 46 nodes, not 44."""
+    from pathlib import Path
+
+    from bip_opt.gait.optimize.problem import TransitionProblem, solve_options
+    from bip_opt.gait.phase import solve_phase
+    from bip_opt.gait.report import analyse
+
+    cfg = load_config(Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "free_timing_cycle.toml")
+    params = O.free_parameters(cfg, O.CYCLIC_SECTIONS)
+    problem = TransitionProblem(bip, cfg, params, cyclic_step_specs)
+    base = O.current_values(cfg, params)
+    k = [p.name for p in params].index("gait.dsp_fraction")
+    moved = base.copy()
+    moved[k] += 0.28e-3
+    fixed = solve_options(False, True, False, True)
+    for values, want in ((moved, (18, 4)), (base, None)):
+        _, specs, jobs = problem._jobs(values, fixed, mesh_at=base)
+        by_name = {spec.name: job for spec, job in zip(specs, jobs)}
+        key, (_, _, options) = by_name["cyclic_dsp"]
+        assert options.get("nlp_piece_intervals") == want and (want in key) == (want is not None)
+        assert "nlp_piece_intervals" not in by_name["cyclic_ssp"][1][2]
+    moved_cfg = with_values(cfg, {"gait.dsp_fraction": float(moved[k])})
+    spec = cyclic_step_specs(bip, moved_cfg)[0]
+    assert O.problem._nlp_intervals(moved_cfg, spec) == (17, 4)
+    solve = dict(fixed)
+    solve.pop("keep_plan")
+    r = analyse(bip, moved_cfg, solve_phase(bip, moved_cfg, spec, nlp_piece_intervals=(18, 4), **solve)).entry
+    assert r["converged"] and r["direct_nlp"]["piece_intervals"] == [18, 4] and r["mesh_nodes"] == 46

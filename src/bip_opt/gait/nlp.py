@@ -336,10 +336,20 @@ def interp_columns(t, times, values) -> np.ndarray:
     return np.stack([np.interp(t, times, values[:, j]) for j in range(values.shape[1])], axis=1)
 
 
-def piece_intervals(breaks, intervals: int) -> list[int]:
-    """Intervals of each piece: ``intervals`` shared in proportion to the pieces' durations,
-    at least 4 each."""
+def piece_intervals(breaks, intervals) -> list[int]:
+    """Intervals of each piece: ``intervals`` (int) shared in proportion to the pieces'
+    durations, at least 4 each; or ``intervals`` given per piece (a sequence, kept).
+
+    The shares are rounded, so they jump where a duration crosses a rounding edge (the
+    free-timing cycle's double support: 18 + 4 intervals at k = 0.12, 17 + 4 at k =
+    0.12028), and the discrete J* with them: a difference of J* in a duration must keep
+    the counts of its base point (:meth:`bip_opt.gait.optimize.TransitionProblem.evaluate_many`,
+    ``mesh_at``)."""
     d = np.diff(np.asarray(breaks, dtype=float))
+    if not np.isscalar(intervals):
+        if len(intervals) != d.size:
+            raise ArgumentError(f"{len(intervals)} interval counts for {d.size} pieces")
+        return [int(n) for n in intervals]
     return [max(4, int(round(intervals * dk / d.sum()))) for dk in d]
 
 
@@ -359,8 +369,9 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
         The end states: angles (rad) and rates (rad/s).
     r_S : float
         Penalty factor of the joint ranges and the clearance.
-    intervals : int
-        Mesh intervals of the phase, shared by the pieces (:func:`piece_intervals`).
+    intervals : int or sequence of int
+        Mesh intervals of the phase, shared by the pieces, or given per piece
+        (:func:`piece_intervals`).
     landing : bool
         Double support: the front foot lands flat and at rest at the switch
         (theta_6 flat and its rate 0 there, as the indirect stage's junction).
@@ -400,7 +411,7 @@ def solve_nlp(pieces, breaks, x0: tuple, x1: tuple, r_S: float, intervals: int =
         raise ArgumentError(f"a guess of {int(guess.piece_index.max()) + 1} pieces for a problem of {len(pieces)}")
     exs = [PieceExpressions(pc, r_S) for pc in pieces]
     n = pieces[0].n
-    Ns = piece_intervals(breaks, intervals) if len(pieces) > 1 else [int(intervals)]
+    Ns = piece_intervals(breaks, intervals) if (len(pieces) > 1 or not np.isscalar(intervals)) else [int(intervals)]
     blocks = []  # per piece: symbols, times, step
     for k, (pc, ex, Nk) in enumerate(zip(pieces, exs, Ns)):
         K = 2 * Nk + 1

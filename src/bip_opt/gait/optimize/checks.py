@@ -67,7 +67,8 @@ def optimality_checks(problem: TransitionProblem, point: Evaluation, opt, say) -
     one batch (:meth:`TransitionProblem.evaluate_many`).
 
     * The costate gradient against a central difference of J*, on the fixed uniform
-      meshes of ``solver.nodes`` per piece (J* smooth there; the error control's meshes
+      meshes of ``solver.nodes`` per piece, or with ``solver.direct = "nlp"`` the NLP's
+      intervals per piece at the optimum (J* smooth there; the error control's meshes
       change from one solve to the next), for the values with the largest |dJ*/dz| at
       the optimum (``opt.central_differences`` of them), step 1e-3 of the range; the
       costate gradient compared is the fixed meshes' own, at the optimum.
@@ -84,7 +85,7 @@ def optimality_checks(problem: TransitionProblem, point: Evaluation, opt, say) -
         return dict(out, min_delta_cost=None, lowered=0, seconds=0.0)
     say(f"optimize: checks at the optimum, {len(points)} evaluations in one batch")
     used = problem.spare["used"]
-    evals = problem.evaluate_many(points, fine)
+    evals = problem.evaluate_many(points, fine, mesh_at=point.values)  # the differences on the optimum's meshes
     out["phase_solves_done_earlier"] = problem.spare["used"] - used  # by idle workers (check_spares)
     base = None
     for k, ((role, data), e) in enumerate(zip(roles, evals)):
@@ -102,14 +103,22 @@ def optimality_checks(problem: TransitionProblem, point: Evaluation, opt, say) -
             if base.success and ep.success and em.success:
                 g = float(base.grad[i] * p.span)
                 fd = (ep.cost - em.cost) / step
+                # the mean of the gradients at the difference's two points: J*(z+) - J*(z-) is the
+                # integral of dJ*/dz between them, so this is the check where J* bends faster than
+                # the step resolves (a bound or a feasibility edge), to the trapezoid rule's error
+                g_ends = float(0.5 * (ep.grad[i] + em.grad[i]) * p.span)
                 row.update(costate_dJ_dz=g, central_difference_dJ_dz=float(fd), step_z=float(step),
-                           relative_difference=float(abs(fd - g) / max(abs(fd), abs(g), 1e-300)))
+                           relative_difference=float(abs(fd - g) / max(abs(fd), abs(g), 1e-300)),
+                           costate_dJ_dz_at_the_two_points=[float(ep.grad[i] * p.span), float(em.grad[i] * p.span)],
+                           relative_difference_to_their_mean=float(abs(fd - g_ends) / max(abs(fd), abs(g_ends), 1e-300)))
             else:
                 row["message"] = next(x.message for x in (base, ep, em) if not x.success)[:300]
             out["central_difference"].append(row)
             say(f"optimize: check {p.name} (fixed meshes): dJ*/dz from the costates "
                 f"{row.get('costate_dJ_dz', float('nan')):.6g}, central difference "
-                f"{row.get('central_difference_dJ_dz', float('nan')):.6g}")
+                f"{row.get('central_difference_dJ_dz', float('nan')):.6g}"
+                + (f" (the costates' mean at its two points {0.5 * sum(row['costate_dJ_dz_at_the_two_points']):.6g})"
+                   if "costate_dJ_dz_at_the_two_points" in row else ""))
         elif role == "perturbation":
             dz, projected = data
             row = {"dz": dz.tolist(), "projected_on_posture_conditions": projected, "success": bool(e.success)}

@@ -48,6 +48,14 @@ class Evaluation:
                 if any(st["label"] == "arclength" for st in r.entry["stages"])]
 
 
+def _nlp_intervals(cfg, spec) -> tuple:
+    """The NLP's intervals per piece of phase ``spec`` (:func:`bip_opt.gait.nlp.piece_intervals`)."""
+    from ..nlp import piece_intervals
+    from ..phase.spec import piece_end_times
+
+    return tuple(piece_intervals(np.r_[0.0, piece_end_times(spec)], cfg.solver.nlp_intervals))
+
+
 def solve_options(error_control: bool, fail_fast: bool, hessian: bool, timing: bool = False) -> dict:
     """The keywords of :func:`bip_opt.gait.phase.solve_phase` of an evaluation's phase
     solves; part of the key under which :meth:`TransitionProblem.evaluate_many` keeps a
@@ -204,7 +212,7 @@ class TransitionProblem:
         return self.evaluate_many([values], error_control, fail_fast, hessian, spare)[0]
 
     def evaluate_many(self, points, error_control=True, fail_fast: bool = True,
-                      hessian: bool = False, spare=None) -> list:
+                      hessian: bool = False, spare=None, mesh_at=None) -> list:
         """:meth:`evaluate` at each of ``points`` (a sequence of value arrays), all their
         phases solved in one batch of ``self.workers`` processes (independent problems:
         the same results as one at a time).  ``error_control``: one bool, or one per
@@ -216,6 +224,11 @@ class TransitionProblem:
         A later call takes a phase solved that way instead of solving it again, if the
         values, the phase and the options are the same.  A solve is a function of those
         alone, so it is the solve the later call would make (docs/ocp.md, "Spare work").
+
+        ``mesh_at``: values whose fixed meshes the points without error control keep (with
+        ``solver.direct = "nlp"``, the NLP's intervals per piece at ``mesh_at``, where a
+        point's own durations would share them differently: a central difference of J* in
+        a duration, :func:`bip_opt.gait.nlp.piece_intervals`).
         """
         from ...jobs import SpareJobs
 
@@ -225,7 +238,8 @@ class TransitionProblem:
         for k, (values, ec_k) in enumerate(zip(points, ec)):
             self.evaluations += 1
             try:
-                cfg, specs, jobs = self._jobs(values, solve_options(ec_k, fail_fast, hessian, self.timing))
+                cfg, specs, jobs = self._jobs(values, solve_options(ec_k, fail_fast, hessian, self.timing),
+                                              mesh_at=None if ec_k else mesh_at)
             except ConfigError as exc:
                 out[k] = Evaluation(values, False, f"infeasible transition: {exc}")
                 continue
@@ -266,22 +280,41 @@ class TransitionProblem:
             out[k] = self._assemble(points[k], cfg, specs, results[first:first + len(specs)], sides[k])
         return out
 
-    def _jobs(self, values, options: dict) -> tuple:
+    def _jobs(self, values, options: dict, mesh_at=None) -> tuple:
         """(cfg, specs, [(key, (solve_cfg, spec, options)) per phase]) at ``values``; the
         key, (values, phase, options), names the solve.  A phase whose plan an earlier
         solve at the same values kept goes on from it (``resume`` in its options; the
-        phase checks that the plan serves it).  Raises ConfigError where the values give
-        no feasible posture."""
+        phase checks that the plan serves it).  ``mesh_at``: as in :meth:`evaluate_many`
+        (a phase whose NLP intervals at ``values`` differ from those at ``mesh_at`` gets
+        the latter, ``nlp_piece_intervals`` in its options and key).  Raises ConfigError
+        where the values give no feasible posture."""
         cfg = with_values(self.cfg, self.params, values)
         specs = self.build_specs(self.bip, cfg)
         solve_cfg = cfg if options["error_control"] else replace(cfg, solver=replace(cfg.solver, nodes=self.nodes))
+        kept = self._nlp_piece_intervals(mesh_at, specs) if mesh_at is not None else {}
         v = np.asarray(values, dtype=float).tobytes()
         tag = (v, tuple(sorted(options.items())))
         jobs = []
         for spec in specs:
             plan = self._plans.get((v, spec.name))
-            jobs.append(((tag, spec.name), (solve_cfg, spec, options if plan is None else dict(options, resume=plan))))
+            opts = options if plan is None else dict(options, resume=plan)
+            counts = kept.get(spec.name)
+            if counts is not None and counts != _nlp_intervals(cfg, spec):
+                opts = dict(opts, nlp_piece_intervals=counts)
+                jobs.append(((tag, spec.name, counts), (solve_cfg, spec, opts)))
+            else:
+                jobs.append(((tag, spec.name), (solve_cfg, spec, opts)))
         return cfg, specs, jobs
+
+    def _nlp_piece_intervals(self, values, specs) -> dict:
+        """{phase name: the NLP's intervals per piece at ``values``} of the phases of
+        ``specs`` (the double supports: a single piece has all of them), with
+        ``solver.direct = "nlp"``; {} otherwise."""
+        if self.cfg.solver.direct != "nlp":
+            return {}
+        cfg = with_values(self.cfg, self.params, values)
+        return {s.name: _nlp_intervals(cfg, s) for s in self.build_specs(self.bip, cfg)
+                if s.name in {t.name for t in specs}}
 
     def _keep_plan(self, key, result):
         """Keep the plan of the solved phase ``result`` (a PhaseOutcome; its ``plan`` is

@@ -30,7 +30,7 @@ def solve_phase(bip: BipModel, cfg, spec: PhaseSpec, progress=None, chain=None,
                 blas_threads: int | None = 1, initial: PhaseResult | None = None,
                 error_control: bool = True, fail_fast: bool = False,
                 end_state_hessian: bool | str = False, keep_plan: bool = False,
-                resume: PlanState | None = None) -> PhaseResult:
+                resume: PlanState | None = None, nlp_piece_intervals: tuple | None = None) -> PhaseResult:
     """Solve one phase by the homotopy plan of the module docstring.
 
     Parameters
@@ -75,14 +75,21 @@ def solve_phase(bip: BipModel, cfg, spec: PhaseSpec, progress=None, chain=None,
         from it (the error control, or none, and the Hessian) instead of solving the
         direct stage and the homotopy again; otherwise it is ignored.  Not with
         ``initial``.
+    nlp_piece_intervals : tuple of int, optional
+        With ``solver.direct = "nlp"``: the NLP's intervals per piece, instead of
+        ``solver.nlp_intervals`` shared in proportion to the pieces' durations (a fixed-mesh
+        difference of J* in a duration keeps its base point's counts:
+        :func:`bip_opt.gait.nlp.piece_intervals`).
     """
-    args = (bip, cfg, spec, progress, chain, initial, error_control, fail_fast, end_state_hessian, keep_plan, resume)
+    args = (bip, cfg, spec, progress, chain, initial, error_control, fail_fast, end_state_hessian, keep_plan, resume,
+            nlp_piece_intervals)
     with blas_threads_limited(blas_threads):
         return solve_with_fallback(*args)
 
 
 def solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control=True,
-                         fail_fast=False, hessian=False, keep_plan=False, resume=None) -> PhaseResult:
+                         fail_fast=False, hessian=False, keep_plan=False, resume=None,
+                         nlp_piece_intervals=None) -> PhaseResult:
     """The phase with the configured closure; a double support whose exact closure fails
     is solved again with the paper's penalty (``closure_fallback`` says why).
 
@@ -93,7 +100,7 @@ def solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control=
     """
     res = solve_configured(bip, cfg, spec, progress, chain, initial, error_control,
                            adapt=FAIL_FAST_INSERTED_STAGES if fail_fast else MAX_INSERTED_STAGES, hessian=hessian,
-                           keep_plan=keep_plan, resume=resume)
+                           keep_plan=keep_plan, resume=resume, nlp_piece_intervals=nlp_piece_intervals)
     if spec.kind != "dsp":
         return res
     res.closure = cfg.solver.closure
@@ -118,7 +125,7 @@ def solve_with_fallback(bip, cfg, spec, progress, chain, initial, error_control=
 
 def solve_configured(bip, cfg, spec, progress, chain, initial=None, error_control=True,
                      adapt: int = MAX_INSERTED_STAGES, hessian: bool = False, keep_plan: bool = False,
-                     resume: PlanState | None = None) -> PhaseResult:
+                     resume: PlanState | None = None, nlp_piece_intervals: tuple | None = None) -> PhaseResult:
     """The phase with the configured closure treatment (no fallback to another): the first of
     these starts that converges.
 
@@ -135,7 +142,8 @@ def solve_configured(bip, cfg, spec, progress, chain, initial=None, error_contro
     t_start = time.perf_counter()
     say = progress or (lambda msg: None)
     solver = cfg.solver
-    if resume is not None and initial is None and resume.serves(bip, spec, cfg, adapt):
+    if (resume is not None and initial is None and nlp_piece_intervals is None  # a kept plan has its own mesh
+            and resume.serves(bip, spec, cfg, adapt)):
         return _from_kept_plan(bip, cfg, spec, say, chain, resume, error_control, hessian, keep_plan, t_start)
     nlp_mode = solver.direct == "nlp" and (spec.kind == "ssp" or solver.closure == "exact")
     nlp, verdict = None, None
@@ -143,7 +151,7 @@ def solve_configured(bip, cfg, spec, progress, chain, initial=None, error_contro
     if initial is not None and nlp_mode and getattr(initial, "nlp_motion", None) is not None:
         say(f"{spec.name}: the direct NLP from a neighbouring gait's")
         res, nlp, verdict = solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start,
-                                           guess=initial.nlp_motion)
+                                           guess=initial.nlp_motion, piece_intervals=nlp_piece_intervals)
         if res is not None and (res.success or res.infeasible is not None):
             if res.success:
                 res.message = "converged (from a neighbouring gait's direct NLP, no homotopy)"
@@ -152,7 +160,7 @@ def solve_configured(bip, cfg, spec, progress, chain, initial=None, error_contro
         say(f"{spec.name}: the NLP from the neighbour's did not converge ({nlp['message']}); from scratch")
     if nlp_mode:
         res, nlp, verdict = solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start,
-                                           verdict=verdict)
+                                           verdict=verdict, piece_intervals=nlp_piece_intervals)
         if res is not None and (res.success or res.infeasible is not None):
             return res
         from_nlp = res if res is not None else from_nlp

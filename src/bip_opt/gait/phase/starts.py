@@ -107,14 +107,23 @@ def _say_nlp(say, spec, nlp) -> None:
         f"{nlp.seconds:.1f} s")
 
 
-def _attempt(nlp, intervals: int, final_stage: bool | None) -> dict:
+def _mesh(intervals) -> dict:
+    """``intervals`` of a summary entry (their total), with ``piece_intervals`` where they were
+    given per piece."""
+    if np.isscalar(intervals):
+        return {"intervals": int(intervals)}
+    return {"intervals": int(sum(intervals)), "piece_intervals": [int(n) for n in intervals]}
+
+
+def _attempt(nlp, intervals, final_stage: bool | None) -> dict:
     """An entry of ``direct_nlp.attempts``: an NLP tried and whether the final stage converged
     from it (None: not tried, the NLP failed)."""
-    return {"intervals": intervals, "status": nlp.status, "iterations": nlp.iterations, "seconds": nlp.seconds,
+    return {**_mesh(intervals), "status": nlp.status, "iterations": nlp.iterations, "seconds": nlp.seconds,
             "cost": nlp.cost, "final_stage": final_stage}
 
 
-def solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start, guess=None, verdict=None):
+def solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start, guess=None, verdict=None,
+                   piece_intervals=None):
     """(result or None, the NLP's figures, the feasibility verdict or None) of a phase
     started from the direct collocation
     NLP (:mod:`bip_opt.gait.nlp`): its states and mapped costates, then the final stage
@@ -128,7 +137,9 @@ def solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start, 
     verdict (``infeasible``; its motion the feasibility problem's, the closest one) and
     nothing else is tried: no start of the same constraints can meet them.  ``verdict``:
     the (verdict, motion) of an earlier attempt at the same phase, used instead of
-    solving the feasibility NLP again (it does not depend on the NLP's start)."""
+    solving the feasibility NLP again (it does not depend on the NLP's start).
+    ``piece_intervals``: the NLP's intervals per piece instead of ``solver.nlp_intervals``
+    shared by the pieces' durations (a finer NLP doubles each)."""
     from ..nlp import infeasibility, nlp_seed, solve_nlp
 
     pieces, breaks, _, _ = pieces_and_ends(bip, cfg, spec, chain)
@@ -136,9 +147,9 @@ def solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start, 
     landing = lands_flat(cfg, spec)
     # from a neighbour too on the configured mesh: a neighbour's refined NLP would otherwise pass its
     # finer mesh on to every later point (the neighbour's multipliers start IPOPT where the sizes fit)
-    intervals = cfg.solver.nlp_intervals
+    intervals = cfg.solver.nlp_intervals if piece_intervals is None else tuple(int(n) for n in piece_intervals)
     nlp = solve_nlp(pieces, breaks, *ends, cfg.solver.paper_level, intervals=intervals, landing=landing, guess=guess)
-    info = {"solver": "IPOPT (CasADi), Hermite-Simpson", "intervals": intervals,
+    info = {"solver": "IPOPT (CasADi), Hermite-Simpson", **_mesh(intervals),
             "start": "cubic" if guess is None else "neighbour",
             "success": nlp.success, "status": nlp.status, "iterations": nlp.iterations, "seconds": nlp.seconds,
             "cost": nlp.cost, "max_constraint_violation": nlp.max_constraint_violation, "message": nlp.status,
@@ -175,16 +186,17 @@ def solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start, 
         seed = nlp_seed(spec, pieces, nlp, landing)
         res = resolve_phase(bip, cfg, spec, seed, say, chain, error_control, label=label, hessian=hessian)
         info["attempts"].append(_attempt(nlp, intervals, bool(res.success)))
-        if res.success or 2 * intervals > cfg.solver.nlp_max_intervals:
+        twice = 2 * intervals if np.isscalar(intervals) else tuple(2 * n for n in intervals)
+        if res.success or np.sum(twice) > cfg.solver.nlp_max_intervals:
             break
-        say(f"{spec.name}: the final stage failed from the NLP on {intervals} intervals; the NLP on {2 * intervals}")
-        finer = solve_nlp(pieces, breaks, *ends, cfg.solver.paper_level, intervals=2 * intervals, landing=landing)
+        say(f"{spec.name}: the final stage failed from the NLP on {intervals} intervals; the NLP on {twice}")
+        finer = solve_nlp(pieces, breaks, *ends, cfg.solver.paper_level, intervals=twice, landing=landing)
         _say_nlp(say, spec, finer)
         if not finer.success:
-            info["attempts"].append(_attempt(finer, 2 * intervals, None))
+            info["attempts"].append(_attempt(finer, twice, None))
             break
-        nlp, intervals = finer, 2 * intervals
-        info.update(intervals=intervals, status=nlp.status, iterations=nlp.iterations, cost=nlp.cost,
+        nlp, intervals = finer, twice
+        info.update(**_mesh(intervals), status=nlp.status, iterations=nlp.iterations, cost=nlp.cost,
                     max_constraint_violation=nlp.max_constraint_violation)
     info["seconds"] = sum(a["seconds"] for a in info["attempts"])  # every NLP tried
     res.nlp_motion = nlp
