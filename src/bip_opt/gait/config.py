@@ -337,7 +337,8 @@ def _validate_timing_bounds(cfg: dict) -> None:
         low, high = 0.0, (1.0 if value == "gait.dsp_fraction" else None)
         lo, hi = cfg[f"{table}_bounds"][key]
         if lo < hi and not (lo > low and (high is None or hi < high)):
-            raise ConfigError(name, cfg[f"{table}_bounds"][key], f"must lie in ({low:g}, {'inf' if high is None else high})")
+            raise ConfigError(name, cfg[f"{table}_bounds"][key],
+                              f"must lie in ({low:g}, {'inf' if high is None else format(high, 'g')})")
 
 
 def _read_toml(path: Path) -> dict:
