@@ -233,7 +233,7 @@ def test_the_free_timing_example_and_the_timing_ranges_checked_before_any_solve(
     assert c[i] == pytest.approx((T - 0.05 - O.MIN_FOOT_FLAT_S) / T)
     dk, deps = (0.05 + O.MIN_FOOT_FLAT_S) / T / 0.25 * 0.28, -1.0 / T * 0.07  # d c / dz: spans 0.28 and 0.07
     assert C[i] == pytest.approx([dk, deps], rel=1e-6)
-    with pytest.raises(ConfigError, match=r"gait_bounds\.dsp_fraction.*must lie in \(0, 1"):
+    with pytest.raises(ConfigError, match=r"gait_bounds\.dsp_fraction.*must lie in \(0, 1\)"):
         load_config(example, overrides={"gait_bounds": {"dsp_fraction": [0.2, 1.0]}})
     with pytest.raises(ConfigError, match=r"decel_toe_off\.dsp_duration_s.*must exceed gait\.heel_rocker_s"):
         load_config(overrides={"decel_toe_off": {"dsp_duration_s": 0.04}})
