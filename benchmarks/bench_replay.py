@@ -15,7 +15,7 @@ from pathlib import Path
 
 from bip_opt.gait.config import load_config
 from bip_opt.gait.phase import SCHEMES, solve_phase
-from bip_opt.gait.replay import forward_drift, segmented_drift
+from bip_opt.gait.replay import SEGMENT_GAIN, forward_drift, segmented_drift
 from bip_opt.gait.sequence import walk_specs
 from bip_opt.model import BipModel
 from bip_opt.pmp import PhaseProblem
@@ -51,7 +51,7 @@ def main():
     ap.add_argument("--out", default="benchmarks/results/replay_check.json")
     a = ap.parse_args()
     bip = BipModel()
-    out = {"benchmark": "the replay check on the walk's single supports", "segment_gain": 10.0, "walks": {}}
+    out = {"benchmark": "the replay check on the walk's single supports", "segment_gain": SEGMENT_GAIN, "walks": {}}
     for name, path in CONFIGS.items():
         cfg = load_config(path)
         rows = {}

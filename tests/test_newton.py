@@ -219,7 +219,7 @@ def test_segmented_replay(solved, bip):
         Yp[k, 0] += delta
         grown.append(forward_drift(bip, problem, t, Yp, scheme)["max_angle_deviation_rad"] / delta)
     assert whole["amplification"][0] == pytest.approx(max(grown), rel=2e-2)
-    assert whole["amplification"][0] > 4
+    assert whole["amplification"][0] > 20  # measured 28
     short = segmented_drift(bip, problem, t, Y, scheme, gain_limit=2.0)
     assert short["segments"] >= 3
     assert short["max_angle_deviation_rad"] < open_loop
@@ -258,3 +258,41 @@ def test_the_tolerance_ladder_ends_in_the_segmented_replay(solved, bip, monkeypa
         assert acc["defect_tol_used"] == cfg.solver.tol
         if not converges:
             assert "open-loop replay drifts" in message and "in segments" in message, message
+
+
+def test_a_failed_tightening_ends_in_the_segmented_replay(solved, bip, monkeypatch):
+    """The other end of the ladder: the tightened tolerance's pass fails (a stand-in for
+    Newton's round-off floor: the second solve_collocation reports failure).  The last
+    solution that met its tolerance, the first pass's, is checked in segments: converged
+    with a drift limit between its segmented and open-loop drifts, its tolerance and mesh
+    those of the first pass, the failed pass kept in the stages."""
+    import types
+    from dataclasses import replace as dc_replace
+
+    from bip_opt.gait.phase import SCHEMES, accuracy
+    from bip_opt.gait.phase.result import PlanOutcome
+    from bip_opt.gait.replay import forward_drift, segmented_drift
+
+    cfg, _, res = solved
+    problem, t, Y = _solution_problem(solved)
+    scheme = SCHEMES[cfg.solver.scheme]
+    open_loop = forward_drift(bip, problem, t, Y, scheme)["max_angle_deviation_rad"]
+    segmented = segmented_drift(bip, problem, t, Y, scheme)["max_angle_deviation_rad"]
+    real, calls = accuracy.solve_collocation, []
+
+    def failing_second(*args, **kw):
+        out = real(*args, **kw)
+        calls.append(out.n_nodes)
+        if len(calls) == 2:
+            return types.SimpleNamespace(**{**vars(out), "success": False, "message": "stand-in failure"})
+        return out
+
+    monkeypatch.setattr(accuracy, "solve_collocation", failing_second)
+    solver = dc_replace(cfg.solver, drift_tol_rad=0.5 * (segmented + open_loop))
+    out = PlanOutcome([], True, True, "converged", t.copy(), Y.copy(), res.params, None)
+    ok, message, acc = accuracy.check_accuracy(bip, problem, out, solver, "cyclic_ssp", lambda s: None)
+    assert len(calls) == 2 and ok, message
+    assert acc["defect_tol_used"] == cfg.solver.tol and acc["forward_drift"]["check"] == "segments"
+    assert sum(acc["nodes_per_piece"]) == calls[0] == out.t.size
+    assert [s.success for s in out.stages] == [True, False]
+    assert out.stages[1].label == f"refine {cfg.solver.tol / 10:.0e}"

@@ -727,6 +727,7 @@ def test_a_difference_in_a_duration_keeps_the_nlp_intervals_of_its_base_point(bi
     compare two meshes.  The points of a difference (``mesh_at`` the base) keep the base's
     18 + 4, in their options and their key; a point whose counts agree, or one with the
     error control, is left as it was.  The solve then has the base's 46 nodes, not 44."""
+    import types
     from pathlib import Path
 
     from bip_opt.gait.optimize.problem import TransitionProblem, solve_options
@@ -747,6 +748,11 @@ def test_a_difference_in_a_duration_keeps_the_nlp_intervals_of_its_base_point(bi
         key, (_, _, options) = by_name["cyclic_dsp"]
         assert options.get("nlp_piece_intervals") == want and (want in key) == (want is not None)
         assert "nlp_piece_intervals" not in by_name["cyclic_ssp"][1][2]
+    # a solve on the base's mesh keeps no plan (a later solve at these values has its own mesh)
+    _, _, jobs = problem._jobs(moved, fixed, mesh_at=base)
+    for key, _ in jobs:
+        problem._keep_plan(key, types.SimpleNamespace(plan="a plan"))
+    assert list(problem._plans) == [(moved.tobytes(), "cyclic_ssp")]
     moved_cfg = with_values(cfg, {"gait.dsp_fraction": float(moved[k])})
     spec = cyclic_step_specs(bip, moved_cfg)[0]
     assert O.problem._nlp_intervals(moved_cfg, spec) == (17, 4)

@@ -98,7 +98,7 @@ def test_error_control_every_phase(walk):
         drift = ph["forward_sim_drift"]
         assert "failed" not in drift, drift
         assert drift["check"] == "open loop"  # the default walk's phases meet the open-loop check
-        assert checked_drift(drift) == drift["max_angle_deviation_rad"] <= cfg.solver.drift_tol_rad
+        assert checked_drift(drift) <= cfg.solver.drift_tol_rad
         assert max(drift["per_piece"]) == drift["max_angle_deviation_rad"]
 
 

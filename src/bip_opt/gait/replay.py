@@ -141,8 +141,8 @@ def checked_drift(drift: dict) -> float:
     """The drift the error control checked (rad): the open loop's, or the segments' where
     the open loop's amplification ended the tolerance ladder (``check == "segments"``)."""
     if drift.get("check") == "segments":
-        return drift["segmented"]["max_angle_deviation_rad"]
-    return drift["max_angle_deviation_rad"]
+        return drift["segmented"].get("max_angle_deviation_rad", np.inf)
+    return drift.get("max_angle_deviation_rad", np.inf)  # inf: the integration failed
 
 
 #: a segment of :func:`segmented_drift` ends where an angle error at its start has grown this much
@@ -162,6 +162,8 @@ def segmented_drift(bip, problem, t, Y, scheme, gain_limit: float = SEGMENT_GAIN
     by ``GAIN_PERTURBATION_RAD`` in a copy of the replay, integrated with it), so a
     segment's drift is at most about ``gain_limit`` times the solution's consistency with
     the dynamics over it.  An interval that alone grows an error more is one segment.
+    Each piece starts from the solution's state at its start (a double support's
+    foot-flat piece too), and its amplification is measured from there.
 
     Parameters
     ----------

@@ -307,22 +307,24 @@ class TransitionProblem:
         return cfg, specs, jobs
 
     def _nlp_piece_intervals(self, values, specs) -> dict:
-        """{phase name: the NLP's intervals per piece at ``values``} of the phases of
-        ``specs`` (the double supports: a single piece has all of them), with
-        ``solver.direct = "nlp"``; {} otherwise."""
-        if self.cfg.solver.direct != "nlp":
+        """{phase name: the NLP's intervals per piece at ``values``} of the double supports
+        of ``specs`` (a single support's one piece has all of them), with
+        ``solver.direct = "nlp"`` and the exact closure (else no double support solves an
+        NLP); {} otherwise."""
+        solver = self.cfg.solver
+        if solver.direct != "nlp" or solver.closure != "exact":  # a double support solves no NLP otherwise
             return {}
         cfg = with_values(self.cfg, self.params, values)
         return {s.name: _nlp_intervals(cfg, s) for s in self.build_specs(self.bip, cfg)
-                if s.name in {t.name for t in specs}}
+                if s.kind == "dsp" and s.name in {t.name for t in specs}}
 
     def _keep_plan(self, key, result):
         """Keep the plan of the solved phase ``result`` (a PhaseOutcome; its ``plan`` is
         taken out, kept here only) under its values and phase, ``key`` its job's."""
         plan, result.plan = result.plan, None
-        (v, _), name = key
-        if plan is not None:
-            self._plans.setdefault((v, name), plan)
+        (v, _), name, *counts = key
+        if plan is not None and not counts:  # a solve on another point's NLP mesh keeps no plan: its
+            self._plans.setdefault((v, name), plan)  # mesh is not the one a later solve at v would have
 
     def posture_derivatives(self, values, hessian: bool) -> dict:
         """The part of an evaluation at ``values`` that needs no phase solved (algebraic

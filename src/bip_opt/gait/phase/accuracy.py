@@ -77,12 +77,12 @@ def check_accuracy(bip, problem: PhaseProblem, out: PlanOutcome, solver, name: s
     then replay the controls open loop (``replay.forward_drift``) and measure the
     closure between the nodes; while the drift exceeds ``solver.drift_tol_rad`` (or the
     closure 0.01 mm), divide the defect tolerance by ten and refine on.  Where that
-    ladder ends (Newton cannot meet a tightened tolerance, its round-off floor, or the
-    tolerance would go below ``MIN_DEFECT_TOL``) with the closure met and only the
+    ladder ends (a tightened tolerance cannot be met: Newton's round-off floor, or the
+    mesh limit; or the tolerance would go below ``MIN_DEFECT_TOL``) with the closure met and only the
     open-loop drift too large, the last solution that met its tolerance is replayed in
     segments of bounded amplification (``replay.segmented_drift``): converged when that
     drift is within ``solver.drift_tol_rad`` (docs/ocp.md, "The replay check").  Fails
-    when the mesh limit ``solver.max_nodes`` comes first.
+    when the mesh limit ``solver.max_nodes`` comes before the first tolerance is met.
 
     Updates ``out`` (t, Y, p, stages); returns (success, message, accuracy dict).
     """
@@ -92,8 +92,8 @@ def check_accuracy(bip, problem: PhaseProblem, out: PlanOutcome, solver, name: s
     acc = {"scheme": solver.scheme, "order": scheme.order, "tol": solver.tol, "drift_tol_rad": solver.drift_tol_rad,
            "closure_tol_m": CLOSURE_TOL_M if final.pieces[-1].nc else None, "max_nodes": solver.max_nodes}
     last = None  # (tolerance, open-loop drift, closure) of the last pass that met its tolerance
-    stage_problem = final.with_params(replace(out.params, label="refine"))
     while True:
+        stage_problem = final.with_params(replace(out.params, label="refine"))  # fresh work counters
 
         def report(n_pass, nodes, niter, d):
             say(f"{name}: refine   mesh {nodes} nodes, {niter} Newton steps, defect states {d[0]:.1e} "
@@ -110,7 +110,7 @@ def check_accuracy(bip, problem: PhaseProblem, out: PlanOutcome, solver, name: s
         if not res.success:
             failed = f"error control at defect tolerance {tol:.0e} did not converge: {res.message}"
             if last is not None and (last[2] is None or last[2] <= CLOSURE_TOL_M):
-                return _segmented_check(bip, stage_problem, out, solver, name, say, acc, last, failed)
+                return _segmented_check(bip, final, out, solver, name, say, acc, last, failed)
             acc["defect_tol_used"] = tol
             acc["converged"] = False
             return False, failed, acc
@@ -135,16 +135,17 @@ def check_accuracy(bip, problem: PhaseProblem, out: PlanOutcome, solver, name: s
         if tol / 10 < MIN_DEFECT_TOL:
             failed = f"{what} with the defect at {tol:.0e}, the smallest tolerance tried"
             if cl is None or cl <= CLOSURE_TOL_M:
-                return _segmented_check(bip, stage_problem, out, solver, name, say, acc, last, failed)
+                return _segmented_check(bip, final, out, solver, name, say, acc, last, failed)
             acc["converged"] = False
             return False, failed, acc
         tol /= 10
 
 
-def _segmented_check(bip, problem, out: PlanOutcome, solver, name, say, acc, last, failed):
+def _segmented_check(bip, final, out: PlanOutcome, solver, name, say, acc, last, failed):
     """The end of the tolerance ladder: the last solution that met its defect tolerance
     (``out``), with its closure met, replayed in segments of bounded amplification."""
     tol, drift, _ = last
+    problem = final.with_params(replace(out.params, label="refine"))
     seg = segmented_drift(bip, problem, out.t, out.Y, SCHEMES[solver.scheme])
     acc["defect_tol_used"] = tol
     acc["forward_drift"] = dict(drift, check="segments", segmented=seg)
@@ -153,7 +154,7 @@ def _segmented_check(bip, problem, out: PlanOutcome, solver, name, say, acc, las
         return False, f"{failed}; the replay in segments failed: {seg['failed']}", acc
     dev = seg["max_angle_deviation_rad"]
     say(f"{name}: replay   in {seg['segments']} segments (an angle error grows at most {seg['gain_limit']:g}x "
-        f"in each; {max(seg['amplification']):.2g}x over the phase): drift {dev:.2e} rad "
+        f"in each; up to {max(seg['amplification']):.2g}x over a piece): drift {dev:.2e} rad "
         f"(limit {solver.drift_tol_rad:g}) at the defect {tol:.0e}")
     if dev <= solver.drift_tol_rad:
         acc["converged"] = True

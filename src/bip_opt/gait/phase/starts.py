@@ -189,7 +189,8 @@ def solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start, 
         twice = 2 * intervals if np.isscalar(intervals) else tuple(2 * n for n in intervals)
         if res.success or np.sum(twice) > cfg.solver.nlp_max_intervals:
             break
-        say(f"{spec.name}: the final stage failed from the NLP on {intervals} intervals; the NLP on {twice}")
+        say(f"{spec.name}: the final stage failed from the NLP on {_mesh(intervals)['intervals']} intervals; "
+            f"the NLP on {_mesh(twice)['intervals']}")
         finer = solve_nlp(pieces, breaks, *ends, cfg.solver.paper_level, intervals=twice, landing=landing)
         _say_nlp(say, spec, finer)
         if not finer.success:
