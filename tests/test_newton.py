@@ -156,7 +156,7 @@ def test_exact_closure_failure_falls_back_to_the_penalty(bip, monkeypatch):
     calls, adapts = [], []
 
     def fake(bip_, cfg_, spec, progress, chain, initial=None, error_control=True, adapt=phase.MAX_INSERTED_STAGES,
-             hessian=False, keep_plan=False, resume=None):
+             hessian=False, keep_plan=False, resume=None, nlp_piece_intervals=None):
         calls.append(cfg_.solver.closure)
         adapts.append(adapt)
         ok = cfg_.solver.closure == "penalty" or spec.kind == "ssp"
