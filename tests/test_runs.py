@@ -244,7 +244,7 @@ def test_a_10_Nm_torque_limit_fails_fast_naming_posture_joint_and_torque(tmp_pat
     tau = np.abs(static_torques(bip, standing_state(bip, load_config(), "start")))  # the walk's first posture
     joint = bip.ssp.joint_names[int(tau.argmax())]
     one_line_error(out, "limits.torque_Nm", "start posture", joint, f"{tau.max():.1f} N·m")
-    assert dt < 2.0
+    assert dt < 5.0  # before any solving (a solve takes tens of seconds; a second or two is Python's start)
     assert not (tmp_path / "res").exists()
 
 
