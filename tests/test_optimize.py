@@ -743,13 +743,13 @@ def test_a_difference_in_a_duration_keeps_the_nlp_intervals_of_its_base_point(bi
     moved[k] += 0.28e-3
     fixed = solve_options(False, True, False, True)
     for values, want in ((moved, (18, 4)), (base, None)):
-        _, specs, jobs = problem._jobs(values, fixed, mesh_at=base)
+        _, specs, jobs = problem._jobs(values, fixed, problem._nlp_piece_intervals(base))
         by_name = {spec.name: job for spec, job in zip(specs, jobs)}
         key, (_, _, options) = by_name["cyclic_dsp"]
         assert options.get("nlp_piece_intervals") == want and (want in key) == (want is not None)
         assert "nlp_piece_intervals" not in by_name["cyclic_ssp"][1][2]
     # a solve on the base's mesh keeps no plan (a later solve at these values has its own mesh)
-    _, _, jobs = problem._jobs(moved, fixed, mesh_at=base)
+    _, _, jobs = problem._jobs(moved, fixed, problem._nlp_piece_intervals(base))
     for key, _ in jobs:
         problem._keep_plan(key, types.SimpleNamespace(plan="a plan"))
     assert list(problem._plans) == [(moved.tobytes(), "cyclic_ssp")]

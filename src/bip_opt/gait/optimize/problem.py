@@ -233,13 +233,14 @@ class TransitionProblem:
         from ...jobs import SpareJobs
 
         points = [np.asarray(v, dtype=float) for v in points]
+        kept = self._nlp_piece_intervals(mesh_at) if mesh_at is not None else {}
         ec = [error_control] * len(points) if isinstance(error_control, bool) else list(error_control)
         out, prepared, keyed = [None] * len(points), [], []
         for k, (values, ec_k) in enumerate(zip(points, ec)):
             self.evaluations += 1
             try:
                 cfg, specs, jobs = self._jobs(values, solve_options(ec_k, fail_fast, hessian, self.timing),
-                                              mesh_at=None if ec_k else mesh_at)
+                                              {} if ec_k else kept)
             except ConfigError as exc:
                 out[k] = Evaluation(values, False, f"infeasible transition: {exc}")
                 continue
@@ -280,18 +281,19 @@ class TransitionProblem:
             out[k] = self._assemble(points[k], cfg, specs, results[first:first + len(specs)], sides[k])
         return out
 
-    def _jobs(self, values, options: dict, mesh_at=None) -> tuple:
+    def _jobs(self, values, options: dict, kept: dict | None = None) -> tuple:
         """(cfg, specs, [(key, (solve_cfg, spec, options)) per phase]) at ``values``; the
         key, (values, phase, options), names the solve.  A phase whose plan an earlier
         solve at the same values kept goes on from it (``resume`` in its options; the
-        phase checks that the plan serves it).  ``mesh_at``: as in :meth:`evaluate_many`
-        (a phase whose NLP intervals at ``values`` differ from those at ``mesh_at`` gets
-        the latter, ``nlp_piece_intervals`` in its options and key).  Raises ConfigError
-        where the values give no feasible posture."""
+        phase checks that the plan serves it).  ``kept``: {phase name: NLP intervals per
+        piece} of another point (:meth:`_nlp_piece_intervals` of ``mesh_at`` in
+        :meth:`evaluate_many`); a phase whose own differ gets these,
+        ``nlp_piece_intervals`` in its options and key.  Raises ConfigError where the
+        values give no feasible posture."""
         cfg = with_values(self.cfg, self.params, values)
         specs = self.build_specs(self.bip, cfg)
         solve_cfg = cfg if options["error_control"] else replace(cfg, solver=replace(cfg.solver, nodes=self.nodes))
-        kept = self._nlp_piece_intervals(mesh_at, specs) if mesh_at is not None else {}
+        kept = kept or {}
         v = np.asarray(values, dtype=float).tobytes()
         tag = (v, tuple(sorted(options.items())))
         jobs = []
@@ -306,17 +308,16 @@ class TransitionProblem:
                 jobs.append(((tag, spec.name), (solve_cfg, spec, opts)))
         return cfg, specs, jobs
 
-    def _nlp_piece_intervals(self, values, specs) -> dict:
+    def _nlp_piece_intervals(self, values) -> dict:
         """{phase name: the NLP's intervals per piece at ``values``} of the double supports
-        of ``specs`` (a single support's one piece has all of them), with
+        (a single support's one piece has all of them), with
         ``solver.direct = "nlp"`` and the exact closure (else no double support solves an
         NLP); {} otherwise."""
         solver = self.cfg.solver
         if solver.direct != "nlp" or solver.closure != "exact":  # a double support solves no NLP otherwise
             return {}
         cfg = with_values(self.cfg, self.params, values)
-        return {s.name: _nlp_intervals(cfg, s) for s in self.build_specs(self.bip, cfg)
-                if s.kind == "dsp" and s.name in {t.name for t in specs}}
+        return {s.name: _nlp_intervals(cfg, s) for s in self.build_specs(self.bip, cfg) if s.kind == "dsp"}
 
     def _keep_plan(self, key, result):
         """Keep the plan of the solved phase ``result`` (a PhaseOutcome; its ``plan`` is

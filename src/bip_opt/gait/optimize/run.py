@@ -50,18 +50,25 @@ def optimized_step(bip, cfg, progress=None, workers: int = 1):
     }
 
 
+def _cyclic_toe_off_start(cfg) -> dict:
+    """{key: (the cyclic ``toe_off``'s value, that value clipped to ``decel_toe_off_bounds``)}
+    of the decelerated toe-off values with a range (optimize.ends_start = "cyclic")."""
+    bounds = cfg.table("decel_toe_off_bounds")
+    out = {}
+    for key in FREE_KEYS["toe_off"]:  # the decelerated toe-off's own duration is not a toe-off value
+        lo, hi = getattr(bounds, key)
+        if hi > lo:
+            v = getattr(cfg.toe_off, key)
+            out[key] = (v, float(np.clip(v, lo, hi)))
+    return out
+
+
 def decel_toe_off_from_cyclic(cfg):
     """The configuration with every value of ``decel_toe_off`` that has a range set to
     the cyclic ``toe_off``'s, clipped to its ``decel_toe_off_bounds`` (optimize.ends_start
     = "cyclic"): where none is clipped, the decelerating double support is then the
     cyclic one, whose solution exists at the cyclic optimum (docs/ocp.md)."""
-    bounds = cfg.table("decel_toe_off_bounds")
-    values = {}
-    for key in FREE_KEYS["toe_off"]:  # the decelerated toe-off's own duration is not a toe-off value
-        lo, hi = getattr(bounds, key)
-        if hi > lo:
-            values[f"decel_toe_off.{key}"] = float(np.clip(getattr(cfg.toe_off, key), lo, hi))
-    return config_with_values(cfg, values)
+    return config_with_values(cfg, {f"decel_toe_off.{key}": v for key, (_, v) in _cyclic_toe_off_start(cfg).items()})
 
 
 def optimized_walk(bip, cfg, progress=None, workers: int = 1):
@@ -80,10 +87,7 @@ def optimized_walk(bip, cfg, progress=None, workers: int = 1):
     ends_cfg = cyc.cfg
     if cfg.optimize.ends_start == "cyclic":
         ends_cfg = decel_toe_off_from_cyclic(cyc.cfg)
-        clipped = [f"{key} {getattr(cyc.cfg.toe_off, key):.6g} -> {getattr(ends_cfg.decel_toe_off, key):.6g}"
-                   for key in FREE_KEYS["toe_off"]
-                   if getattr(ends_cfg.decel_toe_off, key) != getattr(cyc.cfg.toe_off, key)
-                   and getattr(ends_cfg.decel_toe_off_bounds, key)[1] > getattr(ends_cfg.decel_toe_off_bounds, key)[0]]
+        clipped = [f"{key} {v:.6g} -> {c:.6g}" for key, (v, c) in _cyclic_toe_off_start(cyc.cfg).items() if c != v]
         say("optimize: the decelerated toe-off starts at the optimized cyclic toe-off (optimize.ends_start)"
             + (f"; clipped to decel_toe_off_bounds: {', '.join(clipped)} (so the decelerating double support "
                "is not the cyclic one)" if clipped else ""))

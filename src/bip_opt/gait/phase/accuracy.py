@@ -91,7 +91,7 @@ def check_accuracy(bip, problem: PhaseProblem, out: PlanOutcome, solver, name: s
     tol = solver.tol
     acc = {"scheme": solver.scheme, "order": scheme.order, "tol": solver.tol, "drift_tol_rad": solver.drift_tol_rad,
            "closure_tol_m": CLOSURE_TOL_M if final.pieces[-1].nc else None, "max_nodes": solver.max_nodes}
-    last = None  # (tolerance, open-loop drift, closure) of the last pass that met its tolerance
+    last = None  # (tolerance, open-loop drift) of the last pass that met its tolerance and the closure
     while True:
         stage_problem = final.with_params(replace(out.params, label="refine"))  # fresh work counters
 
@@ -109,7 +109,7 @@ def check_accuracy(bip, problem: PhaseProblem, out: PlanOutcome, solver, name: s
                                 [float(r) for r in res.residual_history], work))
         if not res.success:
             failed = f"error control at defect tolerance {tol:.0e} did not converge: {res.message}"
-            if last is not None and (last[2] is None or last[2] <= CLOSURE_TOL_M):
+            if last is not None:
                 return _segmented_check(bip, final, out, solver, name, say, acc, last, failed)
             acc["defect_tol_used"] = tol
             acc["converged"] = False
@@ -126,15 +126,16 @@ def check_accuracy(bip, problem: PhaseProblem, out: PlanOutcome, solver, name: s
         acc["max_closure_between_nodes_m"] = cl
         say(f"{name}: replay   drift {dev:.2e} rad (limit {solver.drift_tol_rad:g})"
             + (f", closure {1e3 * cl:.4f} mm between the nodes (limit {1e3 * CLOSURE_TOL_M:g})" if cl is not None else ""))
-        if dev <= solver.drift_tol_rad and (cl is None or cl <= CLOSURE_TOL_M):
+        closure_met = cl is None or cl <= CLOSURE_TOL_M
+        if dev <= solver.drift_tol_rad and closure_met:
             acc["converged"] = True
             return True, "converged", acc
         what = (f"the open-loop replay drifts {dev:.2e} rad (limit {solver.drift_tol_rad:g})"
                 if dev > solver.drift_tol_rad else f"the closure reaches {1e3 * cl:.4f} mm")
-        last = (tol, drift, cl)
+        last = (tol, drift) if closure_met else None
         if tol / 10 < MIN_DEFECT_TOL:
             failed = f"{what} with the defect at {tol:.0e}, the smallest tolerance tried"
-            if cl is None or cl <= CLOSURE_TOL_M:
+            if last is not None:
                 return _segmented_check(bip, final, out, solver, name, say, acc, last, failed)
             acc["converged"] = False
             return False, failed, acc
@@ -144,7 +145,7 @@ def check_accuracy(bip, problem: PhaseProblem, out: PlanOutcome, solver, name: s
 def _segmented_check(bip, final, out: PlanOutcome, solver, name, say, acc, last, failed):
     """The end of the tolerance ladder: the last solution that met its defect tolerance
     (``out``), with its closure met, replayed in segments of bounded amplification."""
-    tol, drift, _ = last
+    tol, drift = last
     problem = final.with_params(replace(out.params, label="refine"))
     seg = segmented_drift(bip, problem, out.t, out.Y, SCHEMES[solver.scheme])
     acc["defect_tol_used"] = tol
