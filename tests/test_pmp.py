@@ -25,6 +25,7 @@ from bip_opt.gait.phase import piece_spec
 from bip_opt.gait.transitions import heel_touch_state, toe_off_state
 from bip_opt.planar import PlanarChain
 from bip_opt.pmp import Piece, StageParams
+from bip_opt.terrain import Zone
 
 KINDS = [("ssp", 0), ("dsp", 2), ("dsp", 3)]
 EXACT = [("dsp", 2), ("dsp", 3)]
@@ -41,10 +42,18 @@ def chain(bip):
     return PlanarChain(bip)
 
 
-def make_piece(bip, chain, cfg, kind, nh, closure="penalty"):
+def obstacles_under_swing_foot(L):
+    """A box and a bell under the swing foot of the toe-off posture (its sole lies on
+    [-L - 0.29, -L]): sole points and top corners in violation at many nodes."""
+    return (Zone("box", -L - 0.2, -L - 0.12, 0.1, 0.02, corners=True, unit=2e-4),
+            Zone("bell", -L - 0.1, -L + 0.05, 0.08, corners=True))
+
+
+def make_piece(bip, chain, cfg, kind, nh, closure="penalty", obstacles=False):
     if kind == "ssp":
         L = cfg.gait.step_length_m
-        return Piece(bip, chain, piece_spec(bip, cfg, "ssp", curve=(-L, L - bip.foot.sole_length)))
+        zones = obstacles_under_swing_foot(L) if obstacles else ()
+        return Piece(bip, chain, piece_spec(bip, cfg, "ssp", curve=(-L, L - bip.foot.sole_length), obstacles=zones))
     return Piece(bip, chain, replace(piece_spec(bip, cfg, "dsp", nh, HEEL_X), closure=closure))
 
 
@@ -115,10 +124,23 @@ def _pinocchio_penalty(bip, piece, q, r_S, r_h):
     for name in piece.points:
         X, Yp = pos[name]
         best = -np.inf
-        for a, b, h in piece.curves:
-            f = h * ((X - a) * (b - X) / (0.5 * (b - a)) ** 2) ** 2 if a < X < b else 0.0
-            best = max(best, f - Yp)
-        val += 0.5 * r_S * (max(best, 0.0) / sp.clearance_unit) ** 2
+        for z in piece.curves:
+            a, b, h = z.a, z.b, z.height
+            if z.shape == "bell":
+                f = h * ((X - a) * (b - X) / (0.5 * (b - a)) ** 2) ** 2 if a < X < b else 0.0
+            else:  # hand-written: flat over [a - m, b + m], quartic shoulders a margin wide
+                m = z.margin
+                d = max(a - m - X, X - b - m, 0.0) / m
+                f = (h + m) * (1 - d * d) ** 2 if d < 1 else 0.0
+            best = max(best, (f - Yp) / (sp.clearance_unit if z.unit is None else z.unit))
+        val += 0.5 * r_S * max(best, 0.0) ** 2
+    if piece.corners:  # each corner under the line A6-B6 where the sole spans it
+        ends = bip.frame_positions(theta, ("A6", "B6"))
+        (xa, ya), (xb, yb) = ends["A6"], ends["B6"]
+        for (xc, yc), unit in piece.corners:
+            t = (xc - xa) / (xb - xa)
+            v = 4 * t * (1 - t) * (yc - (ya + t * (yb - ya))) if (xb > xa and 0 < t < 1) else 0.0
+            val += 0.5 * r_S * (max(v, 0.0) / unit) ** 2
     if piece.nh:
         cl = Closure(bip, sp.heel_x, piece.nh)
         C = cl.calc(cl.create_data(), q)
@@ -144,12 +166,14 @@ def _pinocchio_kernels(bip, piece):
     return dyn, dyn.create_data(), rm, rm.create_data()
 
 
-@pytest.mark.parametrize("kind,nh", KINDS)
-def test_adjoint_is_minus_dL_dx(bip, chain, cfg, rng, kind, nh):
+@pytest.mark.parametrize("kind,nh,obstacles", [k + (False,) for k in KINDS] + [("ssp", 0, True)])
+def test_adjoint_is_minus_dL_dx(bip, chain, cfg, rng, kind, nh, obstacles):
     """wdot = -d/dx [w^T F(x, u) - L(x, u) - mu^T c(x, u)] at fixed (w, u, mu), the
     Lagrangian built from Pinocchio's dynamics and reaction map; the mixed-constraint
-    term must be exercised (an active reaction row) at some of the nodes."""
-    piece = make_piece(bip, chain, cfg, kind, nh)
+    term must be exercised (an active reaction row) at some of the nodes.  With
+    obstacles (a box and a bell under the swing foot) the zones' penalty, sole points
+    and top corners, must be active at some nodes too."""
+    piece = make_piece(bip, chain, cfg, kind, nh, obstacles=obstacles)
     params = StageParams("t", 150.0, 150.0)
     Y = node_points(bip, cfg, piece, rng, 10)
     ev = piece.evaluate(np.zeros(len(Y)), Y, params)
@@ -168,6 +192,10 @@ def test_adjoint_is_minus_dL_dx(bip, chain, cfg, rng, kind, nh):
 
         _assert_adjoint(ev.ydot[j, nx:], lagrangian, y[:nx])
     assert mixed > 0, "no node with an active reaction row: the mixed term was not tested"
+    if obstacles:
+        terms = piece.penalty_terms(piece.kinematics(Y[:, :n]), params.r_S, 0.0)
+        active = [int(np.count_nonzero(np.any(v != 0, axis=1))) for _, v, _ in terms[-2:]]  # the sole points, the corners
+        assert len(active) == 2 and min(active) >= 3, f"nodes with the points', the corners' penalty active: {active}"
 
 
 def _jacobian_error(piece, t, Y, params, ev, rel_step):
@@ -185,13 +213,13 @@ def _jacobian_error(piece, t, Y, params, ev, rel_step):
     return np.abs(J_fd - ev.jac).max(axis=(1, 2)) / np.abs(ev.jac).max(axis=(1, 2))
 
 
-@pytest.mark.parametrize("kind,nh", KINDS)
-def test_node_jacobian_matches_finite_differences(bip, chain, cfg, rng, kind, nh):
+@pytest.mark.parametrize("kind,nh,obstacles", [k + (False,) for k in KINDS] + [("ssp", 0, True)])
+def test_node_jacobian_matches_finite_differences(bip, chain, cfg, rng, kind, nh, obstacles):
     """The exact Jacobian (complex step, active sets fixed) against central differences
     of the node function with the same active sets.  Central differences with
     h = 1e-6 (1 + |y|) have error ~h^2 |f'''| + eps |f| / h, about 1e-9 relative here;
     1e-6 leaves a margin (measured 1e-10)."""
-    piece = make_piece(bip, chain, cfg, kind, nh)
+    piece = make_piece(bip, chain, cfg, kind, nh, obstacles=obstacles)
     params = StageParams("t", 150.0, 1e4)
     Y = node_points(bip, cfg, piece, rng, 16)
     t = np.zeros(len(Y))

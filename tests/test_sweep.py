@@ -26,13 +26,13 @@ import pytest
 from bip_opt import cli
 from bip_opt.errors import ConfigError, ParameterError
 from bip_opt.gait.config import load_config
-from bip_opt.gait.phase import solve_phase
 from bip_opt.gait.report import analyse
 from bip_opt.gait.sequence import cyclic_step_specs
 from bip_opt.gait.sweep import (
     CSV_COLUMNS, NEIGHBOUR_RADIUS, Point, SweepGrid, Planner, build_point, format_csv, load_sweep_file,
     parse_axis, read_csv, solve_from_neighbour, user_settings,
 )  # fmt: skip
+from bip_opt.gait.sweep.store import seed_from_arrays
 from bip_opt.io import read_results
 from helpers import descendants, sigint_as_in_a_terminal, start_time, still_running, wait_for
 
@@ -322,30 +322,29 @@ def test_two_by_two_on_two_local_workers_matches_one_by_one(bip, tmp_path, short
     assert len({r["worker"] for r in rows.values()}) == 2  # both worker processes solved points
     lines = [ln for ln in res.stderr.splitlines() if "points |" in ln]
     assert len(lines) == 4 and "4/4 points" in lines[-1]  # a progress line per point (stderr is no terminal)
-    # two of the points solved one by one here, with the starts the sweep recorded: one from
-    # scratch and one whose phases the sweep started from that point's solutions (the other
-    # two points repeat the same two cases and would double the test's time)
-    ref, starts = {}, {}
+    # a point whose phases the sweep started from a neighbour's solutions, solved again here
+    # from that neighbour's continuation.npz (what the sweep's own resume reads): the start
+    # the sweep recorded, and the same figures (a point from scratch is the same library call,
+    # solve_phase, and test_a_worker_killed_mid_point_loses_only_that_point compares such rows)
+    starts = {(r["id"], ph): r[f"{ph}_start"] for r in rows.values() for ph in ("dsp", "ssp")}
     first = next(r for r in sorted(rows.values(), key=lambda r: r["id"])
                  if r["dsp_start"] == r["ssp_start"] == "scratch")
     second = [r for r in rows.values() if r["dsp_neighbour"] == r["ssp_neighbour"] == first["id"]]
     assert len(second) == 1, [(r["id"], r["dsp_neighbour"], r["ssp_neighbour"]) for r in rows.values()]
-    order = [first] + second
-    for r in order:
-        cfg = load_config(short_config, overrides={"gait": {"speed_m_s": r["speed_m_s"],
-                                                            "step_length_m": r["step_length_m"]}})
+
+    def point_cfg(r):
+        return load_config(short_config, overrides={"gait": {"speed_m_s": r["speed_m_s"],
+                                                             "step_length_m": r["step_length_m"]}})
+
+    with np.load(out / "points" / first["id"] / "continuation.npz") as z:
+        seeds = [seed_from_arrays(spec, z) for spec in cyclic_step_specs(bip, point_cfg(first))]
+    for r in second:
+        cfg = point_cfg(r)
         phases = []
         for i, (spec, ph) in enumerate(zip(cyclic_step_specs(bip, cfg), ("dsp", "ssp"))):
-            nb = r[f"{ph}_neighbour"]
-            if nb:
-                solved = solve_from_neighbour(bip, cfg, spec, ref[nb][i])
-                result, start = solved.result, solved.start
-            else:
-                result, start = solve_phase(bip, cfg, spec), "scratch"
-            assert start == r[f"{ph}_start"]
-            phases.append(result)
-            starts[(r["id"], ph)] = start
-        ref[r["id"]] = phases
+            solved = solve_from_neighbour(bip, cfg, spec, seeds[i])
+            assert solved.start == r[f"{ph}_start"]
+            phases.append(solved.result)
         E = []
         for res1, ph in zip(phases, ("dsp", "ssp")):
             entry = analyse(bip, cfg, res1).entry

@@ -35,6 +35,7 @@ import numpy as np
 from .bvp import interval_index
 from .control import PointwiseQP, kkt_on_active_set, solve_qp_batch
 from .planar import PlanarChain
+from .terrain import sole_line_gap
 from .errors import ArgumentError
 
 INF = np.inf
@@ -140,10 +141,11 @@ class PieceSpec:
         rad, eq. (25).
     joint_unit, clearance_unit, closure_unit : float
         Penalty units (rad, m, m).
-    curves : tuple of (a, b, h)
-        Clearance bell curves (m), single support.
+    curves : tuple of :class:`bip_opt.terrain.Zone`
+        Single support: the exclusion zones the swing foot stays above (the clearance
+        curve (27), obstacles), phase frame (m).
     points : tuple of str
-        Swing-foot points kept above the curves.
+        Swing-foot points kept above the zones.
     closure : {"penalty", "exact"}
         Double support: the closure penalized (psi_h, eq. 37, the paper's way), or held
         exactly by the acceleration-level equalities d2C/dt2 = 0, rows of the pointwise
@@ -492,6 +494,9 @@ class Piece:
         self.joint_hi = np.array([rows[j][1] for j in sorted(rows)])
         self.curves = tuple(spec.curves)
         self.points = tuple(spec.points) if self.curves else ()
+        #: (corner, unit) of the obstacles' top corners kept under the sole line (bip_opt.terrain)
+        self.corners = tuple((c, zone.unit_or(spec.clearance_unit)) for zone in self.curves
+                             for c in zone.corner_points())
         self.closure_scale = np.full(self.nh, spec.closure_unit)
         if self.nh == 3:
             self.closure_scale[2] = spec.closure_unit / self.ell
@@ -689,23 +694,29 @@ class Piece:
                 JP = self.chain.point_jacobian(name, kin.c, kin.s)[..., self.idx]
                 X = P[:, 0]
                 best = None
-                for a, b, h in self.curves:
-                    inside = (X.real > a) & (X.real < b)
-                    den = (0.5 * (b - a)) ** 2
-                    sb = (X - a) * (b - X) / den
-                    dsb = (a + b - 2 * X) / den
-                    f = np.where(inside, h * sb * sb, 0.0)
-                    df = np.where(inside, 2 * h * sb * dsb, 0.0)
-                    viol = f - P[:, 1]
-                    dviol = df[:, None] * JP[:, 0] - JP[:, 1]
+                for zone in self.curves:  # each violation in its zone's unit, the largest taken
+                    f, df = zone.profile(X)
+                    unit = zone.unit_or(sp.clearance_unit)
+                    viol = (f - P[:, 1]) / unit
+                    dviol = (df[:, None] * JP[:, 0] - JP[:, 1]) / unit
                     if best is None:
                         best = (viol, dviol)
                     else:
                         take = viol.real > best[0].real
                         best = (np.where(take, viol, best[0]), np.where(take[:, None], dviol, best[1]))
                 on = best[0].real > 0
-                cols.append(np.where(on, best[0], 0.0) / sp.clearance_unit)
-                dcols.append(np.where(on[:, None], best[1], 0.0) / sp.clearance_unit)
+                cols.append(np.where(on, best[0], 0.0))
+                dcols.append(np.where(on[:, None], best[1], 0.0))
+            out.append((r_S, np.stack(cols, axis=1), np.stack(dcols, axis=1)))
+        if r_S > 0.0 and self.corners:  # obstacles' top corners under the sole line (bip_opt.terrain)
+            ends = [(self.chain.point(n, kin.c, kin.s), self.chain.point_jacobian(n, kin.c, kin.s)[..., self.idx])
+                    for n in ("A6", "B6")]
+            cols, dcols = [], []
+            for corner, unit in self.corners:
+                v, dv = sole_line_gap(corner, ends[0][0], ends[1][0], ends[0][1], ends[1][1])
+                on = v.real > 0
+                cols.append(np.where(on, v, 0.0) / unit)
+                dcols.append(np.where(on[:, None], dv, 0.0) / unit)
             out.append((r_S, np.stack(cols, axis=1), np.stack(dcols, axis=1)))
         if self.nh and r_h > 0.0 and not self.exact_closure:
             c = kin.C / self.closure_scale

@@ -366,13 +366,72 @@ def load_config(path=None, overrides: dict | None = None) -> dict:
         directory, unreadable, not UTF-8 or not TOML (key ``--config``).
     """
     cfg = base = defaults()
-    if path is not None:
-        cfg = _merge(cfg, _read_toml(Path(path)))
-    if overrides:
-        cfg = _merge(cfg, overrides)
+    obstacles = ()
+    for layer in ([_read_toml(Path(path))] if path is not None else []) + ([dict(overrides)] if overrides else []):
+        if OBSTACLE in layer:  # an array of tables: a layer that has one replaces the list
+            obstacles = parse_obstacles(layer.pop(OBSTACLE))
+        cfg = _merge(cfg, layer)
     given = given_keys(cfg, base)
     resolved, auto = _resolve_auto(cfg)
-    return GaitConfig.from_dict(validate(resolved, given, auto), auto, given)
+    return GaitConfig.from_dict(validate(resolved, given, auto), auto, given, obstacles)
+
+
+#: the array of tables ``[[obstacle]]`` (docs/gait.md, "Obstacles"): not in the defaults
+OBSTACLE = "obstacle"
+#: its keys and their defaults (None: required)
+_OBSTACLE_KEYS = {"step": "cyclic", "x_m": None, "height_m": None, "shape": "box", "margin_m": None,
+                  "penalty_unit_mm": 0.2}
+#: steps an obstacle may belong to
+OBSTACLE_STEPS = ("cyclic",)
+
+
+def parse_obstacles(value) -> tuple:
+    """The :class:`Obstacle` tuple of a ``[[obstacle]]`` array; ConfigError naming
+    ``obstacle[i].key``, the value and the rule.  The checks that need the robot and the
+    step length (the zone between the feet, the legs' reach) are
+    :func:`bip_opt.gait.transitions.check_obstacles`'s."""
+    if not (isinstance(value, list) and all(isinstance(v, dict) for v in value)):
+        raise ConfigError(OBSTACLE, value, "must be an array of tables, [[obstacle]]")
+    out = []
+    for i, table in enumerate(value):
+        name = f"{OBSTACLE}[{i}]"
+        for key in table:
+            if key not in _OBSTACLE_KEYS:
+                raise ConfigError(f"{name}.{key}", table[key], f"unknown key; known keys here: {', '.join(_OBSTACLE_KEYS)}")
+        for key, default in _OBSTACLE_KEYS.items():
+            if default is None and key not in table and key != "margin_m":
+                raise ConfigError(f"{name}.{key}", None, "is required")
+        step, shape = table.get("step", "cyclic"), table.get("shape", "box")
+        if step not in OBSTACLE_STEPS:
+            raise ConfigError(f"{name}.step", step,
+                              f"must be one of {', '.join(map(repr, OBSTACLE_STEPS))} (the cyclic step stands for "
+                              "every step of the walk: its obstacle lies between every two footprints)")
+        if shape not in ("box", "bell"):
+            raise ConfigError(f"{name}.shape", shape, 'must be "box" or "bell"')
+        x = table["x_m"]
+        if not (isinstance(x, list) and len(x) == 2 and all(_is_number(v) and math.isfinite(v) for v in x)):
+            raise ConfigError(f"{name}.x_m", x, "must be [a, b], two finite numbers (m, the step's frame)")
+        if not x[0] < x[1]:
+            raise ConfigError(f"{name}.x_m", x, f"a = {x[0]:g} must be below b = {x[1]:g}")
+        h = table["height_m"]
+        if not (_is_number(h) and math.isfinite(h) and h > 0):
+            raise ConfigError(f"{name}.height_m", h, "must be a finite number > 0 (m)")
+        m = table.get("margin_m", 0.02 if shape == "box" else 0.0)
+        if not (_is_number(m) and math.isfinite(m)):
+            raise ConfigError(f"{name}.margin_m", m, "must be a finite number (m)")
+        if shape == "box" and not m > 0:
+            raise ConfigError(f"{name}.margin_m", m, "must be > 0 (m): the box's zone has shoulders a margin wide")
+        if shape == "bell" and m != 0:
+            raise ConfigError(f"{name}.margin_m", m, "must be 0 for a bell (the curve is the zone)")
+        unit = table.get("penalty_unit_mm", _OBSTACLE_KEYS["penalty_unit_mm"])
+        if not (_is_number(unit) and math.isfinite(unit) and unit > 0):
+            raise ConfigError(f"{name}.penalty_unit_mm", unit, "must be a finite number > 0 (mm)")
+        out.append(Obstacle(step, (float(x[0]), float(x[1])), float(h), shape, float(m), float(unit)))
+    return tuple(out)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
 # --------------------------------------------------------------------------------------
@@ -449,6 +508,42 @@ class Limits:
 class Clearance:
     height_m: float
     mid_sole: bool
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """One ``[[obstacle]]``: an exclusion zone on the ground of a step (docs/gait.md).
+
+    Attributes
+    ----------
+    step : str
+        The step it belongs to: "cyclic" (it lies between every two footprints).
+    x_m : (float, float)
+        [a, b] on the ground in the step's frame (origin at the stance foot's tip), m.
+    height_m : float
+        h (m).
+    shape : {"box", "bell"}
+        A box [a, b] x [0, h] with a margin, or the bell (27) on (a, b).
+    margin_m : float
+        The box's margin (m), 0 for a bell.
+    penalty_unit_mm : float
+        The unit of the zone's violation in psi_S (mm; the clearance curve's is
+        ``weights.clearance_unit_mm``): docs/gait.md, "Obstacles".
+    """
+
+    step: str
+    x_m: tuple
+    height_m: float
+    shape: str
+    margin_m: float
+    penalty_unit_mm: float = 0.2
+
+    def zone(self, label: str = ""):
+        """The :class:`bip_opt.terrain.Zone` of this obstacle in its step's frame."""
+        from ..terrain import Zone
+
+        return Zone(self.shape, self.x_m[0], self.x_m[1], self.height_m, self.margin_m, corners=True, label=label,
+                    unit=1e-3 * self.penalty_unit_mm)
 
 
 @dataclass(frozen=True)
@@ -554,13 +649,18 @@ class GaitConfig:
     #: optimization): the keys that messages about rules tying several keys name (:func:`blame`)
     #: (not part of the configuration: two configurations of the same values are equal)
     given: frozenset = dataclasses.field(default=frozenset(), compare=False)
+    #: the ``[[obstacle]]`` tables (:class:`Obstacle`)
+    obstacles: tuple = ()
 
     @classmethod
-    def from_dict(cls, d: dict, auto=frozenset(), given=frozenset()) -> "GaitConfig":
-        """From the validated nested dict (every table and key present)."""
-        tables = {"auto": frozenset(auto), "given": frozenset(given)}
+    def from_dict(cls, d: dict, auto=frozenset(), given=frozenset(), obstacles=None) -> "GaitConfig":
+        """From the validated nested dict (every table and key present; ``obstacle``, the
+        list of :meth:`to_dict`, or ``obstacles``, a tuple of :class:`Obstacle`)."""
+        if obstacles is None:
+            obstacles = parse_obstacles(d.get(OBSTACLE, [])) if d.get(OBSTACLE) else ()
+        tables = {"auto": frozenset(auto), "given": frozenset(given), "obstacles": tuple(obstacles)}
         for f in dataclasses.fields(cls):
-            if f.name in ("auto", "given"):
+            if f.name in tables:
                 continue
             sub = TABLES[f.name]
             values = dict(d[f.name])
@@ -574,10 +674,13 @@ class GaitConfig:
         """Nested plain dict (lists for tuples), e.g. for summary.json."""
         out = {}
         for f in dataclasses.fields(self):
-            if f.name in ("auto", "given"):
+            if f.name in ("auto", "given", "obstacles"):
                 continue
             table = dataclasses.asdict(getattr(self, f.name))
             out[f.name] = {k: list(v) if isinstance(v, tuple) else v for k, v in table.items()}
+        if self.obstacles:  # the array of tables; absent when empty (as before it existed)
+            out[OBSTACLE] = [{k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(o).items()}
+                             for o in self.obstacles]
         return out
 
     def table(self, name: str):
@@ -599,6 +702,7 @@ def with_values(cfg: GaitConfig, values: dict) -> GaitConfig:
     the other "auto" values resolved again (one may follow a value set here, as
     decel_toe_off.hip_x_m follows heel_touch.hip_x_m), everything validated again."""
     d = cfg.to_dict()
+    d.pop(OBSTACLE, None)
     for name, v in values.items():
         table, key = name.split(".")
         d[table][key] = float(v)
@@ -607,20 +711,25 @@ def with_values(cfg: GaitConfig, values: dict) -> GaitConfig:
         d[table][key] = AUTO
     resolved, auto = _resolve_auto(d)
     given = cfg.given | frozenset(values)
-    return GaitConfig.from_dict(validate(resolved, given, auto), auto, given)
+    return GaitConfig.from_dict(validate(resolved, given, auto), auto, given, cfg.obstacles)
 
 
 def to_toml(cfg: GaitConfig, header: str = "") -> str:
     """TOML text of a configuration; :func:`load_config` of it gives ``cfg`` back (an
     "auto" value is written "auto", with the number it stands for in a comment)."""
     lines = [f"# {line}" for line in header.splitlines()] if header else []
-    for section, table in cfg.to_dict().items():
+    d = cfg.to_dict()
+    obstacles = d.pop(OBSTACLE, [])
+    for section, table in d.items():
         lines.append(f"\n[{section}]")
         for key, value in table.items():
             if f"{section}.{key}" in cfg.auto:
                 lines.append(f'{key} = "{AUTO}"  # {value!r}')
             else:
                 lines.append(f"{key} = {_toml_value(value)}")
+    for table in obstacles:
+        lines.append(f"\n[[{OBSTACLE}]]")
+        lines += [f"{key} = {_toml_value(value)}" for key, value in table.items()]
     return "\n".join(lines).lstrip("\n") + "\n"
 
 

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ArgumentError, BipOptError
+from ..terrain import sole_line_gap_casadi
 
 
 @dataclass(frozen=True)
@@ -230,12 +231,15 @@ class PieceExpressions:
         for name in piece.points:
             X, Y = self._point(ch, name, c, s)
             worst = None
-            for lo_x, hi_x, h in piece.curves:
-                sb = (X - lo_x) * (hi_x - X) / (0.5 * (hi_x - lo_x)) ** 2
-                f = ca.if_else(ca.logic_and(X > lo_x, X < hi_x), h * sb * sb, 0)
-                worst = f - Y if worst is None else ca.fmax(worst, f - Y)
+            for zone in piece.curves:  # each violation in its zone's unit, the largest taken
+                gap = (zone.profile_casadi(ca, X) - Y) / zone.unit_or(sp.clearance_unit)
+                worst = gap if worst is None else ca.fmax(worst, gap)
             if worst is not None:
-                pen += ca.fmax(worst, 0) ** 2 / sp.clearance_unit ** 2
+                pen += ca.fmax(worst, 0) ** 2
+        if piece.corners:  # obstacles' top corners under the sole line (bip_opt.terrain)
+            heel, tip = self._point(ch, "A6", c, s), self._point(ch, "B6", c, s)
+            for corner, unit in piece.corners:
+                pen += ca.fmax(sole_line_gap_casadi(ca, corner, heel, tip), 0) ** 2 / unit ** 2
         L = 0.5 * ca.sum1(ca.DM(piece.D) * u * u) + 0.5 * r_S * pen
         self.running_cost = ca.Function("L", [q, v, a, u], [L])
 

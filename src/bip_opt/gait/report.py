@@ -214,6 +214,12 @@ def analyse(bip: BipModel, cfg: GaitConfig, res: PhaseResult) -> PhaseOutcome:
     # state constraints
     jv = _joint_violation(bip, cfg, theta)
     cv = _clearance_violation(bip, cfg, res, theta) if kind == "ssp" else None
+    obstacles = obstacle_clearance(bip, res, t, theta, theta_dot) if kind == "ssp" else []
+    hit = [o for o in obstacles if not o["clear"]]
+    message = res.message
+    if hit:  # the penalized problem may be solved with the foot through an obstacle: not a gait
+        message += "; " + "; ".join(f"the swing foot's sole cuts {o['zone']['label'] or 'an obstacle'} by "
+                                    f"{-1e3 * o['min_clearance_m']:.2f} mm at t = {o['t_s']:.3f} s" for o in hit)
     closure = closure_rate = 0.0  # m and m/s (the foot angle as the tip's displacement)
     if kind == "dsp":
         from ..constraints import Closure
@@ -244,9 +250,9 @@ def analyse(bip: BipModel, cfg: GaitConfig, res: PhaseResult) -> PhaseOutcome:
         "kind": kind.upper(),
         "t0": float(t[0]),
         "t1": float(t[-1]),
-        "converged": bool(res.success),
+        "converged": bool(res.success) and not hit,
         "paper_level_converged": bool(res.paper_level_converged),
-        "message": res.message,
+        "message": message,
         "newton_iterations": int(sum(s.niter for s in res.stages)),
         "mesh_nodes": int(sum(acc.get("nodes_per_piece", [np.unique(t).size]))),
         "mesh_nodes_per_piece": acc.get("nodes_per_piece"),
@@ -280,6 +286,7 @@ def analyse(bip: BipModel, cfg: GaitConfig, res: PhaseResult) -> PhaseOutcome:
         "max_abs_torque_Nm": np.abs(U).max(0).tolist(),
         "max_joint_limit_violation_rad": max(jv, 0.0),
         "max_clearance_violation_m": max(cv, 0.0) if kind == "ssp" else None,
+        "obstacles": obstacles,
         "max_impact_velocity_m_s": impact,
         "max_hamiltonian_kkt_residual": kkt,
         # dJ*/db of the pieces' end times (the last: the duration), from the Hamiltonian
@@ -375,13 +382,44 @@ def _clearance_violation(bip, cfg, res: PhaseResult, theta) -> float:
         pos = bip.frame_positions(th, names)
         for name in names:
             X, Y = pos[name]
-            for a, b, h in piece.curves:
-                if a < X < b:
-                    s = (X - a) * (b - X) / (0.5 * (b - a)) ** 2
-                    worst = max(worst, h * s * s - Y)
-                else:
-                    worst = max(worst, -Y)
+            for zone in piece.curves:
+                worst = max(worst, float(zone.profile(X)[0]) - Y)
     return float(worst) if np.isfinite(worst) else 0.0
+
+
+#: samples per mesh interval at which the obstacles' clearance is checked between the nodes
+OBSTACLE_SAMPLES_PER_INTERVAL = 8
+
+
+def obstacle_clearance(bip, res: PhaseResult, t, theta, theta_dot) -> list:
+    """The clearance of each obstacle zone of a single support (``Zone.corners``): the
+    least height (m) of the swing foot's straight sole (A6 to B6, Pinocchio frames) above
+    the obstacle, at the nodes and between them on the scheme's interpolant of the
+    angles (cubic Hermite through theta and theta_dot, :mod:`bip_opt.gait.interpolant`;
+    OBSTACLE_SAMPLES_PER_INTERVAL per interval), with the time of the least.  ``clear``:
+    it is >= 0 everywhere (the margin is the zone's; the obstacle itself must not be cut)."""
+    zones = [z for z in res.pieces[0].curves if z.corners]
+    if not zones:
+        return []
+    from scipy.interpolate import CubicHermiteSpline
+
+    s = np.linspace(0.0, 1.0, OBSTACLE_SAMPLES_PER_INTERVAL + 1)[1:-1]
+    t_between = (t[:-1, None] + s[None, :] * np.diff(t)[:, None]).ravel()
+    theta_between = CubicHermiteSpline(t, theta, theta_dot)(t_between)
+    sole = {}
+    for where, th in (("nodes", theta), ("between", theta_between)):
+        pos = [bip.frame_positions(row, ("A6", "B6")) for row in th]
+        sole[where] = (np.array([p["A6"] for p in pos]), np.array([p["B6"] for p in pos]))
+    out = []
+    for zone in zones:
+        at_nodes = zone.sole_clearance(*sole["nodes"])
+        between = zone.sole_clearance(*sole["between"])
+        least = min(float(at_nodes.min()), float(between.min()))
+        t_least = float(t[at_nodes.argmin()] if at_nodes.min() <= between.min() else t_between[between.argmin()])
+        out.append({"zone": zone.to_dict(), "min_clearance_at_nodes_m": float(at_nodes.min()),
+                    "min_clearance_between_nodes_m": float(between.min()), "min_clearance_m": least,
+                    "t_s": t_least, "samples_per_interval": OBSTACLE_SAMPLES_PER_INTERVAL, "clear": least >= 0.0})
+    return out
 
 
 def write_phase_file(path, spec: PhaseSpec, arrays: dict, run_id: str | None = None) -> None:

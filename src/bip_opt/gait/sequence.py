@@ -12,7 +12,8 @@ from ..jobs import SpareJobs, run_jobs
 from ..model import BipModel
 from .phase import PhaseSpec, solve_phase
 from .report import analyse, write_phase_file
-from .transitions import check_contact_momentum, heel_touch_state, standing_state, swap_legs, toe_off_state
+from .transitions import (check_contact_momentum, heel_touch_state, obstacle_zones, standing_state, swap_legs,
+                          swing_obstacles, toe_off_state)
 
 if TYPE_CHECKING:  # annotations only: no import at run time
     from .config import GaitConfig
@@ -33,7 +34,9 @@ def cyclic_step_specs(bip: BipModel, cfg: GaitConfig, t0: float = 0.0, origin_x:
     x_f = swap_legs(bip, x_i)
     dsp = PhaseSpec("cyclic_dsp", "dsp", t0, T_ds, x_t, x_f, heel_x=L - bip.foot.sole_length,
                     heel_rocker=g.heel_rocker_s, origin_x=origin_x)
-    ssp = PhaseSpec("cyclic_ssp", "ssp", t0 + T_ds, T - T_ds, x_i, x_t, origin_x=origin_x + L)
+    path = (-L, L - bip.foot.sole_length)
+    ssp = PhaseSpec("cyclic_ssp", "ssp", t0 + T_ds, T - T_ds, x_i, x_t, origin_x=origin_x + L, curve=path,
+                    obstacles=swing_obstacles(obstacle_zones(bip, cfg), L, path))
     check_contact_momentum(bip, cfg, [dsp, ssp])  # margins no motion between these ends can meet
     return [dsp, ssp]
 
@@ -49,9 +52,10 @@ def walk_specs(bip: BipModel, cfg: GaitConfig):
     stand1 = standing_state(bip, cfg, "stop")
     x_t = heel_touch_state(bip, cfg)
     x_d = toe_off_state(bip, cfg, "decel_toe_off")
+    zones = obstacle_zones(bip, cfg)
     t0 = 0.0
     start = PhaseSpec("start_ssp", "ssp", t0, cfg.start.duration_s, stand0, x_t,
-                      origin_x=0.0, curve=(0.0, L - ell))
+                      origin_x=0.0, curve=(0.0, L - ell), obstacles=swing_obstacles(zones, L, (0.0, L - ell)))
     t0 += start.duration
     dsp, ssp = cyclic_step_specs(bip, cfg, t0=t0, origin_x=0.0)
     t0 = ssp.t0 + ssp.duration
@@ -59,7 +63,7 @@ def walk_specs(bip: BipModel, cfg: GaitConfig):
                       heel_x=L - ell, heel_rocker=g.heel_rocker_s, origin_x=L)
     t0 += decel.duration
     stop = PhaseSpec("stop_ssp", "ssp", t0, cfg.stop.duration_s, x_d, stand1,
-                     origin_x=2 * L, curve=(-L, -ell))
+                     origin_x=2 * L, curve=(-L, -ell), obstacles=swing_obstacles(zones, L, (-L, -ell)))
     check_contact_momentum(bip, cfg, [start, decel, stop])  # the cyclic phases were checked above
     return [start, dsp, ssp, decel, stop]
 

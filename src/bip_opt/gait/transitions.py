@@ -391,6 +391,67 @@ def check_clearance_height(bip: BipModel, cfg: GaitConfig) -> None:
         )
 
 
+def obstacle_zones(bip: BipModel, cfg: GaitConfig) -> tuple:
+    """The obstacles' :class:`bip_opt.terrain.Zone` in the step's frame, checked
+    (:func:`check_obstacles`)."""
+    check_obstacles(bip, cfg)
+    return tuple(o.zone(f"obstacle[{i}]") for i, o in enumerate(cfg.obstacles))
+
+
+def check_obstacles(bip: BipModel, cfg: GaitConfig) -> None:
+    """Each ``[[obstacle]]``'s zone between the stance foot's tip (0) and the landing
+    foot's heel (L - l), and lower than any sole point of the swing foot can rise over
+    it; else ConfigError naming ``obstacle[i]``'s key, its value and the limit.
+
+    The height bound is necessary only: every sole point of the swing foot lies within
+    (r2 + r3) + (r4 + r5) + max(|OA|, |OB|) of the stance ankle O1 (both legs and the
+    foot), so over the abscissa X no sole point rises above
+    y_O1 + sqrt(R^2 - (X - x_O1)^2); the zone's top must be below it at the zone's
+    farthest abscissa from O1 (the sole must pass over every X of it)."""
+    if not cfg.obstacles:
+        return
+    f = bip.foot
+    L, ell = cfg.gait.step_length_m, f.sole_length
+    reach = leg_reach(bip, STANCE_LEG + SWING_LEG) + max(f.tip_to_ankle, f.heel_to_ankle)
+    x_o1, y_o1 = -math.sqrt(f.tip_to_ankle**2 - f.ankle_height**2), f.ankle_height  # O1 behind the tip B1
+    for i, obstacle in enumerate(cfg.obstacles):
+        zone = obstacle.zone()
+        lo, hi = zone.support
+        what = (f"its zone [{lo:.4g}, {hi:.4g}] m (the box and its margin_m = {zone.margin:g} m, with "
+                f"shoulders a margin wide)" if zone.shape == "box" else f"its bell [{lo:.4g}, {hi:.4g}] m")
+        if not lo > 0.0:
+            raise ConfigError(f"obstacle[{i}].x_m", list(obstacle.x_m),
+                              f"{what} overlaps the stance foot, which lies on [{-ell:g}, 0] m: the zone must "
+                              f"start beyond its tip, at X > 0")
+        if not hi < L - ell:
+            raise ConfigError(f"obstacle[{i}].x_m", list(obstacle.x_m),
+                              f"{what} overlaps the landing foot, which lies on [{L - ell:.4g}, {L:.4g}] m at "
+                              f"gait.step_length_m = {L:g}: the zone must end before its heel, at X < {L - ell:.4g} m")
+        dx = max(abs(lo - x_o1), abs(hi - x_o1))
+        top_max = y_o1 + math.sqrt(max(reach**2 - dx**2, 0.0))
+        if not zone.top < top_max:
+            raise ConfigError(f"obstacle[{i}].height_m", obstacle.height_m,
+                              f"the zone's top {zone.top:.4g} m must be below {top_max:.3f} m, the highest a "
+                              f"sole point of the swing foot can rise at X = {lo if abs(lo - x_o1) >= abs(hi - x_o1) else hi:.4g} m "
+                              f"(both legs and the foot stretched from the stance ankle)")
+
+
+def swing_obstacles(zones, L: float, path) -> tuple:
+    """The copies z + k L of the step's obstacle zones that a swing from ``path[0]`` to
+    ``path[1]`` (the swing foot's lift-off tip and landing heel, phase frame, m) passes
+    over: an obstacle of the cyclic step lies between every two footprints, one step
+    length L apart, so in a single support's frame it lies ahead of the stance foot and
+    behind it (shifted by -L)."""
+    out = []
+    for k in (-1, 0):
+        for z in zones:
+            c = z.shifted(k * L, z.label + (" (one step back)" if k else ""))
+            lo, hi = c.support
+            if lo >= path[0] and hi <= path[1]:
+                out.append(c)
+    return tuple(out)
+
+
 def com_velocity(bip: BipModel, state: TransitionState) -> np.ndarray:
     """Velocity (m/s) of the robot's centre of mass in the sagittal plane (X, Y)."""
     m = bip.full

@@ -182,6 +182,18 @@ def _stick_axes(ax, res: Results, bip: BipModel, phases, n_postures: int, title:
                 xy = np.array([q[name] for q in tr])
                 have = f"{name} path" in ax.get_legend_handles_labels()[1]
                 ax.plot(xy[:, 0], xy[:, 1], color="k", lw=0.8, ls=style, label=None if have else f"{name} path")
+            for z in res.obstacles(p["name"]):  # the obstacle itself, and its zone's outline
+                a, b, h = z["a_m"] + ox, z["b_m"] + ox, z["height_m"]
+                have = "obstacle" in ax.get_legend_handles_labels()[1]
+                if z["shape"] == "box":
+                    ax.fill_between([a, b], 0, h, color="0.35", lw=0, label=None if have else "obstacle")
+                    m = z["margin_m"]
+                    ax.plot([a - m, a - m, b + m, b + m], [0, h + m, h + m, 0], color="0.35", lw=0.8, ls="--")
+                else:
+                    bx = np.linspace(a, b, 100)
+                    by = h * ((bx - a) * (b - bx) / (0.5 * (b - a)) ** 2) ** 2
+                    ax.fill_between(bx, 0, by, color="0.35", lw=0, label=None if have else "obstacle")
+                all_y.append(h)
             if clear is not None:
                 bx, by = _bell(clear[0], clear[1], bip.foot.sole_length, ox)
                 have = "clearance curve" in ax.get_legend_handles_labels()[1]

@@ -51,6 +51,14 @@ class Results:
             return None
         return (h, L) if h > 0 and L > 0 else None
 
+    def obstacles(self, name: str) -> list[dict]:
+        """The obstacle zones of phase ``name`` (summary.json's ``obstacles``: each ``zone``
+        in the phase frame, m), [] if it has none."""
+        for p in self.summary.get("phases", []):
+            if p.get("name") == name:
+                return [o["zone"] for o in p.get("obstacles") or [] if isinstance(o, dict) and "zone" in o]
+        return []
+
     @property
     def not_converged(self) -> list[str]:
         """Names of the phases that summary.json reports as not converged, in sequence order."""

@@ -145,7 +145,10 @@ def solve_configured(bip, cfg, spec, progress, chain, initial=None, error_contro
     if (resume is not None and initial is None and nlp_piece_intervals is None  # a kept plan has its own mesh
             and resume.serves(bip, spec, cfg, adapt)):
         return _from_kept_plan(bip, cfg, spec, say, chain, resume, error_control, hessian, keep_plan, t_start)
-    nlp_mode = solver.direct == "nlp" and (spec.kind == "ssp" or solver.closure == "exact")
+    # a single support over obstacles starts from the NLP whatever solver.direct says: the
+    # polynomial warm start's motion passes through them and its homotopy fails (docs/ocp.md)
+    nlp_mode = ((solver.direct == "nlp" or bool(spec.obstacles))
+                and (spec.kind == "ssp" or solver.closure == "exact"))
     nlp, verdict = None, None
     from_nlp = None  # the result from a converged NLP whose final stage failed: its solution is the answer then
     if initial is not None and nlp_mode and getattr(initial, "nlp_motion", None) is not None:

@@ -14,6 +14,7 @@ import numpy as np
 from ...model import BipModel
 from ...planar import PlanarChain
 from ...pmp import Piece, PieceSpec
+from ...terrain import Zone
 from ..transitions import TransitionState
 
 if TYPE_CHECKING:  # annotations only: no import at run time
@@ -36,13 +37,20 @@ class PhaseSpec:
     #: SSP: abscissae (a, b) of the clearance curve (27), from the swing foot's lift-off
     #: point to its landing point, in the phase frame (m)
     curve: tuple | None = None
+    #: SSP: the obstacles its swing foot passes over (:class:`bip_opt.terrain.Zone`, phase frame)
+    obstacles: tuple = ()
 
 
-def piece_spec(bip: BipModel, cfg: GaitConfig, kind: str, nh: int = 0, heel_x: float = 0.0, curve=None) -> PieceSpec:
-    """The numbers of one piece, read from the configuration."""
+def piece_spec(bip: BipModel, cfg: GaitConfig, kind: str, nh: int = 0, heel_x: float = 0.0, curve=None,
+               obstacles=()) -> PieceSpec:
+    """The numbers of one piece, read from the configuration; a single support's zones
+    are its clearance curve (27) on ``curve`` and its ``obstacles``."""
     g, lim, w = cfg.gait, cfg.limits, cfg.weights
     h = cfg.clearance.height_m
-    curves = ((float(curve[0]), float(curve[1]), h),) if (kind == "ssp" and curve is not None and h > 0) else ()
+    curves = ()
+    if kind == "ssp":
+        curves = ((Zone("bell", float(curve[0]), float(curve[1]), h),) if curve is not None and h > 0 else ())
+        curves += tuple(obstacles)
     points = ("A6", "B6") + (("M6",) if cfg.clearance.mid_sole else ()) if curves else ()
     return PieceSpec(
         kind=kind, nh=nh, heel_x=heel_x, D_tau=w.D_tau, D_lambda=w.D_lambda, closure=cfg.solver.closure,
@@ -66,7 +74,8 @@ def make_pieces(bip: BipModel, cfg: GaitConfig, spec: PhaseSpec, chain: PlanarCh
     if spec.kind == "ssp":
         L = cfg.gait.step_length_m
         curve = spec.curve or (-L, L - bip.foot.sole_length)
-        return [Piece(bip, chain, piece_spec(bip, cfg, "ssp", curve=curve))], np.r_[0.0, piece_end_times(spec)]
+        pieces = [Piece(bip, chain, piece_spec(bip, cfg, "ssp", curve=curve, obstacles=spec.obstacles))]
+        return pieces, np.r_[0.0, piece_end_times(spec)]
     pieces = [Piece(bip, chain, piece_spec(bip, cfg, "dsp", nh, spec.heel_x)) for nh in (2, 3)]
     return pieces, np.r_[0.0, piece_end_times(spec)]
 

@@ -1,0 +1,58 @@
+"""The cyclic single support over a box (docs/gait.md, "Obstacles"; docs/results.md): a
+0.10 m high, 0.10 m wide box mid-gap (x = [0.055, 0.155] m of the step's frame, margin
+0.01 m) at L = 0.5 m and V = 0.5 and 0.75 m/s, beside the same single support on level
+ground.  Per case: converged or not and why, the solution the phase writes (the maximum
+principle's, or the direct NLP's own where the indirect stage failed), J, the energy,
+the sole's least clearance above each box at the nodes and between them, the mesh and
+the time (one run: not a speed benchmark).
+
+    python benchmarks/bench_obstacles.py [--out benchmarks/results/obstacles.json]
+"""
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from bip_opt.gait.config import load_config
+from bip_opt.gait.phase import solve_phase
+from bip_opt.gait.report import analyse
+from bip_opt.gait.sequence import cyclic_step_specs
+from bip_opt.model import BipModel
+
+BOX = {"x_m": [0.055, 0.155], "height_m": 0.10, "margin_m": 0.01}
+SPEEDS = (0.5, 0.75)
+
+
+def row(bip, cfg, spec):
+    t0 = time.perf_counter()
+    res = solve_phase(bip, cfg, spec)
+    seconds = time.perf_counter() - t0
+    e = analyse(bip, cfg, res).entry
+    return {"converged": e["converged"], "solver_success": bool(res.success), "solution": res.solution,
+            "message": e["message"], "cost": e["cost"], "energy_J": e["energy_J"], "mesh_nodes": e["mesh_nodes"],
+            "max_abs_torque_Nm": e["max_abs_torque_Nm"], "obstacles": e["obstacles"], "seconds": seconds}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", default="benchmarks/results/obstacles.json")
+    a = ap.parse_args()
+    bip = BipModel()
+    out = {"benchmark": "the cyclic single support over a box", "box": BOX, "step_length_m": 0.5, "cases": {}}
+    for V in SPEEDS:
+        for name, obstacles in (("level", None), ("box", [BOX])):
+            over = {"gait": {"speed_m_s": V}}
+            if obstacles:
+                over["obstacle"] = obstacles
+            cfg = load_config(overrides=over)
+            _, ssp = cyclic_step_specs(bip, cfg)
+            r = row(bip, cfg, ssp)
+            out["cases"][f"V{V}_{name}"] = r
+            print(f"V = {V} m/s, {name}: converged {r['converged']}, solution {r['solution']}, "
+                  f"E = {r['energy_J']:.1f} J, {r['seconds']:.0f} s", flush=True)
+    Path(a.out).write_text(json.dumps(out, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
