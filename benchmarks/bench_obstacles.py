@@ -1,7 +1,7 @@
 """The cyclic single support over a box (docs/gait.md, "Obstacles"; docs/results.md): a
 0.10 m high, 0.10 m wide box mid-gap (x = [0.055, 0.155] m of the step's frame, margin
-0.01 m) at L = 0.5 m and V = 0.5 and 0.75 m/s, beside the same single support on level
-ground.  Per case: converged or not and why, the solution the phase writes (the maximum
+0.01 m, penalty unit 0.2 mm, and again with the clearance curve's 1 mm) at L = 0.5 m and
+V = 0.5 and 0.75 m/s, beside the same single support on level ground.  Per case: converged or not and why, the solution the phase writes (the maximum
 principle's, or the direct NLP's own where the indirect stage failed), J, the energy,
 the sole's least clearance above each box at the nodes and between them, the mesh and
 the time (one run: not a speed benchmark).
@@ -41,7 +41,8 @@ def main():
     bip = BipModel()
     out = {"benchmark": "the cyclic single support over a box", "box": BOX, "step_length_m": 0.5, "cases": {}}
     for V in SPEEDS:
-        for name, obstacles in (("level", None), ("box", [BOX])):
+        for name, obstacles in (("level", None), ("box", [BOX]),
+                                ("box, the clearance curve's 1 mm penalty unit", [dict(BOX, penalty_unit_mm=1.0)])):
             over = {"gait": {"speed_m_s": V}}
             if obstacles:
                 over["obstacle"] = obstacles

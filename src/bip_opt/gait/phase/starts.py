@@ -122,6 +122,12 @@ def _attempt(nlp, intervals, final_stage: bool | None) -> dict:
             "cost": nlp.cost, "final_stage": final_stage}
 
 
+#: IPOPT's iteration limit of the direct NLP (solve_nlp's default), and over obstacles: their
+#: stiffer penalty (docs/gait.md, "Obstacles") took 808 iterations on the cyclic single support
+#: over a box at 20 intervals, where 500 stopped it (benchmarks/results/obstacles.json)
+NLP_MAX_ITER = 500
+NLP_MAX_ITER_OBSTACLES = 3000
+
 def solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start, guess=None, verdict=None,
                    piece_intervals=None):
     """(result or None, the NLP's figures, the feasibility verdict or None) of a phase
@@ -148,7 +154,9 @@ def solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start, 
     # from a neighbour too on the configured mesh: a neighbour's refined NLP would otherwise pass its
     # finer mesh on to every later point (the neighbour's multipliers start IPOPT where the sizes fit)
     intervals = cfg.solver.nlp_intervals if piece_intervals is None else tuple(int(n) for n in piece_intervals)
-    nlp = solve_nlp(pieces, breaks, *ends, cfg.solver.paper_level, intervals=intervals, landing=landing, guess=guess)
+    max_iter = NLP_MAX_ITER_OBSTACLES if spec.obstacles else NLP_MAX_ITER
+    nlp = solve_nlp(pieces, breaks, *ends, cfg.solver.paper_level, intervals=intervals, landing=landing, guess=guess,
+                    max_iter=max_iter)
     info = {"solver": "IPOPT (CasADi), Hermite-Simpson", **_mesh(intervals),
             "start": "cubic" if guess is None else "neighbour",
             "success": nlp.success, "status": nlp.status, "iterations": nlp.iterations, "seconds": nlp.seconds,
@@ -191,7 +199,8 @@ def solve_from_nlp(bip, cfg, spec, say, chain, error_control, hessian, t_start, 
             break
         say(f"{spec.name}: the final stage failed from the NLP on {_mesh(intervals)['intervals']} intervals; "
             f"the NLP on {_mesh(twice)['intervals']}")
-        finer = solve_nlp(pieces, breaks, *ends, cfg.solver.paper_level, intervals=twice, landing=landing)
+        finer = solve_nlp(pieces, breaks, *ends, cfg.solver.paper_level, intervals=twice, landing=landing,
+                          max_iter=max_iter)
         _say_nlp(say, spec, finer)
         if not finer.success:
             info["attempts"].append(_attempt(finer, twice, None))
