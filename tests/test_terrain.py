@@ -60,7 +60,8 @@ def test_sole_clearance_over_a_box():
     # a flat sole 0.15 m up, spanning the box: 0.05 m above it
     assert box.sole_clearance(np.array([0.0, 0.15]), np.array([0.29, 0.15])) == pytest.approx(0.05)
     # a sole from (0, 0) to (0.29, 0.29): over the box from X = 0.1 (Y = 0.1) on; the corner
-    # (0.1, 0.1) lies on it, so the clearance is 0 (the least over the sampled points alone is 0.1)
+    # (0.1, 0.1) lies on it, so the clearance is 0 (the nearest sampled point, X = 0.1015, alone
+    # would give 1.5 mm)
     assert box.sole_clearance(np.array([0.0, 0.0]), np.array([0.29, 0.29])) == pytest.approx(0.0, abs=1e-12)
     # a sole cutting the corner between sampled points: the box's side is evaluated on its line
     heel, tip = np.array([0.0, 0.0]), np.array([0.29, 0.2])
@@ -121,6 +122,7 @@ def test_the_clearance_check_finds_a_cut_between_the_nodes(bip, tmp_path):
     _, ssp = cyclic_step_specs(bip, cfg)
     assert [z.label for z in ssp.obstacles] == ["obstacle[0] (one step back)", "obstacle[0]"]
     res = solve_phase(bip, cfg, ssp, error_control=False)
+    assert res.success, res.message  # the discrete equations on the fixed mesh (error_control=False)
     outcome = analyse(bip, cfg, res)
     entry = outcome.entry
     assert len(entry["obstacles"]) == 2
@@ -141,6 +143,8 @@ def test_the_clearance_check_finds_a_cut_between_the_nodes(bip, tmp_path):
         if not o["clear"]:
             assert zone.label in entry["message"] and "cuts" in entry["message"]
     assert entry["converged"] == (res.success and all(o["clear"] for o in entry["obstacles"]))
+    # this solve cuts the rear box between the nodes (measured): the check's refusal is exercised
+    assert not entry["converged"] and any(not o["clear"] for o in entry["obstacles"])
 
 
 def test_the_direct_nlp_penalizes_the_zones_as_the_kernels_do(bip, rng):
@@ -172,3 +176,23 @@ def test_the_direct_nlp_penalizes_the_zones_as_the_kernels_do(bip, rng):
     assert np.abs(got - want).max() <= 1e-10 * np.abs(want).max()
     points, corners = terms[-2][1], terms[-1][1]
     assert np.count_nonzero(np.any(points != 0, axis=1)) >= 3 and np.count_nonzero(np.any(corners != 0, axis=1)) >= 3
+
+
+def test_the_viewer_draws_each_obstacle_once(tmp_path):
+    """The Meshcat blocks of a walk's obstacles: the cyclic single support (origin L) lists the
+    box ahead of it, the stopping step (origin 2 L) the same box behind it: one block; a bell
+    is drawn as slices under its curve."""
+    from bip_opt.viz.meshcat_view import BELL_SLICES, _obstacle_blocks
+    from bip_opt.viz.results import Results
+
+    box = Zone("box", 0.055, 0.155, 0.1, 0.01, corners=True, label="obstacle[0]")
+    bell = Zone("bell", 0.06, 0.15, 0.05, corners=True, label="obstacle[1]")
+    phases = [{"name": "cyclic_ssp", "origin_x": 0.5}, {"name": "stop_ssp", "origin_x": 1.0}]
+    summary = {"phases": [
+        {"name": "cyclic_ssp", "obstacles": [{"zone": box.to_dict()}, {"zone": bell.to_dict()}]},
+        {"name": "stop_ssp", "obstacles": [{"zone": box.shifted(-0.5).to_dict()}]}]}
+    blocks = _obstacle_blocks(Results(tmp_path, summary, phases))
+    assert blocks[0] == pytest.approx((0.555, 0.655, 0.1)) and len(blocks) == 1 + BELL_SLICES
+    for x0, x1, h in blocks[1:]:
+        assert 0.56 - 1e-12 <= x0 < x1 <= 0.65 + 1e-12
+        assert 0 < h <= bell.profile(np.array([0.5 * (x0 + x1) - 0.5]))[0] + 1e-12

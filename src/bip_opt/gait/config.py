@@ -46,7 +46,8 @@ def _merge(base: dict, over: dict, prefix: str = "") -> dict:
     for key, val in over.items():
         name = f"{prefix}{key}"
         if key not in base:
-            raise ConfigError(name, val, f"unknown key; known keys here: {', '.join(sorted(base))}")
+            known = sorted(base) + ([f"[[{OBSTACLE}]]"] if not prefix else [])
+            raise ConfigError(name, val, f"unknown key; known keys here: {', '.join(known)}")
         ref = base[key]
         if ref == AUTO or name in AUTO_BY_CHOICE:
             if not (val == AUTO or (isinstance(val, (int, float)) and not isinstance(val, bool))):

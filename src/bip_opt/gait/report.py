@@ -374,15 +374,18 @@ def _joint_violation(bip, cfg, theta) -> float:
 
 
 def _clearance_violation(bip, cfg, res: PhaseResult, theta) -> float:
-    """Largest depth (m) of a swing-foot point under the clearance curve, from Pinocchio frames."""
+    """Largest depth (m) of a swing-foot point under the clearance curve, from Pinocchio frames
+    (the obstacles' zones are :func:`obstacle_clearance`'s: their margins are meant to be entered)."""
     piece = res.pieces[0]
     worst = -np.inf
     names = piece.points or ()
+    curves = [z for z in piece.curves if not z.corners]
     for th in theta:
         pos = bip.frame_positions(th, names)
         for name in names:
             X, Y = pos[name]
-            for zone in piece.curves:
+            worst = max(worst, -Y)  # the ground
+            for zone in curves:
                 worst = max(worst, float(zone.profile(X)[0]) - Y)
     return float(worst) if np.isfinite(worst) else 0.0
 
@@ -403,6 +406,8 @@ def obstacle_clearance(bip, res: PhaseResult, t, theta, theta_dot) -> list:
         return []
     from scipy.interpolate import CubicHermiteSpline
 
+    keep = np.r_[True, np.diff(t) > 0]  # one piece in a single support; a repeated node once
+    t, theta, theta_dot = t[keep], theta[keep], theta_dot[keep]
     s = np.linspace(0.0, 1.0, OBSTACLE_SAMPLES_PER_INTERVAL + 1)[1:-1]
     t_between = (t[:-1, None] + s[None, :] * np.diff(t)[:, None]).ravel()
     theta_between = CubicHermiteSpline(t, theta, theta_dot)(t_between)

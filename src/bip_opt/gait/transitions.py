@@ -406,14 +406,14 @@ def check_obstacles(bip: BipModel, cfg: GaitConfig) -> None:
     The height bound is necessary only: every sole point of the swing foot lies within
     (r2 + r3) + (r4 + r5) + max(|OA|, |OB|) of the stance ankle O1 (both legs and the
     foot), so over the abscissa X no sole point rises above
-    y_O1 + sqrt(R^2 - (X - x_O1)^2); the zone's top must be below it at the zone's
-    farthest abscissa from O1 (the sole must pass over every X of it)."""
+    y_O1 + sqrt(R^2 - (X - x_O1)^2); each of the zone's top corners (the grown box's,
+    a bell's apex: :meth:`bip_opt.terrain.Zone.corner_points`) must be below it."""
     if not cfg.obstacles:
         return
     f = bip.foot
     L, ell = cfg.gait.step_length_m, f.sole_length
     reach = leg_reach(bip, STANCE_LEG + SWING_LEG) + max(f.tip_to_ankle, f.heel_to_ankle)
-    x_o1, y_o1 = -math.sqrt(f.tip_to_ankle**2 - f.ankle_height**2), f.ankle_height  # O1 behind the tip B1
+    x_o1, y_o1 = stance_ankle(bip)
     for i, obstacle in enumerate(cfg.obstacles):
         zone = obstacle.zone()
         lo, hi = zone.support
@@ -427,13 +427,13 @@ def check_obstacles(bip: BipModel, cfg: GaitConfig) -> None:
             raise ConfigError(f"obstacle[{i}].x_m", list(obstacle.x_m),
                               f"{what} overlaps the landing foot, which lies on [{L - ell:.4g}, {L:.4g}] m at "
                               f"gait.step_length_m = {L:g}: the zone must end before its heel, at X < {L - ell:.4g} m")
-        dx = max(abs(lo - x_o1), abs(hi - x_o1))
-        top_max = y_o1 + math.sqrt(max(reach**2 - dx**2, 0.0))
-        if not zone.top < top_max:
-            raise ConfigError(f"obstacle[{i}].height_m", obstacle.height_m,
-                              f"the zone's top {zone.top:.4g} m must be below {top_max:.3f} m, the highest a "
-                              f"sole point of the swing foot can rise at X = {lo if abs(lo - x_o1) >= abs(hi - x_o1) else hi:.4g} m "
-                              f"(both legs and the foot stretched from the stance ankle)")
+        for xc, yc in zone.corner_points():
+            top_max = y_o1 + math.sqrt(max(reach**2 - (xc - x_o1) ** 2, 0.0))
+            if not yc < top_max:
+                raise ConfigError(f"obstacle[{i}].height_m", obstacle.height_m,
+                                  f"the zone's top {yc:.4g} m must be below {top_max:.3f} m, the highest a sole "
+                                  f"point of the swing foot can rise at X = {xc:.4g} m (both legs and the foot "
+                                  f"stretched from the stance ankle)")
 
 
 def swing_obstacles(zones, L: float, path) -> tuple:

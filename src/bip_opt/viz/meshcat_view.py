@@ -109,6 +109,35 @@ def _visual_objects(bip: BipModel):
     return out
 
 
+#: grey of the obstacles
+OBSTACLE_COLOR = 0x595959
+#: slices of a bell-shaped obstacle drawn as blocks
+BELL_SLICES = 9
+
+
+def _obstacle_blocks(res: Results) -> list:
+    """(x0, x1, h) of the blocks that draw the walk's obstacles (m, the walk's frame): a box
+    as itself, a bell as BELL_SLICES blocks under its curve; each obstacle once, though the
+    two single supports on either side of it both list it."""
+    seen, blocks = set(), []
+    for ph in res.phases:
+        ox = float(ph.get("origin_x", 0.0))
+        for z in res.obstacles(ph.get("name", "")):
+            a, b, h = z["a_m"] + ox, z["b_m"] + ox, z["height_m"]
+            key = (round(a, 9), round(b, 9), round(h, 9), z["shape"])
+            if key in seen:
+                continue
+            seen.add(key)
+            if z["shape"] == "box":
+                blocks.append((a, b, h))
+                continue
+            edges = np.linspace(a, b, BELL_SLICES + 1)
+            mid = 0.5 * (edges[:-1] + edges[1:])
+            heights = h * ((mid - a) * (b - mid) / (0.5 * (b - a)) ** 2) ** 2
+            blocks += [(float(e0), float(e1), float(hh)) for e0, e1, hh in zip(edges[:-1], edges[1:], heights)]
+    return blocks
+
+
 def _resample(res: Results, fps: float):
     """Frame times (s) and, per frame, (phase, theta (7,) rad, contact_rear, contact_front).
 
@@ -279,6 +308,11 @@ def build_animation(directory, fps: float = 50, vis=None, simulated=None) -> Mes
         ground[0, 3], ground[2, 3] = 0.5 * (x_min + x_max), -0.005
         vis["ground"].set_object(mg.Box([x_max - x_min, 1.0, 0.01]), mg.MeshLambertMaterial(color=GROUND_COLOR))
         vis["ground"].set_transform(ground)
+        for k, (x0, x1, h) in enumerate(_obstacle_blocks(res)):  # the obstacles on the ground
+            block = np.eye(4)
+            block[0, 3], block[2, 3] = 0.5 * (x0 + x1), 0.5 * h
+            vis["obstacles"][str(k)].set_object(mg.Box([x1 - x0, 0.6, h]), mg.MeshLambertMaterial(color=OBSTACLE_COLOR))
+            vis["obstacles"][str(k)].set_transform(block)
         shaft = np.eye(4)
         shaft[2, 3] = 0.5  # unit box from z = 0 to z = 1, scaled along z by the force
         for name, color in (("rear", REAR_FORCE_COLOR), ("front", FRONT_FORCE_COLOR)):

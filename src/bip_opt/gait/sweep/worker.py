@@ -219,7 +219,7 @@ def solve_point(task: PointTask) -> dict:
             entry.update(stages=[s.__dict__ for s in ph.stages], newton_iterations=ph.newton_iterations,
                          solve_seconds=ph.seconds, start=ph.start)
             phases.append({"entry": entry, "arrays": arrays, "start": ph.start,
-                           "seed": seed_of(ph.result) if ph.result.success else None})
+                           "seed": seed_of(ph.result) if entry["converged"] else None})  # a cut obstacle too
         out["phases"] = phases
         configured_walks = all(ph["entry"]["converged"] for ph in phases)
         if task.optimize_only or (task.optimize and (configured_walks or task.start_values is not None)):
