@@ -1,7 +1,9 @@
 """Gait maps (`bip-opt sweep`): grid parsing and bad input, the sweep directory, the choice
 of neighbours, and real sweeps on Dask clusters.
 
-The solving tests use a short mesh (``solver.nodes = 21``) and grids of at most 2 x 2:
+The solving tests use a short mesh and a coarse defect (``solver.nodes = 21``, ``solver.tol = 1e-2``: one
+point then solves in three quarters of the time; they test the sweep machinery, not accuracy) and grids of
+at most 2 x 2:
   * a 2 x 2 sweep on a LocalCluster of two worker processes, checked row by row against
     solving the same points one by one in this process;
   * a sweep killed (SIGKILL) after its first point and re-run: nothing recomputed, the
@@ -37,7 +39,7 @@ from bip_opt.io import read_results
 from helpers import descendants, sigint_as_in_a_terminal, start_time, still_running, wait_for
 
 CLI = [sys.executable, "-m", "bip_opt.cli"]
-SHORT = "[solver]\nnodes = 21\n"  # a short mesh: each point solves in a few seconds
+SHORT = "[solver]\nnodes = 21\ntol = 1.0e-2\n"  # a short mesh, a coarse defect: the sweep machinery, not accuracy
 
 
 def run(*args, timeout=300, **kw):
@@ -380,9 +382,9 @@ def test_two_by_two_on_two_local_workers_matches_one_by_one(bip, tmp_path, short
     after = {r["id"]: r for r in read_csv(out / "sweep.csv")}
     assert after[pid]["status"] == "converged" and after[pid]["finished_utc"] >= rows[pid]["finished_utc"]
     # the same solution, to the error control's accuracy: it may have started from another
-    # neighbour this time, and the refined mesh differs with the start (defects <= 1e-3;
-    # measured 9e-5 relative in the step energy)
-    assert after[pid]["step_energy_J"] == pytest.approx(rows[pid]["step_energy_J"], rel=1e-3)
+    # neighbour this time, and the refined mesh differs with the start (defects <= solver.tol,
+    # 1e-2 here)
+    assert after[pid]["step_energy_J"] == pytest.approx(rows[pid]["step_energy_J"], rel=1e-2)
     assert all(after[q] == rows[q] for q in rows if q != pid)
 
 
@@ -658,10 +660,12 @@ def test_optimized_map_point_its_files_and_where_a_neighbours_search_starts(tmp_
 
 
 #: two free values (toe_off.hip_y_m, toe_off.rear_foot_rate_rad_s), the others fixed by
-#: low = high at explicit values, the short mesh, no checks at the optima
+#: low = high at explicit values, the short mesh and the coarse defect of SHORT, no checks at
+#: the optima
 OPT_MAP_CONFIG = """
 [solver]
 nodes = 21
+tol = 1.0e-2
 
 [optimize]
 central_differences = 0

@@ -14,6 +14,7 @@ References:
 """
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -80,6 +81,8 @@ def test_obstacles_are_read_and_written_back(tmp_path):
     again.write_text(to_toml(cfg))
     assert load_config(again) == cfg
     assert "obstacle" not in load_config().to_dict()  # none: the summaries are as before
+    example = load_config(Path(__file__).resolve().parents[1] / "examples" / "obstacle_box.toml")
+    assert example.obstacles == load_config(tmp_path / "box.toml").obstacles[:1]  # the box of these tests
 
 
 @pytest.mark.parametrize("text,key,needle", [
