@@ -15,6 +15,7 @@ from bip_opt.gait.config import load_config
 from bip_opt.gait.sequence import cyclic_step_specs, run
 from bip_opt.gait.transitions import TransitionState, static_reactions, swap_legs
 from bip_opt.io import read_results
+from bip_opt.model import PAPER_TORQUE_NAMES
 from bip_opt.gait.replay import checked_drift
 from bip_opt.gait.phase.warmstart import DIRECT_MAX_NFEV
 
@@ -81,6 +82,31 @@ def test_contact_checks_every_phase(walk):
             assert ph["max_impact_velocity_m_s"] < 1e-9
         else:
             assert ph["max_closure_residual_m"] <= 1e-5
+
+
+def test_qp_multipliers_name_the_sides_that_bind(walk):
+    """summary.json's qp_multipliers against the phase files: a torque bound with a multiplier
+    holds its torque at the bound where the multiplier is largest; a contact margin with one
+    holds its normal force at the margin there; every integral within its largest value times
+    the piece's duration; some torque bound binds in the walk (the stance knee's 250 N m at
+    the start, docs/results.md)."""
+    cfg, summary, out = walk
+    _, phases = read_results(out)
+    torque_held = False
+    for ph, arrays in zip(summary["phases"], phases):
+        t = arrays["t"]
+        assert len(ph["qp_multipliers"]) == (1 if ph["kind"] == "SSP" else 2)
+        for sides in ph["qp_multipliers"]:
+            for name, m in sides.items():
+                assert m["max_abs"] > 0 and 0 <= m["integral"] <= m["max_abs"] * (t[-1] - t[0]) + 1e-12
+                j = int(np.argmin(np.abs(t - m["t_max_s"])))
+                if name.endswith("<= torque_Nm"):
+                    k = PAPER_TORQUE_NAMES.index(name[1:4])  # "|T21| <= torque_Nm": the box of u[:, k]
+                    assert abs(abs(arrays["tau"][j, k]) - cfg.limits.torque_Nm) < 1e-6, (ph["name"], name)
+                    torque_held = True
+                if name.startswith("N_A1 >= N_min (stance heel)"):
+                    assert abs(arrays["contact_rear"][j, 1] - cfg.gait.min_normal_force_N) < 1e-6, ph["name"]
+    assert torque_held
 
 
 def test_error_control_every_phase(walk):

@@ -30,7 +30,7 @@ def node_outputs(res: PhaseResult):
     evaluated one-sidedly, as the collocation scheme sees it)."""
     out = {"u": np.zeros((res.t.size, 9)), "reactions": np.zeros((res.t.size, 3)),
            "penalty": np.zeros(res.t.size), "slack": np.zeros(res.t.size), "kkt": np.zeros(res.t.size),
-           "hamiltonian": np.zeros(res.t.size)}
+           "hamiltonian": np.zeros(res.t.size), "multipliers": []}
     for k, piece in enumerate(res.pieces):
         sel = np.flatnonzero(res.piece_index == k)
         tt = res.t[sel] - res.spec.t0
@@ -47,6 +47,31 @@ def node_outputs(res: PhaseResult):
         for j in range(sel.size):
             sol = QPResult(z[j], ev.z_rows[j], ev.z_box[j], 0, None)
             out["kkt"][sel[j]] = kkt_residual(piece.Dz, g[j], G[j], lo[j], hi[j], piece.z_lo, piece.z_hi, sol)
+        out["multipliers"].append(qp_multipliers(piece, res.t[sel], ev.z_rows, ev.z_box))
+    return out
+
+
+def qp_multipliers(piece, t, z_rows, z_box) -> dict:
+    """The pointwise QP's multiplier of each side of one piece's control set over its nodes:
+    name -> {"max_abs", "integral", "time_s", "t_max_s"} for the sides whose multiplier is
+    not zero at some node.
+
+    A multiplier is the rate at which the maximized Hamiltonian would grow if its side were
+    relaxed by one unit (J/s per N for a contact row, per N m for a torque bound; ProxSuite's
+    sign, control.py: > 0 on an upper side, < 0 on a lower one); ``integral`` is the
+    trapezoidal integral of its absolute value over the piece (J per unit), ``time_s`` the
+    time over which it is not zero, ``t_max_s`` the time of the largest (s)."""
+    out = {}
+    sides = [(name, z_rows[:, i]) for i, name in enumerate(piece.row_names)]
+    sides += [(name, z_box[:, i]) for i, name in enumerate(piece.box_names)]
+    for name, z in sides:
+        a = np.abs(z)
+        if not np.any(a > 0):
+            continue
+        on = a > 0
+        seg = np.diff(t)
+        out[name] = {"max_abs": float(a.max()), "integral": float(np.trapezoid(a, t)),
+                     "time_s": float(np.sum(seg * 0.5 * (on[:-1] + on[1:]))), "t_max_s": float(t[a.argmax()])}
     return out
 
 
@@ -287,8 +312,13 @@ def analyse(bip: BipModel, cfg: GaitConfig, res: PhaseResult) -> PhaseOutcome:
         "max_joint_limit_violation_rad": max(jv, 0.0),
         "max_clearance_violation_m": max(cv, 0.0) if kind == "ssp" else None,
         "obstacles": obstacles,
+        # the clearance curve (27) of a single support, in its frame (the plots draw it)
+        "clearance_curve": next(({"a_m": z.a, "b_m": z.b, "height_m": z.height} for z in res.pieces[0].curves
+                                 if not z.corners), None) if kind == "ssp" else None,
         "max_impact_velocity_m_s": impact,
         "max_hamiltonian_kkt_residual": kkt,
+        # per piece: each side of the control set whose pointwise multiplier is not zero somewhere
+        "qp_multipliers": outs["multipliers"],
         # dJ*/db of the pieces' end times (the last: the duration), from the Hamiltonian
         # (phase.break_gradient), and the range of H on each piece (constant on an extremal
         # of this autonomous problem, to the discretization's accuracy)

@@ -144,13 +144,14 @@ def _draw_posture(ax, pts: dict, alpha: float = 1.0, lw: float = 1.2):
     line(("hip", "head"), TRUNK_COLOR, lw=2.0 * lw)
 
 
-def _bell(h: float, L: float, sole: float, origin_x: float):
+def _bell(h: float, L: float, sole: float, origin_x: float, interval=None):
     """Clearance curve f(x) = h ((x-a)(b-x) / ((c-a)(b-c)))^2 on [a, b], eq. (27).
 
-    a = -L (rear tip at toe-off), b = L - l (front heel at heel-touch), c = (a+b)/2.
-    Returns (x, y) arrays in m, x in the sequence frame.
+    ``interval``: (a, b) of the phase (summary.json's ``clearance_curve``); without it the
+    cyclic single support's, a = -L (rear tip at toe-off), b = L - l (front heel at
+    heel-touch); c = (a+b)/2.  Returns (x, y) arrays in m, x in the sequence frame.
     """
-    a, b = -L, L - sole
+    a, b = (-L, L - sole) if interval is None else interval
     c = 0.5 * (a + b)
     x = np.linspace(a, b, 200)
     y = h * ((x - a) * (b - x) / ((c - a) * (b - c))) ** 2
@@ -195,7 +196,7 @@ def _stick_axes(ax, res: Results, bip: BipModel, phases, n_postures: int, title:
                     ax.fill_between(bx, 0, by, color="0.35", lw=0, label=None if have else "obstacle")
                 all_y.append(h)
             if clear is not None:
-                bx, by = _bell(clear[0], clear[1], bip.foot.sole_length, ox)
+                bx, by = _bell(clear[0], clear[1], bip.foot.sole_length, ox, res.clearance_interval(p["name"]))
                 have = "clearance curve" in ax.get_legend_handles_labels()[1]
                 ax.fill_between(bx, 0, by, color="r", alpha=0.25, lw=0,
                                 label=None if have else f"clearance curve (h = {clear[0] * 1e3:.0f} mm)")

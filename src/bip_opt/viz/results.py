@@ -51,6 +51,15 @@ class Results:
             return None
         return (h, L) if h > 0 and L > 0 else None
 
+    def clearance_interval(self, name: str):
+        """(a, b) of phase ``name``'s clearance curve (27) in its frame (m), from summary.json's
+        ``clearance_curve``; None if the summary lacks it (results written before it had it)."""
+        for p in self.summary.get("phases", []):
+            if p.get("name") == name and isinstance(p.get("clearance_curve"), dict):
+                c = p["clearance_curve"]
+                return float(c["a_m"]), float(c["b_m"])
+        return None
+
     def obstacles(self, name: str) -> list[dict]:
         """The obstacle zones of phase ``name`` (summary.json's ``obstacles``: each ``zone``
         in the phase frame, m), [] if it has none."""
