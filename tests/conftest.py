@@ -26,3 +26,19 @@ def walk(tmp_path_factory, bip):
 @pytest.fixture
 def rng():
     return np.random.default_rng(20041011)
+
+
+def assert_refused_before_any_solve(capsys, tmp_path, text: str, key: str, needle: str, step=()) -> None:
+    """``bip-opt step [step] --config`` a file of ``text`` exits 2 with one line naming ``key``
+    and ``needle``, and writes no results directory."""
+    from bip_opt import cli
+
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    out = tmp_path / "out"
+    code = cli.main(["step", *step, "--config", str(path), "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and key in lines[0] and needle in lines[0], err
+    assert not out.exists()

@@ -20,12 +20,13 @@ import numpy as np
 import pytest
 from scipy.interpolate import CubicHermiteSpline
 
-from bip_opt import cli
 from bip_opt.gait.config import load_config, to_toml
 from bip_opt.gait.phase import solve_phase
 from bip_opt.gait.report import analyse
 from bip_opt.gait.sequence import cyclic_step_specs
 from bip_opt.terrain import Zone
+
+from conftest import assert_refused_before_any_solve
 
 BOX = "[[obstacle]]\nx_m = [0.055, 0.155]\nheight_m = 0.10\nmargin_m = 0.01\n"
 
@@ -99,15 +100,7 @@ def test_obstacles_are_read_and_written_back(tmp_path):
     ("[[obstacle]]\nx_m = [0.08, 0.12]\nheight_m = 0.1\npenalty_unit_mm = 0.0\n", "obstacle[0].penalty_unit_mm", "> 0"),
 ])
 def test_bad_obstacles_exit_2_naming_the_key_before_any_solve(tmp_path, capsys, text, key, needle):
-    path = tmp_path / "bad.toml"
-    path.write_text(text)
-    out = tmp_path / "out"
-    code = cli.main(["step", "--config", str(path), "--out", str(out), "--quiet"])
-    err = capsys.readouterr().err
-    assert code == 2, err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and key in lines[0] and needle in lines[0], err
-    assert not out.exists()
+    assert_refused_before_any_solve(capsys, tmp_path, text, key, needle)
 
 
 def test_the_clearance_check_finds_a_cut_between_the_nodes(bip, tmp_path):

@@ -196,9 +196,21 @@ def optimization_line(name: str, block: dict) -> str:
             f"max |dJ*/dz| / J* = {block['max_scaled_projected_gradient']:.1e} (gtol {block['gtol']:g})")
 
 
+#: the steps of ``bip-opt step``
+STEPS = ("cyclic", "stair")
+
+
 def _cmd_step(args) -> int:
-    if args.which != "cyclic":
-        raise BipOptError(f"unknown step {args.which!r}; available: cyclic")
+    if args.which not in STEPS:
+        raise BipOptError(f"unknown step {args.which!r}; available: {', '.join(STEPS)}")
+    if args.out == "results/<which>":
+        args.out = f"results/{args.which}"
+    if args.which == "stair":
+        if args.optimize_transitions:
+            raise BipOptError("--optimize-transitions: not available for the stair step (only the cyclic step and the walk)")
+        from .gait.sequence import stair_step_specs
+
+        return _solve(args, stair_step_specs, None)
     from .gait.optimize import optimized_step
     from .gait.sequence import cyclic_step_specs
 
@@ -385,8 +397,9 @@ def build_parser() -> argparse.ArgumentParser:
     wk.set_defaults(func=_cmd_walk)
 
     st = sub.add_parser("step", help="solve a step (both phases) and write DIR/<phase>.npz, DIR/summary.json")
-    st.add_argument("which", nargs="?", default="cyclic", help="the step to solve (cyclic)")
-    _solve_options(st, "results/cyclic")
+    st.add_argument("which", nargs="?", default="cyclic", choices=STEPS,
+                    help="the step to solve: cyclic, or stair (onto the [stair] and up or down it, docs/gait.md)")
+    _solve_options(st, "results/<which>")
     st.set_defaults(func=_cmd_step)
 
     sw = sub.add_parser("sweep", help="gait map: the cyclic step over a grid of speed and step length (Dask)",

@@ -39,7 +39,8 @@ class ClosureData:
 class Closure:
     """Front-foot closure constraints of double support.
 
-    C_1 = X(A6) - (L - l),  C_2 = Y(A6)        (eqs 3-4, heel on the ground)
+    C_1 = X(A6) - (L - l),  C_2 = Y(A6) - y_h  (eqs 3-4, heel on the ground; y_h = 0 on
+                                                level ground, the stair's rise on a stair)
     C_3 = theta_6 - (alpha - pi)               (eq. 5, foot flat; only if nh = 3)
 
     Parameters
@@ -49,15 +50,18 @@ class Closure:
         Assigned abscissa of the front heel A6 (m), L - l in eq. (3).
     nh : {2, 3}
         2 during the heel rocker [t^t, t^t + eps], 3 with the foot flat.
+    heel_y : float
+        Assigned height of the front heel (m): the ground's under the front foot.
     """
 
-    def __init__(self, bip: BipModel, heel_x: float, nh: int = 3):
+    def __init__(self, bip: BipModel, heel_x: float, nh: int = 3, heel_y: float = 0.0):
         if nh not in (2, 3):
             raise ArgumentError(f"closure size nh must be 2 (heel rocker) or 3 (foot flat), got {nh}")
         self.bip = bip
         self.phase = bip.dsp
         self.model = bip.dsp.model
         self.heel_x = float(heel_x)
+        self.heel_y = float(heel_y)
         self.nh = nh
         self.fid = self.phase.frame_id("A6")
 
@@ -76,7 +80,7 @@ class Closure:
         t = data.pin.oMf[self.fid].translation
         data.A6[:] = (t[0], t[2])
         data.C[0] = t[0] - self.heel_x
-        data.C[1] = t[2]
+        data.C[1] = t[2] - self.heel_y
         data.Phi[:2] = J[[0, 2], :] @ ph.S_inv
         if self.nh == 3:
             data.C[2] = q[5] - self.bip.theta6_flat

@@ -28,6 +28,8 @@ tau_mid            (N, 6)       Hermite-Simpson: tau at the midpoint of [t_j, t_
 contact_rear_mid   (N, 3)       likewise contact_rear (N) (optional)
 contact_front_mid  (N, 3)       likewise contact_front (N) (optional)
 origin_x           ()           X of this phase's frame origin in the sequence (m)
+origin_y           ()           its height above the sequence's first ground (m; a stair's;
+                                0 when absent)
 kind               ()           "ssp" or "dsp"
 name               ()           phase name
 switch_time        ()           heel-rocker end t^t + eps (s); NaN in SSP
@@ -166,7 +168,7 @@ def atomic_write(path, write, durable: bool = False) -> Path:
 
 
 def write_phase(path, *, name: str, kind: str, origin_x: float = 0.0, switch_time: float = np.nan,
-                run_id: str | None = None, **arrays) -> Path:
+                run_id: str | None = None, origin_y: float = 0.0, **arrays) -> Path:
     """Write one phase file atomically; every array of :data:`PHASE_ARRAYS` is required."""
     missing = [k for k in PHASE_ARRAYS if k not in arrays]
     if missing:
@@ -181,6 +183,8 @@ def write_phase(path, *, name: str, kind: str, origin_x: float = 0.0, switch_tim
             raise ArgumentError(f"phase {name!r}: array {k!r} has {v.shape[0]} rows, t has {N}")
     data.update(name=np.array(name), kind=np.array(kind), origin_x=np.array(float(origin_x)),
                 switch_time=np.array(float(switch_time)))
+    if origin_y:  # a stair's phase; level phases' files are as before
+        data["origin_y"] = np.array(float(origin_y))
     if run_id is not None:
         data["run_id"] = np.array(run_id)
     atomic_write(path, lambda fh: np.savez(fh, **data))
@@ -216,6 +220,7 @@ def read_phase(path) -> dict:
             out[k] = str(out[k])
     for k in ("origin_x", "switch_time"):
         out[k] = float(out[k])
+    out["origin_y"] = float(out.get("origin_y", 0.0))
     return out
 
 

@@ -129,8 +129,9 @@ class PieceSpec:
     kind : {"ssp", "dsp"}
     nh : int
         Closure size: 0 (single support), 2 (heel rocker), 3 (foot flat).
-    heel_x : float
-        Assigned abscissa of the front heel (m), double support.
+    heel_x, heel_y : float
+        Assigned position of the front heel (m), double support (heel_y: the ground's
+        height under the front foot, 0 on level ground).
     D_tau, D_lambda : float
         Weights of 1/2 int u^T D u.
     friction, n_min : float
@@ -155,6 +156,7 @@ class PieceSpec:
     kind: str
     nh: int = 0
     heel_x: float = 0.0
+    heel_y: float = 0.0
     D_tau: float = 1.0
     D_lambda: float = 1.0
     friction: float = 0.5
@@ -519,7 +521,7 @@ class Piece:
         c, s = self.chain.trig(self.full_angles(q))
         P = self.chain.point("A6", c, s)
         JP = self.chain.point_jacobian("A6", c, s)[..., self.idx]
-        C = [P[..., 0] - self.spec.heel_x, P[..., 1]]
+        C = [P[..., 0] - self.spec.heel_x, P[..., 1] - self.spec.heel_y]
         Phi = [JP[..., 0, :], JP[..., 1, :]]
         if self.nh == 3:
             C.append(q[..., 5] - self.theta6_flat)

@@ -6,10 +6,18 @@ eq. 36; docs/ocp.md, "Obstacles"):
 
 * ``"bell"``: the paper's fourth-order bell (27), f = h (1 - u^2)^2 on (a, b),
   u = (2X - a - b) / (b - a); the clearance curve is one, and so may an obstacle be.
+  Between two ground levels (a stair's single supports) the bell rides on a ramp:
+  f = y0 + (y1 - y0) (3 s^2 - 2 s^3) + h (1 - u^2)^2, s = (X - a) / (b - a) in [0, 1],
+  y0 left of a and y1 right of b (C^1).
 * ``"box"``: a rectangle [a, b] x [0, h] kept clear with a margin m: the rectangle
   R = [a - m, b + m] x [0, h + m] is the zone proper, f = h + m over it, and C^1
   shoulders f = (h + m) (1 - u^2)^2 of width m outside it (u from 0 at R's side to 1),
   so that the penalty is smooth where a sole point meets R's side.
+* ``"ledge"``: a stair's edge at X = e (a = b = e) between the ground level y0 on its
+  left and y1 on its right: f = y0 then y1, joined on the low side by a C^1 shoulder of
+  width m, f = y_lo + (y_hi - y_lo) (1 - u^2)^2 (u from 0 at the edge to 1 a margin
+  away).  The swing foot lands on the high side's tread, so there is no margin on top
+  of it; the edge's corner (e, y_hi + m) is kept under the sole line.
 
 Three sole points on a straight sole do not keep a curve or a rectangle below the sole
 *between* them (a chord over a cap).  An obstacle's zone (``corners=True``) therefore
@@ -28,7 +36,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-SHAPES = ("bell", "box")
+SHAPES = ("bell", "box", "ledge")
+
+#: how far (m) a sole may lie under a zone's obstacle and still count as clear: the
+#: landing on a stair's tread is an equality of the end state, met to rounding
+CLEAR_TOL_M = 1e-6
 
 
 @dataclass(frozen=True)
@@ -59,23 +71,42 @@ class Zone:
     label: str = ""
     #: the unit of its violation in psi_S (m); None: the piece's clearance unit
     unit: float | None = None
+    #: the ground's levels left and right (m): a bell's ramp, a ledge's two sides
+    y0: float = 0.0
+    y1: float = 0.0
+
+    @property
+    def high(self) -> float:
+        """A ledge's higher ground level (m)."""
+        return max(self.y0, self.y1)
+
+    def ground(self, X):
+        """The ground's height (m) under X: a ledge's step, else the levels y0 left of the
+        zone's middle and y1 right of it (0 on level ground)."""
+        X = np.asarray(X)
+        return np.where(X.real < 0.5 * (self.a + self.b), self.y0, self.y1) + 0.0 * X.real
 
     @property
     def top(self) -> float:
-        """The zone's height (m): h + m for a box, h for a bell."""
+        """The zone's height (m): h + m for a box, h for a bell, the high level for a ledge."""
+        if self.shape == "ledge":
+            return self.high
         return self.height + (self.margin if self.shape == "box" else 0.0)
 
     @property
     def support(self) -> tuple[float, float]:
-        """Where f > 0 (m): (a, b) of a bell; (a - 2m, b + 2m) of a box (R and its shoulders)."""
+        """Where f > 0 (m): (a, b) of a bell; (a - 2m, b + 2m) of a box (R and its shoulders);
+        a ledge's shoulder."""
         if self.shape == "box":
             return self.a - 2.0 * self.margin, self.b + 2.0 * self.margin
+        if self.shape == "ledge":
+            return (self.a - self.margin, self.a) if self.y1 > self.y0 else (self.a, self.a + self.margin)
         return self.a, self.b
 
-    def shifted(self, dx: float, label: str | None = None) -> "Zone":
-        """The same zone moved by ``dx`` along X (m)."""
+    def shifted(self, dx: float, label: str | None = None, dy: float = 0.0) -> "Zone":
+        """The same zone moved by ``dx`` along X and its ground levels by ``dy`` (m)."""
         return Zone(self.shape, self.a + dx, self.b + dx, self.height, self.margin, self.corners,
-                    self.label if label is None else label, self.unit)
+                    self.label if label is None else label, self.unit, self.y0 + dy, self.y1 + dy)
 
     def corner_points(self) -> tuple:
         """(X, Y) of the points kept under the sole line (m): R's top corners or the bell's
@@ -84,6 +115,8 @@ class Zone:
             return ()
         if self.shape == "box":
             return ((self.a - self.margin, self.top), (self.b + self.margin, self.top))
+        if self.shape == "ledge":
+            return ((self.a, self.high + self.margin),)
         return ((0.5 * (self.a + self.b), self.height),)
 
     def unit_or(self, default: float) -> float:
@@ -99,7 +132,25 @@ class Zone:
             den = (0.5 * (b - a)) ** 2
             s = (X - a) * (b - X) / den
             ds = (a + b - 2 * X) / den
-            return np.where(inside, h * s * s, 0.0), np.where(inside, 2 * h * s * ds, 0.0)
+            f, df = np.where(inside, h * s * s, 0.0), np.where(inside, 2 * h * s * ds, 0.0)
+            if self.y0 == self.y1:
+                return (f + self.y0 if self.y0 else f), df
+            r = np.where(X.real <= a, 0.0, np.where(X.real >= b, 1.0, (X - a) / (b - a)))
+            dr = np.where(inside, 1.0 / (b - a), 0.0)
+            dy = self.y1 - self.y0
+            return f + self.y0 + dy * r * r * (3 - 2 * r), df + dy * 6 * r * (1 - r) * dr
+        if self.shape == "ledge":
+            e, m = self.a, self.margin
+            lo, hi = min(self.y0, self.y1), self.high
+            up = self.y1 > self.y0  # the low side is the left one
+            u = ((e - X) if up else (X - e)) / m
+            du = (-1.0 if up else 1.0) / m
+            near = (X.real > e - m) & (X.real < e) if up else (X.real > e) & (X.real < e + m)
+            high_side = (X.real >= e) if up else (X.real <= e)
+            g = lo + (hi - lo) * (1 - u * u) ** 2
+            dg = (hi - lo) * (-4 * u * (1 - u * u)) * du
+            f = np.where(high_side, hi, np.where(near, g, lo))
+            return f + 0.0 * X, np.where(near, dg, 0.0) + 0.0 * X
         m, H = self.margin, self.top
         lo, hi = self.a - m, self.b + m  # R's sides
         u_l = (lo - X) / m  # 0 at R's left side, 1 a margin further out
@@ -119,7 +170,19 @@ class Zone:
         if self.shape == "bell":
             a, b, h = self.a, self.b, self.height
             s = (X - a) * (b - X) / (0.5 * (b - a)) ** 2
-            return ca.if_else(ca.logic_and(X > a, X < b), h * s * s, 0)
+            f = ca.if_else(ca.logic_and(X > a, X < b), h * s * s, 0)
+            if self.y0 == self.y1:
+                return f + self.y0 if self.y0 else f
+            r = ca.fmin(ca.fmax((X - a) / (b - a), 0), 1)
+            return f + self.y0 + (self.y1 - self.y0) * r * r * (3 - 2 * r)
+        if self.shape == "ledge":
+            e, m = self.a, self.margin
+            lo, hi = min(self.y0, self.y1), self.high
+            if self.y1 > self.y0:
+                u = (e - X) / m
+                return ca.if_else(X >= e, hi, ca.if_else(X > e - m, lo + (hi - lo) * (1 - u * u) ** 2, lo))
+            u = (X - e) / m
+            return ca.if_else(X <= e, hi, ca.if_else(X < e + m, lo + (hi - lo) * (1 - u * u) ** 2, lo))
         m, H = self.margin, self.top
         lo, hi = self.a - m, self.b + m
         u_l, u_r = (lo - X) / m, (X - hi) / m
@@ -131,7 +194,10 @@ class Zone:
         """The least height (m) of a straight sole from ``heel`` to ``tip`` ((..., 2) arrays
         of positions; one result per leading index) above the obstacle itself -- the box
         [a, b] x [0, h], or the bell -- where the sole lies over it; +inf where it does
-        not.  Negative: the sole cuts the obstacle.
+        not.  Negative: the sole cuts the obstacle.  A ledge's obstacle is its edge: the
+        stair's block within the margin of the edge and the edge itself under the sole
+        line; farther on, its tread is ground, landed on, and held like level ground (the
+        clearance curve's penalty and ``max_clearance_violation_m``).
 
         The sole is sampled at ``samples`` points, and the box's sides are evaluated on
         the sole's line exactly wherever the sole spans them."""
@@ -143,6 +209,16 @@ class Zone:
             f, _ = self.profile(X)
             over = (X > self.a) & (X < self.b)
             gap = np.where(over, Y - f, np.inf)
+        elif self.shape == "ledge":  # the stair's edge: the block a margin from it, and the corner
+            e, m = self.a, self.margin
+            over = ((X >= e) & (X <= e + m)) if self.y1 > self.y0 else ((X <= e) & (X >= e - m))
+            gap = np.where(over, Y - self.high, np.inf)
+            dx = tip[..., 0] - heel[..., 0]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (self.a - heel[..., 0]) / dx
+            y = heel[..., 1] + t * (tip[..., 1] - heel[..., 1])
+            spans = (dx > 0) & (t >= 0) & (t <= 1)
+            gap = np.concatenate([gap, np.where(spans, y - self.high, np.inf)[..., None]], axis=-1)
         else:
             over = (X >= self.a) & (X <= self.b)
             gap = np.where(over, Y - self.height, np.inf)
@@ -158,7 +234,16 @@ class Zone:
     def to_dict(self) -> dict:
         return {"shape": self.shape, "a_m": self.a, "b_m": self.b, "height_m": self.height,
                 "margin_m": self.margin, "corners": self.corners, "label": self.label,
-                "penalty_unit_m": self.unit}
+                "penalty_unit_m": self.unit, "levels_m": [self.y0, self.y1]}
+
+
+def ground_height(zones, X) -> float:
+    """The ground's height (m) at X under a single support's ``zones``: a ledge's level on
+    its side of the edge, else 0 (level ground)."""
+    for zone in zones:
+        if zone.shape == "ledge":
+            return float(zone.ground(X))
+    return 0.0
 
 
 def sole_line_gap(corner, heel, tip, d_heel, d_tip):

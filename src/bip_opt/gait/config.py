@@ -180,11 +180,18 @@ def _resolve_auto(cfg: dict) -> dict:
         T_ds = d["dsp_duration_s"]
         d["hip_x_m"] = float(out["heel_touch"]["hip_x_m"] + 0.5 * (V + d["hip_vx_m_s"]) * T_ds - L)
         auto.add("decel_toe_off.hip_x_m")
+    for key in STAIR_AUTO:  # resolved with the robot (bip_opt.gait.transitions.stair_hip_shifts)
+        if out["stair"][key] == AUTO:
+            auto.add(f"stair.{key}")
     for section, table in out.items():
         for key, v in table.items():
-            if v == AUTO:
+            if v == AUTO and f"{section}.{key}" not in auto:
                 raise ConfigError(f"{section}.{key}", v, '"auto" is not defined for this key')
     return out, frozenset(auto)
+
+
+#: the stair's values that may be "auto": found with the robot's postures, not here
+STAIR_AUTO = ("heel_touch_hip_dy_m", "toe_off_hip_dy_m")
 
 
 def _check_finite(cfg: dict) -> None:
@@ -196,6 +203,10 @@ def _check_finite(cfg: dict) -> None:
                 if isinstance(x, float) and not math.isfinite(x):
                     where = f"entry {i} is {x}: " if isinstance(v, list) else ""
                     raise ConfigError(f"{section}.{key}", v, f"{where}must be finite")
+
+
+#: the largest shift (m) of the hip's height at a stair's transitions (``stair.*_hip_dy_m``)
+MAX_HIP_SHIFT_M = 0.25
 
 
 def validate(cfg: dict, given=frozenset(), auto=frozenset()) -> dict:
@@ -230,6 +241,15 @@ def validate(cfg: dict, given=frozenset(), auto=frozenset()) -> dict:
         raise ConfigError("limits.front_knee_min_deg", lim["front_knee_min_deg"], "must lie in [-180, 0)")
     if cfg["clearance"]["height_m"] < 0.0:
         raise ConfigError("clearance.height_m", cfg["clearance"]["height_m"], "must be >= 0")
+    st = cfg["stair"]
+    if not 0.0 < st["edge_fraction"] < 1.0:
+        raise ConfigError("stair.edge_fraction", st["edge_fraction"],
+                          "must lie in (0, 1): the edge lies between the stance foot's tip and the landing heel")
+    _positive(cfg, "stair", "margin_m")
+    _positive(cfg, "stair", "penalty_unit_mm")
+    for key in STAIR_AUTO:
+        if st[key] != AUTO and not abs(st[key]) <= MAX_HIP_SHIFT_M:
+            raise ConfigError(f"stair.{key}", st[key], f'must be "auto" or lie in [-{MAX_HIP_SHIFT_M}, {MAX_HIP_SHIFT_M}] (m)')
     for key in ("D_tau", "D_lambda", "joint_unit_deg", "clearance_unit_mm", "closure_unit_mm"):
         _positive(cfg, "weights", key)
     s = cfg["solver"]
@@ -512,6 +532,35 @@ class Clearance:
 
 
 @dataclass(frozen=True)
+class Stair:
+    """``[stair]``: the stair of ``bip-opt step stair`` (docs/gait.md, "Stairs").
+
+    Attributes
+    ----------
+    rise_m : float
+        Its height above the ground before it (m); < 0 a step down.
+    edge_fraction : float
+        Where its edge lies between the stance foot's tip (0) and the landing heel (1)
+        of the step onto it.
+    margin_m : float
+        How far the swing sole keeps from the riser's face and above the edge (m).
+    penalty_unit_mm : float
+        The unit of the edge's violation in psi_S (mm), as an obstacle's.
+    heel_touch_hip_dy_m, toe_off_hip_dy_m : float or "auto"
+        The hip's height at the heel-touch onto the stair and at the toe-off on it,
+        from the level tables' ``hip_y_m`` (m); "auto":
+        :func:`bip_opt.gait.transitions.stair_hip_shifts`.
+    """
+
+    rise_m: float
+    edge_fraction: float
+    margin_m: float
+    penalty_unit_mm: float
+    heel_touch_hip_dy_m: float | str
+    toe_off_hip_dy_m: float | str
+
+
+@dataclass(frozen=True)
 class Obstacle:
     """One ``[[obstacle]]``: an exclusion zone on the ground of a step (docs/gait.md).
 
@@ -634,6 +683,7 @@ class GaitConfig:
     stop: Standing
     limits: Limits
     clearance: Clearance
+    stair: Stair
     weights: Weights
     solver: Solver
     gait_bounds: GaitBounds
@@ -691,7 +741,7 @@ class GaitConfig:
 
 #: the configuration's tables by name: their frozen dataclasses
 TABLES = {"gait": Gait, "toe_off": ToeOff, "heel_touch": HeelTouch, "start": Standing,
-          "decel_toe_off": DecelToeOff, "stop": Standing, "limits": Limits, "clearance": Clearance,
+          "decel_toe_off": DecelToeOff, "stop": Standing, "limits": Limits, "clearance": Clearance, "stair": Stair,
           "weights": Weights, "solver": Solver, "gait_bounds": GaitBounds, "toe_off_bounds": ToeOffBounds,
           "heel_touch_bounds": HeelTouchBounds, "start_bounds": StandingBounds,
           "decel_toe_off_bounds": DecelToeOffBounds, "stop_bounds": StandingBounds, "optimize": Optimize,
@@ -725,7 +775,7 @@ def to_toml(cfg: GaitConfig, header: str = "") -> str:
         lines.append(f"\n[{section}]")
         for key, value in table.items():
             if f"{section}.{key}" in cfg.auto:
-                lines.append(f'{key} = "{AUTO}"  # {value!r}')
+                lines.append(f'{key} = "{AUTO}"' + (f"  # {value!r}" if value != AUTO else ""))
             else:
                 lines.append(f"{key} = {_toml_value(value)}")
     for table in obstacles:

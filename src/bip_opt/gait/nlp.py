@@ -250,9 +250,9 @@ class PieceExpressions:
                 P0[1] + sum(s[k] * D[k, 0] + c[k] * D[k, 1] for k in range(7)))
 
     def _closure(self, ca, piece, ch, c, s, q):
-        """C(q) of Piece.closure: the front heel A6 at (heel_x, 0) [, theta_6 flat]."""
+        """C(q) of Piece.closure: the front heel A6 at (heel_x, heel_y) [, theta_6 flat]."""
         X, Y = self._point(ch, "A6", c, s)
-        C = [X - piece.spec.heel_x, Y]
+        C = [X - piece.spec.heel_x, Y - piece.spec.heel_y]
         if piece.nh == 3:
             C.append(q[5] - piece.theta6_flat)
         return ca.vertcat(*C)

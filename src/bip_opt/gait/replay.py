@@ -91,7 +91,7 @@ def _across(rhs, tk, x, i, j):
 
 
 def _piece_dynamics(bip, kind, piece):
-    closure = Closure(bip, piece.spec.heel_x, piece.nh) if kind == "dsp" else None
+    closure = Closure(bip, piece.spec.heel_x, piece.nh, piece.spec.heel_y) if kind == "dsp" else None
     dyn = HamiltonianDynamics(bip, kind, closure)
     return dyn, dyn.create_data()
 
@@ -267,8 +267,8 @@ def replay_samples(bip, arrays: dict, t, tau, contact_front) -> dict:
     lam = lambda_from_contact_forces(np.asarray(contact_front, dtype=float), bip.foot.sole_length)
     if kind == "dsp":
         ts = float(arrays["switch_time"])
-        heel_x = bip.frame_positions(np.asarray(arrays["theta"])[0], ("A6",))["A6"][0]
-        pieces = [(tn[0], ts, Closure(bip, heel_x, 2)), (ts, tn[-1], Closure(bip, heel_x, 3))]
+        heel_x, heel_y = bip.frame_positions(np.asarray(arrays["theta"])[0], ("A6",))["A6"]
+        pieces = [(tn[0], ts, Closure(bip, heel_x, 2, heel_y)), (ts, tn[-1], Closure(bip, heel_x, 3, heel_y))]
     else:
         pieces = [(tn[0], tn[-1], None)]
     worst = 0.0

@@ -17,6 +17,7 @@ from ..constraints import contact_forces_from_lambda, energy
 from ..control import QPResult, kkt_residual
 from ..io import write_phase
 from ..model import BipModel
+from ..terrain import CLEAR_TOL_M, ground_height
 from .phase import PhaseResult, PhaseSpec, break_gradient
 from .transitions import point_velocity, TransitionState
 
@@ -132,7 +133,7 @@ def _pinocchio_reactions(bip, res: PhaseResult, U, lam):
     n = res.pieces[0].n
     out = np.zeros((res.t.size, 3))
     for k, piece in enumerate(res.pieces):
-        closure = Closure(bip, piece.spec.heel_x, piece.nh) if kind == "dsp" else None
+        closure = Closure(bip, piece.spec.heel_x, piece.nh, piece.spec.heel_y) if kind == "dsp" else None
         dyn = HamiltonianDynamics(bip, kind, closure)
         rm = ReactionMap(dyn)
         dd, rd = dyn.create_data(), rm.create_data()
@@ -250,7 +251,7 @@ def analyse(bip: BipModel, cfg: GaitConfig, res: PhaseResult) -> PhaseOutcome:
         from ..constraints import Closure
 
         for k, piece in enumerate(res.pieces):
-            cl = Closure(bip, piece.spec.heel_x, piece.nh)
+            cl = Closure(bip, piece.spec.heel_x, piece.nh, piece.spec.heel_y)
             cd = cl.create_data()
             for j in np.flatnonzero(res.piece_index == k):
                 C = cl.calc(cd, X[j, :n])
@@ -313,8 +314,9 @@ def analyse(bip: BipModel, cfg: GaitConfig, res: PhaseResult) -> PhaseOutcome:
         "max_clearance_violation_m": max(cv, 0.0) if kind == "ssp" else None,
         "obstacles": obstacles,
         # the clearance curve (27) of a single support, in its frame (the plots draw it)
-        "clearance_curve": next(({"a_m": z.a, "b_m": z.b, "height_m": z.height} for z in res.pieces[0].curves
-                                 if not z.corners), None) if kind == "ssp" else None,
+        "clearance_curve": next(({"a_m": z.a, "b_m": z.b, "height_m": z.height,
+                                  **({"levels_m": [z.y0, z.y1]} if (z.y0, z.y1) != (0.0, 0.0) else {})}
+                                 for z in res.pieces[0].curves if not z.corners), None) if kind == "ssp" else None,
         "max_impact_velocity_m_s": impact,
         "max_hamiltonian_kkt_residual": kkt,
         # per piece: each side of the control set whose pointwise multiplier is not zero somewhere
@@ -386,7 +388,7 @@ def _dyn(bip, kind, piece):
     from ..constraints import Closure
     from ..dynamics import HamiltonianDynamics
 
-    d = HamiltonianDynamics(bip, kind, Closure(bip, piece.spec.heel_x, piece.nh) if kind == "dsp" else None)
+    d = HamiltonianDynamics(bip, kind, Closure(bip, piece.spec.heel_x, piece.nh, piece.spec.heel_y) if kind == "dsp" else None)
     return d, d.create_data()
 
 
@@ -414,7 +416,7 @@ def _clearance_violation(bip, cfg, res: PhaseResult, theta) -> float:
         pos = bip.frame_positions(th, names)
         for name in names:
             X, Y = pos[name]
-            worst = max(worst, -Y)  # the ground
+            worst = max(worst, ground_height(piece.curves, X) - Y)  # the ground (a stair's level)
             for zone in curves:
                 worst = max(worst, float(zone.profile(X)[0]) - Y)
     return float(worst) if np.isfinite(worst) else 0.0
@@ -430,7 +432,8 @@ def obstacle_clearance(bip, res: PhaseResult, t, theta, theta_dot) -> list:
     the obstacle, at the nodes and between them on the scheme's interpolant of the
     angles (cubic Hermite through theta and theta_dot, :mod:`bip_opt.gait.interpolant`;
     OBSTACLE_SAMPLES_PER_INTERVAL per interval), with the time of the least.  ``clear``:
-    it is >= 0 everywhere (the margin is the zone's; the obstacle itself must not be cut)."""
+    it is >= -CLEAR_TOL_M everywhere (the margin is the zone's; the obstacle itself must not
+    be cut; a stair's tread is landed on)."""
     zones = [z for z in res.pieces[0].curves if z.corners]
     if not zones:
         return []
@@ -453,7 +456,8 @@ def obstacle_clearance(bip, res: PhaseResult, t, theta, theta_dot) -> list:
         t_least = float(t[at_nodes.argmin()] if at_nodes.min() <= between.min() else t_between[between.argmin()])
         out.append({"zone": zone.to_dict(), "min_clearance_at_nodes_m": float(at_nodes.min()),
                     "min_clearance_between_nodes_m": float(between.min()), "min_clearance_m": least,
-                    "t_s": t_least, "samples_per_interval": OBSTACLE_SAMPLES_PER_INTERVAL, "clear": least >= 0.0})
+                    "t_s": t_least, "samples_per_interval": OBSTACLE_SAMPLES_PER_INTERVAL,
+                    "clear": least >= -CLEAR_TOL_M})
     return out
 
 
@@ -461,4 +465,4 @@ def write_phase_file(path, spec: PhaseSpec, arrays: dict, run_id: str | None = N
     """The phase file of ``spec`` with the arrays of :func:`analyse`, tagged with ``run_id``."""
     switch = spec.t0 + spec.heel_rocker if spec.kind == "dsp" else np.nan
     write_phase(path, name=spec.name, kind=spec.kind, origin_x=spec.origin_x, switch_time=switch,
-                run_id=run_id, **arrays)
+                run_id=run_id, origin_y=spec.origin_y, **arrays)

@@ -12,8 +12,8 @@ from ..jobs import SpareJobs, run_jobs
 from ..model import BipModel
 from .phase import PhaseSpec, solve_phase
 from .report import analyse, write_phase_file
-from .transitions import (check_contact_momentum, heel_touch_state, obstacle_zones, standing_state, swap_legs,
-                          swing_obstacles, toe_off_state)
+from .transitions import (check_contact_momentum, heel_touch_state, obstacle_zones, stair_states, stair_zones,
+                          standing_state, swap_legs, swing_obstacles, toe_off_state)
 
 if TYPE_CHECKING:  # annotations only: no import at run time
     from .config import GaitConfig
@@ -39,6 +39,32 @@ def cyclic_step_specs(bip: BipModel, cfg: GaitConfig, t0: float = 0.0, origin_x:
                     obstacles=swing_obstacles(obstacle_zones(bip, cfg), L, path))
     check_contact_momentum(bip, cfg, [dsp, ssp])  # margins no motion between these ends can meet
     return [dsp, ssp]
+
+
+def stair_step_specs(bip: BipModel, cfg: GaitConfig, t0: float = 0.0, origin_x: float = 0.0):
+    """A stair (``[stair]``, docs/gait.md "Stairs") as [stair_onto_ssp, stair_dsp,
+    stair_after_ssp]: from the cyclic toe-off on the ground, the swing foot lands on the
+    stair ``rise_m`` higher (or lower); the double support with the front foot on it; the
+    rear foot swings up (or down) onto it and lands at the cyclic heel-touch.  It takes the
+    place of a single support, a double support and a single support of level walking
+    (the cyclic step's durations), and starts and ends in the cyclic step's states, so
+    that level steps go on before and after it.
+    """
+    g = cfg.gait
+    L, ell, h = g.step_length_m, bip.foot.sole_length, cfg.stair.rise_m
+    T = L / g.speed_m_s
+    T_ds = g.dsp_fraction * T
+    x_t_stair, x_i_stair = stair_states(bip, cfg)
+    onto_edge, after_edge = stair_zones(bip, cfg)
+    path = (-L, L - ell)
+    onto = PhaseSpec("stair_onto_ssp", "ssp", t0, T - T_ds, toe_off_state(bip, cfg), x_t_stair, origin_x=origin_x,
+                     curve=path, levels=(0.0, h), obstacles=(onto_edge,))
+    dsp = PhaseSpec("stair_dsp", "dsp", t0 + T - T_ds, T_ds, x_t_stair, swap_legs(bip, x_i_stair, "stair_end_dsp"),
+                    heel_x=L - ell, heel_y=h, heel_rocker=g.heel_rocker_s, origin_x=origin_x)
+    after = PhaseSpec("stair_after_ssp", "ssp", t0 + T, T - T_ds, x_i_stair, heel_touch_state(bip, cfg),
+                      origin_x=origin_x + L, origin_y=h, curve=path, levels=(-h, 0.0), obstacles=(after_edge,))
+    check_contact_momentum(bip, cfg, [onto, dsp, after])
+    return [onto, dsp, after]
 
 
 def walk_specs(bip: BipModel, cfg: GaitConfig):

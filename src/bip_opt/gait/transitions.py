@@ -195,10 +195,15 @@ SECTION_KINDS = {"toe_off": "toe_off", "decel_toe_off": "toe_off", "heel_touch":
                  "start": "standing", "stop": "standing"}
 
 
-def _section_geometry(bip: BipModel, cfg, section: str):
+def _section_geometry(bip: BipModel, cfg, section: str, rise: float = 0.0, hip_dy: float = 0.0):
     """The given quantities of the posture of table ``section`` (:data:`SECTION_KINDS`):
     (values, swing-foot angle theta_6, swing-foot point's frame, its position, the swing
-    ankle's position, the swing foot's rate), eqs (15)-(16), (23)-(24)."""
+    ankle's position, the swing foot's rate), eqs (15)-(16), (23)-(24).
+
+    ``rise`` (m): the height of the swing foot's ground above the stance foot's (a
+    stair's single supports: the rear foot below at a toe-off after a step up, the front
+    foot above at a heel-touch onto it); ``hip_dy`` (m): the hip's height above the
+    table's ``hip_y_m`` (docs/gait.md, "Stairs")."""
     f = bip.foot
     kind = SECTION_KINDS[section]
     if kind == "standing":  # feet together and flat, the swing foot on the stance foot's sole
@@ -206,13 +211,14 @@ def _section_geometry(bip: BipModel, cfg, section: str):
         tip = np.zeros(2)
         return c, bip.theta6_flat, "B6", tip, tip + f.tip_to_ankle * _e(bip.theta1_flat), 0.0
     c = asdict(cfg.table(section))
+    c["hip_y_m"] += hip_dy
     if kind == "toe_off":
         lift = _angle_param(c, section, "rear_heel_lift_deg")
         delta6 = bip.theta1_flat - lift  # tip -> ankle direction of the rear foot (eq. 24)
-        tip = np.array([-cfg.gait.step_length_m, 0.0])
+        tip = np.array([-cfg.gait.step_length_m, rise])
         return c, delta6 - f.gamma - math.pi, "B6", tip, tip + f.tip_to_ankle * _e(delta6), c["rear_foot_rate_rad_s"]
     theta6 = bip.theta6_flat + _angle_param(c, section, "front_toe_up_deg")
-    heel = np.array([cfg.gait.step_length_m - f.sole_length, 0.0])
+    heel = np.array([cfg.gait.step_length_m - f.sole_length, rise])
     return c, theta6, "A6", heel, heel - f.heel_to_ankle * _e(theta6), c["front_foot_rate_rad_s"]
 
 
@@ -304,12 +310,17 @@ def _angle_param(c: dict, section: str, key: str) -> float:
     return v
 
 
-def toe_off_state(bip: BipModel, cfg: GaitConfig, section: str = "toe_off") -> TransitionState:
+def toe_off_state(bip: BipModel, cfg: GaitConfig, section: str = "toe_off", rise: float = 0.0,
+                  hip_dy: float = 0.0, name: str | None = None) -> TransitionState:
     """x^i of the cyclic step (start of the single support); ``section`` names the table
-    of the configuration ("decel_toe_off" for the end of the decelerating DSP)."""
-    geometry = _section_geometry(bip, cfg, section)  # the lift angle checked first
+    of the configuration ("decel_toe_off" for the end of the decelerating DSP); ``rise``
+    and ``hip_dy`` (m): the rear foot's ground above the stance foot's and the hip's
+    shift (:func:`_section_geometry`; a stair's toe-off), ``name`` the state's
+    (``section``'s by default)."""
+    geometry = _section_geometry(bip, cfg, section, rise, hip_dy)  # the lift angle checked first
     check_clearance_height(bip, cfg)  # the swing that starts here must clear the curve (27)
-    return _single_support_state(bip, cfg, section, *geometry)
+    state = _single_support_state(bip, cfg, section, *geometry)
+    return state if name is None else TransitionState(name, state.theta, state.theta_dot)
 
 
 def standing_state(bip: BipModel, cfg: GaitConfig, section: str) -> TransitionState:
@@ -547,9 +558,13 @@ def check_static_balance(bip: BipModel, state: TransitionState, cfg: GaitConfig,
         )
 
 
-def heel_touch_state(bip: BipModel, cfg: GaitConfig) -> TransitionState:
-    """x^t of the cyclic step (end of the single support, start of the double support)."""
-    return _section_state(bip, cfg, "heel_touch")
+def heel_touch_state(bip: BipModel, cfg: GaitConfig, rise: float = 0.0, hip_dy: float = 0.0,
+                     name: str | None = None) -> TransitionState:
+    """x^t of the cyclic step (end of the single support, start of the double support);
+    ``rise`` and ``hip_dy`` (m): the front foot's ground above the stance foot's and the
+    hip's shift (a stair's heel-touch), ``name`` the state's ("heel_touch" by default)."""
+    state = _single_support_state(bip, cfg, "heel_touch", *_section_geometry(bip, cfg, "heel_touch", rise, hip_dy))
+    return state if name is None else TransitionState(name, state.theta, state.theta_dot)
 
 
 def swap_legs(bip: BipModel, state: TransitionState, name: str = "end_dsp") -> TransitionState:
@@ -586,3 +601,172 @@ def point_velocity(bip: BipModel, state: TransitionState, frame: str) -> np.ndar
     pin.updateFramePlacements(m, d)
     J = pin.getFrameJacobian(m, d, m.getFrameId(frame), pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
     return J[[0, 2]] @ ph.S_inv @ state.theta_dot
+
+
+# --------------------------------------------------------------------------------------
+# a stair (``[stair]``, ``bip-opt step stair``; docs/gait.md, "Stairs")
+# --------------------------------------------------------------------------------------
+#: the steps (m) in which "auto" searches the hip's shift at a stair's transitions
+STAIR_SHIFT_STEP_M = 1e-3
+#: how far (m) inside the shifts that give a posture "auto" stays on both sides
+STAIR_SHIFT_RESERVE_M = 5e-3
+
+
+def stair_edge(bip: BipModel, cfg: GaitConfig) -> float:
+    """The stair's edge (m) in the frame of the step onto it: ``stair.edge_fraction`` of
+    the way from the stance foot's tip (0) to the landing heel (L - l)."""
+    return cfg.stair.edge_fraction * (cfg.gait.step_length_m - bip.foot.sole_length)
+
+
+def stair_rise_limit(bip: BipModel, cfg: GaitConfig, sign: float) -> float:
+    """The largest |rise| (m) up (``sign`` = +1) or down (-1) at which the two ankles lie
+    within both legs' reach at the stair's heel-touch and at its toe-off: a necessary
+    condition of any posture (:func:`_check_feet_apart`), the hip aside."""
+    reach = leg_reach(bip, STANCE_LEG + SWING_LEG) - 1e-9
+    a0 = stance_ankle(bip)
+    out = np.inf
+    for section, s in (("heel_touch", sign), ("toe_off", -sign)):
+        ankle = _section_geometry(bip, cfg, section)[4] - a0  # the swing ankle on level ground
+        if abs(ankle[0]) >= reach:
+            return 0.0
+        dy_max = math.sqrt(reach * reach - ankle[0] ** 2)
+        # |ankle_y + s r| <= dy_max for r in [0, limit]: the farther end of the range binds
+        out = min(out, dy_max - s * ankle[1])
+    return max(0.0, float(out))
+
+
+def check_stair(bip: BipModel, cfg: GaitConfig) -> None:
+    """The stair's geometry, before any posture or solve: its edge at least ``margin_m``
+    from the stance foot's tip and from the landing heel, its rise within the legs'
+    reach (:func:`stair_rise_limit`); ConfigError naming the key and the limit."""
+    st = cfg.stair
+    gap = cfg.gait.step_length_m - bip.foot.sole_length
+    e, m = stair_edge(bip, cfg), st.margin_m
+    if not m < e < gap - m:
+        lo, hi = m / gap, 1.0 - m / gap
+        why = (f"the edge at {e:.4f} m must lie more than stair.margin_m = {m:g} m from the stance foot's tip (0) "
+               f"and from the landing heel (L - l = {gap:.4f} m)")
+        if lo >= hi:
+            raise ConfigError("stair.margin_m", m, f"{why}: no edge can, the margin must be below {gap / 2:.4f} m")
+        raise ConfigError("stair.edge_fraction", st.edge_fraction, f"{why}: edge_fraction in ({lo:.4f}, {hi:.4f})")
+    limit = stair_rise_limit(bip, cfg, 1.0 if st.rise_m >= 0 else -1.0)
+    if abs(st.rise_m) >= limit:
+        raise ConfigError(
+            "stair.rise_m", st.rise_m,
+            f"a step {'up' if st.rise_m >= 0 else 'down'} must be lower than {limit:.4f} m at this step length: "
+            f"beyond it the ankles at the stair's heel-touch or toe-off lie farther apart than the legs reach together "
+            f"({leg_reach(bip, STANCE_LEG + SWING_LEG):.3f} m)")
+
+
+def _stair_posture(bip, cfg, which: str, dy: float) -> TransitionState:
+    h = cfg.stair.rise_m
+    if which == "heel_touch":
+        return heel_touch_state(bip, cfg, rise=h, hip_dy=dy, name="stair_heel_touch")
+    return toe_off_state(bip, cfg, rise=-h, hip_dy=dy, name="stair_toe_off")
+
+
+class _NoShift(Exception):
+    """No hip shift gives the stair's posture (:func:`_auto_shift`)."""
+
+
+def _auto_shift(bip, cfg, which: str) -> float:
+    """The hip shift nearest to half the swing foot's rise (the hip's height measured from
+    the middle of the two ground levels: + rise / 2 at the heel-touch onto the stair,
+    - rise / 2 at the toe-off on it), on a grid of STAIR_SHIFT_STEP_M, with a posture at it
+    and STAIR_SHIFT_RESERVE_M to either side (reachable by both legs, held against gravity
+    within the torque bound); :class:`_NoShift` if none within MAX_HIP_SHIFT_M of the
+    level table's height."""
+    from .config import MAX_HIP_SHIFT_M
+
+    step, r = STAIR_SHIFT_STEP_M, int(round(STAIR_SHIFT_RESERVE_M / STAIR_SHIFT_STEP_M))
+    kmax = int(MAX_HIP_SHIFT_M / step) - r
+    target = int(round(0.5 * cfg.stair.rise_m * (1.0 if which == "heel_touch" else -1.0) / step))
+    seen = {}
+
+    def ok(k):
+        if k not in seen:
+            try:
+                _stair_posture(bip, cfg, which, k * step)
+                seen[k] = True
+            except ConfigError:
+                seen[k] = False
+        return seen[k]
+
+    for k in range(2 * kmax + 1):
+        for j in ((target + k, target - k) if k else (target,)):
+            if abs(j) <= kmax and ok(j) and ok(j - r) and ok(j + r):
+                return j * step
+    raise _NoShift(which)
+
+
+#: the resolution (m) of the highest stair a refusal names (:func:`_highest_stair`)
+STAIR_LIMIT_RESOLUTION_M = 1e-3
+
+
+def _highest_stair(bip, cfg, which: str) -> float:
+    """The highest |rise| (m), to STAIR_LIMIT_RESOLUTION_M, in the direction of
+    ``stair.rise_m`` at which "auto" finds the ``which`` posture (bisection from level
+    ground, where the tables' own postures stand)."""
+    import dataclasses
+
+    sign = 1.0 if cfg.stair.rise_m >= 0 else -1.0
+    lo, hi = 0.0, abs(cfg.stair.rise_m)
+    while hi - lo > STAIR_LIMIT_RESOLUTION_M:
+        mid = 0.5 * (lo + hi)
+        trial = dataclasses.replace(cfg, stair=dataclasses.replace(cfg.stair, rise_m=sign * mid))
+        try:
+            _auto_shift(bip, trial, which)
+            lo = mid
+        except _NoShift:
+            hi = mid
+    return lo
+
+
+def stair_hip_shifts(bip: BipModel, cfg: GaitConfig) -> tuple[float, float]:
+    """(heel-touch, toe-off) shifts of the hip's height (m) at the stair's transitions:
+    ``stair.heel_touch_hip_dy_m`` and ``stair.toe_off_hip_dy_m``, or for "auto" the
+    shift nearest to half the rise that leaves a posture with STAIR_SHIFT_RESERVE_M to
+    spare on both sides (:func:`_auto_shift`)."""
+    from .config import MAX_HIP_SHIFT_M
+
+    st = cfg.stair
+    out = []
+    for which, value in (("heel_touch", st.heel_touch_hip_dy_m), ("toe_off", st.toe_off_hip_dy_m)):
+        try:
+            out.append(_auto_shift(bip, cfg, which) if value == "auto" else float(value))
+        except _NoShift:
+            limit = _highest_stair(bip, cfg, which)
+            raise ConfigError(
+                "stair.rise_m", st.rise_m,
+                f"a step {'up' if st.rise_m >= 0 else 'down'} must be lower than {limit + STAIR_LIMIT_RESOLUTION_M:.3f} m "
+                f"at this gait: above it no hip height within {MAX_HIP_SHIFT_M} m of {which}.hip_y_m gives the "
+                f"stair's {which} a posture both legs reach and the joints hold within limits.torque_Nm = "
+                f"{cfg.limits.torque_Nm:g} N·m (lower the stair, or shorten the step)") from None
+    return out[0], out[1]
+
+
+def stair_states(bip: BipModel, cfg: GaitConfig) -> tuple[TransitionState, TransitionState]:
+    """The stair's heel-touch (the front foot landing on it, ``rise_m`` above the stance
+    foot) and its toe-off (the stance foot on it, the rear foot ``rise_m`` below),
+    checked (:func:`check_stair`); a given shift that leaves no posture is reported
+    against its key."""
+    check_stair(bip, cfg)
+    shifts = stair_hip_shifts(bip, cfg)
+    out = []
+    for which, dy in zip(("heel_touch", "toe_off"), shifts):
+        try:
+            out.append(_stair_posture(bip, cfg, which, dy))
+        except ConfigError as exc:
+            raise ConfigError(f"stair.{which}_hip_dy_m", dy, f"the stair's {which}: {exc}") from None
+    return out[0], out[1]
+
+
+def stair_zones(bip: BipModel, cfg: GaitConfig) -> tuple:
+    """The stair's edge as a ledge (:class:`bip_opt.terrain.Zone`) in the frames of the
+    single support onto it and of the one after it (L further on, rise_m higher)."""
+    from ..terrain import Zone
+
+    h, L, e = cfg.stair.rise_m, cfg.gait.step_length_m, stair_edge(bip, cfg)
+    onto = Zone("ledge", e, e, 0.0, cfg.stair.margin_m, corners=True, label="stair edge",
+                unit=1e-3 * cfg.stair.penalty_unit_mm, y0=0.0, y1=h)
+    return onto, onto.shifted(-L, dy=-h)

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
+from ..errors import BipOptError
 from ..gait.interpolant import PhaseInterpolant
 from ..gait.transitions import TransitionState, legs_swapped, point_velocity, swap_legs
 from ..model import BipModel
@@ -405,6 +406,11 @@ def simulate_results(sm: SimModel, phases: list, *, feedforward_only: bool = Fal
     feedforward_only : bool
         Play the planned torques alone, each phase from its planned start state.
     """
+    on_stair = [str(p["name"]) for p in phases if float(p.get("origin_y", 0.0)) != 0.0
+                or str(p["name"]).startswith("stair_")]
+    if on_stair:  # MuJoCo's scene has one level floor
+        raise BipOptError(f"cannot simulate {', '.join(on_stair)}: the simulation has level ground only "
+                          "(docs/simulation.md), these phases are a stair's")
     bip = sm.bip
     kin = Kinematics(bip)
     planned = [PlannedPhase.from_arrays(p) for p in phases]

@@ -123,6 +123,8 @@ def _obstacle_blocks(res: Results) -> list:
     for ph in res.phases:
         ox = float(ph.get("origin_x", 0.0))
         for z in res.obstacles(ph.get("name", "")):
+            if z["shape"] == "ledge":  # a stair: the ground's levels (_ground_segments)
+                continue
             a, b, h = z["a_m"] + ox, z["b_m"] + ox, z["height_m"]
             key = (round(a, 9), round(b, 9), round(h, 9), z["shape"])
             if key in seen:
@@ -136,6 +138,24 @@ def _obstacle_blocks(res: Results) -> list:
             heights = h * ((mid - a) * (b - mid) / (0.5 * (b - a)) ** 2) ** 2
             blocks += [(float(e0), float(e1), float(hh)) for e0, e1, hh in zip(edges[:-1], edges[1:], heights)]
     return blocks
+
+
+def _ground_segments(res: Results, x_min: float, x_max: float) -> list:
+    """(x0, x1, y) of the ground's levels between ``x_min`` and ``x_max`` (m, the walk's
+    frame): one at 0 on level ground; a stair's edge (a ledge zone, seen from either of its
+    single supports) splits it into the level before and the level after."""
+    edges = {}
+    for ph in res.phases:
+        ox, oy = float(ph.get("origin_x", 0.0)), float(ph.get("origin_y", 0.0))
+        for z in res.obstacles(ph.get("name", "")):
+            if z["shape"] == "ledge":
+                y0, y1 = (float(v) + oy for v in z["levels_m"])
+                edges[round(z["a_m"] + ox, 9)] = (y0, y1)
+    out, x, y = [], x_min, 0.0
+    for e in sorted(edges):
+        out.append((x, e, edges[e][0]))
+        x, y = e, edges[e][1]
+    return out + [(x, x_max, y)]
 
 
 def _resample(res: Results, fps: float):
@@ -275,12 +295,12 @@ def build_animation(directory, fps: float = 50, vis=None, simulated=None) -> Mes
     fid = {n: model.getFrameId(n) for n in ("A1", "B1", "A6", "B6")}
     poses, arrows, xs = [], [], []
     for ph, theta, rear, front in frames:
-        ox = float(ph.get("origin_x", 0.0))
+        ox, oy = float(ph.get("origin_x", 0.0)), float(ph.get("origin_y", 0.0))
         pin.framesForwardKinematics(model, data, bip.dsp.phi_from_theta(theta))
         shift = np.eye(4)
-        shift[0, 3] = ox
+        shift[0, 3], shift[2, 3] = ox, oy
         poses.append([shift @ data.oMi[j].homogeneous @ M for _, j, M, _, _ in objects])
-        pt = {n: data.oMf[i].translation[[0, 2]] + np.array([ox, 0.0]) for n, i in fid.items()}
+        pt = {n: data.oMf[i].translation[[0, 2]] + np.array([ox, oy]) for n, i in fid.items()}
         xs.extend(p[0] for p in pt.values())
         # contact_rear = (T, N_A, N_B) on L1, contact_front = (T_AB6, N_A6, N_B6) on L6
         arrows.append((
@@ -304,10 +324,14 @@ def build_animation(directory, fps: float = 50, vis=None, simulated=None) -> Mes
                 vis["simulated"][name].set_object(mg.Box(size.tolist()), mg.MeshLambertMaterial(
                     color=SIMULATED_COLOR, opacity=SIMULATED_OPACITY, transparent=True))
         x_min, x_max = min(xs) - 0.5, max(xs) + 0.5
-        ground = np.eye(4)
-        ground[0, 3], ground[2, 3] = 0.5 * (x_min + x_max), -0.005
-        vis["ground"].set_object(mg.Box([x_max - x_min, 1.0, 0.01]), mg.MeshLambertMaterial(color=GROUND_COLOR))
-        vis["ground"].set_transform(ground)
+        segments = _ground_segments(res, x_min, x_max)
+        bottom = min(y for _, _, y in segments) - 0.01
+        for k, (x0, x1, y) in enumerate(segments):  # level ground: one box 1 cm thick, as before
+            ground = np.eye(4)
+            ground[0, 3], ground[2, 3] = 0.5 * (x0 + x1), 0.5 * (y + bottom)
+            name = "ground" if len(segments) == 1 else f"ground/{k}"
+            vis[name].set_object(mg.Box([x1 - x0, 1.0, y - bottom]), mg.MeshLambertMaterial(color=GROUND_COLOR))
+            vis[name].set_transform(ground)
         for k, (x0, x1, h) in enumerate(_obstacle_blocks(res)):  # the obstacles on the ground
             block = np.eye(4)
             block[0, 3], block[2, 3] = 0.5 * (x0 + x1), 0.5 * h

@@ -25,6 +25,8 @@ GIF_MAX_FRAMES = 60
 STANCE_COLOR = (0.2, 0.4, 0.8)  # the URDF's L1-L3 material
 SWING_COLOR = (0.9, 0.5, 0.1)  # L4-L6
 TRUNK_COLOR = (0.35, 0.35, 0.4)
+#: how far (m) the stick diagrams draw a stair's block beyond its edge
+STAIR_DRAWN_M = 1.5
 
 try:  # the trunk has no end frame; its drawn length is the URDF visual's
     from ..urdf import TRUNK_VISUAL_LENGTH
@@ -121,10 +123,10 @@ def _joint_velocities(res: Results) -> Figure:
 _FRAMES = ("A1", "B1", "O2", "O3", "hip", "O5", "O6", "A6", "B6")
 
 
-def _posture(bip: BipModel, theta, origin_x: float) -> dict:
+def _posture(bip: BipModel, theta, origin_x: float, origin_y: float = 0.0) -> dict:
     """Named sagittal points (m) of one posture, shifted to the sequence frame."""
     pts = bip.frame_positions(np.asarray(theta, dtype=float), _FRAMES)
-    shift = np.array([origin_x, 0.0])
+    shift = np.array([origin_x, origin_y])
     pts = {k: v + shift for k, v in pts.items()}
     th7 = float(theta[6])
     pts["head"] = pts["hip"] + TRUNK_VISUAL_LENGTH * np.array([np.cos(th7), np.sin(th7)])
@@ -144,18 +146,22 @@ def _draw_posture(ax, pts: dict, alpha: float = 1.0, lw: float = 1.2):
     line(("hip", "head"), TRUNK_COLOR, lw=2.0 * lw)
 
 
-def _bell(h: float, L: float, sole: float, origin_x: float, interval=None):
+def _bell(h: float, L: float, sole: float, origin_x: float, interval=None, levels=(0.0, 0.0)):
     """Clearance curve f(x) = h ((x-a)(b-x) / ((c-a)(b-c)))^2 on [a, b], eq. (27).
 
     ``interval``: (a, b) of the phase (summary.json's ``clearance_curve``); without it the
     cyclic single support's, a = -L (rear tip at toe-off), b = L - l (front heel at
-    heel-touch); c = (a+b)/2.  Returns (x, y) arrays in m, x in the sequence frame.
+    heel-touch); c = (a+b)/2.  ``levels``: the ground's heights at a and b (a stair's
+    single support: the curve rides on the ramp between them, :class:`bip_opt.terrain.Zone`).
+    Returns (x, y, base) arrays in m, x in the sequence frame (base: the ramp).
     """
     a, b = (-L, L - sole) if interval is None else interval
     c = 0.5 * (a + b)
     x = np.linspace(a, b, 200)
     y = h * ((x - a) * (b - x) / ((c - a) * (b - c))) ** 2
-    return x + origin_x, y
+    r = (x - a) / (b - a)
+    base = levels[0] + (levels[1] - levels[0]) * r * r * (3 - 2 * r)
+    return x + origin_x, y + base, base
 
 
 def _stick_axes(ax, res: Results, bip: BipModel, phases, n_postures: int, title: str):
@@ -166,19 +172,19 @@ def _stick_axes(ax, res: Results, bip: BipModel, phases, n_postures: int, title:
     times = np.linspace(t0, t1, n_postures)
     clear = res.clearance()
     for p in phases:
-        ox = float(p.get("origin_x", 0.0))
+        ox, oy = float(p.get("origin_x", 0.0)), float(p.get("origin_y", 0.0))
         # postures: nearest sample to each regular time inside this phase
         inside = times[(times >= p["t"][0] - 1e-12) & (times <= p["t"][-1] + 1e-12)]
         idx = np.unique(np.abs(p["t"][None, :] - inside[:, None]).argmin(axis=1)) if inside.size else []
         for i in idx:
-            pts = _posture(bip, p["theta"][i], ox)
+            pts = _posture(bip, p["theta"][i], ox, oy)
             frac = (p["t"][i] - t0) / max(t1 - t0, 1e-12)
             _draw_posture(ax, pts, alpha=0.35 + 0.65 * frac)
             xy = np.array(list(pts.values()))
             all_x.extend(xy[:, 0])
             all_y.extend(xy[:, 1])
         if p["kind"] == "ssp":
-            tr = [_posture(bip, th, ox) for th in p["theta"]]
+            tr = [_posture(bip, th, ox, oy) for th in p["theta"]]
             for name, style in (("B6", "-"), ("A6", ":")):
                 xy = np.array([q[name] for q in tr])
                 have = f"{name} path" in ax.get_legend_handles_labels()[1]
@@ -186,6 +192,13 @@ def _stick_axes(ax, res: Results, bip: BipModel, phases, n_postures: int, title:
             for z in res.obstacles(p["name"]):  # the obstacle itself, and its zone's outline
                 a, b, h = z["a_m"] + ox, z["b_m"] + ox, z["height_m"]
                 have = "obstacle" in ax.get_legend_handles_labels()[1]
+                if z["shape"] == "ledge":  # the stair's block, from its edge under the high side
+                    y0, y1 = (v + oy for v in z["levels_m"])
+                    side = [a, a + STAIR_DRAWN_M] if y1 > y0 else [a - STAIR_DRAWN_M, a]
+                    have = "stair" in ax.get_legend_handles_labels()[1]
+                    ax.fill_between(side, min(y0, y1), max(y0, y1), color="0.55", lw=0, label=None if have else "stair")
+                    all_y.extend((y0, y1))
+                    continue
                 if z["shape"] == "box":
                     ax.fill_between([a, b], 0, h, color="0.35", lw=0, label=None if have else "obstacle")
                     m = z["margin_m"]
@@ -196,17 +209,20 @@ def _stick_axes(ax, res: Results, bip: BipModel, phases, n_postures: int, title:
                     ax.fill_between(bx, 0, by, color="0.35", lw=0, label=None if have else "obstacle")
                 all_y.append(h)
             if clear is not None:
-                bx, by = _bell(clear[0], clear[1], bip.foot.sole_length, ox, res.clearance_interval(p["name"]))
-                have = "clearance curve" in ax.get_legend_handles_labels()[1]
-                ax.fill_between(bx, 0, by, color="r", alpha=0.25, lw=0,
+                bx, by, base = _bell(clear[0], clear[1], bip.foot.sole_length, ox, res.clearance_interval(p["name"]),
+                                     res.ground_levels(p["name"]))
+                have = any(s.startswith("clearance curve") for s in ax.get_legend_handles_labels()[1])
+                ax.fill_between(bx, base + oy, by + oy, color="r", alpha=0.25, lw=0,
                                 label=None if have else f"clearance curve (h = {clear[0] * 1e3:.0f} mm)")
     if not all_x:
         raise BipOptError(f"no samples to draw in {title}")
     xmin, xmax = min(all_x) - 0.1, max(all_x) + 0.1
-    ax.axhline(0.0, color="k", lw=1.5, zorder=0)
-    ax.fill_between([xmin, xmax], -0.03, 0.0, color="0.85", zorder=0)
+    low = min(0.0, min(all_y))  # a step down's lower level
+    if "stair" not in ax.get_legend_handles_labels()[1]:
+        ax.axhline(0.0, color="k", lw=1.5, zorder=0)
+    ax.fill_between([xmin, xmax], low - 0.03, low, color="0.85", zorder=0)
     ax.set_xlim(xmin, xmax)
-    ax.set_ylim(-0.03, max(all_y) + 0.08)
+    ax.set_ylim(low - 0.03, max(all_y) + 0.08)
     ax.set_aspect("equal")
     ax.set_xlabel("X (m)")
     ax.set_ylabel("Y (m)")
@@ -259,7 +275,7 @@ def _gif(res: Results, bip: BipModel, path: Path, max_frames: int = GIF_MAX_FRAM
     times = np.array([p["t"][i] for p, i in samples])
     n = min(max_frames, len(samples))
     pick = np.unique(np.round(np.linspace(0, len(samples) - 1, n)).astype(int))
-    postures = [_posture(bip, p["theta"][i], float(p.get("origin_x", 0.0))) for p, i in
+    postures = [_posture(bip, p["theta"][i], float(p.get("origin_x", 0.0)), float(p.get("origin_y", 0.0))) for p, i in
                 (samples[k] for k in pick)]
     xy = np.array([v for pts in postures for v in pts.values()])
     xlim = (xy[:, 0].min() - 0.15, xy[:, 0].max() + 0.15)

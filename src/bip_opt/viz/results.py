@@ -54,10 +54,20 @@ class Results:
     def clearance_interval(self, name: str):
         """(a, b) of phase ``name``'s clearance curve (27) in its frame (m), from summary.json's
         ``clearance_curve``; None if the summary lacks it (results written before it had it)."""
+        c = self._clearance_curve(name)
+        return None if c is None else (float(c["a_m"]), float(c["b_m"]))
+
+    def ground_levels(self, name: str) -> tuple[float, float]:
+        """The ground's heights (m, phase frame) at the ends of phase ``name``'s clearance
+        curve: a stair's single supports; (0, 0) on level ground."""
+        c = self._clearance_curve(name) or {}
+        y0, y1 = c.get("levels_m", (0.0, 0.0))
+        return float(y0), float(y1)
+
+    def _clearance_curve(self, name: str):
         for p in self.summary.get("phases", []):
             if p.get("name") == name and isinstance(p.get("clearance_curve"), dict):
-                c = p["clearance_curve"]
-                return float(c["a_m"]), float(c["b_m"])
+                return p["clearance_curve"]
         return None
 
     def obstacles(self, name: str) -> list[dict]:

@@ -145,9 +145,10 @@ def solve_configured(bip, cfg, spec, progress, chain, initial=None, error_contro
     if (resume is not None and initial is None and nlp_piece_intervals is None  # a kept plan has its own mesh
             and resume.serves(bip, spec, cfg, adapt)):
         return _from_kept_plan(bip, cfg, spec, say, chain, resume, error_control, hessian, keep_plan, t_start)
-    # a single support over obstacles starts from the NLP whatever solver.direct says: the
-    # polynomial warm start's motion passes through them and its homotopy fails (docs/ocp.md)
-    nlp_mode = ((solver.direct == "nlp" or bool(spec.obstacles))
+    # a single support over obstacles, and a stair's phases, start from the NLP whatever
+    # solver.direct says: the polynomial warm start's motion passes through the obstacles,
+    # and its homotopy fails (docs/ocp.md); the polynomial start knows no stairs
+    nlp_mode = ((solver.direct == "nlp" or bool(spec.obstacles) or spec.on_stair)
                 and (spec.kind == "ssp" or solver.closure == "exact"))
     nlp, verdict = None, None
     from_nlp = None  # the result from a converged NLP whose final stage failed: its solution is the answer then
@@ -210,7 +211,8 @@ def _from_polynomial(bip, cfg, spec, say, chain, error_control, hessian, keep_pl
     nq = pieces[0].n
     t, switch = phase_mesh(breaks, solver.nodes)
     say(f"{spec.name}: direct warm start")
-    ws = warm_start(bip, pieces, breaks, t, spec.start, spec.end, solver.paper_level, heel_x=spec.heel_x)
+    ws = warm_start(bip, pieces, breaks, t, spec.start, spec.end, solver.paper_level, heel_x=spec.heel_x,
+                    heel_y=spec.heel_y)
     say(f"{spec.name}: warm start J = {ws.cost:.1f} in {ws.seconds:.1f} s"
         + (f" (largest control-set violation {ws.max_violation:.3g})" if ws.max_violation > 1e-6 else ""))
     x_ws = ws.x

@@ -34,6 +34,18 @@ class PhaseSpec:
     heel_x: float = 0.0
     heel_rocker: float = 0.0
     origin_x: float = 0.0
+    #: DSP: the front heel's height (m), the ground's under the front foot (a stair's rise)
+    heel_y: float = 0.0
+    #: the height of the phase frame's origin above the walk's first ground (m)
+    origin_y: float = 0.0
+    #: SSP: the ground's height (m) at the swing foot's lift-off and landing points, phase
+    #: frame; the clearance curve (27) rides on a smooth ramp between them
+    levels: tuple = (0.0, 0.0)
+
+    @property
+    def on_stair(self) -> bool:
+        """Whether its feet stand on two ground levels (a stair's phases)."""
+        return self.heel_y != 0.0 or tuple(self.levels) != (0.0, 0.0)
     #: SSP: abscissae (a, b) of the clearance curve (27), from the swing foot's lift-off
     #: point to its landing point, in the phase frame (m)
     curve: tuple | None = None
@@ -42,18 +54,21 @@ class PhaseSpec:
 
 
 def piece_spec(bip: BipModel, cfg: GaitConfig, kind: str, nh: int = 0, heel_x: float = 0.0, curve=None,
-               obstacles=()) -> PieceSpec:
+               obstacles=(), heel_y: float = 0.0, levels=(0.0, 0.0)) -> PieceSpec:
     """The numbers of one piece, read from the configuration; a single support's zones
-    are its clearance curve (27) on ``curve`` and its ``obstacles``."""
+    are its clearance curve (27) on ``curve`` (on the ramp between the ground's
+    ``levels`` at its ends) and its ``obstacles``."""
     g, lim, w = cfg.gait, cfg.limits, cfg.weights
     h = cfg.clearance.height_m
     curves = ()
     if kind == "ssp":
-        curves = ((Zone("bell", float(curve[0]), float(curve[1]), h),) if curve is not None and h > 0 else ())
+        y0, y1 = (float(v) for v in levels)
+        curves = ((Zone("bell", float(curve[0]), float(curve[1]), h, y0=y0, y1=y1),)
+                  if curve is not None and (h > 0 or y0 != y1) else ())
         curves += tuple(obstacles)
     points = ("A6", "B6") + (("M6",) if cfg.clearance.mid_sole else ()) if curves else ()
     return PieceSpec(
-        kind=kind, nh=nh, heel_x=heel_x, D_tau=w.D_tau, D_lambda=w.D_lambda, closure=cfg.solver.closure,
+        kind=kind, nh=nh, heel_x=heel_x, heel_y=heel_y, D_tau=w.D_tau, D_lambda=w.D_lambda, closure=cfg.solver.closure,
         friction=g.friction_coefficient, n_min=g.min_normal_force_N, torque_max=lim.torque_Nm,
         rear_knee_max=math.radians(lim.rear_knee_max_deg),
         front_knee_min=math.radians(lim.front_knee_min_deg),
@@ -74,9 +89,10 @@ def make_pieces(bip: BipModel, cfg: GaitConfig, spec: PhaseSpec, chain: PlanarCh
     if spec.kind == "ssp":
         L = cfg.gait.step_length_m
         curve = spec.curve or (-L, L - bip.foot.sole_length)
-        pieces = [Piece(bip, chain, piece_spec(bip, cfg, "ssp", curve=curve, obstacles=spec.obstacles))]
+        pieces = [Piece(bip, chain, piece_spec(bip, cfg, "ssp", curve=curve, obstacles=spec.obstacles,
+                                                levels=spec.levels))]
         return pieces, np.r_[0.0, piece_end_times(spec)]
-    pieces = [Piece(bip, chain, piece_spec(bip, cfg, "dsp", nh, spec.heel_x)) for nh in (2, 3)]
+    pieces = [Piece(bip, chain, piece_spec(bip, cfg, "dsp", nh, spec.heel_x, heel_y=spec.heel_y)) for nh in (2, 3)]
     return pieces, np.r_[0.0, piece_end_times(spec)]
 
 

@@ -136,13 +136,13 @@ def _two_link(base, target, l1, l2, sign):
 class DSPKinematics:
     """Joint angles of a double support from (theta_1, theta_7, hip) and the front foot."""
 
-    def __init__(self, bip, xt: TransitionState, eps, heel_x):
+    def __init__(self, bip, xt: TransitionState, eps, heel_x, heel_y=0.0):
         self.bip = bip
         self.eps = eps
         self.th6_0 = xt.theta[5]
         self.w6_0 = xt.theta_dot[5]
         self.th6_flat = bip.theta6_flat
-        self.heel = np.array([heel_x, 0.0])
+        self.heel = np.array([heel_x, heel_y])
         self.l2, self.l3 = bip_len(bip, "j3_knee_rear"), bip_len(bip, "j7_hip_rear")
         self.l4, self.l5 = bip_len(bip, "j5_knee_front"), bip_len(bip, "j6_ankle_front")
 
@@ -450,7 +450,7 @@ class _Direct:
 
 
 def warm_start(bip, pieces, breaks, t, spec_start: TransitionState, spec_end: TransitionState, r_S,
-               heel_x=0.0, K=N_MODES, max_nfev=DIRECT_MAX_NFEV) -> WarmStart:
+               heel_x=0.0, K=N_MODES, max_nfev=DIRECT_MAX_NFEV, heel_y=0.0) -> WarmStart:
     """The direct stage of a phase on the mesh t (phase time, s).
 
     Parameters
@@ -483,7 +483,7 @@ def warm_start(bip, pieces, breaks, t, spec_start: TransitionState, spec_end: Tr
         kin = None
     else:
         path = _dsp_path(bip, spec_start, spec_end, T, K)
-        kin = DSPKinematics(bip, spec_start, breaks[1], heel_x)
+        kin = DSPKinematics(bip, spec_start, breaks[1], heel_x, heel_y)
     prob = _Direct(kind, points, path, kin, r_S)
     sol = least_squares(prob.residuals, np.zeros(path.n_params), jac=prob.jacobian, method="trf",
                         x_scale="jac", max_nfev=max_nfev)

@@ -196,13 +196,15 @@ def user_settings(cfg: GaitConfig) -> dict:
 
 def sweep_identity(cfg: GaitConfig) -> dict:
     """What every point of a sweep shares: :func:`user_settings` without V, L and k, and
-    without the ``[simulation]`` table (``bip-opt simulate``'s settings take no part in a
-    solve: a sweep directory made before the table existed, or with other simulation
-    settings, holds the same solutions)."""
+    without the ``[simulation]`` and ``[stair]`` tables (``bip-opt simulate``'s settings and
+    ``bip-opt step stair``'s stair take no part in the cyclic step's solve: a sweep
+    directory made before the tables existed, or with other values in them, holds the
+    same solutions)."""
     d = user_settings(cfg)
     for key in AXES:
         d["gait"].pop(key)
     d.pop("simulation", None)
+    d.pop("stair", None)
     return d
 
 
