@@ -28,15 +28,24 @@ def rng():
     return np.random.default_rng(20041011)
 
 
-def assert_refused_before_any_solve(capsys, tmp_path, text: str, key: str, needle: str, step=()) -> None:
-    """``bip-opt step [step] --config`` a file of ``text`` exits 2 with one line naming ``key``
-    and ``needle``, and writes no results directory."""
+def assert_refused_before_any_solve(capsys, tmp_path, text: str, key: str, needle: str, step=(),
+                                    command: str = "step", args=(), monkeypatch=None) -> None:
+    """``bip-opt step [step] --config`` (or ``command``) a file of ``text`` exits 2 with one
+    line naming ``key`` and ``needle``, and writes no results directory; with
+    ``monkeypatch``, a phase solve on the way fails the test (the refusal comes first)."""
     from bip_opt import cli
 
+    if monkeypatch is not None:
+        import bip_opt.gait.sequence as sequence
+
+        def solved(*a, **k):
+            raise AssertionError("a phase was solved before the refusal")
+
+        monkeypatch.setattr(sequence, "solve_phase", solved)
     path = tmp_path / "bad.toml"
     path.write_text(text)
     out = tmp_path / "out"
-    code = cli.main(["step", *step, "--config", str(path), "--out", str(out), "--quiet"])
+    code = cli.main([command, *step, "--config", str(path), "--out", str(out), "--quiet", *args])
     err = capsys.readouterr().err
     assert code == 2, err
     lines = err.strip().splitlines()

@@ -126,8 +126,10 @@ def test_auto_hip_shifts_are_the_nearest_to_half_the_rise_with_postures_to_spare
             with pytest.raises(ConfigError):
                 for d in (nearer - r, nearer, nearer + r):
                     tr._stair_posture(bip, cfg, which, d)
-    # measured at the shipped gait: neither reaches half the rise; going up the rear leg at the
-    # toe-off on the stair is nearly stretched, going down the front leg at the heel-touch
+    # measured at the shipped gait: up, neither shift reaches half the rise (the rear leg at the
+    # toe-off on the stair is nearly stretched, the stance leg at the heel-touch); down, the hip
+    # sinks beyond half the drop at the heel-touch (the front leg is nearly stretched) and stays
+    # below half the rise at the toe-off
     if rise > 0:
         assert shifts[0] < 0.5 * rise and shifts[1] > -0.5 * rise
     else:
@@ -135,8 +137,9 @@ def test_auto_hip_shifts_are_the_nearest_to_half_the_rise_with_postures_to_spare
 
 
 @pytest.mark.parametrize("text,key,needle", [
-    ("[stair]\nrise_m = 0.3\n", "stair.rise_m", "a step up must be lower than 0.1"),
-    ("[stair]\nrise_m = -0.6\n", "stair.rise_m", "a step down must be lower than"),
+    ("[stair]\nrise_m = 0.3\n", "stair.rise_m", "a step up can be at most 0.102 m high at this gait"),
+    ("[stair]\nrise_m = 0.1023\n", "stair.rise_m", "a step up can be at most 0.102 m high at this gait"),
+    ("[stair]\nrise_m = -0.6\n", "stair.rise_m", "a step down can be at most"),
     ("[stair]\nrise_m = 0.05\nedge_fraction = 0.05\n", "stair.edge_fraction", "edge_fraction in (0.0952, 0.9048)"),
     ("[stair]\nrise_m = 0.05\nedge_fraction = 1.0\n", "stair.edge_fraction", "must lie in (0, 1)"),
     ("[stair]\nrise_m = 0.05\nmargin_m = 0.15\n", "stair.margin_m", "the margin must be below 0.1050 m"),
@@ -144,8 +147,8 @@ def test_auto_hip_shifts_are_the_nearest_to_half_the_rise_with_postures_to_spare
     ("[stair]\nrise_m = 0.05\ntoe_off_hip_dy_m = 0.4\n", "stair.toe_off_hip_dy_m", "[-0.25, 0.25]"),
     ("[stair]\nrise_m = 0.1\ntoe_off_hip_dy_m = 0.05\n", "stair.toe_off_hip_dy_m", "the stair's toe_off"),
 ])
-def test_bad_stairs_exit_2_naming_the_key_before_any_solve(tmp_path, capsys, text, key, needle):
-    assert_refused_before_any_solve(capsys, tmp_path, text, key, needle, step=("stair",))
+def test_bad_stairs_exit_2_naming_the_key_before_any_solve(tmp_path, capsys, monkeypatch, text, key, needle):
+    assert_refused_before_any_solve(capsys, tmp_path, text, key, needle, step=("stair",), monkeypatch=monkeypatch)
 
 
 def test_a_stair_double_support_holds_the_heel_on_the_stair(bip):
@@ -165,3 +168,104 @@ def test_a_stair_double_support_holds_the_heel_on_the_stair(bip):
     np.testing.assert_allclose(heel, np.broadcast_to([dsp.heel_x, cfg.stair.rise_m], heel.shape), atol=1e-6)
     tip = bip.frame_positions(a["theta"][-1], ("B6",))["B6"]
     np.testing.assert_allclose(tip, [cfg.gait.step_length_m, cfg.stair.rise_m], atol=1e-6)
+
+
+# --- walks of several steps (bip-opt walk --steps N, [[step]]) ------------------------------
+def _continuous(bip, specs):
+    """Each phase starts when the one before it ends, with both feet where that one left
+    them in the world (each frame's origin at its stance or rear tip, ``origin_x``,
+    ``origin_y``; the legs exchanged at each toe-off) and the same rates."""
+    from bip_opt.gait.transitions import legs_swapped, swap_legs
+
+    def world(spec, state):
+        pos = bip.frame_positions(state.theta, ("A1", "B1", "A6", "B6"))
+        return {k: v + np.array([spec.origin_x, spec.origin_y]) for k, v in pos.items()}
+
+    for a, b in zip(specs, specs[1:]):
+        assert b.t0 == pytest.approx(a.t0 + a.duration, abs=1e-12), (a.name, b.name)
+        before, after = world(a, a.end), world(b, b.start)
+        pairs = (("A1", "A6"), ("B1", "B6"), ("A6", "A1"), ("B6", "B1")) if legs_swapped(a.kind, b.kind) else (
+            ("A1", "A1"), ("B1", "B1"), ("A6", "A6"), ("B6", "B6"))
+        for p, q in pairs:
+            np.testing.assert_allclose(before[p], after[q], atol=1e-12, err_msg=f"{a.name} -> {b.name}: {p}")
+        end = swap_legs(bip, a.end) if legs_swapped(a.kind, b.kind) else a.end
+        np.testing.assert_allclose(end.theta_dot, b.start.theta_dot, atol=1e-12, err_msg=f"{a.name} -> {b.name}")
+
+
+def test_a_walk_of_one_step_is_the_walk_and_more_steps_join_continuously(bip, tmp_path):
+    from bip_opt.gait.sequence import walk_specs
+
+    cfg = load_config()
+    one = walk_specs(bip, cfg)
+    assert [s.name for s in one] == ["start_ssp", "cyclic_dsp", "cyclic_ssp", "decel_dsp", "stop_ssp"]
+    assert [s.name for s in walk_specs(bip, cfg, steps=1)] == [s.name for s in one]
+    three = walk_specs(bip, cfg, steps=3)
+    assert [s.name for s in three] == ["start_ssp"] + [f"step{n}_{k}" for n in (1, 2, 3) for k in ("dsp", "ssp")] + [
+        "decel_dsp", "stop_ssp"]
+    for s in three[1:7]:  # every level step is the cyclic step, one step length on
+        ref = one[1] if s.kind == "dsp" else one[2]
+        np.testing.assert_array_equal(s.start.theta, ref.start.theta)
+        np.testing.assert_array_equal(s.end.theta, ref.end.theta)
+        assert s.duration == ref.duration
+    _continuous(bip, three)
+    assert three[-1].origin_x == pytest.approx(4 * cfg.gait.step_length_m)
+    # a stair at the first step, then two level steps on it
+    path = tmp_path / "stair.toml"
+    path.write_text("[[step]]\nrise_m = 0.05\n\n[[step]]\n\n[[step]]\n")
+    stair = walk_specs(bip, load_config(path))
+    _continuous(bip, stair)
+    by = {s.name: s for s in stair}
+    assert by["step1_ssp"].levels == (0.0, 0.05) and by["step2_dsp"].heel_y == 0.05
+    assert by["step2_ssp"].levels == (-0.05, 0.0) and by["step2_ssp"].origin_y == 0.05
+    assert [z.shape for z in by["step1_ssp"].obstacles] == ["ledge"] and by["step3_ssp"].obstacles == ()
+    assert by["stop_ssp"].origin_y == 0.05 and by["decel_dsp"].heel_y == 0.0
+
+
+def test_a_walk_places_each_steps_obstacle_in_its_own_gap(bip, tmp_path):
+    from bip_opt.gait.sequence import walk_specs
+
+    path = tmp_path / "walk.toml"
+    path.write_text("[[step]]\n\n[[step]]\nrise_m = 0.05\n\n[[step]]\n\n[[step]]\n\n"
+                    "[[obstacle]]\nstep = 0\nx_m = [0.055, 0.155]\nheight_m = 0.05\n")
+    specs = {s.name: s for s in walk_specs(bip, load_config(path))}
+    L = 0.5
+    assert [(z.label, z.a) for z in specs["step1_ssp"].obstacles] == [("obstacle[0]", 0.055)]
+    # the next single support passes it behind, then lands on the stair over its edge
+    assert [(z.shape, z.label) for z in specs["step2_ssp"].obstacles] == [("ledge", "stair edge"),
+                                                                            ("box", "obstacle[0] (one step back)")]
+    assert specs["step2_ssp"].obstacles[1].a == pytest.approx(0.055 - L)
+    assert all(z.shape == "ledge" for z in specs["step3_ssp"].obstacles) and not specs["start_ssp"].obstacles
+
+
+@pytest.mark.parametrize("text,args,key,needle", [
+    ("[[step]]\nrise_m = 0.05\n", (), "step[0].rise_m", "must be 0 at the last step"),
+    ("[[step]]\nrise_m = 0.05\n[[step]]\nrise_m = 0.05\n[[step]]\n", (), "step[1].rise_m", "two edges"),
+    ("[[step]]\nrise_m = 0.05\n[[step]]\n[[obstacle]]\nx_m = [0.08, 0.12]\nheight_m = 0.05\n", (), "step[0].rise_m",
+     '"cyclic" obstacles'),
+    ("[[step]]\n[[obstacle]]\nstep = 3\nx_m = [0.08, 0.12]\nheight_m = 0.05\n", (), "obstacle[0].step",
+     "the walk has 1 steps"),
+    ("[[step]]\nrise_m = 0.05\n[[step]]\n[[obstacle]]\nstep = 0\nx_m = [0.08, 0.12]\nheight_m = 0.05\n", (),
+     "obstacle[0].step", "rises by 0.05 m"),
+    ("[[step]]\nrise_m = 0.3\n[[step]]\n", (), "step[0].rise_m", "a step up can be at most"),
+    ("[[step]]\nrise_m = 0.05\nedge_fraction = 0.01\n[[step]]\n", (), "step[0].edge_fraction", "edge_fraction in"),
+    ("[[step]]\nheight_m = 0.05\n", (), "step[0].height_m", "unknown key"),
+    ("[[step]]\n[[step]]\n", ("--steps", "1"), "--steps", "at least as many steps"),
+    ("", ("--steps", "2", "--optimize-transitions"), "--optimize-transitions", "one cyclic step only"),
+])
+def test_bad_walks_exit_2_naming_the_key_before_any_solve(tmp_path, capsys, monkeypatch, text, args, key, needle):
+    assert_refused_before_any_solve(capsys, tmp_path, text, key, needle, command="walk", args=args,
+                                    monkeypatch=monkeypatch)
+
+
+def test_an_obstacle_of_a_walks_step_is_refused_by_the_cyclic_step(tmp_path, capsys):
+    assert_refused_before_any_solve(capsys, tmp_path, "[[obstacle]]\nstep = 1\nx_m = [0.08, 0.12]\nheight_m = 0.05\n",
+                                    "obstacle[0].step", "belongs to a walk of several steps")
+
+
+def test_the_simulation_refuses_a_walk_that_leaves_level_ground():
+    from bip_opt.errors import BipOptError
+    from bip_opt.sim.run import simulate_results
+
+    phases = [{"name": "step1_ssp", "origin_y": 0.0}, {"name": "step2_ssp", "origin_y": 0.05}]
+    with pytest.raises(BipOptError, match="step2_ssp stand on a stair"):
+        simulate_results(None, phases)

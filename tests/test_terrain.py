@@ -99,8 +99,8 @@ def test_obstacles_are_read_and_written_back(tmp_path):
     ("[[obstacle]]\nheight_m = 0.1\n", "obstacle[0].x_m", "is required"),
     ("[[obstacle]]\nx_m = [0.08, 0.12]\nheight_m = 0.1\npenalty_unit_mm = 0.0\n", "obstacle[0].penalty_unit_mm", "> 0"),
 ])
-def test_bad_obstacles_exit_2_naming_the_key_before_any_solve(tmp_path, capsys, text, key, needle):
-    assert_refused_before_any_solve(capsys, tmp_path, text, key, needle)
+def test_bad_obstacles_exit_2_naming_the_key_before_any_solve(tmp_path, capsys, monkeypatch, text, key, needle):
+    assert_refused_before_any_solve(capsys, tmp_path, text, key, needle, monkeypatch=monkeypatch)
 
 
 def test_the_clearance_check_finds_a_cut_between_the_nodes(bip, tmp_path):
@@ -188,7 +188,7 @@ def test_the_viewer_draws_each_obstacle_once(tmp_path):
         {"name": "cyclic_ssp", "obstacles": [{"zone": box.to_dict()}, {"zone": bell.to_dict()}]},
         {"name": "stop_ssp", "obstacles": [{"zone": box.shifted(-0.5).to_dict()}]}]}
     blocks = _obstacle_blocks(Results(tmp_path, summary, phases))
-    assert blocks[0] == pytest.approx((0.555, 0.655, 0.1)) and len(blocks) == 1 + BELL_SLICES
-    for x0, x1, h in blocks[1:]:
+    assert blocks[0] == pytest.approx((0.555, 0.655, 0.1, 0.0)) and len(blocks) == 1 + BELL_SLICES
+    for x0, x1, h, _ in blocks[1:]:
         assert 0.56 - 1e-12 <= x0 < x1 <= 0.65 + 1e-12
         assert 0 < h <= bell.profile(np.array([0.5 * (x0 + x1) - 0.5]))[0] + 1e-12

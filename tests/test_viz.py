@@ -44,6 +44,18 @@ def _find_chromium():
 
 
 # --- plots -------------------------------------------------------------------------------
+def _screenshot(chromium, html, tmp_path):
+    """A headless-Chromium screenshot (800 x 600) of a static Meshcat page."""
+    shot = tmp_path / "shot.png"
+    cmd = [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
+           "--disable-background-networking", "--disable-component-update", "--disable-sync",
+           "--no-first-run", f"--user-data-dir={tmp_path / 'profile'}", "--window-size=800,600",
+           f"--screenshot={shot}", "--virtual-time-budget=5000", html.resolve().as_uri()]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert shot.exists(), f"no screenshot; chromium said: {r.stderr[-2000:]}"
+    return shot
+
+
 def test_plot_files_written(results, plotted):
     out = results / "plots"
     names = {p.name for p in plotted}
@@ -141,13 +153,7 @@ def test_screenshot_shows_robot(html, tmp_path):
     chromium = _find_chromium()
     if chromium is None:
         pytest.skip("chromium not installed (apt-get install chromium) - cannot render the static HTML")
-    shot = tmp_path / "shot.png"
-    cmd = [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
-           "--disable-background-networking", "--disable-component-update", "--disable-sync",
-           "--no-first-run", f"--user-data-dir={tmp_path / 'profile'}", "--window-size=800,600",
-           f"--screenshot={shot}", "--virtual-time-budget=5000", html.resolve().as_uri()]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
-    assert shot.exists(), f"no screenshot; chromium said: {r.stderr[-2000:]}"
+    shot = _screenshot(chromium, html, tmp_path)
     img = mpimg.imread(shot)[:, :, :3]
     assert img.shape[:2] == (600, 800)
     flat = img.reshape(-1, 3)
@@ -308,3 +314,36 @@ def test_a_stop_signal_never_lands_inside_the_server_process_calls():
     assert after == "KeyboardInterrupt", out.stdout  # the second signal is not lost
     assert restored == "True" and blocked == "[]", out.stdout  # handlers and mask as before
     assert float(waited) < 1.0, out.stdout  # the first signal ended the wait at once
+
+
+def test_screenshot_shows_a_stair_and_an_obstacle(tmp_path):
+    """The Meshcat page of a results directory whose single support lists a box obstacle and a
+    stair's edge (fake motion, tests/fake_results.py): the box (OBSTACLE_COLOR) and the raised
+    tread (STAIR_COLOR) are visible in a headless-Chromium screenshot, beside the robot."""
+    import json
+
+    from bip_opt.terrain import Zone
+    from bip_opt.viz import view_results
+    from bip_opt.viz.meshcat_view import OBSTACLE_COLOR, STAIR_COLOR
+
+    chromium = _find_chromium()
+    if chromium is None:
+        pytest.skip("chromium not installed (apt-get install chromium) - cannot render the static HTML")
+    d = make_fake_results(tmp_path / "res", n=20)
+    summary = json.loads((d / "summary.json").read_text())
+    box = Zone("box", -0.35, -0.2, 0.12, 0.02, corners=True, label="obstacle[0]")
+    ledge = Zone("ledge", 0.7, 0.7, 0.0, 0.02, corners=True, label="stair edge", y0=0.0, y1=0.12)
+    summary["phases"][0]["obstacles"] = [{"zone": box.to_dict()}, {"zone": ledge.to_dict()}]
+    (d / "summary.json").write_text(json.dumps(summary))
+    html = tmp_path / "a.html"
+    view_results(d, static_html=html)
+    shot = _screenshot(chromium, html, tmp_path)
+    flat = mpimg.imread(shot)[:, :, :3].reshape(-1, 3)
+    for color, what in ((OBSTACLE_COLOR, "the obstacle"), (STAIR_COLOR, "the stair")):
+        rgb = np.array([(color >> 16) & 255, (color >> 8) & 255, color & 255]) / 255.0
+        hue = flat / np.maximum(flat.max(axis=1, keepdims=True), 1e-6)
+        ref = rgb / rgb.max()
+        # its hue and a brightness within 0.1 of its own (Lambert shading): measured, 4007 pixels
+        # of the box and 18671 of the tread here, 52 and 0 on the same page without them
+        close = (np.abs(hue - ref).max(axis=1) < 0.05) & (np.abs(flat.max(axis=1) - rgb.max()) < 0.1)
+        assert close.sum() > 1000, f"{what} not visible in the screenshot ({close.sum()} pixels)"

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import BipOptError, ParameterError
+from .errors import BipOptError, ConfigError, ParameterError
 
 EXIT_OK, EXIT_NOT_CONVERGED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
@@ -221,7 +221,19 @@ def _cmd_walk(args) -> int:
     from .gait.optimize import optimized_walk
     from .gait.sequence import walk_specs
 
-    return _solve(args, walk_specs, optimized_walk)
+    def specs(bip, cfg):
+        several = (args.steps or 1) > 1 or bool(cfg.steps) or any(o.step != "cyclic" for o in cfg.obstacles)
+        if several and args.optimize_transitions:
+            raise BipOptError("--optimize-transitions: optimizes the walk of one cyclic step only, not --steps "
+                              "or [[step]] tables")
+        try:
+            return walk_specs(bip, cfg, steps=args.steps)
+        except ParameterError as exc:
+            if exc.param != "steps":
+                raise
+            raise BipOptError(exc.named({"steps": "--steps"})) from None
+
+    return _solve(args, specs, optimized_walk)
 
 
 def _finish(args, summary, printed) -> int:
@@ -255,6 +267,9 @@ def _cmd_sweep(args) -> int:
     from .gait.sweep import ProgressDisplay, SweepGrid, SweepInterrupted, load_sweep_file, parse_axis, run_sweep
 
     cfg = load_config(args.config)
+    if cfg.steps:
+        raise ConfigError("step", f"{len(cfg.steps)} tables", "[[step]] tables give a walk's steps (bip-opt walk): a "
+                          "sweep maps the cyclic step alone")
     axes = load_sweep_file(args.sweep) if args.sweep else {}
     if args.plot:  # the maps replace DIR/plots at the end: refuse now what could not be replaced then
         from .io import not_ours
@@ -394,6 +409,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     wk = sub.add_parser("walk", help="solve the walking sequence: start, cyclic step, deceleration, stop")
     _solve_options(wk, "results/walk")
+    wk.add_argument("--steps", type=int, default=None, metavar="N",
+                    help="cyclic steps between the start and the deceleration (default: the [[step]] tables', or 1); "
+                         "each [[step]] gives the ground its single support lands on (docs/gait.md)")
     wk.set_defaults(func=_cmd_walk)
 
     st = sub.add_parser("step", help="solve a step (both phases) and write DIR/<phase>.npz, DIR/summary.json")

@@ -16,8 +16,9 @@ eq. 36; docs/ocp.md, "Obstacles"):
 * ``"ledge"``: a stair's edge at X = e (a = b = e) between the ground level y0 on its
   left and y1 on its right: f = y0 then y1, joined on the low side by a C^1 shoulder of
   width m, f = y_lo + (y_hi - y_lo) (1 - u^2)^2 (u from 0 at the edge to 1 a margin
-  away).  The swing foot lands on the high side's tread, so there is no margin on top
-  of it; the edge's corner (e, y_hi + m) is kept under the sole line.
+  away).  A swing foot lands on the high side's tread (a step up) or starts from it (the
+  rear foot after a step down), so there is no margin on top of it; the edge's corner
+  (e, y_hi + m) is kept under the sole line.
 
 Three sole points on a straight sole do not keep a curve or a rectangle below the sole
 *between* them (a chord over a cap).  An obstacle's zone (``corners=True``) therefore
@@ -38,10 +39,6 @@ import numpy as np
 
 SHAPES = ("bell", "box", "ledge")
 
-#: how far (m) a sole may lie under a zone's obstacle and still count as clear: the
-#: landing on a stair's tread is an equality of the end state, met to rounding
-CLEAR_TOL_M = 1e-6
-
 
 @dataclass(frozen=True)
 class Zone:
@@ -49,9 +46,9 @@ class Zone:
 
     Attributes
     ----------
-    shape : {"bell", "box"}
+    shape : {"bell", "box", "ledge"}
     a, b : float
-        The bell's feet, or the box's sides (m), a < b.
+        The bell's feet, or the box's sides (m), a < b; a ledge's edge, a = b.
     height : float
         h (m).
     margin : float
@@ -96,7 +93,7 @@ class Zone:
     @property
     def support(self) -> tuple[float, float]:
         """Where f > 0 (m): (a, b) of a bell; (a - 2m, b + 2m) of a box (R and its shoulders);
-        a ledge's shoulder."""
+        where a ledge's f is neither of its levels, its shoulder."""
         if self.shape == "box":
             return self.a - 2.0 * self.margin, self.b + 2.0 * self.margin
         if self.shape == "ledge":
@@ -238,12 +235,17 @@ class Zone:
 
 
 def ground_height(zones, X) -> float:
-    """The ground's height (m) at X under a single support's ``zones``: a ledge's level on
-    its side of the edge, else 0 (level ground)."""
-    for zone in zones:
-        if zone.shape == "ledge":
-            return float(zone.ground(X))
-    return 0.0
+    """The ground's height (m) at X under a single support's ``zones``: the level of the
+    ledges' steps at X (the first ledge's left level, then each edge at or behind X
+    passed), 0 without ledges (level ground)."""
+    ledges = sorted((z for z in zones if z.shape == "ledge"), key=lambda z: z.a)
+    if not ledges:
+        return 0.0
+    y = ledges[0].y0
+    for z in ledges:
+        if float(np.real(X)) >= z.a:
+            y = z.y1
+    return float(y)
 
 
 def sole_line_gap(corner, heel, tip, d_heel, d_tip):

@@ -46,7 +46,7 @@ def _merge(base: dict, over: dict, prefix: str = "") -> dict:
     for key, val in over.items():
         name = f"{prefix}{key}"
         if key not in base:
-            known = sorted(base) + ([f"[[{OBSTACLE}]]"] if not prefix else [])
+            known = sorted(base) + ([f"[[{OBSTACLE}]]", f"[[{STEP}]]"] if not prefix else [])
             raise ConfigError(name, val, f"unknown key; known keys here: {', '.join(known)}")
         ref = base[key]
         if ref == AUTO or name in AUTO_BY_CHOICE:
@@ -387,14 +387,59 @@ def load_config(path=None, overrides: dict | None = None) -> dict:
         directory, unreadable, not UTF-8 or not TOML (key ``--config``).
     """
     cfg = base = defaults()
-    obstacles = ()
+    obstacles = steps = ()
     for layer in ([_read_toml(Path(path))] if path is not None else []) + ([dict(overrides)] if overrides else []):
         if OBSTACLE in layer:  # an array of tables: a layer that has one replaces the list
             obstacles = parse_obstacles(layer.pop(OBSTACLE))
+        if STEP in layer:
+            steps = parse_steps(layer.pop(STEP))
         cfg = _merge(cfg, layer)
     given = given_keys(cfg, base)
     resolved, auto = _resolve_auto(cfg)
-    return GaitConfig.from_dict(validate(resolved, given, auto), auto, given, obstacles)
+    return GaitConfig.from_dict(validate(resolved, given, auto), auto, given, obstacles, steps)
+
+
+#: the array of tables ``[[step]]`` (docs/gait.md, "Walks of several steps"): not in the defaults
+STEP = "step"
+#: its keys (None: the ``[stair]`` table's value)
+_STEP_KEYS = {"rise_m": 0.0, "edge_fraction": None, "margin_m": None, "penalty_unit_mm": None}
+
+
+def _tables(array: str, value, keys):
+    """(``array[i]``, table) of an array of tables ``[[array]]``, each key known (``keys``);
+    else ConfigError naming the array or ``array[i].key``."""
+    if not (isinstance(value, list) and all(isinstance(v, dict) for v in value)):
+        raise ConfigError(array, value, f"must be an array of tables, [[{array}]]")
+    for i, table in enumerate(value):
+        name = f"{array}[{i}]"
+        for key in table:
+            if key not in keys:
+                raise ConfigError(f"{name}.{key}", table[key], f"unknown key; known keys here: {', '.join(keys)}")
+        yield name, table
+
+
+def parse_steps(value) -> tuple:
+    """The :class:`WalkStep` tuple of a ``[[step]]`` array; ConfigError naming
+    ``step[i].key``, the value and the rule.  The checks that need the robot and the
+    sequence (no two rises in a row, the last step level, the legs' reach) are
+    :func:`bip_opt.gait.sequence.walk_specs`'s."""
+    out = []
+    for name, table in _tables(STEP, value, _STEP_KEYS):
+        for key, v in table.items():
+            if not (_is_number(v) and math.isfinite(v)):
+                raise ConfigError(f"{name}.{key}", v, "must be a finite number")
+        fraction, margin, unit = (table.get(k) for k in ("edge_fraction", "margin_m", "penalty_unit_mm"))
+        for key in ("edge_fraction", "margin_m", "penalty_unit_mm"):
+            if key in table and not table.get("rise_m", 0.0):
+                raise ConfigError(f"{name}.{key}", table[key], "describes a stair's edge: only with rise_m != 0")
+        if fraction is not None and not 0.0 < fraction < 1.0:
+            raise ConfigError(f"{name}.edge_fraction", fraction, "must lie in (0, 1)")
+        for key, v in (("margin_m", margin), ("penalty_unit_mm", unit)):
+            if v is not None and not v > 0:
+                raise ConfigError(f"{name}.{key}", v, "must be > 0")
+        out.append(WalkStep(float(table.get("rise_m", 0.0)), *(None if v is None else float(v)
+                                                               for v in (fraction, margin, unit))))
+    return tuple(out)
 
 
 #: the array of tables ``[[obstacle]]`` (docs/gait.md, "Obstacles"): not in the defaults
@@ -411,22 +456,17 @@ def parse_obstacles(value) -> tuple:
     ``obstacle[i].key``, the value and the rule.  The checks that need the robot and the
     step length (the zone between the feet, the legs' reach) are
     :func:`bip_opt.gait.transitions.check_obstacles`'s."""
-    if not (isinstance(value, list) and all(isinstance(v, dict) for v in value)):
-        raise ConfigError(OBSTACLE, value, "must be an array of tables, [[obstacle]]")
     out = []
-    for i, table in enumerate(value):
-        name = f"{OBSTACLE}[{i}]"
-        for key in table:
-            if key not in _OBSTACLE_KEYS:
-                raise ConfigError(f"{name}.{key}", table[key], f"unknown key; known keys here: {', '.join(_OBSTACLE_KEYS)}")
+    for name, table in _tables(OBSTACLE, value, _OBSTACLE_KEYS):
         for key, default in _OBSTACLE_KEYS.items():
             if default is None and key not in table and key != "margin_m":
                 raise ConfigError(f"{name}.{key}", None, "is required")
         step, shape = table.get("step", "cyclic"), table.get("shape", "box")
-        if step not in OBSTACLE_STEPS:
+        if step not in OBSTACLE_STEPS and not (isinstance(step, int) and not isinstance(step, bool) and step >= 0):
             raise ConfigError(f"{name}.step", step,
                               f"must be one of {', '.join(map(repr, OBSTACLE_STEPS))} (the cyclic step stands for "
-                              "every step of the walk: its obstacle lies between every two footprints)")
+                              "every step of the walk: its obstacle lies between every two footprints) or the index "
+                              "i >= 0 of a [[step]] of the walk (its single support lands across it)")
         if shape not in ("box", "bell"):
             raise ConfigError(f"{name}.shape", shape, 'must be "box" or "bell"')
         x = table["x_m"]
@@ -561,13 +601,47 @@ class Stair:
 
 
 @dataclass(frozen=True)
+class WalkStep:
+    """One ``[[step]]``: the ground a cyclic step of ``bip-opt walk --steps N`` lands on
+    (docs/gait.md, "Walks of several steps").
+
+    Attributes
+    ----------
+    rise_m : float
+        The height of the footprint its single support lands on above its stance
+        footprint's (m): a stair's edge lies in that gap where it is not 0.
+    edge_fraction, margin_m, penalty_unit_mm : float or None
+        The edge's, as in ``[stair]`` (None: the ``[stair]`` table's).
+    """
+
+    rise_m: float = 0.0
+    edge_fraction: float | None = None
+    margin_m: float | None = None
+    penalty_unit_mm: float | None = None
+
+    def stair(self, default: Stair) -> Stair:
+        """The ``[stair]`` table of this step's edge: its own values, the others (and the hip
+        shifts) ``default``'s."""
+        pick = lambda v, d: d if v is None else v  # noqa: E731
+        return Stair(self.rise_m, pick(self.edge_fraction, default.edge_fraction), pick(self.margin_m, default.margin_m),
+                     pick(self.penalty_unit_mm, default.penalty_unit_mm), default.heel_touch_hip_dy_m,
+                     default.toe_off_hip_dy_m)
+
+    def gave(self, key: str) -> bool:
+        """Whether the ``[[step]]`` table gave ``key`` (else it is the ``[stair]`` table's)."""
+        return key == "rise_m" or getattr(self, key, None) is not None
+
+
+@dataclass(frozen=True)
 class Obstacle:
     """One ``[[obstacle]]``: an exclusion zone on the ground of a step (docs/gait.md).
 
     Attributes
     ----------
-    step : str
-        The step it belongs to: "cyclic" (it lies between every two footprints).
+    step : str or int
+        The step it belongs to: "cyclic" (it lies between every two footprints), or the
+        index i of a ``[[step]]`` of ``bip-opt walk`` (the gap its single support lands
+        across, in the frame of its stance foot).
     x_m : (float, float)
         [a, b] on the ground in the step's frame (origin at the stance foot's tip), m.
     height_m : float
@@ -581,7 +655,7 @@ class Obstacle:
         ``weights.clearance_unit_mm``): docs/gait.md, "Obstacles".
     """
 
-    step: str
+    step: str | int
     x_m: tuple
     height_m: float
     shape: str
@@ -702,14 +776,20 @@ class GaitConfig:
     given: frozenset = dataclasses.field(default=frozenset(), compare=False)
     #: the ``[[obstacle]]`` tables (:class:`Obstacle`)
     obstacles: tuple = ()
+    #: the ``[[step]]`` tables (:class:`WalkStep`)
+    steps: tuple = ()
 
     @classmethod
-    def from_dict(cls, d: dict, auto=frozenset(), given=frozenset(), obstacles=None) -> "GaitConfig":
-        """From the validated nested dict (every table and key present; ``obstacle``, the
-        list of :meth:`to_dict`, or ``obstacles``, a tuple of :class:`Obstacle`)."""
+    def from_dict(cls, d: dict, auto=frozenset(), given=frozenset(), obstacles=None, steps=None) -> "GaitConfig":
+        """From the validated nested dict (every table and key present; ``obstacle`` and
+        ``step``, the lists of :meth:`to_dict`, or ``obstacles`` and ``steps``, tuples of
+        :class:`Obstacle` and :class:`WalkStep`)."""
         if obstacles is None:
             obstacles = parse_obstacles(d.get(OBSTACLE, [])) if d.get(OBSTACLE) else ()
-        tables = {"auto": frozenset(auto), "given": frozenset(given), "obstacles": tuple(obstacles)}
+        if steps is None:
+            steps = parse_steps([{k: v for k, v in s.items() if v is not None} for s in d[STEP]]) if d.get(STEP) else ()
+        tables = {"auto": frozenset(auto), "given": frozenset(given), "obstacles": tuple(obstacles),
+                  "steps": tuple(steps)}
         for f in dataclasses.fields(cls):
             if f.name in tables:
                 continue
@@ -725,13 +805,15 @@ class GaitConfig:
         """Nested plain dict (lists for tuples), e.g. for summary.json."""
         out = {}
         for f in dataclasses.fields(self):
-            if f.name in ("auto", "given", "obstacles"):
+            if f.name in ("auto", "given", "obstacles", "steps"):
                 continue
             table = dataclasses.asdict(getattr(self, f.name))
             out[f.name] = {k: list(v) if isinstance(v, tuple) else v for k, v in table.items()}
         if self.obstacles:  # the array of tables; absent when empty (as before it existed)
             out[OBSTACLE] = [{k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(o).items()}
                              for o in self.obstacles]
+        if self.steps:  # likewise
+            out[STEP] = [{k: v for k, v in dataclasses.asdict(s).items() if v is not None} for s in self.steps]
         return out
 
     def table(self, name: str):
@@ -754,6 +836,7 @@ def with_values(cfg: GaitConfig, values: dict) -> GaitConfig:
     decel_toe_off.hip_x_m follows heel_touch.hip_x_m), everything validated again."""
     d = cfg.to_dict()
     d.pop(OBSTACLE, None)
+    d.pop(STEP, None)
     for name, v in values.items():
         table, key = name.split(".")
         d[table][key] = float(v)
@@ -762,7 +845,7 @@ def with_values(cfg: GaitConfig, values: dict) -> GaitConfig:
         d[table][key] = AUTO
     resolved, auto = _resolve_auto(d)
     given = cfg.given | frozenset(values)
-    return GaitConfig.from_dict(validate(resolved, given, auto), auto, given, cfg.obstacles)
+    return GaitConfig.from_dict(validate(resolved, given, auto), auto, given, cfg.obstacles, cfg.steps)
 
 
 def to_toml(cfg: GaitConfig, header: str = "") -> str:
@@ -771,6 +854,7 @@ def to_toml(cfg: GaitConfig, header: str = "") -> str:
     lines = [f"# {line}" for line in header.splitlines()] if header else []
     d = cfg.to_dict()
     obstacles = d.pop(OBSTACLE, [])
+    steps = d.pop(STEP, [])
     for section, table in d.items():
         lines.append(f"\n[{section}]")
         for key, value in table.items():
@@ -778,9 +862,10 @@ def to_toml(cfg: GaitConfig, header: str = "") -> str:
                 lines.append(f'{key} = "{AUTO}"' + (f"  # {value!r}" if value != AUTO else ""))
             else:
                 lines.append(f"{key} = {_toml_value(value)}")
-    for table in obstacles:
-        lines.append(f"\n[[{OBSTACLE}]]")
-        lines += [f"{key} = {_toml_value(value)}" for key, value in table.items()]
+    for name, tables in ((OBSTACLE, obstacles), (STEP, steps)):
+        for table in tables:
+            lines.append(f"\n[[{name}]]")
+            lines += [f"{key} = {_toml_value(value)}" for key, value in table.items()]
     return "\n".join(lines).lstrip("\n") + "\n"
 
 

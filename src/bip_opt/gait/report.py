@@ -17,7 +17,7 @@ from ..constraints import contact_forces_from_lambda, energy
 from ..control import QPResult, kkt_residual
 from ..io import write_phase
 from ..model import BipModel
-from ..terrain import CLEAR_TOL_M, ground_height
+from ..terrain import ground_height
 from .phase import PhaseResult, PhaseSpec, break_gradient
 from .transitions import point_velocity, TransitionState
 
@@ -432,8 +432,7 @@ def obstacle_clearance(bip, res: PhaseResult, t, theta, theta_dot) -> list:
     the obstacle, at the nodes and between them on the scheme's interpolant of the
     angles (cubic Hermite through theta and theta_dot, :mod:`bip_opt.gait.interpolant`;
     OBSTACLE_SAMPLES_PER_INTERVAL per interval), with the time of the least.  ``clear``:
-    it is >= -CLEAR_TOL_M everywhere (the margin is the zone's; the obstacle itself must not
-    be cut; a stair's tread is landed on)."""
+    it is >= 0 everywhere (the margin is the zone's; the obstacle itself must not be cut)."""
     zones = [z for z in res.pieces[0].curves if z.corners]
     if not zones:
         return []
@@ -456,8 +455,7 @@ def obstacle_clearance(bip, res: PhaseResult, t, theta, theta_dot) -> list:
         t_least = float(t[at_nodes.argmin()] if at_nodes.min() <= between.min() else t_between[between.argmin()])
         out.append({"zone": zone.to_dict(), "min_clearance_at_nodes_m": float(at_nodes.min()),
                     "min_clearance_between_nodes_m": float(between.min()), "min_clearance_m": least,
-                    "t_s": t_least, "samples_per_interval": OBSTACLE_SAMPLES_PER_INTERVAL,
-                    "clear": least >= -CLEAR_TOL_M})
+                    "t_s": t_least, "samples_per_interval": OBSTACLE_SAMPLES_PER_INTERVAL, "clear": least >= 0.0})
     return out
 
 

@@ -3,10 +3,12 @@ write ``DIR/<phase>.npz`` and ``DIR/summary.json``."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from functools import partial
 from typing import TYPE_CHECKING
 
+from ..errors import ConfigError, ParameterError
 from ..io import StagedDirectory, write_summary
 from ..jobs import SpareJobs, run_jobs
 from ..model import BipModel
@@ -29,6 +31,7 @@ def cyclic_step_specs(bip: BipModel, cfg: GaitConfig, t0: float = 0.0, origin_x:
     L = g.step_length_m
     T = L / g.speed_m_s
     T_ds = g.dsp_fraction * T
+    _walk_obstacles_only(cfg)
     x_i = toe_off_state(bip, cfg)
     x_t = heel_touch_state(bip, cfg)
     x_f = swap_legs(bip, x_i)
@@ -48,50 +51,196 @@ def stair_step_specs(bip: BipModel, cfg: GaitConfig, t0: float = 0.0, origin_x: 
     rear foot swings up (or down) onto it and lands at the cyclic heel-touch.  It takes the
     place of a single support, a double support and a single support of level walking
     (the cyclic step's durations), and starts and ends in the cyclic step's states, so
-    that level steps go on before and after it.
+    that level steps go on before and after it (:func:`walk_specs` with a ``[[step]]``
+    of that rise).
     """
-    g = cfg.gait
-    L, ell, h = g.step_length_m, bip.foot.sole_length, cfg.stair.rise_m
-    T = L / g.speed_m_s
-    T_ds = g.dsp_fraction * T
-    x_t_stair, x_i_stair = stair_states(bip, cfg)
-    onto_edge, after_edge = stair_zones(bip, cfg)
-    path = (-L, L - ell)
-    onto = PhaseSpec("stair_onto_ssp", "ssp", t0, T - T_ds, toe_off_state(bip, cfg), x_t_stair, origin_x=origin_x,
-                     curve=path, levels=(0.0, h), obstacles=(onto_edge,))
-    dsp = PhaseSpec("stair_dsp", "dsp", t0 + T - T_ds, T_ds, x_t_stair, swap_legs(bip, x_i_stair, "stair_end_dsp"),
-                    heel_x=L - ell, heel_y=h, heel_rocker=g.heel_rocker_s, origin_x=origin_x)
-    after = PhaseSpec("stair_after_ssp", "ssp", t0 + T, T - T_ds, x_i_stair, heel_touch_state(bip, cfg),
-                      origin_x=origin_x + L, origin_y=h, curve=path, levels=(-h, 0.0), obstacles=(after_edge,))
+    if cfg.obstacles:
+        raise ConfigError("obstacle[0].x_m", list(cfg.obstacles[0].x_m), "the stair step has no obstacles: put them "
+                          "in a walk's steps (bip-opt walk, [[obstacle]] step = i)")
+    if cfg.steps:
+        raise ConfigError("step", f"{len(cfg.steps)} tables", "[[step]] tables give a walk's steps (bip-opt walk): the "
+                          "stair step is the [stair] table's")
+    onto, dsp, after = _footprint_phases(bip, cfg, [0.0, cfg.stair.rise_m, 0.0], [None, cfg, None], t0,
+                                         origin_x, names=("stair_onto_ssp", "stair_dsp", "stair_after_ssp"))
     check_contact_momentum(bip, cfg, [onto, dsp, after])
     return [onto, dsp, after]
 
 
-def walk_specs(bip: BipModel, cfg: GaitConfig):
-    """The walking sequence of Section 7: start_ssp, cyclic_dsp, cyclic_ssp, decel_dsp,
-    stop_ssp.  Each phase is its own two-point problem; the end state of one is the
-    start state of the next (the frames shift by L at each change of stance foot)."""
+def _footprint_phases(bip, cfg, rises, gap_cfgs, t0, origin_x, names, origin_y=0.0):
+    """The single support, double support and single support over the footprints
+    F_0 ... F_3 of gaps with ``rises`` [r_0, r_1, r_2] (r_k: F_{k+1}'s ground above F_k's, m)
+    and their configurations (``gap_cfgs[k]``, whose ``[stair]`` is gap k's edge; None
+    where r_k = 0): SSP with stance F_1, DSP with rear F_1, SSP with stance F_2.
+    ``origin_x``, ``origin_y``: F_1's tip."""
+    g = cfg.gait
+    L, ell = g.step_length_m, bip.foot.sole_length
+    T = L / g.speed_m_s
+    T_ds = g.dsp_fraction * T
+    ssp1 = _single_support(bip, cfg, names[0], t0, rises[0], rises[1], gap_cfgs[0], gap_cfgs[1], origin_x, origin_y)
+    x_t = ssp1.end
+    x_f = swap_legs(bip, _toe_off(bip, cfg, rises[1], gap_cfgs[1]), f"{names[1]}_end")
+    dsp = PhaseSpec(names[1], "dsp", t0 + T - T_ds, T_ds, x_t, x_f,
+                    heel_x=L - ell, heel_y=rises[1], heel_rocker=g.heel_rocker_s, origin_x=origin_x, origin_y=origin_y)
+    ssp2 = _single_support(bip, cfg, names[2], t0 + T, rises[1], rises[2], gap_cfgs[1], gap_cfgs[2], origin_x + L,
+                           origin_y + rises[1])
+    return ssp1, dsp, ssp2
+
+
+def _heel_touch(bip, cfg, rise, gap_cfg):
+    """The heel-touch onto a footprint ``rise`` above the stance foot's (level: the table's)."""
+    return heel_touch_state(bip, cfg) if rise == 0.0 else stair_states(bip, gap_cfg)[0]
+
+
+def _toe_off(bip, cfg, rise, gap_cfg):
+    """The toe-off whose rear foot stands ``rise`` below the stance foot's (the gap's rise)."""
+    return toe_off_state(bip, cfg) if rise == 0.0 else stair_states(bip, gap_cfg)[1]
+
+
+def _single_support(bip, cfg, name, t0, rise_behind, rise_ahead, cfg_behind, cfg_ahead, origin_x, origin_y):
+    """The single support whose stance foot stands ``rise_behind`` above the rear footprint
+    and lands ``rise_ahead`` above itself: the clearance curve on the ramp between the two
+    ground levels, the edge of each gap with a rise on its swing path."""
+    g = cfg.gait
+    L, ell = g.step_length_m, bip.foot.sole_length
+    T = L / g.speed_m_s
+    zones = ()
+    if rise_behind:
+        zones += (stair_zones(bip, cfg_behind)[1],)
+    if rise_ahead:
+        zones += (stair_zones(bip, cfg_ahead)[0],)
+    return PhaseSpec(name, "ssp", t0, T - g.dsp_fraction * T, _toe_off(bip, cfg, rise_behind, cfg_behind),
+                     _heel_touch(bip, cfg, rise_ahead, cfg_ahead), origin_x=origin_x, origin_y=origin_y,
+                     curve=(-L, L - ell), levels=(-rise_behind if rise_behind else 0.0, rise_ahead), obstacles=zones)
+
+
+def _walk_obstacles_only(cfg) -> None:
+    """The cyclic step alone has no ``[[step]]``: ConfigError for an obstacle given a step's
+    index, or for ``[[step]]`` tables (they are a walk's, not ignored)."""
+    for i, o in enumerate(cfg.obstacles):
+        if o.step != "cyclic":
+            raise ConfigError(f"obstacle[{i}].step", o.step, 'belongs to a walk of several steps (bip-opt walk); '
+                              'the cyclic step alone has the "cyclic" obstacles')
+    if cfg.steps:
+        raise ConfigError("step", f"{len(cfg.steps)} tables", "[[step]] tables give a walk's steps (bip-opt walk "
+                          "--steps): the cyclic step alone (bip-opt step cyclic, bip-opt sweep) has none")
+
+
+def walk_steps(cfg: GaitConfig, steps: int | None = None) -> tuple:
+    """The cyclic steps of a walk: the ``[[step]]`` tables, then level steps up to ``steps``
+    (:class:`~bip_opt.gait.config.WalkStep`); at least one.  ParameterError (``steps``) for
+    fewer steps than tables."""
+    from .config import WalkStep
+
+    n = max(1, len(cfg.steps)) if steps is None else steps
+    if n < 1:
+        raise ParameterError("steps", steps, "must be at least 1")
+    if n < len(cfg.steps):
+        raise ParameterError("steps", steps, f"the configuration has {len(cfg.steps)} [[step]] tables: at least as many steps")
+    return tuple(cfg.steps) + (WalkStep(),) * (n - len(cfg.steps))
+
+
+def walk_specs(bip: BipModel, cfg: GaitConfig, steps: int | None = None):
+    """The walking sequence of Section 7: start_ssp, the cyclic steps, decel_dsp, stop_ssp.
+    Each phase is its own two-point problem; the end state of one is the start state of
+    the next (the frames shift by L at each change of stance foot).
+
+    One cyclic step (the default): cyclic_dsp, cyclic_ssp.  ``steps`` > 1, or ``[[step]]``
+    tables (docs/gait.md, "Walks of several steps"): step1_dsp, step1_ssp, ..., each step's
+    single support landing on the ground its table gives (a stair's rise, or level), each
+    step's transitions its own (level ones are the tables', a stair's are
+    :func:`~bip_opt.gait.transitions.stair_states`').  Refused before any solving
+    (ConfigError naming ``step[i].rise_m``): a rise at the last step (the deceleration lands
+    level), rises at two steps in a row (a single support would cross two edges),
+    ``"cyclic"`` obstacles with rises (they lie between every two footprints, on level
+    ground), an obstacle of a step that rises or of a step the walk does not have.  An
+    obstacle of step i lies in the gap step i's single support lands across: that single
+    support passes over it ahead, the next one behind."""
     g = cfg.gait
     L = g.step_length_m
     ell = bip.foot.sole_length
+    tables = walk_steps(cfg, steps)
+    rises = [0.0] + [s.rise_m for s in tables]  # r_k: F_{k+1} above F_k; F_0 and F_1 the start's
+    _check_rises(cfg, rises)
+    gap_cfgs = [None] + [dataclasses.replace(cfg, stair=s.stair(cfg.stair)) if s.rise_m else None for s in tables]
+    named = [("cyclic_dsp", "cyclic_ssp")] if len(tables) == 1 else [(f"step{n}_dsp", f"step{n}_ssp")
+                                                                      for n in range(1, len(tables) + 1)]
     stand0 = standing_state(bip, cfg, "start")
     stand1 = standing_state(bip, cfg, "stop")
-    x_t = heel_touch_state(bip, cfg)
     x_d = toe_off_state(bip, cfg, "decel_toe_off")
     zones = obstacle_zones(bip, cfg)
-    t0 = 0.0
-    start = PhaseSpec("start_ssp", "ssp", t0, cfg.start.duration_s, stand0, x_t,
+    gap_zones = [zones] + [zones + obstacle_zones(bip, cfg, i) for i in range(len(tables))] + [zones]  # gap k
+    T = L / g.speed_m_s
+    T_ds = g.dsp_fraction * T
+    start = PhaseSpec("start_ssp", "ssp", 0.0, cfg.start.duration_s, stand0, heel_touch_state(bip, cfg),
                       origin_x=0.0, curve=(0.0, L - ell), obstacles=swing_obstacles(zones, L, (0.0, L - ell)))
-    t0 += start.duration
-    dsp, ssp = cyclic_step_specs(bip, cfg, t0=t0, origin_x=0.0)
-    t0 = ssp.t0 + ssp.duration
-    decel = PhaseSpec("decel_dsp", "dsp", t0, cfg.decel_toe_off.dsp_duration_s, x_t, swap_legs(bip, x_d, "decel_end"),
-                      heel_x=L - ell, heel_rocker=g.heel_rocker_s, origin_x=L)
+    specs, t0, y = [start], start.duration, 0.0
+    for n, (dsp_name, ssp_name) in enumerate(named, start=1):  # DSP_n: rear F_{n-1}; SSP_n: stance F_n
+        try:
+            x_t = specs[-1].end
+            dsp = PhaseSpec(dsp_name, "dsp", t0, T_ds, x_t, swap_legs(bip, _toe_off(bip, cfg, rises[n - 1], gap_cfgs[n - 1]),
+                                                                      f"{dsp_name}_end" if len(named) > 1 else "end_dsp"),
+                            heel_x=L - ell, heel_y=rises[n - 1], heel_rocker=g.heel_rocker_s, origin_x=(n - 1) * L,
+                            origin_y=y)
+            y += rises[n - 1]
+            ssp = _single_support(bip, cfg, ssp_name, t0 + T_ds, rises[n - 1], rises[n], gap_cfgs[n - 1], gap_cfgs[n],
+                                  n * L, y)
+        except ConfigError as exc:
+            raise _on_step(exc, n, tables) from None
+        if gap_zones[n] or gap_zones[n - 1]:  # the obstacles on the swing path, ahead and behind
+            ssp = dataclasses.replace(ssp, obstacles=ssp.obstacles + swing_obstacles(gap_zones[n], L, (-L, L - ell),
+                                                                                     behind=gap_zones[n - 1]))
+        specs += [dsp, ssp]
+        t0 = ssp.t0 + ssp.duration
+    N = len(named)
+    decel = PhaseSpec("decel_dsp", "dsp", t0, cfg.decel_toe_off.dsp_duration_s, specs[-1].end,
+                      swap_legs(bip, x_d, "decel_end"), heel_x=L - ell, heel_rocker=g.heel_rocker_s, origin_x=N * L,
+                      origin_y=y)
     t0 += decel.duration
-    stop = PhaseSpec("stop_ssp", "ssp", t0, cfg.stop.duration_s, x_d, stand1,
-                     origin_x=2 * L, curve=(-L, -ell), obstacles=swing_obstacles(zones, L, (-L, -ell)))
-    check_contact_momentum(bip, cfg, [start, decel, stop])  # the cyclic phases were checked above
-    return [start, dsp, ssp, decel, stop]
+    stop = PhaseSpec("stop_ssp", "ssp", t0, cfg.stop.duration_s, x_d, stand1, origin_x=(N + 1) * L, origin_y=y,
+                     curve=(-L, -ell), obstacles=swing_obstacles(zones, L, (-L, -ell), behind=gap_zones[N]))
+    specs += [decel, stop]
+    check_contact_momentum(bip, cfg, specs)
+    return specs
+
+
+def _check_rises(cfg, rises) -> None:
+    """The walk's rises and its steps' obstacles (:func:`walk_specs`): ConfigError naming
+    ``step[i].rise_m`` or ``obstacle[j].step``."""
+    n_steps = len(rises) - 1
+    for j, o in enumerate(cfg.obstacles):
+        if o.step == "cyclic":
+            continue
+        if o.step >= n_steps:
+            raise ConfigError(f"obstacle[{j}].step", o.step, f"the walk has {n_steps} steps (indices 0 to {n_steps - 1})")
+        if rises[o.step + 1]:
+            raise ConfigError(f"obstacle[{j}].step", o.step, f"step[{o.step}] rises by {rises[o.step + 1]:g} m: an "
+                              "obstacle lies on level ground, in a gap without a stair")
+    for i in range(n_steps):
+        r = rises[i + 1]
+        if not r:
+            continue
+        if i == n_steps - 1:
+            raise ConfigError(f"step[{i}].rise_m", r, "must be 0 at the last step: the deceleration and the stop land on "
+                              "level ground (add a level [[step]] after it, or --steps)")
+        if i > 0 and rises[i]:
+            raise ConfigError(f"step[{i}].rise_m", r, f"step[{i - 1}] rises too: a single support would cross two edges "
+                              "(one level step between two rises)")
+        if any(o.step == "cyclic" for o in cfg.obstacles):
+            raise ConfigError(f"step[{i}].rise_m", r, '"cyclic" obstacles lie between every two footprints on level '
+                              "ground: not with a stair in the walk (give each obstacle its step)")
+
+
+def _on_step(exc: ConfigError, n: int, tables) -> ConfigError:
+    """A stair's refusal at step n (DSP_n, SSP_n: the gaps n - 1 and n) reported against the
+    ``step[i].key`` whose table gave the value, else the ``[stair]`` key it came from."""
+    key = getattr(exc, "key", None)
+    if not (isinstance(key, str) and key.startswith("stair.")):
+        return exc
+    name = key.split(".", 1)[1]
+    for i in (n - 1, n - 2):  # the gap ahead of SSP_n is step n-1's, the one behind step n-2's
+        if 0 <= i < len(tables) and tables[i].rise_m and tables[i].gave(name):
+            return ConfigError(f"step[{i}].{name}", exc.value, exc.limit)
+    return exc
 
 
 def solve_one(bip: BipModel, job, say, blas_threads: int | None = 1):

@@ -402,11 +402,11 @@ def check_clearance_height(bip: BipModel, cfg: GaitConfig) -> None:
         )
 
 
-def obstacle_zones(bip: BipModel, cfg: GaitConfig) -> tuple:
-    """The obstacles' :class:`bip_opt.terrain.Zone` in the step's frame, checked
-    (:func:`check_obstacles`)."""
+def obstacle_zones(bip: BipModel, cfg: GaitConfig, step="cyclic") -> tuple:
+    """The :class:`bip_opt.terrain.Zone` of the obstacles of ``step`` ("cyclic", or a
+    ``[[step]]``'s index) in the step's frame, all of them checked (:func:`check_obstacles`)."""
     check_obstacles(bip, cfg)
-    return tuple(o.zone(f"obstacle[{i}]") for i, o in enumerate(cfg.obstacles))
+    return tuple(o.zone(f"obstacle[{i}]") for i, o in enumerate(cfg.obstacles) if o.step == step)
 
 
 def check_obstacles(bip: BipModel, cfg: GaitConfig) -> None:
@@ -447,15 +447,16 @@ def check_obstacles(bip: BipModel, cfg: GaitConfig) -> None:
                                   f"stretched from the stance ankle)")
 
 
-def swing_obstacles(zones, L: float, path) -> tuple:
+def swing_obstacles(zones, L: float, path, behind=None) -> tuple:
     """The copies z + k L of the step's obstacle zones that a swing from ``path[0]`` to
     ``path[1]`` (the swing foot's lift-off tip and landing heel, phase frame, m) passes
     over: an obstacle of the cyclic step lies between every two footprints, one step
     length L apart, so in a single support's frame it lies ahead of the stance foot and
-    behind it (shifted by -L)."""
+    behind it (shifted by -L).  ``behind``: the zones of the gap behind the stance foot
+    where they are not ``zones`` (a walk's steps, each with obstacles of its own)."""
     out = []
     for k in (-1, 0):
-        for z in zones:
+        for z in (zones if k == 0 or behind is None else behind):
             c = z.shifted(k * L, z.label + (" (one step back)" if k else ""))
             lo, hi = c.support
             if lo >= path[0] and hi <= path[1]:
@@ -704,22 +705,24 @@ STAIR_LIMIT_RESOLUTION_M = 1e-3
 
 
 def _highest_stair(bip, cfg, which: str) -> float:
-    """The highest |rise| (m), to STAIR_LIMIT_RESOLUTION_M, in the direction of
-    ``stair.rise_m`` at which "auto" finds the ``which`` posture (bisection from level
-    ground, where the tables' own postures stand)."""
+    """The highest |rise| (m) on a grid of STAIR_LIMIT_RESOLUTION_M, in the direction of
+    ``stair.rise_m``, at which "auto" finds the ``which`` posture (bisection between level
+    ground, where the tables' own postures stand, and the given rise, where it finds none;
+    on the grid the answer does not depend on the given rise)."""
     import dataclasses
 
+    res = STAIR_LIMIT_RESOLUTION_M
     sign = 1.0 if cfg.stair.rise_m >= 0 else -1.0
-    lo, hi = 0.0, abs(cfg.stair.rise_m)
-    while hi - lo > STAIR_LIMIT_RESOLUTION_M:
-        mid = 0.5 * (lo + hi)
-        trial = dataclasses.replace(cfg, stair=dataclasses.replace(cfg.stair, rise_m=sign * mid))
+    lo, hi = 0, int(math.ceil(abs(cfg.stair.rise_m) / res))
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        trial = dataclasses.replace(cfg, stair=dataclasses.replace(cfg.stair, rise_m=sign * mid * res))
         try:
             _auto_shift(bip, trial, which)
             lo = mid
         except _NoShift:
             hi = mid
-    return lo
+    return lo * res
 
 
 def stair_hip_shifts(bip: BipModel, cfg: GaitConfig) -> tuple[float, float]:
@@ -738,8 +741,8 @@ def stair_hip_shifts(bip: BipModel, cfg: GaitConfig) -> tuple[float, float]:
             limit = _highest_stair(bip, cfg, which)
             raise ConfigError(
                 "stair.rise_m", st.rise_m,
-                f"a step {'up' if st.rise_m >= 0 else 'down'} must be lower than {limit + STAIR_LIMIT_RESOLUTION_M:.3f} m "
-                f"at this gait: above it no hip height within {MAX_HIP_SHIFT_M} m of {which}.hip_y_m gives the "
+                f"a step {'up' if st.rise_m >= 0 else 'down'} can be at most {limit:.3f} m high at this gait (to "
+                f"{1e3 * STAIR_LIMIT_RESOLUTION_M:g} mm): above it no hip height within {MAX_HIP_SHIFT_M} m of {which}.hip_y_m gives the "
                 f"stair's {which} a posture both legs reach and the joints hold within limits.torque_Nm = "
                 f"{cfg.limits.torque_Nm:g} N·m (lower the stair, or shorten the step)") from None
     return out[0], out[1]

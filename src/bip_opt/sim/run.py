@@ -409,8 +409,8 @@ def simulate_results(sm: SimModel, phases: list, *, feedforward_only: bool = Fal
     on_stair = [str(p["name"]) for p in phases if float(p.get("origin_y", 0.0)) != 0.0
                 or str(p["name"]).startswith("stair_")]
     if on_stair:  # MuJoCo's scene has one level floor
-        raise BipOptError(f"cannot simulate {', '.join(on_stair)}: the simulation has level ground only "
-                          "(docs/simulation.md), these phases are a stair's")
+        raise BipOptError(f"cannot simulate a walk that leaves level ground ({', '.join(on_stair)} stand on a "
+                          "stair): the simulation has one level floor (docs/simulation.md)")
     bip = sm.bip
     kin = Kinematics(bip)
     planned = [PlannedPhase.from_arrays(p) for p in phases]

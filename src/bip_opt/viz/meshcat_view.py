@@ -37,6 +37,8 @@ FORCE_SCALE = 0.5 / 1000.0
 REAR_FORCE_COLOR = 0x2ca02c
 FRONT_FORCE_COLOR = 0xd62728
 GROUND_COLOR = 0xb0b0b0
+#: the ground at another level than the walk's first (a stair's tread, or below a step down)
+STAIR_COLOR = 0x9c8468
 
 
 @dataclass
@@ -116,46 +118,29 @@ BELL_SLICES = 9
 
 
 def _obstacle_blocks(res: Results) -> list:
-    """(x0, x1, h) of the blocks that draw the walk's obstacles (m, the walk's frame): a box
-    as itself, a bell as BELL_SLICES blocks under its curve; each obstacle once, though the
-    two single supports on either side of it both list it."""
+    """(x0, x1, h, y) of the blocks that draw the walk's obstacles (m, the walk's frame; y
+    the ground's height under them, h above it): a box as itself, a bell as BELL_SLICES
+    blocks under its curve; each obstacle once, though the two single supports on either
+    side of it both list it."""
     seen, blocks = set(), []
     for ph in res.phases:
-        ox = float(ph.get("origin_x", 0.0))
+        ox, oy = float(ph.get("origin_x", 0.0)), float(ph.get("origin_y", 0.0))
         for z in res.obstacles(ph.get("name", "")):
             if z["shape"] == "ledge":  # a stair: the ground's levels (_ground_segments)
                 continue
             a, b, h = z["a_m"] + ox, z["b_m"] + ox, z["height_m"]
-            key = (round(a, 9), round(b, 9), round(h, 9), z["shape"])
+            key = (round(a, 9), round(b, 9), round(h, 9), round(oy, 9), z["shape"])
             if key in seen:
                 continue
             seen.add(key)
             if z["shape"] == "box":
-                blocks.append((a, b, h))
+                blocks.append((a, b, h, oy))
                 continue
             edges = np.linspace(a, b, BELL_SLICES + 1)
             mid = 0.5 * (edges[:-1] + edges[1:])
             heights = h * ((mid - a) * (b - mid) / (0.5 * (b - a)) ** 2) ** 2
-            blocks += [(float(e0), float(e1), float(hh)) for e0, e1, hh in zip(edges[:-1], edges[1:], heights)]
+            blocks += [(float(e0), float(e1), float(hh), oy) for e0, e1, hh in zip(edges[:-1], edges[1:], heights)]
     return blocks
-
-
-def _ground_segments(res: Results, x_min: float, x_max: float) -> list:
-    """(x0, x1, y) of the ground's levels between ``x_min`` and ``x_max`` (m, the walk's
-    frame): one at 0 on level ground; a stair's edge (a ledge zone, seen from either of its
-    single supports) splits it into the level before and the level after."""
-    edges = {}
-    for ph in res.phases:
-        ox, oy = float(ph.get("origin_x", 0.0)), float(ph.get("origin_y", 0.0))
-        for z in res.obstacles(ph.get("name", "")):
-            if z["shape"] == "ledge":
-                y0, y1 = (float(v) + oy for v in z["levels_m"])
-                edges[round(z["a_m"] + ox, 9)] = (y0, y1)
-    out, x, y = [], x_min, 0.0
-    for e in sorted(edges):
-        out.append((x, e, edges[e][0]))
-        x, y = e, edges[e][1]
-    return out + [(x, x_max, y)]
 
 
 def _resample(res: Results, fps: float):
@@ -324,17 +309,18 @@ def build_animation(directory, fps: float = 50, vis=None, simulated=None) -> Mes
                 vis["simulated"][name].set_object(mg.Box(size.tolist()), mg.MeshLambertMaterial(
                     color=SIMULATED_COLOR, opacity=SIMULATED_OPACITY, transparent=True))
         x_min, x_max = min(xs) - 0.5, max(xs) + 0.5
-        segments = _ground_segments(res, x_min, x_max)
+        segments = res.ground_segments(x_min, x_max)
         bottom = min(y for _, _, y in segments) - 0.01
         for k, (x0, x1, y) in enumerate(segments):  # level ground: one box 1 cm thick, as before
             ground = np.eye(4)
             ground[0, 3], ground[2, 3] = 0.5 * (x0 + x1), 0.5 * (y + bottom)
             name = "ground" if len(segments) == 1 else f"ground/{k}"
-            vis[name].set_object(mg.Box([x1 - x0, 1.0, y - bottom]), mg.MeshLambertMaterial(color=GROUND_COLOR))
+            color = GROUND_COLOR if y == 0.0 else STAIR_COLOR
+            vis[name].set_object(mg.Box([x1 - x0, 1.0, y - bottom]), mg.MeshLambertMaterial(color=color))
             vis[name].set_transform(ground)
-        for k, (x0, x1, h) in enumerate(_obstacle_blocks(res)):  # the obstacles on the ground
+        for k, (x0, x1, h, y) in enumerate(_obstacle_blocks(res)):  # the obstacles on the ground
             block = np.eye(4)
-            block[0, 3], block[2, 3] = 0.5 * (x0 + x1), 0.5 * h
+            block[0, 3], block[2, 3] = 0.5 * (x0 + x1), y + 0.5 * h
             vis["obstacles"][str(k)].set_object(mg.Box([x1 - x0, 0.6, h]), mg.MeshLambertMaterial(color=OBSTACLE_COLOR))
             vis["obstacles"][str(k)].set_transform(block)
         shaft = np.eye(4)

@@ -25,8 +25,6 @@ GIF_MAX_FRAMES = 60
 STANCE_COLOR = (0.2, 0.4, 0.8)  # the URDF's L1-L3 material
 SWING_COLOR = (0.9, 0.5, 0.1)  # L4-L6
 TRUNK_COLOR = (0.35, 0.35, 0.4)
-#: how far (m) the stick diagrams draw a stair's block beyond its edge
-STAIR_DRAWN_M = 1.5
 
 try:  # the trunk has no end frame; its drawn length is the URDF visual's
     from ..urdf import TRUNK_VISUAL_LENGTH
@@ -192,22 +190,19 @@ def _stick_axes(ax, res: Results, bip: BipModel, phases, n_postures: int, title:
             for z in res.obstacles(p["name"]):  # the obstacle itself, and its zone's outline
                 a, b, h = z["a_m"] + ox, z["b_m"] + ox, z["height_m"]
                 have = "obstacle" in ax.get_legend_handles_labels()[1]
-                if z["shape"] == "ledge":  # the stair's block, from its edge under the high side
-                    y0, y1 = (v + oy for v in z["levels_m"])
-                    side = [a, a + STAIR_DRAWN_M] if y1 > y0 else [a - STAIR_DRAWN_M, a]
-                    have = "stair" in ax.get_legend_handles_labels()[1]
-                    ax.fill_between(side, min(y0, y1), max(y0, y1), color="0.55", lw=0, label=None if have else "stair")
-                    all_y.extend((y0, y1))
+                if z["shape"] == "ledge":  # a stair: the ground's levels, drawn below
+                    all_y.extend(v + oy for v in z["levels_m"])
                     continue
                 if z["shape"] == "box":
-                    ax.fill_between([a, b], 0, h, color="0.35", lw=0, label=None if have else "obstacle")
+                    ax.fill_between([a, b], oy, oy + h, color="0.35", lw=0, label=None if have else "obstacle")
                     m = z["margin_m"]
-                    ax.plot([a - m, a - m, b + m, b + m], [0, h + m, h + m, 0], color="0.35", lw=0.8, ls="--")
+                    ax.plot([a - m, a - m, b + m, b + m], [oy, oy + h + m, oy + h + m, oy], color="0.35", lw=0.8,
+                            ls="--")
                 else:
                     bx = np.linspace(a, b, 100)
                     by = h * ((bx - a) * (b - bx) / (0.5 * (b - a)) ** 2) ** 2
-                    ax.fill_between(bx, 0, by, color="0.35", lw=0, label=None if have else "obstacle")
-                all_y.append(h)
+                    ax.fill_between(bx, oy, oy + by, color="0.35", lw=0, label=None if have else "obstacle")
+                all_y.append(oy + h)
             if clear is not None:
                 bx, by, base = _bell(clear[0], clear[1], bip.foot.sole_length, ox, res.clearance_interval(p["name"]),
                                      res.ground_levels(p["name"]))
@@ -218,9 +213,11 @@ def _stick_axes(ax, res: Results, bip: BipModel, phases, n_postures: int, title:
         raise BipOptError(f"no samples to draw in {title}")
     xmin, xmax = min(all_x) - 0.1, max(all_x) + 0.1
     low = min(0.0, min(all_y))  # a step down's lower level
-    if "stair" not in ax.get_legend_handles_labels()[1]:
-        ax.axhline(0.0, color="k", lw=1.5, zorder=0)
-    ax.fill_between([xmin, xmax], low - 0.03, low, color="0.85", zorder=0)
+    for x0, x1, y in res.ground_segments(xmin, xmax):  # level ground, or a stair's levels
+        ax.fill_between([x0, x1], low - 0.03, y, color="0.85", zorder=0, lw=0)
+        ax.plot([x0, x1], [y, y], color="k", lw=1.5, zorder=0)
+    for (_, e, y0), (_, _, y1) in zip(res.ground_segments(xmin, xmax), res.ground_segments(xmin, xmax)[1:]):
+        ax.plot([e, e], [y0, y1], color="k", lw=1.5, zorder=0)  # a riser
     ax.set_xlim(xmin, xmax)
     ax.set_ylim(low - 0.03, max(all_y) + 0.08)
     ax.set_aspect("equal")

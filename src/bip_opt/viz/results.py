@@ -70,6 +70,23 @@ class Results:
                 return p["clearance_curve"]
         return None
 
+    def ground_segments(self, x_min: float, x_max: float) -> list:
+        """(x0, x1, y) of the ground's levels between ``x_min`` and ``x_max`` (m, the walk's
+        frame): one at 0 on level ground; each stair's edge (a ledge zone, seen from either of
+        its single supports) starts the next level."""
+        edges = {}
+        for ph in self.phases:
+            ox, oy = float(ph.get("origin_x", 0.0)), float(ph.get("origin_y", 0.0))
+            for z in self.obstacles(ph.get("name", "")):
+                if z["shape"] == "ledge":
+                    y0, y1 = (float(v) + oy for v in z["levels_m"])
+                    edges[round(z["a_m"] + ox, 9)] = (y0, y1)
+        out, x, y = [], x_min, 0.0
+        for e in sorted(edges):
+            out.append((x, e, edges[e][0]))
+            x, y = e, edges[e][1]
+        return out + [(x, x_max, y)]
+
     def obstacles(self, name: str) -> list[dict]:
         """The obstacle zones of phase ``name`` (summary.json's ``obstacles``: each ``zone``
         in the phase frame, m), [] if it has none."""

@@ -41,16 +41,16 @@ class PhaseSpec:
     #: SSP: the ground's height (m) at the swing foot's lift-off and landing points, phase
     #: frame; the clearance curve (27) rides on a smooth ramp between them
     levels: tuple = (0.0, 0.0)
-
-    @property
-    def on_stair(self) -> bool:
-        """Whether its feet stand on two ground levels (a stair's phases)."""
-        return self.heel_y != 0.0 or tuple(self.levels) != (0.0, 0.0)
     #: SSP: abscissae (a, b) of the clearance curve (27), from the swing foot's lift-off
     #: point to its landing point, in the phase frame (m)
     curve: tuple | None = None
     #: SSP: the obstacles its swing foot passes over (:class:`bip_opt.terrain.Zone`, phase frame)
     obstacles: tuple = ()
+
+    @property
+    def on_stair(self) -> bool:
+        """Whether its feet stand on two ground levels (a stair's phases)."""
+        return self.heel_y != 0.0 or tuple(self.levels) != (0.0, 0.0)
 
 
 def piece_spec(bip: BipModel, cfg: GaitConfig, kind: str, nh: int = 0, heel_x: float = 0.0, curve=None,
