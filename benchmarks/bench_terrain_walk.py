@@ -1,6 +1,6 @@
 """A walk over mixed terrain (docs/gait.md, "Walks of several steps"; docs/results.md):
 ``bip-opt walk --config examples/terrain_walk.toml`` (the start; a level step over a 0.05 m
-box; a step onto a 0.05 m stair; the step that brings the rear foot up; a level step on
+bell (27) with a 0.01 m margin; a step onto a 0.05 m stair; the step that brings the rear foot up; a level step on
 it; the deceleration; the stop), through the library on two workers.  Per phase:
 converged or not and why, the solution written, the energy, the mesh, the obstacles'
 clearance; the walk's total energy, success and time (one run: not a speed benchmark).

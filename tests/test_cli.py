@@ -103,3 +103,28 @@ def test_bad_config_path_exit_2(tmp_path, what):
     out = run("step", "--config", str(path), "--out", str(tmp_path / "res"))
     assert out.returncode == 2 and "Traceback" not in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1 and str(path) in out.stderr
+
+
+def test_a_stop_that_an_extension_turns_into_another_exception_still_exits_130(monkeypatch, capsys):
+    """Ctrl-C in the middle of matplotlib's drawing came out of pybind11 as a TypeError
+    ("incompatible function arguments") and the run exited 3, as a bug: a stop that reached
+    the run makes it exit 130 whatever exception it then ends with."""
+    import signal
+
+    from bip_opt import cli
+
+    def drawing(args):
+        try:
+            cli._on_stop(signal.SIGINT, None)
+        except KeyboardInterrupt:
+            raise TypeError("affine_transform(): incompatible function arguments") from None
+
+    monkeypatch.setattr(cli, "_cmd_model", drawing)
+    assert cli.main(["model"]) == cli.EXIT_INTERRUPTED
+    assert "interrupted" in capsys.readouterr().err
+
+    def bug(args):
+        raise TypeError("a bug")
+
+    monkeypatch.setattr(cli, "_cmd_model", bug)
+    assert cli.main(["model"]) == cli.EXIT_INTERNAL  # without a stop, still a bug

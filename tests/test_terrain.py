@@ -57,6 +57,23 @@ def test_profiles_against_hand_values_and_their_slopes():
             assert abs(lo[0] - lo[1]) < 1e-7 and abs(hi[0] - hi[1]) < 1e-5
 
 
+def test_a_bells_margin_grows_its_zone_not_the_bell_it_keeps_clear():
+    bell = Zone("bell", 0.1, 0.2, 0.1, corners=True)
+    grown = Zone("bell", 0.1, 0.2, 0.1, 0.01, corners=True)
+    # the zone: the bell on (0.09, 0.21), 0.11 high; above the bell itself everywhere on (0.1, 0.2)
+    x = np.linspace(0.08, 0.22, 141)
+    u = (2 * x - 0.3) / 0.12
+    np.testing.assert_allclose(grown.profile(x)[0], np.where(np.abs(u) < 1, 0.11 * (1 - u * u) ** 2, 0.0), atol=1e-15)
+    assert np.all(grown.profile(x)[0] >= bell.profile(x)[0])
+    assert grown.support == pytest.approx((0.09, 0.21)) and grown.top == pytest.approx(0.11)
+    np.testing.assert_allclose(grown.corner_points(), [(0.15, 0.11)], atol=1e-15)
+    # the clearance is the bell's own: a flat sole 0.105 m up clears the bell (by 5-7 mm between
+    # its sampled points), though it lies inside the zone, which is 0.11 m high
+    sole = np.array([0.0, 0.105]), np.array([0.29, 0.105])
+    assert grown.sole_clearance(*sole) == pytest.approx(bell.sole_clearance(*sole), abs=1e-15)
+    assert 0.005 - 1e-12 <= grown.sole_clearance(*sole) < 0.0075
+
+
 def test_sole_clearance_over_a_box():
     box = Zone("box", 0.1, 0.2, 0.1, 0.02)
     # a flat sole 0.15 m up, spanning the box: 0.05 m above it
@@ -92,8 +109,8 @@ def test_obstacles_are_read_and_written_back(tmp_path):
     ("[[obstacle]]\nx_m = [0.1, 0.2]\nheight_m = 0.1\n", "obstacle[0].x_m", "overlaps the landing foot"),
     ("[[obstacle]]\nx_m = [0.08, 0.12]\nheight_m = 2.5\n", "obstacle[0].height_m", "the highest a sole point"),
     (BOX + "\n[[obstacle]]\nx_m = [0.08, 0.12]\nheight_m = 0.1\nmargin_m = 0.0\n", "obstacle[1].margin_m", "> 0"),
-    ('[[obstacle]]\nshape = "bell"\nx_m = [0.08, 0.12]\nheight_m = 0.1\nmargin_m = 0.01\n', "obstacle[0].margin_m",
-     "must be 0 for a bell"),
+    ('[[obstacle]]\nshape = "bell"\nx_m = [0.08, 0.12]\nheight_m = 0.1\nmargin_m = -0.01\n', "obstacle[0].margin_m",
+     "must be >= 0 (m) for a bell"),
     ('[[obstacle]]\nstep = "start"\nx_m = [0.08, 0.12]\nheight_m = 0.1\n', "obstacle[0].step", "'cyclic'"),
     ("[[obstacle]]\nx_m = [0.08, 0.12]\nheight_m = 0.1\nwidth_m = 0.1\n", "obstacle[0].width_m", "unknown key"),
     ("[[obstacle]]\nheight_m = 0.1\n", "obstacle[0].x_m", "is required"),

@@ -499,14 +499,29 @@ def error_message(exc: BipOptError) -> str:
     return str(exc)
 
 
-def _on_sigterm(signum, frame):
-    raise KeyboardInterrupt  # the same clean stop as Ctrl-C
+#: whether Ctrl-C or SIGTERM reached this run (:func:`main`)
+_interrupted = False
+
+
+def _on_stop(signum, frame):
+    """SIGTERM, and Ctrl-C where it is not ignored: the same clean stop, remembered.  A C
+    extension that the KeyboardInterrupt passes through may turn it into another exception
+    (pybind11, in the middle of matplotlib's drawing, reports "incompatible function
+    arguments"): the run still stops as interrupted, not as a bug."""
+    global _interrupted
+    _interrupted = True
+    raise KeyboardInterrupt
 
 
 def main(argv=None) -> int:
+    global _interrupted
     parser = build_parser()
     args = parser.parse_args(argv)
-    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    _interrupted = False
+    previous = signal.signal(signal.SIGTERM, _on_stop)
+    previous_int = signal.getsignal(signal.SIGINT)
+    if previous_int is signal.default_int_handler:  # not where Ctrl-C is ignored (a background job)
+        signal.signal(signal.SIGINT, _on_stop)
     try:
         return args.func(args)
     except BipOptError as exc:
@@ -524,9 +539,14 @@ def main(argv=None) -> int:
         print(f"bip-opt: error: {exc.filename}: {exc.strerror or exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except Exception:  # a bug, not a user error: show it, but keep exit code 1 for "not converged"
+        if _interrupted:  # a stop that an extension turned into another exception
+            print("bip-opt: interrupted", file=sys.stderr)
+            return EXIT_INTERRUPTED
         return _internal_error()
     finally:
         signal.signal(signal.SIGTERM, previous)
+        if previous_int is signal.default_int_handler:
+            signal.signal(signal.SIGINT, previous_int)
 
 
 def _internal_error() -> int:

@@ -5,7 +5,9 @@ swing foot's sole points must stay above, penalized like the clearance curve (ps
 eq. 36; docs/ocp.md, "Obstacles"):
 
 * ``"bell"``: the paper's fourth-order bell (27), f = h (1 - u^2)^2 on (a, b),
-  u = (2X - a - b) / (b - a); the clearance curve is one, and so may an obstacle be.
+  u = (2X - a - b) / (b - a); the clearance curve is one, and so may an obstacle be.  An
+  obstacle's bell may have a margin m: its zone is then the bell on (a - m, b + m), h + m
+  high, which lies above the bell itself everywhere.
   Between two ground levels (a stair's single supports) the bell rides on a ramp:
   f = y0 + (y1 - y0) (3 s^2 - 2 s^3) + h (1 - u^2)^2, s = (X - a) / (b - a) in [0, 1],
   y0 left of a and y1 right of b (C^1).
@@ -33,6 +35,7 @@ continuous with its first derivative.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -85,20 +88,20 @@ class Zone:
 
     @property
     def top(self) -> float:
-        """The zone's height (m): h + m for a box, h for a bell, the high level for a ledge."""
+        """The zone's height (m): h + m for a box or a bell, the high level for a ledge."""
         if self.shape == "ledge":
             return self.high
-        return self.height + (self.margin if self.shape == "box" else 0.0)
+        return self.height + self.margin
 
     @property
     def support(self) -> tuple[float, float]:
-        """Where f > 0 (m): (a, b) of a bell; (a - 2m, b + 2m) of a box (R and its shoulders);
-        where a ledge's f is neither of its levels, its shoulder."""
+        """Where f > 0 (m): (a - m, b + m) of a bell; (a - 2m, b + 2m) of a box (R and its
+        shoulders); where a ledge's f is neither of its levels, its shoulder."""
         if self.shape == "box":
             return self.a - 2.0 * self.margin, self.b + 2.0 * self.margin
         if self.shape == "ledge":
             return (self.a - self.margin, self.a) if self.y1 > self.y0 else (self.a, self.a + self.margin)
-        return self.a, self.b
+        return self.a - self.margin, self.b + self.margin
 
     def shifted(self, dx: float, label: str | None = None, dy: float = 0.0) -> "Zone":
         """The same zone moved by ``dx`` along X and its ground levels by ``dy`` (m)."""
@@ -114,7 +117,7 @@ class Zone:
             return ((self.a - self.margin, self.top), (self.b + self.margin, self.top))
         if self.shape == "ledge":
             return ((self.a, self.high + self.margin),)
-        return ((0.5 * (self.a + self.b), self.height),)
+        return ((0.5 * (self.a + self.b), self.top),)
 
     def unit_or(self, default: float) -> float:
         """The unit of this zone's violation (m): its own, else ``default``."""
@@ -123,8 +126,8 @@ class Zone:
     def profile(self, X):
         """f(X) and df/dX (arrays like X; complex-safe: branches on the real part)."""
         X = np.asarray(X)
-        if self.shape == "bell":
-            a, b, h = self.a, self.b, self.height
+        if self.shape == "bell":  # grown by its margin, if any: the bell on (a - m, b + m), h + m high
+            a, b, h = self.a - self.margin, self.b + self.margin, self.height + self.margin
             inside = (X.real > a) & (X.real < b)
             den = (0.5 * (b - a)) ** 2
             s = (X - a) * (b - X) / den
@@ -165,7 +168,7 @@ class Zone:
     def profile_casadi(self, ca, X):
         """f(X) as a CasADi expression (the direct stage's NLP, :mod:`bip_opt.gait.nlp`)."""
         if self.shape == "bell":
-            a, b, h = self.a, self.b, self.height
+            a, b, h = self.a - self.margin, self.b + self.margin, self.height + self.margin
             s = (X - a) * (b - X) / (0.5 * (b - a)) ** 2
             f = ca.if_else(ca.logic_and(X > a, X < b), h * s * s, 0)
             if self.y0 == self.y1:
@@ -202,8 +205,8 @@ class Zone:
         s = np.linspace(0.0, 1.0, samples)
         P = heel[..., None, :] + s[:, None] * (tip - heel)[..., None, :]  # (..., samples, 2)
         X, Y = P[..., 0], P[..., 1]
-        if self.shape == "bell":
-            f, _ = self.profile(X)
+        if self.shape == "bell":  # the bell itself, not grown by the margin
+            f, _ = dataclasses.replace(self, margin=0.0).profile(X)
             over = (X > self.a) & (X < self.b)
             gap = np.where(over, Y - f, np.inf)
         elif self.shape == "ledge":  # the stair's edge: the block a margin from it, and the corner

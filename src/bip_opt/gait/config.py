@@ -482,8 +482,8 @@ def parse_obstacles(value) -> tuple:
             raise ConfigError(f"{name}.margin_m", m, "must be a finite number (m)")
         if shape == "box" and not m > 0:
             raise ConfigError(f"{name}.margin_m", m, "must be > 0 (m): the box's zone has shoulders a margin wide")
-        if shape == "bell" and m != 0:
-            raise ConfigError(f"{name}.margin_m", m, "must be 0 for a bell (the curve is the zone)")
+        if shape == "bell" and not m >= 0:
+            raise ConfigError(f"{name}.margin_m", m, "must be >= 0 (m) for a bell: its zone is the bell grown by it")
         unit = table.get("penalty_unit_mm", _OBSTACLE_KEYS["penalty_unit_mm"])
         if not (_is_number(unit) and math.isfinite(unit) and unit > 0):
             raise ConfigError(f"{name}.penalty_unit_mm", unit, "must be a finite number > 0 (mm)")
@@ -649,7 +649,7 @@ class Obstacle:
     shape : {"box", "bell"}
         A box [a, b] x [0, h] with a margin, or the bell (27) on (a, b).
     margin_m : float
-        The box's margin (m), 0 for a bell.
+        The zone's margin (m): a box's (> 0), a bell's (>= 0, 0 by default).
     penalty_unit_mm : float
         The unit of the zone's violation in psi_S (mm; the clearance curve's is
         ``weights.clearance_unit_mm``): docs/gait.md, "Obstacles".
