@@ -80,12 +80,6 @@ class Zone:
         """A ledge's higher ground level (m)."""
         return max(self.y0, self.y1)
 
-    def ground(self, X):
-        """The ground's height (m) under X: a ledge's step, else the levels y0 left of the
-        zone's middle and y1 right of it (0 on level ground)."""
-        X = np.asarray(X)
-        return np.where(X.real < 0.5 * (self.a + self.b), self.y0, self.y1) + 0.0 * X.real
-
     @property
     def top(self) -> float:
         """The zone's height (m): h + m for a box or a bell, the high level for a ledge."""

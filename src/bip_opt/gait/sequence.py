@@ -27,19 +27,13 @@ def cyclic_step_specs(bip: BipModel, cfg: GaitConfig, t0: float = 0.0, origin_x:
     The double support runs in the frame of its rear foot; the single support that
     follows runs in the frame of the new stance foot, L further on.
     """
-    g = cfg.gait
-    L = g.step_length_m
-    T = L / g.speed_m_s
-    T_ds = g.dsp_fraction * T
+    L = cfg.gait.step_length_m
     _walk_obstacles_only(cfg)
-    x_i = toe_off_state(bip, cfg)
-    x_t = heel_touch_state(bip, cfg)
-    x_f = swap_legs(bip, x_i)
-    dsp = PhaseSpec("cyclic_dsp", "dsp", t0, T_ds, x_t, x_f, heel_x=L - bip.foot.sole_length,
-                    heel_rocker=g.heel_rocker_s, origin_x=origin_x)
+    level = _gap_ends(bip, cfg, 0.0, None)
+    dsp = _double_support(bip, cfg, "cyclic_dsp", t0, level, 0.0, origin_x, 0.0, "end_dsp")
     path = (-L, L - bip.foot.sole_length)
-    ssp = PhaseSpec("cyclic_ssp", "ssp", t0 + T_ds, T - T_ds, x_i, x_t, origin_x=origin_x + L, curve=path,
-                    obstacles=swing_obstacles(obstacle_zones(bip, cfg), L, path))
+    ssp = dataclasses.replace(_single_support(bip, cfg, "cyclic_ssp", t0 + dsp.duration, level, level, origin_x + L, 0.0),
+                              obstacles=swing_obstacles(obstacle_zones(bip, cfg), L, path))
     check_contact_momentum(bip, cfg, [dsp, ssp])  # margins no motion between these ends can meet
     return [dsp, ssp]
 
@@ -60,57 +54,48 @@ def stair_step_specs(bip: BipModel, cfg: GaitConfig, t0: float = 0.0, origin_x: 
     if cfg.steps:
         raise ConfigError("step", f"{len(cfg.steps)} tables", "[[step]] tables give a walk's steps (bip-opt walk): the "
                           "stair step is the [stair] table's")
-    onto, dsp, after = _footprint_phases(bip, cfg, [0.0, cfg.stair.rise_m, 0.0], [None, cfg, None], t0,
-                                         origin_x, names=("stair_onto_ssp", "stair_dsp", "stair_after_ssp"))
+    L, h = cfg.gait.step_length_m, cfg.stair.rise_m
+    level, stair = _gap_ends(bip, cfg, 0.0, None), _gap_ends(bip, cfg, h, cfg)
+    onto = _single_support(bip, cfg, "stair_onto_ssp", t0, level, stair, origin_x, 0.0)
+    dsp = _double_support(bip, cfg, "stair_dsp", t0 + onto.duration, stair, h, origin_x, 0.0, "stair_dsp_end")
+    after = _single_support(bip, cfg, "stair_after_ssp", t0 + L / cfg.gait.speed_m_s, stair, level, origin_x + L, h)
     check_contact_momentum(bip, cfg, [onto, dsp, after])
     return [onto, dsp, after]
 
 
-def _footprint_phases(bip, cfg, rises, gap_cfgs, t0, origin_x, names, origin_y=0.0):
-    """The single support, double support and single support over the footprints
-    F_0 ... F_3 of gaps with ``rises`` [r_0, r_1, r_2] (r_k: F_{k+1}'s ground above F_k's, m)
-    and their configurations (``gap_cfgs[k]``, whose ``[stair]`` is gap k's edge; None
-    where r_k = 0): SSP with stance F_1, DSP with rear F_1, SSP with stance F_2.
-    ``origin_x``, ``origin_y``: F_1's tip."""
+def _gap_ends(bip, cfg, rise, gap_cfg) -> tuple:
+    """(rise, heel-touch, toe-off, edge ahead, edge behind) of a gap between two footprints,
+    the far one ``rise`` above the near one (m): the heel-touch that lands across it, the
+    toe-off whose rear foot stands on its near side, and its edge (a ledge zone) in the
+    frames of the single supports before and after it; the tables' states and no edge
+    where it is level, else those of ``gap_cfg``'s ``[stair]``
+    (:func:`~bip_opt.gait.transitions.stair_states`, computed once per gap)."""
+    if rise == 0.0:
+        return 0.0, heel_touch_state(bip, cfg), toe_off_state(bip, cfg), None, None
+    return (rise, *stair_states(bip, gap_cfg), *stair_zones(bip, gap_cfg))
+
+
+def _double_support(bip, cfg, name, t0, gap, rise, origin_x, origin_y, end_name):
+    """The double support across ``gap`` (:func:`_gap_ends`): from its heel-touch to its
+    toe-off with the legs exchanged, the front heel ``rise`` above the rear foot."""
+    g = cfg.gait
+    L = g.step_length_m
+    return PhaseSpec(name, "dsp", t0, g.dsp_fraction * (L / g.speed_m_s), gap[1], swap_legs(bip, gap[2], end_name),
+                     heel_x=L - bip.foot.sole_length, heel_y=rise, heel_rocker=g.heel_rocker_s, origin_x=origin_x,
+                     origin_y=origin_y)
+
+
+def _single_support(bip, cfg, name, t0, behind, ahead, origin_x, origin_y):
+    """The single support between the gaps ``behind`` and ``ahead`` (:func:`_gap_ends`):
+    from the toe-off on the near side of the one behind to the heel-touch across the one
+    ahead; the clearance curve on the ramp between the two ground levels, the edge of each
+    gap with a rise on its swing path."""
     g = cfg.gait
     L, ell = g.step_length_m, bip.foot.sole_length
     T = L / g.speed_m_s
-    T_ds = g.dsp_fraction * T
-    ssp1 = _single_support(bip, cfg, names[0], t0, rises[0], rises[1], gap_cfgs[0], gap_cfgs[1], origin_x, origin_y)
-    x_t = ssp1.end
-    x_f = swap_legs(bip, _toe_off(bip, cfg, rises[1], gap_cfgs[1]), f"{names[1]}_end")
-    dsp = PhaseSpec(names[1], "dsp", t0 + T - T_ds, T_ds, x_t, x_f,
-                    heel_x=L - ell, heel_y=rises[1], heel_rocker=g.heel_rocker_s, origin_x=origin_x, origin_y=origin_y)
-    ssp2 = _single_support(bip, cfg, names[2], t0 + T, rises[1], rises[2], gap_cfgs[1], gap_cfgs[2], origin_x + L,
-                           origin_y + rises[1])
-    return ssp1, dsp, ssp2
-
-
-def _heel_touch(bip, cfg, rise, gap_cfg):
-    """The heel-touch onto a footprint ``rise`` above the stance foot's (level: the table's)."""
-    return heel_touch_state(bip, cfg) if rise == 0.0 else stair_states(bip, gap_cfg)[0]
-
-
-def _toe_off(bip, cfg, rise, gap_cfg):
-    """The toe-off whose rear foot stands ``rise`` below the stance foot's (the gap's rise)."""
-    return toe_off_state(bip, cfg) if rise == 0.0 else stair_states(bip, gap_cfg)[1]
-
-
-def _single_support(bip, cfg, name, t0, rise_behind, rise_ahead, cfg_behind, cfg_ahead, origin_x, origin_y):
-    """The single support whose stance foot stands ``rise_behind`` above the rear footprint
-    and lands ``rise_ahead`` above itself: the clearance curve on the ramp between the two
-    ground levels, the edge of each gap with a rise on its swing path."""
-    g = cfg.gait
-    L, ell = g.step_length_m, bip.foot.sole_length
-    T = L / g.speed_m_s
-    zones = ()
-    if rise_behind:
-        zones += (stair_zones(bip, cfg_behind)[1],)
-    if rise_ahead:
-        zones += (stair_zones(bip, cfg_ahead)[0],)
-    return PhaseSpec(name, "ssp", t0, T - g.dsp_fraction * T, _toe_off(bip, cfg, rise_behind, cfg_behind),
-                     _heel_touch(bip, cfg, rise_ahead, cfg_ahead), origin_x=origin_x, origin_y=origin_y,
-                     curve=(-L, L - ell), levels=(-rise_behind if rise_behind else 0.0, rise_ahead), obstacles=zones)
+    zones = tuple(z for z in (behind[4], ahead[3]) if z is not None)
+    return PhaseSpec(name, "ssp", t0, T - g.dsp_fraction * T, behind[2], ahead[1], origin_x=origin_x, origin_y=origin_y,
+                     curve=(-L, L - ell), levels=(-behind[0] if behind[0] else 0.0, ahead[0]), obstacles=zones)
 
 
 def _walk_obstacles_only(cfg) -> None:
@@ -161,31 +146,29 @@ def walk_specs(bip: BipModel, cfg: GaitConfig, steps: int | None = None):
     tables = walk_steps(cfg, steps)
     rises = [0.0] + [s.rise_m for s in tables]  # r_k: F_{k+1} above F_k; F_0 and F_1 the start's
     _check_rises(cfg, rises)
-    gap_cfgs = [None] + [dataclasses.replace(cfg, stair=s.stair(cfg.stair)) if s.rise_m else None for s in tables]
-    named = [("cyclic_dsp", "cyclic_ssp")] if len(tables) == 1 else [(f"step{n}_dsp", f"step{n}_ssp")
-                                                                      for n in range(1, len(tables) + 1)]
     stand0 = standing_state(bip, cfg, "start")
     stand1 = standing_state(bip, cfg, "stop")
+    level = _gap_ends(bip, cfg, 0.0, None)
+    gaps = [level]  # gap k, between F_k and F_{k+1}
+    for i, s in enumerate(tables):
+        try:
+            gaps.append(_gap_ends(bip, cfg, s.rise_m, dataclasses.replace(cfg, stair=s.stair(cfg.stair)))
+                        if s.rise_m else level)
+        except ConfigError as exc:
+            raise _on_step(exc, s, i) from None
+    named = [("cyclic_dsp", "cyclic_ssp")] if len(tables) == 1 else [(f"step{n}_dsp", f"step{n}_ssp")
+                                                                      for n in range(1, len(tables) + 1)]
     x_d = toe_off_state(bip, cfg, "decel_toe_off")
     zones = obstacle_zones(bip, cfg)
     gap_zones = [zones] + [zones + obstacle_zones(bip, cfg, i) for i in range(len(tables))] + [zones]  # gap k
-    T = L / g.speed_m_s
-    T_ds = g.dsp_fraction * T
-    start = PhaseSpec("start_ssp", "ssp", 0.0, cfg.start.duration_s, stand0, heel_touch_state(bip, cfg),
+    start = PhaseSpec("start_ssp", "ssp", 0.0, cfg.start.duration_s, stand0, level[1],
                       origin_x=0.0, curve=(0.0, L - ell), obstacles=swing_obstacles(zones, L, (0.0, L - ell)))
     specs, t0, y = [start], start.duration, 0.0
     for n, (dsp_name, ssp_name) in enumerate(named, start=1):  # DSP_n: rear F_{n-1}; SSP_n: stance F_n
-        try:
-            x_t = specs[-1].end
-            dsp = PhaseSpec(dsp_name, "dsp", t0, T_ds, x_t, swap_legs(bip, _toe_off(bip, cfg, rises[n - 1], gap_cfgs[n - 1]),
-                                                                      f"{dsp_name}_end" if len(named) > 1 else "end_dsp"),
-                            heel_x=L - ell, heel_y=rises[n - 1], heel_rocker=g.heel_rocker_s, origin_x=(n - 1) * L,
-                            origin_y=y)
-            y += rises[n - 1]
-            ssp = _single_support(bip, cfg, ssp_name, t0 + T_ds, rises[n - 1], rises[n], gap_cfgs[n - 1], gap_cfgs[n],
-                                  n * L, y)
-        except ConfigError as exc:
-            raise _on_step(exc, n, tables) from None
+        dsp = _double_support(bip, cfg, dsp_name, t0, gaps[n - 1], rises[n - 1], (n - 1) * L, y,
+                              f"{dsp_name}_end" if len(named) > 1 else "end_dsp")
+        y += rises[n - 1]
+        ssp = _single_support(bip, cfg, ssp_name, t0 + dsp.duration, gaps[n - 1], gaps[n], n * L, y)
         if gap_zones[n] or gap_zones[n - 1]:  # the obstacles on the swing path, ahead and behind
             ssp = dataclasses.replace(ssp, obstacles=ssp.obstacles + swing_obstacles(gap_zones[n], L, (-L, L - ell),
                                                                                      behind=gap_zones[n - 1]))
@@ -230,17 +213,14 @@ def _check_rises(cfg, rises) -> None:
                               "ground: not with a stair in the walk (give each obstacle its step)")
 
 
-def _on_step(exc: ConfigError, n: int, tables) -> ConfigError:
-    """A stair's refusal at step n (DSP_n, SSP_n: the gaps n - 1 and n) reported against the
-    ``step[i].key`` whose table gave the value, else the ``[stair]`` key it came from."""
+def _on_step(exc: ConfigError, table, i: int) -> ConfigError:
+    """A stair's refusal at the walk's ``[[step]]`` i reported against ``step[i].key`` where
+    that table gave the value, else against the ``[stair]`` key it came from."""
     key = getattr(exc, "key", None)
     if not (isinstance(key, str) and key.startswith("stair.")):
         return exc
     name = key.split(".", 1)[1]
-    for i in (n - 1, n - 2):  # the gap ahead of SSP_n is step n-1's, the one behind step n-2's
-        if 0 <= i < len(tables) and tables[i].rise_m and tables[i].gave(name):
-            return ConfigError(f"step[{i}].{name}", exc.value, exc.limit)
-    return exc
+    return ConfigError(f"step[{i}].{name}", exc.value, exc.limit) if table.gave(name) else exc
 
 
 def solve_one(bip: BipModel, job, say, blas_threads: int | None = 1):

@@ -213,10 +213,11 @@ def _stick_axes(ax, res: Results, bip: BipModel, phases, n_postures: int, title:
         raise BipOptError(f"no samples to draw in {title}")
     xmin, xmax = min(all_x) - 0.1, max(all_x) + 0.1
     low = min(0.0, min(all_y))  # a step down's lower level
-    for x0, x1, y in res.ground_segments(xmin, xmax):  # level ground, or a stair's levels
+    ground = res.ground_segments(xmin, xmax)  # level ground, or a stair's levels
+    for x0, x1, y in ground:
         ax.fill_between([x0, x1], low - 0.03, y, color="0.85", zorder=0, lw=0)
         ax.plot([x0, x1], [y, y], color="k", lw=1.5, zorder=0)
-    for (_, e, y0), (_, _, y1) in zip(res.ground_segments(xmin, xmax), res.ground_segments(xmin, xmax)[1:]):
+    for (_, e, y0), (_, _, y1) in zip(ground, ground[1:]):
         ax.plot([e, e], [y0, y1], color="k", lw=1.5, zorder=0)  # a riser
     ax.set_xlim(xmin, xmax)
     ax.set_ylim(low - 0.03, max(all_y) + 0.08)
