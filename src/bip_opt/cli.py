@@ -140,7 +140,7 @@ def _solve(args, build_specs, optimized) -> int:
     from .io import check_file_target
     from .model import BipModel
 
-    bip = BipModel()
+    bip = BipModel(slope_rad=cfg.gait.slope_rad)
     specs = build_specs(bip, cfg)  # postures, balance, torques, reach: checked before any solving
     out = Path(os.path.realpath(args.out))
     html = Path(os.path.realpath(args.html)) if args.html else None

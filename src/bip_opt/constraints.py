@@ -194,7 +194,7 @@ class ReactionMap:
         a0_phi = dsp.S_inv @ th_dd0
         au_phi = dsp.S_inv @ th_ddu
         m = self.bip.total_mass
-        g = np.array([0.0, -self.bip.gravity])
+        g = self.bip.gravity_vector  # (0, -g) on level ground
         pin.centerOfMass(full, data.pin, phi, v, a0_phi)
         acom0 = data.pin.acom[0][[0, 2]]
         Jcom = pin.jacobianCenterOfMass(full, data.pin, phi)[[0, 2], :]

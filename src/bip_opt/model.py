@@ -248,12 +248,22 @@ class BipModel:
     total_mass : float
         kg.
     gravity : float
-        m/s^2.
+        m/s^2, its magnitude.
+    slope_rad : float
+        The ground's inclination (rad, positive: the ground rises forward).  Every kernel
+        works in the ground's frame (X along the ground, Y along its normal), where a
+        slope turns gravity by ``slope_rad`` (docs/gait.md, "Slopes").
+    gravity_vector : ndarray, shape (2,)
+        (g_X, g_Y) = g (-sin(slope), -cos(slope)) in that frame (m/s^2).
     """
 
-    def __init__(self, urdf_path=None):
+    def __init__(self, urdf_path=None, slope_rad: float = 0.0):
         path = Path(urdf_path) if urdf_path is not None else default_urdf_path()
         model, visual = _load_urdf(path)
+        self.slope_rad = float(slope_rad)
+        if self.slope_rad != 0.0:
+            g = float(np.linalg.norm(model.gravity.linear))
+            model.gravity.linear[:] = [-g * math.sin(self.slope_rad), 0.0, -g * math.cos(self.slope_rad)]
         self.urdf_path = path
         frames = [f.name for f in model.frames]
         for link in REQUIRED_LINKS:
@@ -269,7 +279,9 @@ class BipModel:
         self.full = model
         self.visual_model = visual
         self.total_mass = float(sum(model.inertias[j].mass for j in range(1, model.njoints)))
-        self.gravity = float(-model.gravity.linear[2])
+        self.gravity = float(np.linalg.norm(model.gravity.linear))
+        self.gravity_vector = np.array([model.gravity.linear[0], model.gravity.linear[2]])
+        self.gravity_vector.setflags(write=False)
         self.foot = self._read_foot()
         self.dsp = PhaseModel("dsp", model, np.arange(7))
         q_lock = np.zeros(model.nq)

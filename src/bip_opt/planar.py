@@ -11,7 +11,8 @@ and whose derivatives of any order are short expressions (docs/dynamics.md):
 * every point P fixed on the chain is  P(theta) = P0 + sum_k R(theta_k) d_Pk;
 * the mass matrix is  M_kl = A_kl cos(theta_k - theta_l) + B_kl sin(theta_k - theta_l)
   (+ I_k on the diagonal), A symmetric, B antisymmetric;
-* the potential is  V = g m Y_G(theta), Y_G from the centre-of-mass coefficients.
+* the potential is  V = -m g.G(theta), G from the centre-of-mass coefficients and
+  g = (g_X, g_Y) the gravity vector of the ground's frame (m g Y_G on level ground).
 
 The coefficients are read from the Pinocchio model built from the URDF (masses,
 centres of mass, inertias, frame Jacobians at theta = 0), so the URDF stays the only
@@ -49,7 +50,9 @@ class PlanarChain:
     mass : float
         Total mass (kg).
     gravity : float
-        m/s^2.
+        m/s^2, the magnitude.
+    weight : ndarray, shape (2,)
+        -m g (N): the weight's opposite in the ground's frame, (0, m g) on level ground.
     A, B : ndarray, shape (7, 7)
         Mass-matrix coefficients (kg m^2): A symmetric (its diagonal includes the
         rotational inertias), B antisymmetric.
@@ -90,6 +93,9 @@ class PlanarChain:
             dG[b] = self._coefficients(np.array([c_world[0], c_world[2]]), Jp[[0, 2]] @ ph.S_inv)[1]
         self.masses = masses
         self.mass = float(masses.sum())
+        gx, gy = bip.gravity_vector
+        self.weight = np.array([-self.mass * gx, -self.mass * gy])
+        self.weight.setflags(write=False)
         self.A = np.einsum("b,bki,bli->kl", masses, dG, dG) + np.diag(inertia)
         cross = dG[:, :, None, 0] * dG[:, None, :, 1] - dG[:, :, None, 1] * dG[:, None, :, 0]
         self.B = np.einsum("b,bkl->kl", masses, cross)
@@ -147,13 +153,21 @@ class PlanarChain:
         return -_rotated(D, c, s, quarter=0)
 
     def potential_gradient(self, c, s):
-        """dV/dtheta (..., 7) (N m) and the diagonal of its Hessian (..., 7)."""
-        m, g = self.mass, self.gravity
+        """dV/dtheta (..., 7) (N m) and the diagonal of its Hessian (..., 7).
+
+        V = w.G with w = -m g: dG/dtheta_k = z0 x R_k com_k, d2G/dtheta_k^2 = -R_k com_k."""
+        wx, wy = self.weight
         R = _rotated(self.com, c, s, quarter=0)  # (..., 2, 7): R_k com_k
-        return m * g * R[..., 0, :], -m * g * R[..., 1, :]
+        if wx == 0.0:  # level ground: the terms of g_X vanish
+            return wy * R[..., 0, :], -wy * R[..., 1, :]
+        return wy * R[..., 0, :] - wx * R[..., 1, :], -wx * R[..., 0, :] - wy * R[..., 1, :]
 
     def potential(self, c, s):
-        return self.mass * self.gravity * (self.com_position(c, s)[..., 1])
+        G = self.com_position(c, s)
+        wx, wy = self.weight
+        if wx == 0.0:
+            return wy * G[..., 1]
+        return wx * G[..., 0] + wy * G[..., 1]
 
     def com_position(self, c, s):
         return _rotate_sum(self.com, c, s)

@@ -574,7 +574,7 @@ class Piece:
         JRc = rot90_rows(Rc)
         m = ch.mass
         v2 = v * v
-        F0 = -m * np.einsum("kij,kj->ki", Rc, v2) + np.array([0.0, m * ch.gravity])
+        F0 = -m * np.einsum("kij,kj->ki", Rc, v2) + ch.weight  # (0, m g) on level ground
         dF_da = m * JRc
         extra = dict(Rc=Rc, JRc=JRc)
         if self.kind == "dsp":

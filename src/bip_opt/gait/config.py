@@ -218,6 +218,13 @@ def validate(cfg: dict, given=frozenset(), auto=frozenset()) -> dict:
         _positive(cfg, "gait", key)
     if not g["min_normal_force_N"] >= 0.0:
         raise ConfigError("gait.min_normal_force_N", g["min_normal_force_N"], "must be >= 0")
+    limit = math.degrees(math.atan(g["friction_coefficient"]))
+    if not abs(g["slope_deg"]) < limit:
+        raise ConfigError(
+            "gait.slope_deg", g["slope_deg"],
+            f"must lie in (-{limit:.2f}, {limit:.2f}) degrees: on a ground steeper than atan(gait.friction_coefficient) "
+            f"= atan({g['friction_coefficient']:g}) no foot can stand still without sliding",
+        )
     if not 0.0 < g["dsp_fraction"] < 1.0:
         raise ConfigError("gait.dsp_fraction", g["dsp_fraction"], "must lie in (0, 1)")
     T = g["step_length_m"] / g["speed_m_s"]
@@ -394,6 +401,10 @@ def load_config(path=None, overrides: dict | None = None) -> dict:
         if STEP in layer:
             steps = parse_steps(layer.pop(STEP))
         cfg = _merge(cfg, layer)
+    if cfg["gait"]["slope_deg"] != 0.0 and (obstacles or any(st.rise_m != 0.0 for st in steps)):
+        raise ConfigError("gait.slope_deg", cfg["gait"]["slope_deg"],
+                          "a walk on a slope has no [[obstacle]] tables and no stairs ([[step]] rise_m): "
+                          "their heights are measured along the vertical, the slope's kernels along its normal")
     given = given_keys(cfg, base)
     resolved, auto = _resolve_auto(cfg)
     return GaitConfig.from_dict(validate(resolved, given, auto), auto, given, obstacles, steps)
@@ -507,6 +518,12 @@ class Gait:
     friction_coefficient: float
     min_normal_force_N: float
     hip_travel_centre_m: float
+    slope_deg: float = 0.0
+
+    @property
+    def slope_rad(self) -> float:
+        """The ground's inclination (rad, positive: rising forward; docs/gait.md, "Slopes")."""
+        return math.radians(self.slope_deg)
 
     @property
     def period_s(self) -> float:

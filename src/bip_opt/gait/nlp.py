@@ -180,7 +180,12 @@ class PieceExpressions:
         N = ca.vertcat(*[ca.horzcat(*[N7[k][l] for l in I]) for k in I])
         m, g = ch.mass, ch.gravity
         Rc = [(c[k] * ch.com[k, 0] - s[k] * ch.com[k, 1], s[k] * ch.com[k, 0] + c[k] * ch.com[k, 1]) for k in range(7)]
-        V_q = ca.vertcat(*[m * g * Rc[k][0] for k in I])
+        wx, wy = ch.weight  # -m g: (0, m g) on level ground
+
+        def dV(k):  # dV/dtheta_k = wy (R_k com_k)_X - wx (R_k com_k)_Y
+            return m * g * Rc[k][0] if wx == 0.0 else wy * Rc[k][0] - wx * Rc[k][1]
+
+        V_q = ca.vertcat(*[dV(k) for k in I])
         v2 = v * v
         Q = ca.mtimes(M, a) - ca.mtimes(N, v2) + V_q
         force = ca.mtimes(ca.DM(piece.B_act), u[:6])
@@ -195,14 +200,16 @@ class PieceExpressions:
         else:
             self.closure = self.closure_acceleration = None
         self.dynamics = ca.Function("dynamics", [q, v, a, u], [Q - force])
-        # the ground's force on the robot: F = m (a_G + g) (Piece.reaction_terms)
+        # the ground's force on the robot: F = m (a_G - g) (Piece.reaction_terms)
         Fx = -m * sum(Rc[k][0] * v2[j] for j, k in enumerate(I)) + m * sum(-Rc[k][1] * a[j] for j, k in enumerate(I))
-        Fy = (-m * sum(Rc[k][1] * v2[j] for j, k in enumerate(I)) + m * g
+        if wx != 0.0:
+            Fx = Fx + wx
+        Fy = (-m * sum(Rc[k][1] * v2[j] for j, k in enumerate(I)) + (m * g if wx == 0.0 else wy)
               + m * sum(Rc[k][0] * a[j] for j, k in enumerate(I)))
         if piece.kind == "ssp":  # the moment about B1 shared by the sole's ends
             m_row = [sum(M7[i][l] for i in range(7)) for l in I]
             n_row = [sum(N7[i][l] for i in range(7)) for l in I]
-            Mz = sum(m_row[j] * a[j] - n_row[j] * v2[j] for j in range(n)) + sum(m * g * Rc[k][0] for k in range(7))
+            Mz = sum(m_row[j] * a[j] - n_row[j] * v2[j] for j in range(n)) + sum(dV(k) for k in range(7))
             r = ca.vertcat(Fx, -Mz / piece.ell, Fy + Mz / piece.ell)
         else:  # the rear foot on its tip: the whole force less the front foot's (lambda_1, lambda_2)
             r = ca.vertcat(Fx - u[6], Fy - u[7])

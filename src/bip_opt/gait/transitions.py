@@ -179,6 +179,8 @@ def _single_support_state(bip: BipModel, cfg: GaitConfig, section: str, c: dict,
     a2, a3 = _stance_leg_guess(bip, hip, where, key, value)
     a4, a5 = _swing_leg_guess(bip, cfg, section, hip, ankle)
     trunk = math.radians(c["trunk_angle_deg"])
+    if cfg.gait.slope_deg != 0.0:  # trunk_angle_deg is from the world's horizontal (docs/gait.md, "Slopes")
+        trunk -= cfg.gait.slope_rad
     theta0 = np.array([bip.theta1_flat, a2, a3, a4, a5, theta6, trunk])
     ps = _Posture(bip)
     theta = ps.solve(theta0, hip, trunk, theta6, foot, foot_pos, section)
@@ -267,7 +269,7 @@ def posture_margins(bip: BipModel, cfg, section: str) -> dict:
         out[f"{section}.holding_torque.{name}"] = (limit - abs(float(t))) / limit
     if SECTION_KINDS[section] == "standing":
         r = static_reactions(bip, state)
-        weight = bip.total_mass * bip.gravity
+        weight = -bip.total_mass * bip.gravity_vector[1]  # the normal load, m g on level ground
         nmin = cfg.gait.min_normal_force_N
         out[f"{section}.heel_force"] = (float(r[1]) - nmin) / weight
         out[f"{section}.tip_force"] = (float(r[2]) - nmin) / weight
@@ -494,9 +496,10 @@ def check_contact_momentum(bip: BipModel, cfg, specs) -> None:
     """Refuse, before any solving, a normal-force margin or a friction coefficient that no
     motion between a phase's fixed end states can meet (docs/runs.md).
 
-    Over a phase of duration T the ground's normal forces (all vertical: the ground is
-    flat) give the impulse m (g T + dv_y), dv the change of the centre of mass's velocity
-    between the end states, which are fixed; their tangential forces give m dv_x.  Hence
+    Over a phase of duration T the ground's normal forces (all along the ground's normal
+    Y) give the impulse m (g T + dv_y), dv the change of the centre of mass's velocity
+    between the end states, which are fixed; their tangential forces give m dv_x (on a
+    slope, m (dv - g T) in the ground's frame, g the gravity vector).  Hence
     two necessary conditions, exact consequences of the momentum balance:
 
     * ``gait.min_normal_force_N`` times the loaded points' seconds
@@ -510,12 +513,14 @@ def check_contact_momentum(bip: BipModel, cfg, specs) -> None:
     ConfigError
         Naming the key, the phase, the impulse needed and the one the ground can give.
     """
-    m, g = bip.total_mass, bip.gravity
+    m = bip.total_mass
+    gx, gy = bip.gravity_vector  # (0, -g) on level ground
     nmin, f = cfg.gait.min_normal_force_N, cfg.gait.friction_coefficient
     for spec in specs:
         T = spec.duration
         dv = com_velocity(bip, spec.end) - com_velocity(bip, spec.start)
-        normal = m * (g * T + dv[1])  # N s, the integral of the total normal force
+        normal = m * (dv[1] - gy * T)  # N s, the integral of the total normal force
+        tangential = m * (dv[0] - gx * T)  # N s, of the total tangential force
         seconds, points = loaded_point_seconds(spec)
         if nmin * seconds > (1.0 + MOMENTUM_SLACK) * normal:
             raise ConfigError(
@@ -526,13 +531,14 @@ def check_contact_momentum(bip: BipModel, cfg, specs) -> None:
                 f"m (g T + dv_y) = {normal:.4g} N s over the phase (vertical momentum, dv_y = {dv[1]:+.3f} m/s "
                 f"between its fixed end states): at most {normal / seconds:.4g} N per point on average",
             )
-        if m * abs(dv[0]) > (1.0 + MOMENTUM_SLACK) * f * normal:
+        if abs(tangential) > (1.0 + MOMENTUM_SLACK) * f * normal:
+            along = f" and gravity's share along the slope, {-m * gx * T:+.4g} N s," if gx != 0.0 else ""
             raise ConfigError(
                 "gait.friction_coefficient", f,
                 f"{spec.name}: the centre of mass's forward velocity changes by {dv[0]:+.3f} m/s over {T:.4g} s "
-                f"between the phase's fixed end states, a horizontal impulse of {m * abs(dv[0]):.4g} N s, but "
+                f"between the phase's fixed end states{along} a tangential impulse of {abs(tangential):.4g} N s, but "
                 f"friction gives at most f m (g T + dv_y) = {f * normal:.4g} N s: f must be at least "
-                f"{abs(dv[0]) / (g * T + dv[1]):.4g}",
+                f"{abs(tangential) / normal:.4g}",
             )
 
 
@@ -543,7 +549,7 @@ def check_static_balance(bip: BipModel, state: TransitionState, cfg: GaitConfig,
     if min(r[1], r[2]) < nmin:
         ell = bip.foot.sole_length
         x_cop = -ell * r[1] / (r[1] + r[2])
-        weight = bip.total_mass * bip.gravity
+        weight = -bip.total_mass * bip.gravity_vector[1]  # the normal load, m g on level ground
         if 2.0 * nmin > weight:  # no posture: the two ends share the weight
             raise ConfigError(
                 "gait.min_normal_force_N", nmin,
@@ -641,6 +647,10 @@ def check_stair(bip: BipModel, cfg: GaitConfig) -> None:
     from the stance foot's tip and from the landing heel, its rise within the legs'
     reach (:func:`stair_rise_limit`); ConfigError naming the key and the limit."""
     st = cfg.stair
+    if cfg.gait.slope_deg != 0.0:
+        raise ConfigError("gait.slope_deg", cfg.gait.slope_deg,
+                          "a stair is on level ground: its rise is measured along the vertical, "
+                          "the slope's kernels along its normal")
     gap = cfg.gait.step_length_m - bip.foot.sole_length
     e, m = stair_edge(bip, cfg), st.margin_m
     if not m < e < gap - m:

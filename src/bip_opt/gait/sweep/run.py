@@ -179,7 +179,7 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
         workers = cap_processes(workers or usable_cores(), "workers", cfg.solver.max_nodes, warn or io_warn,
                                 default=workers is None)
     t0 = time.perf_counter()
-    bip = bip or BipModel()
+    bip = bip or BipModel(slope_rad=cfg.gait.slope_rad)
     settings = user_settings(cfg)
     identity = sweep_identity(cfg)
     if optimize_transitions:  # absent otherwise: the directories of fixed-transition sweeps stay as they were
