@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import signal
@@ -347,3 +348,68 @@ def test_screenshot_shows_a_stair_and_an_obstacle(tmp_path):
         # of the box and 18671 of the tread here, 52 and 0 on the same page without them
         close = (np.abs(hue - ref).max(axis=1) < 0.05) & (np.abs(flat.max(axis=1) - rgb.max()) < 0.1)
         assert close.sum() > 1000, f"{what} not visible in the screenshot ({close.sum()} pixels)"
+
+
+def _ground_top_rows(chromium, tmp_path, slope_deg):
+    """Per screenshot column, the topmost row of the ground's grey (GROUND_COLOR, Lambert
+    shading within 0.12) in the Meshcat page of fake results on a ground of ``slope_deg``."""
+    import json
+
+    from bip_opt.viz import view_results
+    from bip_opt.viz.meshcat_view import GROUND_COLOR
+
+    d = make_fake_results(tmp_path / f"res{slope_deg:g}", n=20)
+    summary = json.loads((d / "summary.json").read_text())
+    summary["config"]["gait"]["slope_deg"] = slope_deg
+    (d / "summary.json").write_text(json.dumps(summary))
+    html = tmp_path / f"s{slope_deg:g}.html"
+    view_results(d, static_html=html)
+    img = mpimg.imread(_screenshot(chromium, html, tmp_path))[:, :, :3]
+    grey = ((GROUND_COLOR >> 16) & 255) / 255.0
+    spread = img.max(axis=2) - img.min(axis=2)
+    ground = (spread < 0.02) & (np.abs(img.mean(axis=2) - grey) < 0.12)
+    return [int(np.argmax(ground[:, c])) if ground[:, c].any() else None for c in range(img.shape[1])]
+
+
+def test_the_meshcat_scene_is_turned_by_the_slope(tmp_path):
+    """On a 10 degree slope the scene (robot, ground, forces: drawn in the ground's frame) is
+    turned into the world's: the ground's far edge rises to the right in the screenshot, by
+    about tan(10 deg) of the width, where on level ground it is flat."""
+    chromium = _find_chromium()
+    if chromium is None:
+        pytest.skip("chromium not installed (apt-get install chromium) - cannot render the static HTML")
+    for slope, sign in ((0.0, 0), (10.0, 1)):
+        rows = _ground_top_rows(chromium, tmp_path, slope)
+        left, right = rows[250], rows[550]  # 300 px apart, both columns inside the ground's far edge
+        assert left is not None and right is not None, (slope, left, right)
+        rise = left - right  # rows count downwards
+        if sign == 0:
+            assert abs(rise) <= 3, rise
+        else:
+            assert rise > 0.5 * 300 * math.tan(math.radians(slope)), rise
+
+
+def test_the_stick_diagram_is_turned_by_the_slope(tmp_path):
+    """The stick diagram of a walk on a 10 degree slope shows the world: its ground line, drawn
+    in the ground's frame, rises at 10 degrees on the (equal-aspect) axes; level: flat."""
+    import json
+
+    from bip_opt.model import BipModel
+    from bip_opt.viz.plots import _stick_figure
+    from bip_opt.viz.results import load
+
+    for slope in (0.0, 10.0):
+        d = make_fake_results(tmp_path / f"res{slope:g}", n=20)
+        summary = json.loads((d / "summary.json").read_text())
+        summary["config"]["gait"]["slope_deg"] = slope
+        (d / "summary.json").write_text(json.dumps(summary))
+        res = load(d)
+        fig = _stick_figure(res, BipModel(), res.phases, 8, "t")
+        ax = fig.axes[0]
+        ground = [ln for ln in ax.lines if ln.get_linewidth() == 1.5 and ln.get_color() == "k"]
+        assert len(ground) == 1
+        # the line's ends in data coordinates of the axes, after its transform (the turn)
+        ends = ax.transData.inverted().transform(ground[0].get_transform().transform(ground[0].get_xydata()))
+        (x0, y0), (x1, y1) = ends[0], ends[-1]
+        assert math.degrees(math.atan2(y1 - y0, x1 - x0)) == pytest.approx(slope, abs=1e-9)
+        assert ("slope" in ax.get_title()) == (slope != 0.0)

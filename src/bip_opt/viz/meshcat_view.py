@@ -197,18 +197,28 @@ def _cop(pa, pb, na, nb):
     return (1.0 - w) * pa + w * pb
 
 
-def _set_camera(vis, center_xz, distance: float):
+def slope_turn(slope: float) -> np.ndarray:
+    """(4, 4) the turn by ``slope`` (rad) in the sagittal plane (x, z) that takes the ground's
+    frame, where everything is drawn, to the world's (the ground rising at ``slope``)."""
+    c, s = math.cos(slope), math.sin(slope)
+    W = np.eye(4)
+    W[0, 0], W[0, 2], W[2, 0], W[2, 2] = c, -s, s, c
+    return W
+
+
+def _set_camera(vis, center_xz, distance: float, turn=None):
     """Side view: camera on world -y looking at ``center``, world x to the right, z up.
 
     The orbit controls of meshcat's viewer look at the world origin whatever the
     transform of /Cameras/default, so the scene (/meshcat) is shifted to put ``center``
     (m) at the origin instead.  The camera object sits under /Cameras/default/rotated, a
     frame rotated +90 deg about x (three.js is y-up): position (0, 0, d) there is world
-    (0, -d, 0).
+    (0, -d, 0).  ``turn`` (4, 4): the scene turned first (a slope, :func:`slope_turn`),
+    ``center`` given in the world's frame.
     """
     T = np.eye(4)
     T[0, 3], T[2, 3] = -center_xz[0], -center_xz[1]
-    vis.set_transform(T)
+    vis.set_transform(T if turn is None else T @ turn)
     vis["/Cameras/default"].set_transform(np.eye(4))
     vis["/Cameras/default/rotated/<object>"].set_property("position", [0.0, 0.0, float(distance)])
 
@@ -334,7 +344,10 @@ def build_animation(directory, fps: float = 50, vis=None, simulated=None) -> Mes
         vis["/Background"].set_property("top_color", [1.0, 1.0, 1.0])
         vis["/Background"].set_property("bottom_color", [0.82, 0.82, 0.85])
         # whole robot (~1.6 m tall) in the 75 deg vertical field of view, and the walk's width
-        _set_camera(vis, (0.5 * (min(xs) + max(xs)), 0.8), max(1.6, 1.0 * (max(xs) - min(xs))))
+        turn = slope_turn(res.slope_rad) if res.slope_rad else None  # drawn in the ground's frame, seen in the world
+        centre = np.array([0.5 * (min(xs) + max(xs)), 0.0, 0.8, 1.0])
+        centre = centre if turn is None else turn @ centre
+        _set_camera(vis, (centre[0], centre[2]), max(1.6, 1.0 * (max(xs) - min(xs))), turn)
 
         anim = Animation(default_framerate=fps)
         for k, (pose, forces) in enumerate(zip(poses, arrows)):

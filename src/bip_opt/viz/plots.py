@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.transforms import Affine2D
 
 from ..errors import BipOptError
 from ..io import StagedDirectory, publish
@@ -162,6 +163,24 @@ def _bell(h: float, L: float, sole: float, origin_x: float, interval=None, level
     return x + origin_x, y + base, base
 
 
+def _to_world(ax, slope: float, box):
+    """Turn everything ``ax`` holds, drawn in the ground's frame, by ``slope`` (rad) about the
+    origin: the world's view, the ground rising at ``slope``.  ``box`` (x0, x1, y0, y1), the
+    drawing's extent in the ground's frame, is returned turned (its bounding box)."""
+    if slope == 0.0:
+        return box
+    turn = Affine2D().rotate(slope)
+    for art in (*ax.lines, *ax.collections, *ax.patches):
+        art.set_transform(turn + ax.transData)
+    x0, x1, y0, y1 = box
+    w = turn.transform(np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]]))
+    return w[:, 0].min(), w[:, 0].max(), w[:, 1].min(), w[:, 1].max()
+
+
+def _slope_note(res: Results) -> str:
+    return f" (slope {np.degrees(res.slope_rad):+g}°)" if res.slope_rad else ""
+
+
 def _stick_axes(ax, res: Results, bip: BipModel, phases, n_postures: int, title: str):
     """Postures of ``phases`` at regular time intervals, with swing-foot traces."""
     all_x, all_y = [], []
@@ -219,13 +238,14 @@ def _stick_axes(ax, res: Results, bip: BipModel, phases, n_postures: int, title:
         ax.plot([x0, x1], [y, y], color="k", lw=1.5, zorder=0)
     for (_, e, y0), (_, _, y1) in zip(ground, ground[1:]):
         ax.plot([e, e], [y0, y1], color="k", lw=1.5, zorder=0)  # a riser
-    ax.set_xlim(xmin, xmax)
-    ax.set_ylim(low - 0.03, max(all_y) + 0.08)
+    x0, x1, y0, y1 = _to_world(ax, res.slope_rad, (xmin, xmax, low - 0.03, max(all_y) + 0.08))
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
     ax.set_aspect("equal")
-    ax.set_xlabel("X (m)")
+    ax.set_xlabel("X (m)" + (", the world's horizontal" if res.slope_rad else ""))
     ax.set_ylabel("Y (m)")
     flag = res.flag(p["name"] for p in phases)
-    ax.set_title(title + flag, **_flag_style(flag))
+    ax.set_title(title + _slope_note(res) + flag, **_flag_style(flag))
     if ax.get_legend_handles_labels()[1]:
         ax.legend(fontsize=7, loc="upper left")
 
@@ -256,10 +276,11 @@ def stick_comparison(directories, titles, path, n_postures: int = 16) -> Path:
         _stick_axes(ax, res, bip, res.phases, n_postures, title)
     x0 = min(ax.get_xlim()[0] for ax in axes)
     x1 = max(ax.get_xlim()[1] for ax in axes)
+    y0 = min(ax.get_ylim()[0] for ax in axes)
     y1 = max(ax.get_ylim()[1] for ax in axes)
     for ax in axes:
         ax.set_xlim(x0, x1)
-        ax.set_ylim(-0.03, y1)
+        ax.set_ylim(y0, y1)
     fig.tight_layout()
     return save_figure(fig, Path(path))
 
@@ -276,22 +297,22 @@ def _gif(res: Results, bip: BipModel, path: Path, max_frames: int = GIF_MAX_FRAM
     postures = [_posture(bip, p["theta"][i], float(p.get("origin_x", 0.0)), float(p.get("origin_y", 0.0))) for p, i in
                 (samples[k] for k in pick)]
     xy = np.array([v for pts in postures for v in pts.values()])
-    xlim = (xy[:, 0].min() - 0.15, xy[:, 0].max() + 0.15)
-    ylim = (-0.05, xy[:, 1].max() + 0.1)
+    box = (xy[:, 0].min() - 0.15, xy[:, 0].max() + 0.15, -0.05, xy[:, 1].max() + 0.1)
     frames = []
     for k, pts in zip(pick, postures):
         fig = Figure(figsize=(4, 3), dpi=100)
         canvas = FigureCanvasAgg(fig)
         ax = fig.add_axes((0.02, 0.02, 0.96, 0.9))
-        ax.axhline(0.0, color="k", lw=1.2)
+        ax.plot(box[:2], (0.0, 0.0), color="k", lw=1.2)  # the ground
         _draw_posture(ax, pts, lw=2.0)
-        ax.set_xlim(*xlim)
-        ax.set_ylim(*ylim)
+        x0, x1, y0, y1 = _to_world(ax, res.slope_rad, box)
+        ax.set_xlim(x0, x1)
+        ax.set_ylim(y0, y1)
         ax.set_aspect("equal")
         ax.axis("off")
         p, _ = samples[k]
         bad = p["name"] in res.not_converged
-        ax.set_title(f"{p['name']}{' NOT CONVERGED' if bad else ''}  t = {times[k]:.3f} s", fontsize=8,
+        ax.set_title(f"{p['name']}{' NOT CONVERGED' if bad else ''}  t = {times[k]:.3f} s{_slope_note(res)}", fontsize=8,
                      **_flag_style(bad))
         canvas.draw()
         frames.append(np.asarray(canvas.buffer_rgba())[:, :, :3].copy())

@@ -41,6 +41,15 @@ class Results:
     def t_end(self) -> float:
         return float(max(p["t"][-1] for p in self.phases))
 
+    @property
+    def slope_rad(self) -> float:
+        """The ground's inclination (rad, ``gait.slope_deg`` of summary.json's configuration;
+        0 for level ground and for results written before slopes)."""
+        try:
+            return float(np.radians(float((self.summary.get("config") or {})["gait"]["slope_deg"])))
+        except (KeyError, TypeError, ValueError):
+            return 0.0
+
     def clearance(self):
         """(h, L) of the clearance bell curve in m, or None if the summary lacks them."""
         cfg = self.summary.get("config") or {}
