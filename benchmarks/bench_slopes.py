@@ -68,9 +68,7 @@ def optimized(bip, cfg, jobs) -> dict:
     except ConfigError as e:
         return {"refused": True, "key": e.key, "message": str(e)}
     block = extra["summary"]["transition_optimization"]["cyclic"]
-    from bip_opt.gait.report import analyse
-
-    outcomes = [analyse(bip, cfg_opt, r) for r in results]
+    outcomes = results  # the phases' PhaseOutcome at the optimum
     entries = [o.entry for o in outcomes]
     return {"refused": False, "success": block["success"], "message": block.get("message"),
             "converged": all(e["converged"] for e in entries), "total_cost": block["total_cost"],
@@ -108,7 +106,9 @@ def main():
         print(f"slope {deg:+g} deg: " + (f"refused ({row['key']})" if row["refused"] else
               f"converged {row['converged']}, E = {row['energy_J']:.1f} J, net work {row['net_work_J']:.2f} J "
               f"(m g L sin a = {climb:.2f} J), {row['seconds']:.0f} s"), flush=True)
-        if a.optimize:
+        if a.optimize and row["refused"]:  # the search starts at the configured transitions
+            out["optimized"][f"{deg:g}"] = {"refused": True, "key": row["key"], "message": row["message"]}
+        elif a.optimize:
             opt = optimized(bip, cfg, a.jobs)
             opt.update(potential_energy_gain_J=climb)
             out["optimized"][f"{deg:g}"] = opt

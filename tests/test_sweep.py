@@ -1,8 +1,8 @@
 """Gait maps (`bip-opt sweep`): grid parsing and bad input, the sweep directory, the choice
 of neighbours, and real sweeps on Dask clusters.
 
-The solving tests use a short mesh and a coarse defect (``solver.nodes = 21``, ``solver.tol = 1e-2``: one
-point then solves in three quarters of the time; they test the sweep machinery, not accuracy) and grids of
+The solving tests use a short mesh and a coarse defect (``solver.nodes = 11``, ``solver.tol = 3e-2``: one
+point then solves in half the time; they test the sweep machinery, not accuracy) and grids of
 at most 2 x 2:
   * a 2 x 2 sweep on a LocalCluster of two worker processes, checked row by row against
     solving the same points one by one in this process;
@@ -39,7 +39,8 @@ from bip_opt.io import read_results
 from helpers import descendants, sigint_as_in_a_terminal, start_time, still_running, wait_for
 
 CLI = [sys.executable, "-m", "bip_opt.cli"]
-SHORT = "[solver]\nnodes = 21\ntol = 1.0e-2\n"  # a short mesh, a coarse defect: the sweep machinery, not accuracy
+SHORT_TOL = 3.0e-2
+SHORT = f"[solver]\nnodes = 11\ntol = {SHORT_TOL!r}\n"  # a short mesh, a coarse defect: the sweep machinery, not accuracy
 
 
 def run(*args, timeout=300, **kw):
@@ -149,14 +150,14 @@ def test_infeasible_points_recorded_with_reason_and_config_change_refused(capsys
         assert r["converged"] is False and r["step_energy_J"] is None
     assert "4 infeasible" in stdout
     manifest = json.loads((out / "sweep.json").read_text())
-    assert manifest["configuration"]["solver"]["nodes"] == 21
+    assert manifest["configuration"]["solver"]["nodes"] == 11
     assert manifest["configuration"]["toe_off"]["hip_x_m"] == "auto"  # the user's settings, not the numbers
     before = (out / "sweep.csv").read_bytes()
     other = tmp_path / "other.toml"
     other.write_text("[solver]\nnodes = 31\n")
     code, _, err = in_process(capsys, "sweep", "--config", other, "--speed", "0.7,0.8", "--step-length", "0.6",
                               "--out", out)
-    one_line_error(code, err, "another configuration", "solver.nodes: 21 in the directory, 31 now")
+    one_line_error(code, err, "another configuration", "solver.nodes: 11 in the directory, 31 now")
     assert (out / "sweep.csv").read_bytes() == before
     stranger = tmp_path / "stranger"
     stranger.mkdir()
@@ -383,8 +384,8 @@ def test_two_by_two_on_two_local_workers_matches_one_by_one(bip, tmp_path, short
     assert after[pid]["status"] == "converged" and after[pid]["finished_utc"] >= rows[pid]["finished_utc"]
     # the same solution, to the error control's accuracy: it may have started from another
     # neighbour this time, and the refined mesh differs with the start (defects <= solver.tol,
-    # 1e-2 here)
-    assert after[pid]["step_energy_J"] == pytest.approx(rows[pid]["step_energy_J"], rel=1e-2)
+    # SHORT_TOL here)
+    assert after[pid]["step_energy_J"] == pytest.approx(rows[pid]["step_energy_J"], rel=SHORT_TOL)
     assert all(after[q] == rows[q] for q in rows if q != pid)
 
 

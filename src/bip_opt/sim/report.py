@@ -173,6 +173,11 @@ def write_video(sm: SimModel, result: SimulationResult, mp4: Path, gif: Path) ->
                 frames.append(renderer.render().copy())
         if not frames:
             return "simulate: video skipped (no frames)"
+        if sm.bip.slope_rad:  # simulated in the ground's frame: turned into the world's, as the other views
+            from PIL import Image
+
+            deg = float(np.degrees(sm.bip.slope_rad))
+            frames = [np.asarray(Image.fromarray(f).rotate(deg, resample=Image.BICUBIC)) for f in frames]
 
         tmp = mp4.with_name(f".{mp4.name}.tmp.mp4")
         writer = imageio_ffmpeg.write_frames(str(tmp), (width, height), fps=VIDEO_FPS, quality=7,
