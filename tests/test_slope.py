@@ -148,7 +148,7 @@ def test_the_cyclic_step_on_a_slope_pays_for_the_climb(tmp_path):
     assert summary["config"]["gait"]["slope_deg"] == GAIT_SLOPE_DEG
     work = sum(np.trapezoid(np.sum(p["tau"] * p["joint_rates"], axis=1), p["t"]) for p in phases)
     cfg = load_config(cfg_path)
-    climb = 104.81 * 9.81 * cfg.gait.step_length_m * math.sin(math.radians(GAIT_SLOPE_DEG))
+    climb = BipModel().total_mass * 9.81 * cfg.gait.step_length_m * math.sin(math.radians(GAIT_SLOPE_DEG))
     assert work == pytest.approx(climb, abs=1.0), (work, climb)
     # trunk angle: upright in the world, so theta_7 = 90 deg - slope in the ground's frame
     ssp = next(p for p in phases if p["kind"] == "ssp")
@@ -185,3 +185,45 @@ def test_the_physics_engine_turns_gravity_as_the_kernels_do():
     gx, gy = (float(v) for v in bip.gravity_vector)
     assert f'gravity="{gx!r} 0 {gy!r}"' in xml
     assert 'gravity="0 0 -9.81"' in mjcf_xml(BipModel(), SimSettings.from_config(load_config()))
+
+
+def test_the_momentum_bounds_on_a_slope_by_hand():
+    """check_contact_momentum on a slope: the ground's normal impulse over a phase is
+    m (g cos(a) T + dv_y) and its tangential impulse m (dv_x + g sin(a) T) (the momentum
+    balance in the ground's frame, written here with g and a, not the model's vector): at
+    each bound the check passes, just beyond it it refuses, naming the key."""
+    from bip_opt.gait.transitions import check_contact_momentum, com_velocity, loaded_point_seconds
+
+    a = math.radians(GAIT_SLOPE_DEG)
+    bip = BipModel(slope_rad=a)
+    cfg = load_config(overrides={"gait": {"slope_deg": GAIT_SLOPE_DEG}})
+    specs = cyclic_step_specs(bip, cfg)
+    m, g = bip.total_mass, 9.81
+    normal, tangential, seconds = [], [], []
+    for s in specs:
+        dv = com_velocity(bip, s.end) - com_velocity(bip, s.start)
+        normal.append(m * (g * math.cos(a) * s.duration + dv[1]))
+        tangential.append(m * (dv[0] + g * math.sin(a) * s.duration))
+        seconds.append(loaded_point_seconds(s)[0])
+    nmin = min(N / sec for N, sec in zip(normal, seconds))
+    fmin = max(abs(T) / N for T, N in zip(tangential, normal))
+    assert abs(tangential[1]) > 0.5 * m * g * abs(math.sin(a)) * specs[1].duration  # gravity's share counts
+
+    def with_(key, value):
+        return load_config(overrides={"gait": {"slope_deg": GAIT_SLOPE_DEG, key: value}})
+
+    check_contact_momentum(bip, with_("min_normal_force_N", 1.0009 * nmin), specs)
+    with pytest.raises(ConfigError, match="normal momentum") as e:
+        check_contact_momentum(bip, with_("min_normal_force_N", 1.0011 * nmin), specs)
+    assert e.value.key == "gait.min_normal_force_N"
+    check_contact_momentum(bip, with_("friction_coefficient", 1.0011 * fmin), specs)
+    with pytest.raises(ConfigError, match="along the slope") as e:
+        check_contact_momentum(bip, with_("friction_coefficient", 0.9989 * fmin), specs)
+    assert e.value.key == "gait.friction_coefficient"
+
+
+def test_a_model_of_another_slope_than_the_configuration_is_refused():
+    from bip_opt.errors import ArgumentError
+
+    with pytest.raises(ArgumentError, match="slope"):
+        cyclic_step_specs(BipModel(), load_config(overrides={"gait": {"slope_deg": GAIT_SLOPE_DEG}}))

@@ -94,7 +94,7 @@ class PlanarChain:
         self.masses = masses
         self.mass = float(masses.sum())
         gx, gy = bip.gravity_vector
-        self.weight = np.array([-self.mass * gx, -self.mass * gy])
+        self.weight = np.array([-self.mass * gx, -self.mass * gy]) + 0.0  # + 0.0: no -0.0 on level ground
         self.weight.setflags(write=False)
         self.A = np.einsum("b,bki,bli->kl", masses, dG, dG) + np.diag(inertia)
         cross = dG[:, :, None, 0] * dG[:, None, :, 1] - dG[:, :, None, 1] * dG[:, None, :, 0]

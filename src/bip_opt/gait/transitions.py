@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pinocchio as pin
 
-from ..errors import BipOptError, ConfigError
+from ..errors import ArgumentError, BipOptError, ConfigError
 from ..model import BipModel
 from .config import blame
 
@@ -178,6 +178,9 @@ def _single_support_state(bip: BipModel, cfg: GaitConfig, section: str, c: dict,
     where = f"{section} (stance leg{'; ' + note if note else ''})"
     a2, a3 = _stance_leg_guess(bip, hip, where, key, value)
     a4, a5 = _swing_leg_guess(bip, cfg, section, hip, ankle)
+    if bip.slope_rad != cfg.gait.slope_rad:
+        raise ArgumentError(f"the model's slope ({math.degrees(bip.slope_rad):g} deg) is not the configuration's "
+                            f"gait.slope_deg = {cfg.gait.slope_deg:g}: build it as BipModel(slope_rad=cfg.gait.slope_rad)")
     trunk = math.radians(c["trunk_angle_deg"])
     if cfg.gait.slope_deg != 0.0:  # trunk_angle_deg is from the world's horizontal (docs/gait.md, "Slopes")
         trunk -= cfg.gait.slope_rad
@@ -528,16 +531,18 @@ def check_contact_momentum(bip: BipModel, cfg, specs) -> None:
                 f"{spec.name}: its loaded contact points ({points}) must each carry at least this, "
                 f"{seconds:.4g} point-seconds over the phase's {T:.4g} s, an impulse of {nmin * seconds:.4g} N s, "
                 f"but the ground gives only "
-                f"m (g T + dv_y) = {normal:.4g} N s over the phase (vertical momentum, dv_y = {dv[1]:+.3f} m/s "
+                f"m (g{' cos(slope)' if gx != 0.0 else ''} T + dv_y) = {normal:.4g} N s over the phase "
+                f"({'normal' if gx != 0.0 else 'vertical'} momentum, dv_y = {dv[1]:+.3f} m/s "
                 f"between its fixed end states): at most {normal / seconds:.4g} N per point on average",
             )
         if abs(tangential) > (1.0 + MOMENTUM_SLACK) * f * normal:
-            along = f" and gravity's share along the slope, {-m * gx * T:+.4g} N s," if gx != 0.0 else ""
+            along = f" and gravity's share along the slope is {-m * gx * T:+.4g} N s:" if gx != 0.0 else ","
             raise ConfigError(
                 "gait.friction_coefficient", f,
                 f"{spec.name}: the centre of mass's forward velocity changes by {dv[0]:+.3f} m/s over {T:.4g} s "
                 f"between the phase's fixed end states{along} a tangential impulse of {abs(tangential):.4g} N s, but "
-                f"friction gives at most f m (g T + dv_y) = {f * normal:.4g} N s: f must be at least "
+                f"friction gives at most f m (g{' cos(slope)' if gx != 0.0 else ''} T + dv_y) = {f * normal:.4g} N s: "
+                f"f must be at least "
                 f"{abs(tangential) / normal:.4g}",
             )
 
@@ -553,7 +558,7 @@ def check_static_balance(bip: BipModel, state: TransitionState, cfg: GaitConfig,
         if 2.0 * nmin > weight:  # no posture: the two ends share the weight
             raise ConfigError(
                 "gait.min_normal_force_N", nmin,
-                f"standing still ({section}), the heel and the tip of the sole share the weight m g = {weight:.1f} N: "
+                f"standing still ({section}), the heel and the tip of the sole share the weight m g{' cos(slope)' if bip.slope_rad else ''} = {weight:.1f} N: "
                 f"both cannot carry {nmin:g} N, whatever the posture (at most {weight / 2:.1f} N each)",
             )
         key, value, note = blame(cfg, (f"{section}.hip_x_m", "gait.min_normal_force_N"))

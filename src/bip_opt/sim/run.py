@@ -233,6 +233,7 @@ def simulate_phase(sm: SimModel, kin: Kinematics, ph: PlannedPhase, state, *, kp
     held = {c: [] for c in sm.contact_geoms}
     height = {c: [] for c in sm.contact_geoms}
     fell, why = False, ""
+    upright = math.pi / 2 - sm.bip.slope_rad  # the world's vertical in the ground's frame
     for i in range(n):
         t = ph.t0 + i * dt
         theta_p, theta_dot_p = ph.angles(t)
@@ -267,8 +268,8 @@ def simulate_phase(sm: SimModel, kin: Kinematics, ph: PlannedPhase, state, *, kp
             rows[k].append(v)
         if pts["hip"][1] < FALL_HIP_FRACTION * standing_hip_z:
             fell, why = True, f"the hip fell to {pts['hip'][1]:.3f} m at t = {t1:.3f} s"
-        elif abs(theta[6] - math.pi / 2) > FALL_TRUNK_RAD:
-            fell, why = True, f"the trunk leaned {math.degrees(theta[6] - math.pi / 2):.1f} deg at t = {t1:.3f} s"
+        elif abs(theta[6] - upright) > FALL_TRUNK_RAD:
+            fell, why = True, f"the trunk leaned {math.degrees(theta[6] - upright):.1f} deg at t = {t1:.3f} s"
         if fell or not np.all(np.isfinite(d.qpos)):
             fell = True
             why = why or f"the simulation diverged at t = {t1:.3f} s"
@@ -301,8 +302,9 @@ def _rel_rms(sim: np.ndarray, plan: np.ndarray) -> float | None:
     return float(np.sqrt(np.mean((sim - plan) ** 2)) / ref)
 
 
-def phase_metrics(trace: PhaseTrace, dt: float) -> dict:
-    """The figures of one simulated phase (units in the keys)."""
+def phase_metrics(trace: PhaseTrace, dt: float, slope: float = 0.0) -> dict:
+    """The figures of one simulated phase (units in the keys); the trunk's angles from the
+    world's vertical (``slope``: the ground's inclination, rad)."""
     err = np.abs(trace.phi[:, 1:] - trace.phi_plan[:, 1:])
     out = {
         "name": trace.name,
@@ -313,8 +315,8 @@ def phase_metrics(trace: PhaseTrace, dt: float) -> dict:
         "max_joint_error_deg": float(np.degrees(err.max())) if err.size else None,
         "max_hip_path_error_m": float(np.linalg.norm(trace.hip - trace.hip_plan, axis=1).max()),
         "max_trunk_error_deg": float(np.degrees(np.abs(trace.theta7 - trace.theta7_plan).max())),
-        "trunk_angle_deg_range": [float(np.degrees(trace.theta7.min() - math.pi / 2)),
-                                  float(np.degrees(trace.theta7.max() - math.pi / 2))],
+        "trunk_angle_deg_range": [float(np.degrees(trace.theta7.min() + slope - math.pi / 2)),
+                                  float(np.degrees(trace.theta7.max() + slope - math.pi / 2))],
         "max_abs_torque_Nm": float(np.abs(trace.tau).max()),
         "saturated_fraction": float(trace.saturated.any(axis=1).mean()),
         "joint_drift_s": None,
@@ -430,7 +432,7 @@ def simulate_results(sm: SimModel, phases: list, *, feedforward_only: bool = Fal
             swaps.append({"before": ph.name, "kinetic_energy_J": [before, _kinetic_energy(sm, state)]})
         trace, state = simulate_phase(sm, kin, ph, state, kp=kp, kd=kd, standing_hip_z=standing_hip_z)
         traces.append(trace)
-        met = phase_metrics(trace, dt)
+        met = phase_metrics(trace, dt, sm.bip.slope_rad)
         failed = []
         if not feedforward_only:
             for key, limit in CRITERIA.items():

@@ -5,6 +5,8 @@ back, Ctrl-C and the manifest of runs.
 
 from __future__ import annotations
 
+import functools
+
 import math
 import time
 import uuid
@@ -213,7 +215,8 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
                 raise BipOptError(why)
         if feasible:
             try:
-                cluster = DaskCluster(workers, scheduler, connect_timeout_s, setup=worker_model)
+                cluster = DaskCluster(workers, scheduler, connect_timeout_s,
+                                      setup=functools.partial(worker_model, cfg.gait.slope_rad))
             except BaseException:  # nothing written yet: leave no trace
                 lock.release()
                 remove_dirs(created)
