@@ -227,3 +227,10 @@ def test_a_model_of_another_slope_than_the_configuration_is_refused():
 
     with pytest.raises(ArgumentError, match="slope"):
         cyclic_step_specs(BipModel(), load_config(overrides={"gait": {"slope_deg": GAIT_SLOPE_DEG}}))
+
+
+def test_the_export_header_says_the_frame_of_a_slope():
+    from bip_opt.gait.export import header
+
+    assert "slope of 3 deg" in header(["cyclic_ssp"], 100.0, "d", math.radians(3.0))
+    assert "slope" not in header(["cyclic_ssp"], 100.0, "d")
