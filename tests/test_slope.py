@@ -234,3 +234,16 @@ def test_the_export_header_says_the_frame_of_a_slope():
 
     assert "slope of 3 deg" in header(["cyclic_ssp"], 100.0, "d", math.radians(3.0))
     assert "slope" not in header(["cyclic_ssp"], 100.0, "d")
+
+
+def test_the_slope_example_loads_and_its_postures_are_accepted():
+    """examples/slope_walk.toml: a -3 degree walk (its solve is benchmarks/bench_slopes.py's)."""
+    from pathlib import Path
+
+    from bip_opt.gait.sequence import walk_specs
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "slope_walk.toml"
+    cfg = load_config(path)
+    assert cfg.gait.slope_deg == -3.0
+    specs = walk_specs(BipModel(slope_rad=cfg.gait.slope_rad), cfg)
+    assert [s.name for s in specs] == ["start_ssp", "cyclic_dsp", "cyclic_ssp", "decel_dsp", "stop_ssp"]
