@@ -14,15 +14,12 @@ import shutil
 import signal
 import stat
 import subprocess
-import sys
-import time
 
-import numpy as np
 import pytest
 
 from fake_results import make_fake_results
 from helpers import wait_for
-from test_runs import CLI, one_line_error, run, running, snapshot, timed
+from test_runs import one_line_error, run, running, snapshot, timed
 
 from bip_opt.errors import BipOptError, ConfigError
 from bip_opt.io import (MANIFEST, StagedDirectory, atomic_write, check_file_target, foreign_entries,
