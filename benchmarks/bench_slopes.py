@@ -90,12 +90,12 @@ def main():
     slopes = [float(s) for s in a.slopes.split(",") if s]
     walks = [float(s) for s in a.walks.split(",") if s]
     base = load_config()
-    m, g, L = None, 9.81, base.gait.step_length_m
+    L = base.gait.step_length_m
     out = {"benchmark": "the cyclic step on a slope at the shipped gait", "speed_m_s": base.gait.speed_m_s,
            "step_length_m": L, "jobs": a.jobs, "cyclic": {}, "optimized": {}, "walks": {}}
     for deg in slopes:
         bip = BipModel(slope_rad=math.radians(deg))
-        m = bip.total_mass
+        m, g = bip.total_mass, bip.gravity
         cfg = load_config(overrides={"gait": {"slope_deg": deg}})
         climb = m * g * L * math.sin(math.radians(deg))
         row = case(bip, cfg, cyclic_step_specs, a.jobs)

@@ -178,12 +178,12 @@ class PieceExpressions:
         N7 = [[B[k, l] * Cm[k][l] - A[k, l] * Sm[k][l] for l in range(7)] for k in range(7)]
         M = ca.vertcat(*[ca.horzcat(*[M7[k][l] for l in I]) for k in I])
         N = ca.vertcat(*[ca.horzcat(*[N7[k][l] for l in I]) for k in I])
-        m, g = ch.mass, ch.gravity
+        m = ch.mass
         Rc = [(c[k] * ch.com[k, 0] - s[k] * ch.com[k, 1], s[k] * ch.com[k, 0] + c[k] * ch.com[k, 1]) for k in range(7)]
         wx, wy = ch.weight  # -m g: (0, m g) on level ground
 
-        def dV(k):  # dV/dtheta_k = wy (R_k com_k)_X - wx (R_k com_k)_Y
-            return m * g * Rc[k][0] if wx == 0.0 else wy * Rc[k][0] - wx * Rc[k][1]
+        def dV(k):  # dV/dtheta_k = wy (R_k com_k)_X - wx (R_k com_k)_Y; no g_X term on level ground
+            return wy * Rc[k][0] if wx == 0.0 else wy * Rc[k][0] - wx * Rc[k][1]
 
         V_q = ca.vertcat(*[dV(k) for k in I])
         v2 = v * v
@@ -204,7 +204,7 @@ class PieceExpressions:
         Fx = -m * sum(Rc[k][0] * v2[j] for j, k in enumerate(I)) + m * sum(-Rc[k][1] * a[j] for j, k in enumerate(I))
         if wx != 0.0:
             Fx = Fx + wx
-        Fy = (-m * sum(Rc[k][1] * v2[j] for j, k in enumerate(I)) + (m * g if wx == 0.0 else wy)
+        Fy = (-m * sum(Rc[k][1] * v2[j] for j, k in enumerate(I)) + wy
               + m * sum(Rc[k][0] * a[j] for j, k in enumerate(I)))
         if piece.kind == "ssp":  # the moment about B1 shared by the sole's ends
             m_row = [sum(M7[i][l] for i in range(7)) for l in I]

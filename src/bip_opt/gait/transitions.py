@@ -169,6 +169,9 @@ def _single_support_state(bip: BipModel, cfg: GaitConfig, section: str, c: dict,
     (``check_torques``) the torques that hold the posture against gravity are within
     ``limits.torque_Nm`` (:func:`check_holding_torques`).
     """
+    if bip.slope_rad != cfg.gait.slope_rad:
+        raise ArgumentError(f"the model's slope ({math.degrees(bip.slope_rad):g} deg) is not the configuration's "
+                            f"gait.slope_deg = {cfg.gait.slope_deg:g}: build it as BipModel(slope_rad=cfg.gait.slope_rad)")
     hip = np.array([c["hip_x_m"], c["hip_y_m"]])
     _check_feet_apart(bip, cfg, section, ankle)
     # a hip out of the stance leg's reach: too high (hip_y_m), else too far ahead or behind
@@ -178,12 +181,8 @@ def _single_support_state(bip: BipModel, cfg: GaitConfig, section: str, c: dict,
     where = f"{section} (stance leg{'; ' + note if note else ''})"
     a2, a3 = _stance_leg_guess(bip, hip, where, key, value)
     a4, a5 = _swing_leg_guess(bip, cfg, section, hip, ankle)
-    if bip.slope_rad != cfg.gait.slope_rad:
-        raise ArgumentError(f"the model's slope ({math.degrees(bip.slope_rad):g} deg) is not the configuration's "
-                            f"gait.slope_deg = {cfg.gait.slope_deg:g}: build it as BipModel(slope_rad=cfg.gait.slope_rad)")
-    trunk = math.radians(c["trunk_angle_deg"])
-    if cfg.gait.slope_deg != 0.0:  # trunk_angle_deg is from the world's horizontal (docs/gait.md, "Slopes")
-        trunk -= cfg.gait.slope_rad
+    # trunk_angle_deg is from the world's horizontal (docs/gait.md, "Slopes"); - 0.0 on level ground
+    trunk = math.radians(c["trunk_angle_deg"]) - cfg.gait.slope_rad
     theta0 = np.array([bip.theta1_flat, a2, a3, a4, a5, theta6, trunk])
     ps = _Posture(bip)
     theta = ps.solve(theta0, hip, trunk, theta6, foot, foot_pos, section)
@@ -519,6 +518,7 @@ def check_contact_momentum(bip: BipModel, cfg, specs) -> None:
     m = bip.total_mass
     gx, gy = bip.gravity_vector  # (0, -g) on level ground
     nmin, f = cfg.gait.min_normal_force_N, cfg.gait.friction_coefficient
+    cos = " cos(slope)" if gx != 0.0 else ""  # the normal share of g, in the messages
     for spec in specs:
         T = spec.duration
         dv = com_velocity(bip, spec.end) - com_velocity(bip, spec.start)
@@ -531,7 +531,7 @@ def check_contact_momentum(bip: BipModel, cfg, specs) -> None:
                 f"{spec.name}: its loaded contact points ({points}) must each carry at least this, "
                 f"{seconds:.4g} point-seconds over the phase's {T:.4g} s, an impulse of {nmin * seconds:.4g} N s, "
                 f"but the ground gives only "
-                f"m (g{' cos(slope)' if gx != 0.0 else ''} T + dv_y) = {normal:.4g} N s over the phase "
+                f"m (g{cos} T + dv_y) = {normal:.4g} N s over the phase "
                 f"({'normal' if gx != 0.0 else 'vertical'} momentum, dv_y = {dv[1]:+.3f} m/s "
                 f"between its fixed end states): at most {normal / seconds:.4g} N per point on average",
             )
@@ -541,9 +541,8 @@ def check_contact_momentum(bip: BipModel, cfg, specs) -> None:
                 "gait.friction_coefficient", f,
                 f"{spec.name}: the centre of mass's forward velocity changes by {dv[0]:+.3f} m/s over {T:.4g} s "
                 f"between the phase's fixed end states{along} a tangential impulse of {abs(tangential):.4g} N s, but "
-                f"friction gives at most f m (g{' cos(slope)' if gx != 0.0 else ''} T + dv_y) = {f * normal:.4g} N s: "
-                f"f must be at least "
-                f"{abs(tangential) / normal:.4g}",
+                f"friction gives at most f m (g{cos} T + dv_y) = {f * normal:.4g} N s: "
+                f"f must be at least {abs(tangential) / normal:.4g}",
             )
 
 

@@ -6,7 +6,6 @@ back, Ctrl-C and the manifest of runs.
 from __future__ import annotations
 
 import functools
-
 import math
 import time
 import uuid
