@@ -2,8 +2,8 @@
 of neighbours, and real sweeps on Dask clusters.
 
 The solving tests use a short mesh and a coarse defect (``solver.nodes = 11``, ``solver.tol = 3e-2``: one
-point then solves in half the time; they test the sweep machinery, not accuracy) and grids of
-at most 2 x 2:
+point then solves in half the time; they test the sweep machinery, not accuracy), most of them
+with the direct NLP's start (``solver.direct = "nlp"``, faster again), and grids of at most 2 x 2:
   * a 2 x 2 sweep on a LocalCluster of two worker processes, checked row by row against
     solving the same points one by one in this process;
   * a sweep killed (SIGKILL) after its first point and re-run: nothing recomputed, the
@@ -41,6 +41,9 @@ from helpers import descendants, sigint_as_in_a_terminal, start_time, still_runn
 CLI = [sys.executable, "-m", "bip_opt.cli"]
 SHORT_TOL = 3.0e-2
 SHORT = f"[solver]\nnodes = 11\ntol = {SHORT_TOL!r}\n"  # a short mesh, a coarse defect: the sweep machinery, not accuracy
+#: the same with the direct NLP's start (2.4 times faster on a cyclic step: 5.6-6.2 s against 13.2-15.2 s):
+#: for the sweeps whose points need not take long (the worker-kill test needs a point that does)
+SHORT_NLP = SHORT + 'direct = "nlp"\n'
 
 
 def run(*args, timeout=300, **kw):
@@ -52,6 +55,13 @@ def run(*args, timeout=300, **kw):
 def short_config(tmp_path):
     path = tmp_path / "short.toml"
     path.write_text(SHORT)
+    return path
+
+
+@pytest.fixture
+def nlp_config(tmp_path):
+    path = tmp_path / "short_nlp.toml"
+    path.write_text(SHORT_NLP)
     return path
 
 
@@ -314,9 +324,9 @@ def test_sweep_maps_png_svg_and_cheapest_curve(tmp_path):
 # --------------------------------------------------------------------------------------
 # real sweeps
 # --------------------------------------------------------------------------------------
-def test_two_by_two_on_two_local_workers_matches_one_by_one(bip, tmp_path, short_config):
+def test_two_by_two_on_two_local_workers_matches_one_by_one(bip, tmp_path, nlp_config):
     out = tmp_path / "map"
-    res = run("sweep", "--config", short_config, "--speed", "0.7,0.75", "--step-length", "0.48,0.5",
+    res = run("sweep", "--config", nlp_config, "--speed", "0.7,0.75", "--step-length", "0.48,0.5",
               "--workers", "2", "--out", out)
     assert res.returncode == 0, res.stderr
     assert "4 converged" in res.stdout
@@ -336,7 +346,7 @@ def test_two_by_two_on_two_local_workers_matches_one_by_one(bip, tmp_path, short
     assert len(second) == 1, [(r["id"], r["dsp_neighbour"], r["ssp_neighbour"]) for r in rows.values()]
 
     def point_cfg(r):
-        return load_config(short_config, overrides={"gait": {"speed_m_s": r["speed_m_s"],
+        return load_config(nlp_config, overrides={"gait": {"speed_m_s": r["speed_m_s"],
                                                              "step_length_m": r["step_length_m"]}})
 
     with np.load(out / "points" / first["id"] / "continuation.npz") as z:
@@ -376,7 +386,7 @@ def test_two_by_two_on_two_local_workers_matches_one_by_one(bip, tmp_path, short
     pid = sorted(rows)[0]
     marked[pid] = dict(rows[pid], status="not converged", converged=False)
     (out / "sweep.csv").write_text(format_csv(marked.values()))
-    again = run("sweep", "--config", short_config, "--speed", "0.7,0.75", "--step-length", "0.48,0.5",
+    again = run("sweep", "--config", nlp_config, "--speed", "0.7,0.75", "--step-length", "0.48,0.5",
                 "--workers", "1", "--retry", "--quiet", "--out", out)
     assert again.returncode == 0 and "1 solved in this run" in again.stdout, again.stderr
     assert "3 already done" in again.stdout
@@ -389,11 +399,11 @@ def test_two_by_two_on_two_local_workers_matches_one_by_one(bip, tmp_path, short
     assert all(after[q] == rows[q] for q in rows if q != pid)
 
 
-def test_killed_sweep_resumes_without_recomputing(tmp_path, short_config):
+def test_killed_sweep_resumes_without_recomputing(tmp_path, nlp_config):
     """SIGKILL after the first point; the re-run solves only the point that was in flight,
     from its neighbour's continuation file, and records the infeasible points."""
     out = tmp_path / "map"
-    args = ["sweep", "--config", short_config, "--speed", "0.7,0.8", "--step-length", "0.5,0.56",
+    args = ["sweep", "--config", nlp_config, "--speed", "0.7,0.8", "--step-length", "0.5,0.56",
             "--workers", "1", "--out", out, "--quiet"]
     proc = subprocess.Popen(CLI + [str(a) for a in args], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True,
@@ -456,7 +466,7 @@ def test_ctrl_c_stops_sweep_and_local_workers(tmp_path, short_config):
     assert manifest["runs"][-1]["state"] == "interrupted"
 
 
-def test_external_scheduler(tmp_path, short_config):
+def test_external_scheduler(tmp_path, nlp_config):
     sched_file = tmp_path / "scheduler.json"
     started = []
     scheduler = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
@@ -476,7 +486,7 @@ def test_external_scheduler(tmp_path, short_config):
         started.append(worker)
         out = tmp_path / "map"
         # one point: the neighbour starts are tested on the local cluster (two by two, resume)
-        res = run("sweep", "--config", short_config, "--scheduler", address, "--speed", "0.75",
+        res = run("sweep", "--config", nlp_config, "--scheduler", address, "--speed", "0.75",
                   "--step-length", "0.5", "--out", out)
         assert res.returncode == 0, res.stderr
         rows = read_csv(out / "sweep.csv")
