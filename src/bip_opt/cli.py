@@ -28,7 +28,9 @@ def model_summary(urdf=None) -> dict:
     from .dynamics import HamiltonianDynamics
     from .model import BipModel
 
-    bip = BipModel(urdf)
+    from .urdf import robot_urdf_path
+
+    bip = BipModel(None if urdf is None else robot_urdf_path(urdf))
     dyn = HamiltonianDynamics(bip, "ssp")
     d = dyn.create_data()
     half_pi = np.pi / 2
@@ -63,13 +65,14 @@ def model_summary(urdf=None) -> dict:
 
 
 def _cmd_model(args) -> int:
+    _robot_override(args)  # a missing file named with its flag
     summary = model_summary(args.urdf)
     if args.json:
         print(json.dumps(summary, indent=2))
         return EXIT_OK
     f = summary["foot"]
     s = summary["standing_single_support"]
-    print(f"BIP planar model from {summary['urdf']}")
+    print(f"planar model from {summary['urdf']}")
     print(f"  total mass {summary['total_mass_kg']:.2f} kg, g = {summary['gravity_m_s2']} m/s^2")
     print(f"  joints (URDF chain order): {', '.join(summary['joints'])}")
     print(
@@ -113,15 +116,38 @@ def _capped_processes(cfg, requested: int, flag: str, default: bool = False) -> 
     return cap_processes(requested, flag, cfg.solver.max_nodes, warn, default=default)
 
 
-def _print_config(args) -> int:
-    """The shipped defaults with their comments, or the effective configuration of --config."""
-    from .gait.config import default_text, load_config, to_toml
+def _robot_override(args) -> dict | None:
+    """``--urdf``: a shipped robot's name or an existing file (an error naming the flag), as
+    the configuration's ``robot.urdf``; None without the flag."""
+    from .urdf import SHIPPED_ROBOTS
 
-    if args.config is None:
+    urdf = getattr(args, "urdf", None)
+    if urdf is None:
+        return None
+    if urdf not in SHIPPED_ROBOTS and not Path(urdf).is_file():
+        raise ParameterError("urdf", urdf, f"a shipped robot ({', '.join(SHIPPED_ROBOTS)}) or a URDF file; "
+                             f"{'it is a directory' if Path(urdf).is_dir() else 'no such file'}")
+    return {"robot": {"urdf": urdf}}
+
+
+def _load_config(args):
+    """The configuration of ``--config``, its robot replaced by ``--urdf``'s."""
+    from .gait.config import load_config
+
+    return load_config(args.config, overrides=_robot_override(args))
+
+
+def _print_config(args) -> int:
+    """The shipped defaults with their comments, or the effective configuration of --config
+    (and --urdf)."""
+    from .gait.config import default_text, to_toml
+
+    if args.config is None and args.urdf is None:
         print(default_text(), end="")
         return EXIT_OK
-    cfg = load_config(args.config)  # a bad path or value is an error here too
-    print(to_toml(cfg, f"effective configuration: the defaults overridden by {args.config}"), end="")
+    cfg = _load_config(args)  # a bad path or value is an error here too
+    given = " and ".join(f"{flag} {v}" for flag, v in (("--config", args.config), ("--urdf", args.urdf)) if v)
+    print(to_toml(cfg, f"effective configuration: the defaults overridden by {given}"), end="")
     return EXIT_OK
 
 
@@ -129,18 +155,16 @@ def _solve(args, build_specs, optimized) -> int:
     """walk and step: configuration and feasibility checks, then the paths, then the solve.
     ``optimized``: the function of bip_opt.gait.optimize that solves this command with
     ``--optimize-transitions`` (``optimized_walk``, ``optimized_step``)."""
-    from .gait.config import load_config
-
     _check_jobs(args)
     if args.print_config:
         return _print_config(args)
-    cfg = load_config(args.config)
+    cfg = _load_config(args)
     _check_machine(args, cfg)
     from .gait.sequence import run
     from .io import check_file_target
     from .model import BipModel
 
-    bip = BipModel(slope_rad=cfg.gait.slope_rad)
+    bip = BipModel.for_config(cfg)
     specs = build_specs(bip, cfg)  # postures, balance, torques, reach: checked before any solving
     out = Path(os.path.realpath(args.out))
     html = Path(os.path.realpath(args.html)) if args.html else None
@@ -263,10 +287,9 @@ def _finish(args, summary, printed) -> int:
 
 def _cmd_sweep(args) -> int:
     """A gait map: the cyclic step over a grid of speed, step length (and k) on a Dask cluster."""
-    from .gait.config import load_config
     from .gait.sweep import ProgressDisplay, SweepGrid, SweepInterrupted, load_sweep_file, parse_axis, run_sweep
 
-    cfg = load_config(args.config)
+    cfg = _load_config(args)
     if cfg.steps:
         raise ConfigError("step", f"{len(cfg.steps)} tables", "[[step]] tables give a walk's steps (bip-opt walk): a "
                           "sweep maps the cyclic step alone")
@@ -377,9 +400,16 @@ def _cmd_export(args) -> int:
     return EXIT_OK
 
 
+def _urdf_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--urdf", default=None, metavar="FILE",
+                   help="the robot: a URDF file, or a shipped robot's name (bip_planar, human_planar); replaces the "
+                   "configuration's robot.urdf (default: bip_planar; docs/model.md)")
+
+
 def _solve_options(p: argparse.ArgumentParser, default_out: str) -> None:
     """Options shared by the solving commands (walk, step)."""
     p.add_argument("--config", default=None, help="gait configuration TOML (default: the shipped one)")
+    _urdf_option(p)
     p.add_argument("--out", default=default_out, help=f"results directory (default: {default_out})")
     p.add_argument("--print-config", action="store_true", help="print the default configuration and exit")
     p.add_argument("--plot", action="store_true", help="write the plots into DIR/plots after solving")
@@ -403,7 +433,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     sub = p.add_subparsers(dest="command", required=True)
     m = sub.add_parser("model", help="load the robot and print its dynamic summary")
-    m.add_argument("--urdf", default=None, help="URDF file (default: the shipped robots/bip_planar.urdf)")
+    _urdf_option(m)
     m.add_argument("--json", action="store_true", help="print the summary as JSON")
     m.set_defaults(func=_cmd_model)
 
@@ -427,6 +457,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "done (docs/sweep.md). Axis values: START:STOP:COUNT (both ends included), a number, or "
                         "comma-separated numbers; an axis not given takes the configuration's value.")
     sw.add_argument("--config", default=None, help="gait configuration TOML (default: the shipped one)")
+    _urdf_option(sw)
     sw.add_argument("--sweep", default=None, metavar="FILE",
                     help="TOML file with a [sweep] table (speed_m_s, step_length_m, dsp_fraction); options override it")
     sw.add_argument("--speed", default=None, metavar="SPEC", help="speeds V in m/s, e.g. 0.5:1.0:6")

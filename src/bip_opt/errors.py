@@ -31,13 +31,13 @@ class FrameNotFound(ModelError):
         What was looked for ("frame", "link", "joint").
     """
 
-    def __init__(self, name: str, available: Iterable[str], kind: str = "frame"):
+    def __init__(self, name: str, available: Iterable[str], kind: str = "frame", hint: str = ""):
         self.name = name
         self.kind = kind
         self.available = sorted(set(available))
         super().__init__(
             f"{kind} {name!r} not found in the robot description; "
-            f"available {kind}s: {', '.join(self.available)}"
+            f"available {kind}s: {', '.join(self.available)}" + (f" ({hint})" if hint else "")
         )
 
 

@@ -55,6 +55,9 @@ PAPER_TORQUE_NAMES = ("T21", "T32", "T73", "T74", "T45", "T56")
 PAPER_TORQUE_SIGNS = np.array([-1.0, -1.0, -1.0, 1.0, 1.0, 1.0])
 
 REQUIRED_LINKS = ("ground", "L1", "L2", "L3", "L4", "L5", "L6", "L7")
+#: what a robot must be (the messages of a URDF that is not)
+CHAIN_HINT = ("a seven-link planar biped with feet: links L1 (rear foot) .. L7 (trunk) in the paper's order, "
+              "seven revolute joints from the rear foot's tip, named as in docs/model.md")
 REQUIRED_FRAMES = (
     "O1", "O2", "O3", "O4", "O5", "O6", "O7",
     "G1", "G2", "G3", "G4", "G5", "G6", "G7",
@@ -268,14 +271,17 @@ class BipModel:
         frames = [f.name for f in model.frames]
         for link in REQUIRED_LINKS:
             if link not in frames:
-                raise FrameNotFound(link, [f.name for f in model.frames if f.type == pin.BODY], "link")
+                raise FrameNotFound(link, [f.name for f in model.frames if f.type == pin.BODY], "link",
+                                    f"{path.name}: {CHAIN_HINT}")
         for name in REQUIRED_FRAMES:
             if name not in frames:
-                raise FrameNotFound(name, frames, "frame")
+                raise FrameNotFound(name, frames, "frame", f"{path.name}: the feet need A1, B1, A6, B6, M1, M6 "
+                                    "(heel, tip and sole middle), the chain O1..O7, G1..G7 and hip; docs/model.md")
         joints = [model.names[j] for j in range(1, model.njoints)]
         expected = [j for j, *_ in CHAIN]
         if joints != expected:
-            raise ModelError(f"URDF joints {joints} differ from the chain {expected}")
+            raise ModelError(f"{path.name}: its {len(joints)} moving joints {joints} are not the chain {expected} "
+                             f"({CHAIN_HINT})")
         self.full = model
         self.visual_model = visual
         self.total_mass = float(sum(model.inertias[j].mass for j in range(1, model.njoints)))
@@ -309,6 +315,34 @@ class BipModel:
         if abs(np.linalg.norm(A1 - B1) - ell) > 1e-9 or abs(np.linalg.norm(O2 - B1) - bo) > 1e-9:
             raise ModelError("the rear foot (A1, B1, O2) and the front foot (A6, B6, O6) differ")
         return FootTriangle(ell, bo, ao, bo * math.sin(beta), alpha, beta, gamma)
+
+    @classmethod
+    def for_config(cls, cfg) -> "BipModel":
+        """The model a gait configuration names: its robot (``robot.urdf``) on its ground
+        (``gait.slope_deg``)."""
+        return cls(cfg.robot.urdf_path, slope_rad=cfg.gait.slope_rad)
+
+    def matches(self, cfg) -> str | None:
+        """Why this model is not the one ``cfg`` names (its robot's URDF, its slope), or None."""
+        if Path(os.path.realpath(self.urdf_path)) != Path(os.path.realpath(cfg.robot.urdf_path)):
+            return (f"the model is {self.urdf_path}, the configuration's robot.urdf = {cfg.robot.urdf!r} "
+                    "(build it as BipModel.for_config(cfg))")
+        if self.slope_rad != cfg.gait.slope_rad:
+            return (f"the model's slope ({math.degrees(self.slope_rad):g} deg) is not the configuration's "
+                    f"gait.slope_deg = {cfg.gait.slope_deg:g} (build it as BipModel.for_config(cfg))")
+        return None
+
+    @property
+    def trunk_length(self) -> float:
+        """Drawn length of the trunk from the hip (m, drawing only): how far along x_7 its URDF
+        box visuals reach, else twice the distance of its centre of mass."""
+        jid = self.full.getJointId("j7_hip_rear")
+        reach = [float(g.placement.translation[0] + g.geometry.halfSide[0])
+                 for g in self.visual_model.geometryObjects
+                 if g.parentJoint == jid and hasattr(g.geometry, "halfSide")]
+        if reach:
+            return max(reach)
+        return 2.0 * float(np.linalg.norm(self.full.inertias[jid].lever))
 
     @property
     def theta1_flat(self) -> float:

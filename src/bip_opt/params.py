@@ -131,6 +131,18 @@ class BipParams:
     #: Torque bound |tau_i| <= effort (N m) for the six actuated joints, written as the
     #: URDF effort limit.  The paper does not print its bounds (eq. 28).
     effort: float = 250.0
+    #: The robot's name in its URDF (``<robot name=...>``, the file ``robots/<name>.urdf``).
+    name: str = "bip_planar"
+    #: Drawn length of the trunk from the hip (m): drawing only, the dynamics use the links.
+    trunk_visual_length: float = 0.75
+    #: The URDF header's lines that say what the robot is and where its numbers come from.
+    #: The module whose numbers the URDF is generated from, and the generator's arguments
+    #: (no "--": the URDF's header is an XML comment).
+    source: str = "src/bip_opt/params.py"
+    generator_flags: str = ""
+    description: tuple = (
+        "Planar seven-link biped BIP, Bessonnet, Chesse and Sardain, IJRR 23(10-11), 2004, Table 1.",
+    )
 
     def link(self, name: str) -> LinkParams:
         for lk in self.links:

@@ -28,6 +28,7 @@ from importlib.resources import files
 from pathlib import Path
 
 from ..errors import ConfigError, ParameterError
+from ..urdf import SHIPPED_ROBOTS, robot_urdf_path
 
 DEFAULT_PATH = Path(str(files("bip_opt") / "data" / "default_gait.toml"))
 
@@ -294,6 +295,7 @@ def validate(cfg: dict, given=frozenset(), auto=frozenset()) -> dict:
                           f"exceed gait.heel_rocker_s = {g['heel_rocker_s']:g} s (the heel rocker lies inside it)")
     _validate_bounds(cfg)
     _validate_simulation(cfg)
+    _validate_robot(cfg)
     return cfg
 
 
@@ -395,7 +397,12 @@ def load_config(path=None, overrides: dict | None = None) -> dict:
     """
     cfg = base = defaults()
     obstacles = steps = ()
-    for layer in ([_read_toml(Path(path))] if path is not None else []) + ([dict(overrides)] if overrides else []):
+    layers = []
+    if path is not None:  # its robot's URDF, when a path, is relative to the file
+        layers.append(_robot_relative_to(_read_toml(Path(path)), Path(path).resolve().parent))
+    if overrides:
+        layers.append(_robot_relative_to(dict(overrides), Path.cwd()))
+    for layer in layers:
         if OBSTACLE in layer:  # an array of tables: a layer that has one replaces the list
             obstacles = parse_obstacles(layer.pop(OBSTACLE))
         if STEP in layer:
@@ -408,6 +415,28 @@ def load_config(path=None, overrides: dict | None = None) -> dict:
     given = given_keys(cfg, base)
     resolved, auto = _resolve_auto(cfg)
     return GaitConfig.from_dict(validate(resolved, given, auto), auto, given, obstacles, steps)
+
+
+def _robot_relative_to(layer: dict, base: Path) -> dict:
+    """``layer`` with ``robot.urdf``, when it is a file's path (not a shipped robot's name),
+    made absolute from the directory ``base``."""
+    robot = layer.get("robot")
+    if isinstance(robot, dict) and isinstance(robot.get("urdf"), str) and robot["urdf"] not in SHIPPED_ROBOTS:
+        layer = dict(layer, robot=dict(robot, urdf=str((base / Path(robot["urdf"]).expanduser()).absolute())))
+    return layer
+
+
+def _validate_robot(cfg: dict) -> None:
+    """``robot.urdf``: a shipped robot's name or an existing file (loading it is the model's
+    check, with its own errors)."""
+    urdf = cfg["robot"]["urdf"]
+    if urdf in SHIPPED_ROBOTS:
+        return
+    path = Path(urdf)
+    if not path.is_file():
+        what = "is a directory" if path.is_dir() else "does not exist"
+        raise ConfigError("robot.urdf", urdf, f"a shipped robot ({', '.join(SHIPPED_ROBOTS)}) or a URDF file; "
+                          f"{path} {what}")
 
 
 #: the array of tables ``[[step]]`` (docs/gait.md, "Walks of several steps"): not in the defaults
@@ -735,6 +764,18 @@ GaitBounds = _bounds_class("GaitBounds", ("dsp_fraction", "heel_rocker_s"),
 
 
 @dataclass(frozen=True)
+class Robot:
+    """The robot: ``urdf`` a shipped robot's name or a URDF file's absolute path."""
+
+    urdf: str
+
+    @property
+    def urdf_path(self) -> Path:
+        """The URDF file (a shipped robot's under ``robots/``)."""
+        return robot_urdf_path(self.urdf)
+
+
+@dataclass(frozen=True)
 class Optimize:
     """Settings of --optimize-transitions (docs/ocp.md)."""
 
@@ -766,6 +807,7 @@ class Simulation:
 class GaitConfig:
     """The whole configuration, one frozen dataclass per TOML table (units in the names)."""
 
+    robot: Robot
     gait: Gait
     toe_off: ToeOff
     heel_touch: HeelTouch
@@ -839,7 +881,7 @@ class GaitConfig:
 
 
 #: the configuration's tables by name: their frozen dataclasses
-TABLES = {"gait": Gait, "toe_off": ToeOff, "heel_touch": HeelTouch, "start": Standing,
+TABLES = {"robot": Robot, "gait": Gait, "toe_off": ToeOff, "heel_touch": HeelTouch, "start": Standing,
           "decel_toe_off": DecelToeOff, "stop": Standing, "limits": Limits, "clearance": Clearance, "stair": Stair,
           "weights": Weights, "solver": Solver, "gait_bounds": GaitBounds, "toe_off_bounds": ToeOffBounds,
           "heel_touch_bounds": HeelTouchBounds, "start_bounds": StandingBounds,

@@ -191,7 +191,7 @@ def export_directory(directory, out, rate: float = 1000.0, fmt: str = "csv") -> 
     check_playable(res)
     out = Path(out)
     check_file_target(out, "the reference file")
-    data, names = reference(BipModel(), res.phases, rate)
+    data, names = reference(res.model(), res.phases, rate)
     head = header(names, rate, directory, res.slope_rad)
     cols = [c for c, _, _ in columns()]
     if fmt == "csv":

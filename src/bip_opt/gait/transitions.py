@@ -169,9 +169,9 @@ def _single_support_state(bip: BipModel, cfg: GaitConfig, section: str, c: dict,
     (``check_torques``) the torques that hold the posture against gravity are within
     ``limits.torque_Nm`` (:func:`check_holding_torques`).
     """
-    if bip.slope_rad != cfg.gait.slope_rad:
-        raise ArgumentError(f"the model's slope ({math.degrees(bip.slope_rad):g} deg) is not the configuration's "
-                            f"gait.slope_deg = {cfg.gait.slope_deg:g}: build it as BipModel(slope_rad=cfg.gait.slope_rad)")
+    mismatch = bip.matches(cfg)
+    if mismatch:
+        raise ArgumentError(mismatch)
     hip = np.array([c["hip_x_m"], c["hip_y_m"]])
     _check_feet_apart(bip, cfg, section, ankle)
     # a hip out of the stance leg's reach: too high (hip_y_m), else too far ahead or behind

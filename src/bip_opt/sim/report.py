@@ -92,7 +92,7 @@ def simulate_directory(directory, out=None, *, config_path=None, feedforward_onl
     settings = SimSettings.from_config(cfg)
     out = Path(out) if out is not None else default_out(directory)
     with StagedDirectory(out, what="simulation directory") as stage:
-        bip = BipModel(slope_rad=cfg.gait.slope_rad)
+        bip = BipModel.for_config(cfg)
         sm = SimModel.build(bip, settings)
         result = simulate_results(sm, res.phases, feedforward_only=feedforward_only)
         for m in result.phases:

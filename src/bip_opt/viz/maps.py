@@ -330,11 +330,13 @@ def plot_sweep(directory, out_dir=None, formats=("png", "svg")) -> list[Path]:
         Not a sweep directory, unreadable table, unknown format, an output directory
         that cannot be written or holds other files.
     """
+    from ..gait.sweep.store import SweepDirectory
     from ..model import BipModel
+    from .results import robot_urdf
 
     formats = check_formats(formats)
     rows = read_sweep(directory)
-    bip = BipModel()
+    bip = BipModel(robot_urdf((SweepDirectory(directory).read_manifest() or {}).get("configuration")))
     paper = _paper_values(bip.total_mass, bip.gravity)
     ks = sorted({r["dsp_fraction"] for r in rows})
     out = Path(out_dir) if out_dir is not None else Path(directory) / "plots"

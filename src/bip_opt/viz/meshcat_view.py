@@ -280,7 +280,7 @@ def build_animation(directory, fps: float = 50, vis=None, simulated=None) -> Mes
     if not (fps > 0 and math.isfinite(fps)):
         raise BipOptError(f"animation fps must be > 0, got {fps!r}")
     res = load(directory)
-    bip = BipModel()
+    bip = res.model()
     objects = _visual_objects(bip)
     times, frames = _resample(res, fps)
 

@@ -27,12 +27,6 @@ STANCE_COLOR = (0.2, 0.4, 0.8)  # the URDF's L1-L3 material
 SWING_COLOR = (0.9, 0.5, 0.1)  # L4-L6
 TRUNK_COLOR = (0.35, 0.35, 0.4)
 
-try:  # the trunk has no end frame; its drawn length is the URDF visual's
-    from ..urdf import TRUNK_VISUAL_LENGTH
-except ImportError:  # pragma: no cover - older urdf module
-    TRUNK_VISUAL_LENGTH = 0.75
-
-
 # --- time charts -------------------------------------------------------------------------
 def _mark_phases(ax, res: Results, label: bool = True):
     """Phase boundaries (solid grey) and heel-rocker switches (dashed), named on top."""
@@ -128,7 +122,7 @@ def _posture(bip: BipModel, theta, origin_x: float, origin_y: float = 0.0) -> di
     shift = np.array([origin_x, origin_y])
     pts = {k: v + shift for k, v in pts.items()}
     th7 = float(theta[6])
-    pts["head"] = pts["hip"] + TRUNK_VISUAL_LENGTH * np.array([np.cos(th7), np.sin(th7)])
+    pts["head"] = pts["hip"] + bip.trunk_length * np.array([np.cos(th7), np.sin(th7)])
     return pts
 
 
@@ -268,12 +262,11 @@ def stick_comparison(directories, titles, path, n_postures: int = 16) -> Path:
     written atomically to ``path`` (its suffix is the format)."""
     if len(directories) != len(titles):
         raise BipOptError(f"{len(directories)} directories but {len(titles)} titles")
-    bip = BipModel()
     fig = Figure(figsize=(4.6 * len(directories), 6.0))
     axes = [fig.add_subplot(1, len(directories), k + 1) for k in range(len(directories))]
     for ax, d, title in zip(axes, directories, titles):
         res = load(d)
-        _stick_axes(ax, res, bip, res.phases, n_postures, title)
+        _stick_axes(ax, res, res.model(), res.phases, n_postures, title)
     x0 = min(ax.get_xlim()[0] for ax in axes)
     x1 = max(ax.get_xlim()[1] for ax in axes)
     y0 = min(ax.get_ylim()[0] for ax in axes)
@@ -383,7 +376,7 @@ def plot_results(directory, out_dir=None, formats=("png", "svg"), gif: bool = Tr
 
 
 def _draw_all(res: Results, out: Path, formats, gif: bool) -> list[Path]:
-    bip = BipModel()
+    bip = res.model()
     written: list[Path] = []
     written += save_all(_torques(res), out, "torques", formats)
     written += save_all(_contact_forces(res), out, "contact_forces", formats)

@@ -16,6 +16,15 @@ from ..io import read_results
 NEEDED = ("t", "theta", "theta_dot", "tau_paper", "joint_rates", "contact_rear", "contact_front")
 
 
+def robot_urdf(config) -> Path:
+    """The URDF a configuration dict (summary.json's ``config``, a sweep manifest's
+    ``configuration``) names; BIP's when it names none (written before it could)."""
+    from ..urdf import default_urdf_path, robot_urdf_path
+
+    urdf = ((config or {}).get("robot") or {}).get("urdf")
+    return robot_urdf_path(urdf) if isinstance(urdf, str) else default_urdf_path()
+
+
 @dataclass
 class Results:
     """A results directory in memory.
@@ -49,6 +58,18 @@ class Results:
             return float(np.radians(float((self.summary.get("config") or {})["gait"]["slope_deg"])))
         except (KeyError, TypeError, ValueError):
             return 0.0
+
+    @property
+    def robot_urdf(self) -> Path:
+        """The robot's URDF (``robot.urdf`` of summary.json's configuration; BIP's for results
+        written before the configuration named its robot)."""
+        return robot_urdf(self.summary.get("config"))
+
+    def model(self):
+        """The robot's model (level ground: the viewers turn the drawing by the slope)."""
+        from ..model import BipModel
+
+        return BipModel(self.robot_urdf)
 
     def clearance(self):
         """(h, L) of the clearance bell curve in m, or None if the summary lacks them."""

@@ -180,7 +180,7 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
         workers = cap_processes(workers or usable_cores(), "workers", cfg.solver.max_nodes, warn or io_warn,
                                 default=workers is None)
     t0 = time.perf_counter()
-    bip = bip or BipModel(slope_rad=cfg.gait.slope_rad)
+    bip = bip or BipModel.for_config(cfg)
     settings = user_settings(cfg)
     identity = sweep_identity(cfg)
     if optimize_transitions:  # absent otherwise: the directories of fixed-transition sweeps stay as they were
@@ -215,7 +215,7 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
         if feasible:
             try:
                 cluster = DaskCluster(workers, scheduler, connect_timeout_s,
-                                      setup=functools.partial(worker_model, cfg.gait.slope_rad))
+                                      setup=functools.partial(worker_model, cfg.gait.slope_rad, cfg.robot.urdf_path))
             except BaseException:  # nothing written yet: leave no trace
                 lock.release()
                 remove_dirs(created)

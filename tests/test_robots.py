@@ -1,0 +1,149 @@
+"""Bring your own biped: the human-sized model from Winter's table, robots named by the
+configuration or --urdf, and URDFs that are not a seven-link biped refused with the reason."""
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from bip_opt.errors import ArgumentError, ConfigError, FrameNotFound, ModelError
+from bip_opt.gait.config import load_config
+from bip_opt.model import BipModel
+from bip_opt.planar import PlanarChain
+from bip_opt.urdf import generate_urdf, shipped_params, shipped_urdf_path
+
+ROOT = Path(__file__).resolve().parents[1]
+HUMAN = ROOT / "robots" / "human_planar.urdf"
+
+# D. A. Winter, Biomechanics and Motor Control of Human Movement, 4th ed. (2009), typed here
+# from the book, not from the package: Table 4.1 (mass fraction, centre of mass from the
+# proximal end, radius of gyration about the centre, per segment length) and Figure 4.1
+# (joint heights above the floor per body height)
+TABLE = {"foot": (0.0145, 0.50, 0.475), "leg": (0.0465, 0.433, 0.302), "thigh": (0.100, 0.433, 0.323),
+         "hat": (0.678, 0.626, 0.496)}
+HEIGHTS = {"shoulder": 0.818, "hip": 0.530, "knee": 0.285, "ankle": 0.039, "foot_length": 0.152}
+BODY_MASS, HEIGHT = 75.0, 1.75
+
+
+def test_the_committed_human_urdf_is_the_generated_one():
+    assert HUMAN.read_text() == generate_urdf(shipped_params("human_planar")), \
+        "run: python -m bip_opt.urdf robots/human_planar.urdf"
+    assert shipped_urdf_path("human_planar").read_text() == HUMAN.read_text()
+
+
+def test_human_segments_against_winters_table():
+    """Masses, lengths, centres of mass and radii of gyration read back from the URDF through
+    Pinocchio, each against the table's fraction."""
+    model, _, _ = pin.buildModelsFromUrdf(str(HUMAN))
+    jid = {model.names[j]: j for j in range(1, model.njoints)}
+    length = {j: float(np.linalg.norm(model.jointPlacements[jid[j]].translation))
+              for j in ("j3_knee_rear", "j7_hip_rear", "j5_knee_front", "j6_ankle_front")}
+    shank, thigh = length["j3_knee_rear"], length["j7_hip_rear"]  # ankle -> knee, knee -> hip
+    assert shank == pytest.approx((HEIGHTS["knee"] - HEIGHTS["ankle"]) * HEIGHT, abs=1e-12)
+    assert thigh == pytest.approx((HEIGHTS["hip"] - HEIGHTS["knee"]) * HEIGHT, abs=1e-12)
+    assert length["j5_knee_front"] == pytest.approx(thigh, abs=1e-12)
+    assert length["j6_ankle_front"] == pytest.approx(shank, abs=1e-12)
+    assert sum(model.inertias[j].mass for j in range(1, model.njoints)) == pytest.approx(BODY_MASS, abs=1e-12)
+
+    def check(joint, segment, seg_length, com_from_origin):
+        mass, com, gyration = TABLE[segment]
+        inertia = model.inertias[jid[joint]]
+        assert inertia.mass == pytest.approx(mass * BODY_MASS, rel=1e-12)
+        assert float(np.linalg.norm(inertia.lever)) == pytest.approx(com_from_origin(com) * seg_length, rel=1e-12)
+        I_G = inertia.inertia[1, 1]  # about the joint axis (the URDF's y)
+        assert np.sqrt(I_G / inertia.mass) == pytest.approx(gyration * seg_length, rel=1e-12)
+
+    # the rear leg's links start at the distal end (ankle, knee), the front leg's at the proximal
+    check("j2_ankle_rear", "leg", shank, lambda c: 1.0 - c)
+    check("j3_knee_rear", "thigh", thigh, lambda c: 1.0 - c)
+    check("j4_hip_front", "thigh", thigh, lambda c: c)
+    check("j5_knee_front", "leg", shank, lambda c: c)
+    check("j7_hip_rear", "hat", (HEIGHTS["shoulder"] - HEIGHTS["hip"]) * HEIGHT, lambda c: c)
+    bip = BipModel(HUMAN)
+    tip_to_ankle = bip.foot.tip_to_ankle  # the foot's segment: from the ankle to the tip B (docs/model.md)
+    check("j1_toe_rear", "foot", tip_to_ankle, lambda c: c)
+    check("j6_ankle_front", "foot", tip_to_ankle, lambda c: c)
+    assert bip.foot.sole_length == pytest.approx(HEIGHTS["foot_length"] * HEIGHT, abs=1e-12)
+    assert bip.foot.ankle_height == pytest.approx(HEIGHTS["ankle"] * HEIGHT, abs=1e-12)
+
+
+def test_human_planar_kernels_agree_with_pinocchio():
+    """The closed forms are built from the human's URDF and checked against Pinocchio's CRBA,
+    gravity and frames at random configurations (what every model gets at build)."""
+    bip = BipModel(HUMAN)
+    chain = PlanarChain(bip)
+    assert chain.mass == pytest.approx(BODY_MASS, abs=1e-12)
+    chain.check_against(bip, n_samples=8)
+    assert bip.trunk_length == pytest.approx((HEIGHTS["shoulder"] - HEIGHTS["hip"]) * HEIGHT, abs=1e-12)
+    assert BipModel().trunk_length == pytest.approx(0.75, abs=1e-12)  # BIP's drawn trunk, as before
+
+
+def _write(tmp_path, text, name="robot.urdf"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def test_a_urdf_lacking_a_foot_frame_is_refused_with_its_frames(tmp_path):
+    text = generate_urdf(shipped_params("human_planar"))
+    text = re.sub(r'  <link name="A6"/>\n  <joint name="A6_frame".*?</joint>\n', "", text, flags=re.S)
+    with pytest.raises(FrameNotFound) as err:
+        BipModel(_write(tmp_path, text))
+    assert err.value.name == "A6" and "B6" in err.value.available
+    assert "the feet need A1, B1, A6, B6" in str(err.value)
+
+
+def test_other_chains_are_refused_with_a_message(tmp_path):
+    text = generate_urdf()
+    neck = ('  <link name="L8"><inertial><origin xyz="0 0 0"/><mass value="1"/><inertia ixx="0.01" ixy="0" '
+            'ixz="0" iyy="0.01" iyz="0" izz="0.01"/></inertial></link>\n'
+            '  <joint name="j8_neck" type="revolute"><parent link="L7"/><child link="L8"/><origin xyz="0.5 0 0"/>'
+            '<axis xyz="0 -1 0"/><limit lower="-1" upper="1" effort="10" velocity="1"/></joint>\n')
+    with pytest.raises(ModelError, match=r"its 8 moving joints .* are not the chain .*seven-link planar biped"):
+        BipModel(_write(tmp_path, text.replace("</robot>", neck + "</robot>"), "eight.urdf"))
+    # six links: the front foot and its frames gone, the front ankle a fixed end
+    six = re.sub(r'  <link name="L6">.*?</link>\n', "", text, flags=re.S)
+    six = re.sub(r'  <joint name="j6_ankle_front".*?</joint>\n', "", six, flags=re.S)
+    for frame in ("O6", "G6", "A6", "B6", "M6"):
+        six = re.sub(rf'  <link name="{frame}"/>\n  <joint name="{frame}_frame".*?</joint>\n', "", six, flags=re.S)
+    with pytest.raises(FrameNotFound, match=r"link 'L6' not found.*seven-link planar biped") as err:
+        BipModel(_write(tmp_path, six, "six.urdf"))
+    assert "L5" in err.value.available
+
+
+def test_the_configuration_names_its_robot(tmp_path):
+    assert load_config().robot.urdf == "bip_planar"
+    human = load_config(overrides={"robot": {"urdf": "human_planar"}})
+    assert human.robot.urdf_path == shipped_urdf_path("human_planar")
+    # a path in a file is relative to the file
+    (tmp_path / "robots").mkdir()
+    (tmp_path / "robots" / "mine.urdf").write_text(HUMAN.read_text())
+    (tmp_path / "gait.toml").write_text('[robot]\nurdf = "robots/mine.urdf"\n')
+    cfg = load_config(tmp_path / "gait.toml")
+    assert cfg.robot.urdf_path == (tmp_path / "robots" / "mine.urdf").absolute()
+    with pytest.raises(ConfigError, match=r"robot\.urdf.*nope\.urdf does not exist"):
+        load_config(overrides={"robot": {"urdf": str(tmp_path / "nope.urdf")}})
+    # a model of another robot than the configuration's is refused before any solve
+    from bip_opt.gait.sequence import cyclic_step_specs
+
+    with pytest.raises(ArgumentError, match="robot.urdf = 'human_planar'"):
+        cyclic_step_specs(BipModel(), human)
+    dsp, ssp = cyclic_step_specs(BipModel.for_config(human), human)  # the human stands in BIP's postures
+    assert (dsp.kind, ssp.kind) == ("dsp", "ssp") and ssp.duration > 0
+
+
+def test_urdf_flag(tmp_path):
+    def bip_opt(*args):
+        return subprocess.run([sys.executable, "-m", "bip_opt.cli", *args], capture_output=True, text=True)
+
+    r = bip_opt("walk", "--urdf", str(tmp_path / "nope.urdf"), "--out", str(tmp_path / "out"))
+    assert r.returncode == 2 and "--urdf" in r.stderr and "no such file" in r.stderr
+    assert not (tmp_path / "out").exists()
+    r = bip_opt("step", "--urdf", "human_planar", "--print-config")
+    assert r.returncode == 0 and '[robot]\nurdf = "human_planar"' in r.stdout
+    r = bip_opt("model", "--urdf", "human_planar", "--json")
+    assert r.returncode == 0 and '"total_mass_kg": 75.0' in r.stdout
