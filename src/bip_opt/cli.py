@@ -124,7 +124,8 @@ def _robot_override(args) -> dict | None:
     urdf = getattr(args, "urdf", None)
     if urdf is None:
         return None
-    if urdf not in SHIPPED_ROBOTS and not Path(urdf).is_file():
+    if urdf not in SHIPPED_ROBOTS and (Path(urdf).is_dir() or not Path(urdf).exists()):
+        # (a file that is not a regular one is the loader's to refuse, with its own reason)
         raise ParameterError("urdf", urdf, f"a shipped robot ({', '.join(SHIPPED_ROBOTS)}) or a URDF file; "
                              f"{'it is a directory' if Path(urdf).is_dir() else 'no such file'}")
     return {"robot": {"urdf": urdf}}

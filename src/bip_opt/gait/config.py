@@ -433,7 +433,7 @@ def _validate_robot(cfg: dict) -> None:
     if urdf in SHIPPED_ROBOTS:
         return
     path = Path(urdf)
-    if not path.is_file():
+    if path.is_dir() or not path.exists():  # (one that is not a regular file: the loader's to refuse)
         what = "is a directory" if path.is_dir() else "does not exist"
         raise ConfigError("robot.urdf", urdf, f"a shipped robot ({', '.join(SHIPPED_ROBOTS)}) or a URDF file; "
                           f"{path} {what}")

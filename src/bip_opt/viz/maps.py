@@ -336,7 +336,8 @@ def plot_sweep(directory, out_dir=None, formats=("png", "svg")) -> list[Path]:
 
     formats = check_formats(formats)
     rows = read_sweep(directory)
-    bip = BipModel(robot_urdf((SweepDirectory(directory).read_manifest() or {}).get("configuration")))
+    sd = SweepDirectory(directory)  # its robot: the manifest's, when there is one
+    bip = BipModel(robot_urdf((sd.read_manifest() or {}).get("configuration") if sd.manifest_path.is_file() else None))
     paper = _paper_values(bip.total_mass, bip.gravity)
     ks = sorted({r["dsp_fraction"] for r in rows})
     out = Path(out_dir) if out_dir is not None else Path(directory) / "plots"
