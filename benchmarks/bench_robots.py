@@ -21,7 +21,6 @@ front).  One run each on two workers: the times are not a speed benchmark.
 
 import argparse
 import json
-import math
 import tempfile
 import time
 from pathlib import Path
@@ -94,8 +93,7 @@ def walk(cfg, jobs: int) -> dict:
 
 
 def sweep(cfg, speeds, lengths, jobs: int) -> dict:
-    from bip_opt.gait.sweep import SweepGrid, run_sweep
-    from bip_opt.gait.sweep import read_csv
+    from bip_opt.gait.sweep import SweepGrid, read_csv, run_sweep
 
     grid = SweepGrid.make(cfg, speed_m_s=speeds, step_length_m=lengths)
     t0 = time.perf_counter()
