@@ -147,3 +147,75 @@ def test_urdf_flag(tmp_path):
     assert r.returncode == 0 and '[robot]\nurdf = "human_planar"' in r.stdout
     r = bip_opt("model", "--urdf", "human_planar", "--json")
     assert r.returncode == 0 and '"total_mass_kg": 75.0' in r.stdout
+
+
+def test_the_human_feet_are_one_part():
+    """The front foot laid onto the rear one (tip on tip, ankle on ankle) puts heel on heel and
+    centre of mass on centre of mass, with the same mass and inertia about the ankle: the URDF
+    generator's L6 convention (its centre given along ankle -> tip) holds for the human's numbers."""
+    model, _, _ = pin.buildModelsFromUrdf(str(HUMAN))
+    data = model.createData()
+    pin.framesForwardKinematics(model, data, np.zeros(model.nq))
+
+    def xz(name):
+        t = data.oMf[model.getFrameId(name)].translation
+        return np.array([t[0], t[2]])
+
+    def local(points, tip, ankle):  # coordinates along tip -> ankle and its normal
+        e = (xz(ankle) - xz(tip)) / np.linalg.norm(xz(ankle) - xz(tip))
+        n = np.array([-e[1], e[0]])
+        return np.array([[(xz(p) - xz(tip)) @ e, (xz(p) - xz(tip)) @ n] for p in points])
+
+    rear = local(("A1", "G1", "O2"), "B1", "O2")
+    front = local(("A6", "G6", "O6"), "B6", "O6")
+    np.testing.assert_allclose(front, rear, rtol=0, atol=1e-12)
+    jid = {model.names[j]: j for j in range(1, model.njoints)}
+    I_rear, I_front = model.inertias[jid["j1_toe_rear"]], model.inertias[jid["j6_ankle_front"]]
+    assert I_front.mass == I_rear.mass
+    ankle_rear = np.linalg.norm(xz("O2") - xz("G1"))
+    ankle_front = np.linalg.norm(xz("O6") - xz("G6"))
+    assert I_front.inertia[1, 1] + I_front.mass * ankle_front**2 == \
+        pytest.approx(I_rear.inertia[1, 1] + I_rear.mass * ankle_rear**2, rel=1e-12)
+
+
+def test_a_configured_robot_round_trips_and_a_relative_path_is_named_as_written(tmp_path, monkeypatch):
+    from bip_opt.gait.config import to_toml
+
+    mine = tmp_path / "mine.urdf"
+    mine.write_text(HUMAN.read_text())
+    monkeypatch.chdir(tmp_path)
+    cfg = load_config(overrides={"robot": {"urdf": "mine.urdf"}})  # an override: relative to the working directory
+    assert cfg.robot.urdf_path == mine.absolute()
+    (tmp_path / "back.toml").write_text(to_toml(cfg))  # as optimized_gait.toml is written
+    assert load_config(tmp_path / "back.toml") == cfg
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "gait.toml").write_text('[robot]\nurdf = "mine.urdf"\n')  # a file's: relative to it
+    with pytest.raises(ConfigError, match=r"'robot.urdf' = 'mine.urdf'.*does not exist \(relative to .*sub\)"):
+        load_config(tmp_path / "sub" / "gait.toml")
+
+
+def test_results_and_sweep_workers_build_the_recorded_robot():
+    from bip_opt.gait.sweep.worker import worker_model
+    from bip_opt.viz.results import Results
+
+    cfg = load_config(overrides={"robot": {"urdf": "human_planar"}})
+    res = Results(Path("."), {"config": cfg.to_dict()}, [])
+    assert res.model().total_mass == pytest.approx(BODY_MASS, abs=1e-12)
+    assert Results(Path("."), {"config": {"gait": {}}}, []).model().total_mass == pytest.approx(104.81)  # before
+    bip, chain = worker_model(0.0, "human_planar")
+    assert bip.total_mass == pytest.approx(BODY_MASS, abs=1e-12) and chain.mass == pytest.approx(BODY_MASS)
+    assert worker_model(0.0)[0].total_mass == pytest.approx(104.81)
+
+
+def test_a_joint_out_of_the_plane_is_refused_by_bip_opt_model(tmp_path):
+    """A BIP URDF with the front knee's axis reversed loads in Pinocchio, but its chain is not
+    the planar one of absolute angles: ``bip-opt model --urdf`` refuses it (exit 2, one line)."""
+    text = generate_urdf()
+    i = text.index('<joint name="j5_knee_front"')
+    j = text.index("</joint>", i)
+    path = _write(tmp_path, text[:i] + text[i:j].replace('<axis xyz="0 -1 0"/>', '<axis xyz="0 1 0"/>') + text[j:],
+                  "flipped.urdf")
+    r = subprocess.run([sys.executable, "-m", "bip_opt.cli", "model", "--urdf", str(path)], capture_output=True,
+                       text=True)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "closed-form planar model differs from Pinocchio's" in r.stderr

@@ -116,10 +116,9 @@ def winter_params(body_mass: float = BODY_MASS_KG, height: float = HEIGHT_M) -> 
     # The foot: Winter's segment runs from the ankle to the head of metatarsal II; the
     # model's foot is a rigid triangle, whose front end is the tip B: the table's distal
     # end is read as B, the centre of mass half-way from the ankle to B (docs/model.md).
-    # L1's origin is B1 (x1 towards the ankle); L6's centre is given in the frame along
-    # ankle -> tip, as Table 1 gives BIP's (bip_opt.urdf mirrors it into x6).
-    # L6: Table 1's convention, the centre a6 along ankle -> tip (the mirror of L1's),
-    # I about the ankle O6; r6 is the sole length, as BIP's r6
+    # L1's origin is B1 (x1 towards the ankle). L6 follows Table 1's convention: its centre
+    # a6 along ankle -> tip (bip_opt.urdf turns that frame into x6), I about the ankle O6,
+    # r6 the sole's length.
     a6 = S["foot"].com_proximal * tip_to_ankle
     I6 = m["foot"] * ((S["foot"].gyration_com * tip_to_ankle) ** 2 + a6 * a6)
     links = (

@@ -30,7 +30,10 @@ def model_summary(urdf=None) -> dict:
 
     from .urdf import robot_urdf_path
 
+    from .planar import PlanarChain
+
     bip = BipModel(None if urdf is None else robot_urdf_path(urdf))
+    PlanarChain(bip)  # the closed forms against Pinocchio: a model that is not a planar biped is refused here
     dyn = HamiltonianDynamics(bip, "ssp")
     d = dyn.create_data()
     half_pi = np.pi / 2

@@ -422,7 +422,13 @@ def _robot_relative_to(layer: dict, base: Path) -> dict:
     made absolute from the directory ``base``."""
     robot = layer.get("robot")
     if isinstance(robot, dict) and isinstance(robot.get("urdf"), str) and robot["urdf"] not in SHIPPED_ROBOTS:
-        layer = dict(layer, robot=dict(robot, urdf=str((base / Path(robot["urdf"]).expanduser()).absolute())))
+        written = robot["urdf"]
+        path = (base / Path(written).expanduser()).absolute()
+        if path.is_dir() or not path.exists():  # named as written (one not a regular file: the loader's to refuse)
+            raise ConfigError("robot.urdf", written, f"a shipped robot ({', '.join(SHIPPED_ROBOTS)}) or a URDF "
+                              f"file; {path} {'is a directory' if path.is_dir() else 'does not exist'}"
+                              + ("" if Path(written).expanduser().is_absolute() else f" (relative to {base})"))
+        layer = dict(layer, robot=dict(robot, urdf=str(path)))
     return layer
 
 

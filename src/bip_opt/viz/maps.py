@@ -332,13 +332,14 @@ def plot_sweep(directory, out_dir=None, formats=("png", "svg")) -> list[Path]:
     """
     from ..gait.sweep.store import SweepDirectory
     from ..model import BipModel
+    from ..params import BipParams
     from .results import robot_urdf
 
     formats = check_formats(formats)
     rows = read_sweep(directory)
     sd = SweepDirectory(directory)  # its robot: the manifest's, when there is one
     bip = BipModel(robot_urdf((sd.read_manifest() or {}).get("configuration") if sd.manifest_path.is_file() else None))
-    paper = _paper_values(bip.total_mass, bip.gravity)
+    paper = _paper_values(BipParams().total_mass, bip.gravity)  # the paper's point: BIP's, on any robot's map
     ks = sorted({r["dsp_fraction"] for r in rows})
     out = Path(out_dir) if out_dir is not None else Path(directory) / "plots"
     names = []

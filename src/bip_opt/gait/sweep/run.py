@@ -215,7 +215,7 @@ def run_sweep(grid: SweepGrid, cfg: GaitConfig, out_dir, *, workers: int | None 
         if feasible:
             try:
                 cluster = DaskCluster(workers, scheduler, connect_timeout_s,
-                                      setup=functools.partial(worker_model, cfg.gait.slope_rad, cfg.robot.urdf_path))
+                                      setup=functools.partial(worker_model, cfg.gait.slope_rad, cfg.robot.urdf))
             except BaseException:  # nothing written yet: leave no trace
                 lock.release()
                 remove_dirs(created)

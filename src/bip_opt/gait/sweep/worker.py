@@ -24,18 +24,20 @@ _MODELS_LOCK = threading.Lock()
 MODEL_LOADS = 0
 
 
-def worker_model(slope_rad: float = 0.0, urdf=None):
-    """(BipModel, PlanarChain) of this process and thread: the robot of ``urdf`` (a path;
-    None: BIP) on a ground of ``slope_rad``, built on first use and kept."""
+def worker_model(slope_rad: float = 0.0, urdf: str = "bip_planar"):
+    """(BipModel, PlanarChain) of this process and thread: the robot ``urdf`` (the
+    configuration's ``robot.urdf``: a shipped robot's name, resolved here, on the worker,
+    or a path) on a ground of ``slope_rad``, built on first use and kept."""
     global MODEL_LOADS
     from ...model import BipModel
     from ...planar import PlanarChain
+    from ...urdf import robot_urdf_path
 
-    key = (os.getpid(), threading.get_ident(), slope_rad, None if urdf is None else str(urdf))
+    key = (os.getpid(), threading.get_ident(), slope_rad, str(urdf))
     with _MODELS_LOCK:
         m = _MODELS.get(key)
         if m is None:
-            bip = BipModel(urdf, slope_rad=slope_rad)
+            bip = BipModel(robot_urdf_path(urdf), slope_rad=slope_rad)
             m = _MODELS[key] = (bip, PlanarChain(bip))
             MODEL_LOADS += 1
     return m
@@ -211,7 +213,7 @@ def solve_point(task: PointTask) -> dict:
     out = {"id": task.id, "worker": _worker_name(), "pid": os.getpid(),
            "malloc_trim_threshold": os.environ.get("MALLOC_TRIM_THRESHOLD_")}
     try:
-        bip, chain = worker_model(task.cfg.gait.slope_rad, task.cfg.robot.urdf_path)
+        bip, chain = worker_model(task.cfg.gait.slope_rad, task.cfg.robot.urdf)
         phases = []
         for spec, seed in zip(() if task.optimize_only else task.specs, task.seeds):
             ph = solve_from_neighbour(bip, task.cfg, spec, seed, chain)
