@@ -219,3 +219,18 @@ def test_a_joint_out_of_the_plane_is_refused_by_bip_opt_model(tmp_path):
                        text=True)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert "closed-form planar model differs from Pinocchio's" in r.stderr
+
+
+def test_a_sweep_of_a_users_urdf_is_its_contents(tmp_path):
+    """A shipped robot's file given as a path is that robot's name; a sweep of a user's URDF is
+    identified by its contents too, so one edited in place is another sweep."""
+    from bip_opt.gait.sweep.grid import sweep_identity
+
+    assert load_config(overrides={"robot": {"urdf": str(HUMAN)}}).robot.urdf == "human_planar"
+    assert "sha256" not in sweep_identity(load_config())["robot"]  # as directories made before the table
+    mine = tmp_path / "mine.urdf"
+    mine.write_text(HUMAN.read_text())
+    cfg = load_config(overrides={"robot": {"urdf": str(mine)}})
+    before = sweep_identity(cfg)
+    mine.write_text(HUMAN.read_text().replace('<mass value="7.5"', '<mass value="7.6"'))
+    assert sweep_identity(cfg)["robot"]["sha256"] != before["robot"]["sha256"]

@@ -22,13 +22,14 @@ import copy
 import dataclasses
 import json
 import math
+import os
 import tomllib
 from dataclasses import dataclass
 from importlib.resources import files
 from pathlib import Path
 
 from ..errors import ConfigError, ParameterError
-from ..urdf import SHIPPED_ROBOTS, robot_urdf_path
+from ..urdf import SHIPPED_ROBOTS, robot_urdf_path, shipped_urdf_path
 
 DEFAULT_PATH = Path(str(files("bip_opt") / "data" / "default_gait.toml"))
 
@@ -428,7 +429,8 @@ def _robot_relative_to(layer: dict, base: Path) -> dict:
             raise ConfigError("robot.urdf", written, f"a shipped robot ({', '.join(SHIPPED_ROBOTS)}) or a URDF "
                               f"file; {path} {'is a directory' if path.is_dir() else 'does not exist'}"
                               + ("" if Path(written).expanduser().is_absolute() else f" (relative to {base})"))
-        layer = dict(layer, robot=dict(robot, urdf=str(path)))
+        shipped = [n for n in SHIPPED_ROBOTS if os.path.realpath(path) == os.path.realpath(shipped_urdf_path(n))]
+        layer = dict(layer, robot=dict(robot, urdf=shipped[0] if shipped else str(path)))  # a shipped file: its name
     return layer
 
 

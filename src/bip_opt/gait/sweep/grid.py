@@ -6,6 +6,7 @@ specs, or why it is out of reach before any solving.
 from __future__ import annotations
 
 import copy
+import hashlib
 import math
 import tomllib
 from dataclasses import dataclass
@@ -14,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ...errors import ConfigError, ParameterError
+from ...urdf import SHIPPED_ROBOTS
 from ..config import GaitConfig, load_config
 from ..sequence import cyclic_step_specs
 
@@ -205,6 +207,9 @@ def sweep_identity(cfg: GaitConfig) -> dict:
         d["gait"].pop(key)
     d.pop("simulation", None)
     d.pop("stair", None)
+    if cfg.robot.urdf not in SHIPPED_ROBOTS:  # a user's URDF: its contents, not only its path (one edited in place
+        # is another robot); a shipped robot is its name (directories made before the table held BIP's)
+        d["robot"]["sha256"] = hashlib.sha256(cfg.robot.urdf_path.read_bytes()).hexdigest()
     return d
 
 
