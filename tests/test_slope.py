@@ -135,12 +135,12 @@ def test_standing_on_one_foot_on_a_slope_by_hand(sloped):
 
 
 def test_the_cyclic_step_on_a_slope_pays_for_the_climb(tmp_path):
-    """A cyclic step 5 degrees downhill (short mesh, coarse defect), solved: converged, and the
+    """A cyclic step 5 degrees downhill (short mesh, coarse defect, the NLP start), solved: converged, and the
     joints' net work over the cycle, the integral of tau . phi_dot, is the potential energy
     gained, m g L sin a (-44.8 J here); on level ground it would be about 0. The trunk is
     upright in the world: 5 degrees back in the slope's frame."""
     cfg_path = tmp_path / "slope.toml"
-    cfg_path.write_text(f"[gait]\nslope_deg = {GAIT_SLOPE_DEG}\n[solver]\nnodes = 21\ntol = 1.0e-2\n")
+    cfg_path.write_text(f"[gait]\nslope_deg = {GAIT_SLOPE_DEG}\n[solver]\nnodes = 21\ntol = 1.0e-2\ndirect = \"nlp\"\n")
     out = tmp_path / "step"
     assert cli.main(["step", "cyclic", "--config", str(cfg_path), "--out", str(out), "--quiet", "--jobs", "1"]) == 0
     summary, phases = read_results(out)
