@@ -234,3 +234,9 @@ def test_a_sweep_of_a_users_urdf_is_its_contents(tmp_path):
     before = sweep_identity(cfg)
     mine.write_text(HUMAN.read_text().replace('<mass value="7.5"', '<mass value="7.6"'))
     assert sweep_identity(cfg)["robot"]["sha256"] != before["robot"]["sha256"]
+
+
+def test_the_export_header_names_the_robot():
+    from bip_opt.gait.export import header
+
+    assert f"robot: {HUMAN}" in header(["cyclic_ssp"], 100.0, "d", 0.0, HUMAN).splitlines()

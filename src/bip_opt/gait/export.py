@@ -161,8 +161,9 @@ def physical_joints(role, leg: int, gamma: float, rates: bool = False) -> np.nda
     return -role[..., [5, 4, 3, 2, 1, 0]] - c
 
 
-def header(names: list[str], rate: float, directory, slope_rad: float = 0.0) -> str:
+def header(names: list[str], rate: float, directory, slope_rad: float = 0.0, robot=None) -> str:
     lines = [f"bip-opt export of {directory}: the planned sequence at {rate:g} Hz",
+             *([f"robot: {robot}"] if robot is not None else []),
              *([f"on a slope of {np.degrees(slope_rad):g} deg: positions and angles in the ground's frame "
                 "(X along it, Y along its normal; docs/gait.md, \"Slopes\")"] if slope_rad else []),
              "phases: " + ", ".join(f"{k} = {n}" for k, n in enumerate(names)),
@@ -192,7 +193,7 @@ def export_directory(directory, out, rate: float = 1000.0, fmt: str = "csv") -> 
     out = Path(out)
     check_file_target(out, "the reference file")
     data, names = reference(res.model(), res.phases, rate)
-    head = header(names, rate, directory, res.slope_rad)
+    head = header(names, rate, directory, res.slope_rad, res.robot_urdf)
     cols = [c for c, _, _ in columns()]
     if fmt == "csv":
         def write(fh):
