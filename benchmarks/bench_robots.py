@@ -6,6 +6,10 @@ Cases, each the walk (start, cyclic step, deceleration, stop) unless said:
   * ``human_at_bips_gait``: the same configuration with ``robot.urdf = "human_planar"``
     (what ``bip-opt walk --urdf human_planar`` solves);
   * ``human``: ``examples/human_walk.toml`` (V = 1.0 m/s, L = 0.55 m);
+  * ``human_optimized_step``: the human's cyclic step with its transitions optimized within the
+    shipped bounds (``bip-opt step cyclic --optimize-transitions --config examples/human_walk.toml``):
+    the search's status, J* before and after, the energies, the active bounds and the checks at the
+    optimum (BIP's: benchmarks/results/optimize_cyclic.json);
   * ``human_sweep``: a 3 x 3 sweep of the cyclic step around the human's gait (``--sweep-speeds``,
     ``--sweep-lengths``) on two workers, from ``examples/human_walk.toml``.
 Per walk: per-phase convergence, J, energy, closure; the cyclic step's energy, steady power and
@@ -92,6 +96,31 @@ def walk(cfg, jobs: int) -> dict:
             "stride_angles": stride(bip, arrays), "seconds": time.perf_counter() - t0}
 
 
+def optimized(cfg, jobs: int) -> dict:
+    from bip_opt.gait.optimize import optimized_step
+
+    bip = BipModel.for_config(cfg)
+    t0 = time.perf_counter()
+    _, _, results, extra = optimized_step(bip, cfg, workers=jobs)
+    block = extra["summary"]["transition_optimization"]["cyclic"]
+    checks = block["checks"]
+    step = sum(e["energy_J"] for e, _ in results)
+    return {"robot": cfg.robot.urdf, "success": block["success"], "status": block["status"],
+            "message": block["message"], "iterations": block["iterations"], "evaluations": block["evaluations"],
+            "initial_total_cost": block["initial_total_cost"], "total_cost": block["total_cost"],
+            "phases": {e["name"]: {k: e.get(k) for k in ("converged", "energy_J", "closure_treatment",
+                                                         "max_closure_residual_m")} for e, _ in results},
+            "cyclic_step_energy_J": step, "steady_power_W": step * cfg.gait.speed_m_s / cfg.gait.step_length_m,
+            "cost_of_transport": step / (bip.total_mass * bip.gravity * cfg.gait.step_length_m),
+            "parameters": [{k: p[k] for k in ("name", "value", "low", "high")} for p in block["parameters"]],
+            "at_bounds": [p["name"] for p in block["parameters"] if p["value"] in (p["low"], p["high"])],
+            "central_differences": [{k: c[k] for k in ("name", "costate_dJ_dz", "central_difference_dJ_dz",
+                                                       "relative_difference")} for c in checks["central_difference"]],
+            "perturbations": [{"success": c["success"], "message": c["message"][:300],
+                               "delta_cost": c.get("delta_cost")} for c in checks["perturbations"]],
+            "seconds": time.perf_counter() - t0}
+
+
 def sweep(cfg, speeds, lengths, jobs: int) -> dict:
     from bip_opt.gait.sweep import SweepGrid, read_csv, run_sweep
 
@@ -119,6 +148,7 @@ def main(argv=None) -> int:
         "bip": lambda: walk(load_config(), args.jobs),
         "human_at_bips_gait": lambda: walk(load_config(overrides={"robot": {"urdf": "human_planar"}}), args.jobs),
         "human": lambda: walk(load_config(human), args.jobs),
+        "human_optimized_step": lambda: optimized(load_config(human), args.jobs),
         "human_sweep": lambda: sweep(load_config(human), [float(v) for v in args.sweep_speeds.split(",")],
                                      [float(v) for v in args.sweep_lengths.split(",")], args.jobs),
     }
@@ -130,7 +160,10 @@ def main(argv=None) -> int:
         print(f"{name} ...", flush=True)
         record[name] = cases[name]()
         r = record[name]
-        if "total_energy_J" in r:
+        if "initial_total_cost" in r:
+            print(f"  status {r['status']}, J* {r['initial_total_cost']:.1f} -> {r['total_cost']:.1f}, "
+                  f"step {r['cyclic_step_energy_J']:.1f} J, {r['seconds']:.0f} s", flush=True)
+        elif "total_energy_J" in r:
             print(f"  converged {r['converged']}, {r['total_energy_J']:.1f} J, step {r['cyclic_step_energy_J']:.1f} J, "
                   f"CoT {r['cost_of_transport']:.3f}, {r['seconds']:.0f} s", flush=True)
         else:
