@@ -226,7 +226,8 @@ def test_a_sweep_of_a_users_urdf_is_its_contents(tmp_path):
     identified by its contents too, so one edited in place is another sweep."""
     from bip_opt.gait.sweep.grid import sweep_identity
 
-    assert load_config(overrides={"robot": {"urdf": str(HUMAN)}}).robot.urdf == "human_planar"
+    shipped = shipped_urdf_path("human_planar")  # the installed package's copy (robots/ in a checkout)
+    assert load_config(overrides={"robot": {"urdf": str(shipped)}}).robot.urdf == "human_planar"
     assert "sha256" not in sweep_identity(load_config())["robot"]  # as directories made before the table
     mine = tmp_path / "mine.urdf"
     mine.write_text(HUMAN.read_text())
