@@ -9,7 +9,8 @@ Cases, each the walk (start, cyclic step, deceleration, stop) unless said:
   * ``human_optimized_step``: the human's cyclic step with its transitions optimized within the
     shipped bounds (``bip-opt step cyclic --optimize-transitions --config examples/human_walk.toml``):
     the search's status, J* before and after, the energies, the active bounds and the checks at the
-    optimum (BIP's: benchmarks/results/optimize_cyclic.json);
+    optimum (BIP's: benchmarks/results/optimize_cyclic.json). Not in the default run (``--only
+    human_optimized_step``): it ran past 37 minutes on two workers with the example's scaled ranges;
   * ``human_sweep``: a 3 x 3 sweep of the cyclic step around the human's gait (``--sweep-speeds``,
     ``--sweep-lengths``) on two workers, from ``examples/human_walk.toml``.
 Per walk: per-phase convergence, J, energy, closure; the cyclic step's energy, steady power and
@@ -152,7 +153,7 @@ def main(argv=None) -> int:
         "human_sweep": lambda: sweep(load_config(human), [float(v) for v in args.sweep_speeds.split(",")],
                                      [float(v) for v in args.sweep_lengths.split(",")], args.jobs),
     }
-    only = args.only.split(",") if args.only else list(cases)
+    only = args.only.split(",") if args.only else [c for c in cases if c != "human_optimized_step"]
     out = Path(args.out)
     record = json.loads(out.read_text()) if out.exists() and args.only else {}
     record["command"] = "python benchmarks/bench_robots.py" + (f" --only {args.only}" if args.only else "")
