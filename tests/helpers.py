@@ -11,6 +11,13 @@ from bip_opt.constraints import Closure
 from bip_opt.dynamics import HamiltonianDynamics
 
 
+def write_urdf(tmp_path, text, name="robot.urdf"):
+    """``text`` written to ``tmp_path / name``; its path."""
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
 def make_dynamics(bip, kind, nh=3, heel_x=0.21):
     closure = Closure(bip, heel_x, nh) if kind == "dsp" else None
     return HamiltonianDynamics(bip, kind, closure)

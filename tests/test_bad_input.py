@@ -8,20 +8,15 @@ import pytest
 from bip_opt.errors import DimensionError, FrameNotFound, ModelError
 from bip_opt.model import BipModel
 from bip_opt.urdf import generate_urdf
-from helpers import make_dynamics
+from helpers import make_dynamics, write_urdf
 
-
-def _write(tmp_path, text):
-    path = tmp_path / "robot.urdf"
-    path.write_text(text)
-    return path
 
 
 def test_missing_frame_is_named_with_the_available_ones(tmp_path):
     text = generate_urdf()
     text = re.sub(r'  <link name="B6"/>\n  <joint name="B6_frame".*?</joint>\n', "", text, flags=re.S)
     with pytest.raises(FrameNotFound) as err:
-        BipModel(_write(tmp_path, text))
+        BipModel(write_urdf(tmp_path, text))
     assert err.value.name == "B6"
     assert "'B6'" in str(err.value) and "A6" in str(err.value)
     assert "A6" in err.value.available
@@ -30,7 +25,7 @@ def test_missing_frame_is_named_with_the_available_ones(tmp_path):
 def test_missing_link_is_named(tmp_path):
     text = generate_urdf().replace('name="L7"', 'name="trunk"').replace('link="L7"', 'link="trunk"')
     with pytest.raises(FrameNotFound) as err:
-        BipModel(_write(tmp_path, text))
+        BipModel(write_urdf(tmp_path, text))
     assert err.value.name == "L7" and err.value.kind == "link"
     assert "trunk" in str(err.value)
 
@@ -39,7 +34,7 @@ def test_missing_file_and_broken_xml(tmp_path):
     with pytest.raises(ModelError, match="not found"):
         BipModel(tmp_path / "nope.urdf")
     with pytest.raises(ModelError, match="cannot load"):
-        BipModel(_write(tmp_path, "<robot name='x'><link"))
+        BipModel(write_urdf(tmp_path, "<robot name='x'><link"))
 
 
 @pytest.mark.parametrize("kind", ["ssp", "dsp"])

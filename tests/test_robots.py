@@ -15,6 +15,7 @@ from bip_opt.gait.config import load_config
 from bip_opt.model import BipModel
 from bip_opt.planar import PlanarChain
 from bip_opt.urdf import generate_urdf, shipped_params, shipped_urdf_path
+from helpers import write_urdf
 
 ROOT = Path(__file__).resolve().parents[1]
 HUMAN = ROOT / "robots" / "human_planar.urdf"
@@ -82,17 +83,11 @@ def test_human_planar_kernels_agree_with_pinocchio():
     assert BipModel().trunk_length == pytest.approx(0.75, abs=1e-12)  # BIP's drawn trunk, as before
 
 
-def _write(tmp_path, text, name="robot.urdf"):
-    path = tmp_path / name
-    path.write_text(text)
-    return path
-
-
 def test_a_urdf_lacking_a_foot_frame_is_refused_with_its_frames(tmp_path):
     text = generate_urdf(shipped_params("human_planar"))
     text = re.sub(r'  <link name="A6"/>\n  <joint name="A6_frame".*?</joint>\n', "", text, flags=re.S)
     with pytest.raises(FrameNotFound) as err:
-        BipModel(_write(tmp_path, text))
+        BipModel(write_urdf(tmp_path, text))
     assert err.value.name == "A6" and "B6" in err.value.available
     assert "the feet need A1, B1, A6, B6" in str(err.value)
 
@@ -104,14 +99,14 @@ def test_other_chains_are_refused_with_a_message(tmp_path):
             '  <joint name="j8_neck" type="revolute"><parent link="L7"/><child link="L8"/><origin xyz="0.5 0 0"/>'
             '<axis xyz="0 -1 0"/><limit lower="-1" upper="1" effort="10" velocity="1"/></joint>\n')
     with pytest.raises(ModelError, match=r"its 8 moving joints .* are not the chain .*seven-link planar biped"):
-        BipModel(_write(tmp_path, text.replace("</robot>", neck + "</robot>"), "eight.urdf"))
+        BipModel(write_urdf(tmp_path, text.replace("</robot>", neck + "</robot>"), "eight.urdf"))
     # six links: the front foot and its frames gone, the front ankle a fixed end
     six = re.sub(r'  <link name="L6">.*?</link>\n', "", text, flags=re.S)
     six = re.sub(r'  <joint name="j6_ankle_front".*?</joint>\n', "", six, flags=re.S)
     for frame in ("O6", "G6", "A6", "B6", "M6"):
         six = re.sub(rf'  <link name="{frame}"/>\n  <joint name="{frame}_frame".*?</joint>\n', "", six, flags=re.S)
     with pytest.raises(FrameNotFound, match=r"link 'L6' not found.*seven-link planar biped") as err:
-        BipModel(_write(tmp_path, six, "six.urdf"))
+        BipModel(write_urdf(tmp_path, six, "six.urdf"))
     assert "L5" in err.value.available
 
 
@@ -213,7 +208,7 @@ def test_a_joint_out_of_the_plane_is_refused_by_bip_opt_model(tmp_path):
     text = generate_urdf()
     i = text.index('<joint name="j5_knee_front"')
     j = text.index("</joint>", i)
-    path = _write(tmp_path, text[:i] + text[i:j].replace('<axis xyz="0 -1 0"/>', '<axis xyz="0 1 0"/>') + text[j:],
+    path = write_urdf(tmp_path, text[:i] + text[i:j].replace('<axis xyz="0 -1 0"/>', '<axis xyz="0 1 0"/>') + text[j:],
                   "flipped.urdf")
     r = subprocess.run([sys.executable, "-m", "bip_opt.cli", "model", "--urdf", str(path)], capture_output=True,
                        text=True)

@@ -27,10 +27,8 @@ def model_summary(urdf=None) -> dict:
     """Dynamic summary of the robot: masses, foot triangle, M and G at standing."""
     from .dynamics import HamiltonianDynamics
     from .model import BipModel
-
-    from .urdf import robot_urdf_path
-
     from .planar import PlanarChain
+    from .urdf import robot_urdf_path
 
     bip = BipModel(None if urdf is None else robot_urdf_path(urdf))
     PlanarChain(bip)  # the closed forms against Pinocchio: a model that is not a planar biped is refused here

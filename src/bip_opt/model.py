@@ -29,6 +29,7 @@ import math
 import os
 import sys
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -332,7 +333,7 @@ class BipModel:
                     f"gait.slope_deg = {cfg.gait.slope_deg:g} (build it as BipModel.for_config(cfg))")
         return None
 
-    @property
+    @cached_property
     def trunk_length(self) -> float:
         """Drawn length of the trunk from the hip (m, drawing only): how far along x_7 its URDF
         box visuals reach, else twice the distance of its centre of mass."""

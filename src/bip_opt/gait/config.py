@@ -425,10 +425,7 @@ def _robot_relative_to(layer: dict, base: Path) -> dict:
     if isinstance(robot, dict) and isinstance(robot.get("urdf"), str) and robot["urdf"] not in SHIPPED_ROBOTS:
         written = robot["urdf"]
         path = (base / Path(written).expanduser()).absolute()
-        if path.is_dir() or not path.exists():  # named as written (one not a regular file: the loader's to refuse)
-            raise ConfigError("robot.urdf", written, f"a shipped robot ({', '.join(SHIPPED_ROBOTS)}) or a URDF "
-                              f"file; {path} {'is a directory' if path.is_dir() else 'does not exist'}"
-                              + ("" if Path(written).expanduser().is_absolute() else f" (relative to {base})"))
+        _check_robot_file(written, path, "" if Path(written).expanduser().is_absolute() else f" (relative to {base})")
         shipped = [n for n in SHIPPED_ROBOTS if os.path.realpath(path) == os.path.realpath(shipped_urdf_path(n))]
         layer = dict(layer, robot=dict(robot, urdf=shipped[0] if shipped else str(path)))  # a shipped file: its name
     return layer
@@ -438,13 +435,17 @@ def _validate_robot(cfg: dict) -> None:
     """``robot.urdf``: a shipped robot's name or an existing file (loading it is the model's
     check, with its own errors)."""
     urdf = cfg["robot"]["urdf"]
-    if urdf in SHIPPED_ROBOTS:
-        return
-    path = Path(urdf)
-    if path.is_dir() or not path.exists():  # (one that is not a regular file: the loader's to refuse)
-        what = "is a directory" if path.is_dir() else "does not exist"
-        raise ConfigError("robot.urdf", urdf, f"a shipped robot ({', '.join(SHIPPED_ROBOTS)}) or a URDF file; "
-                          f"{path} {what}")
+    if urdf not in SHIPPED_ROBOTS:
+        _check_robot_file(urdf, Path(urdf))
+
+
+def _check_robot_file(written: str, path: Path, note: str = "") -> None:
+    """``robot.urdf`` = ``written`` names the file ``path``: refused, named as written, if it is
+    a directory or missing (one that is not a regular file is the loader's to refuse, with
+    its own reason)."""
+    if path.is_dir() or not path.exists():
+        raise ConfigError("robot.urdf", written, f"a shipped robot ({', '.join(SHIPPED_ROBOTS)}) or a URDF file; "
+                          f"{path} {'is a directory' if path.is_dir() else 'does not exist'}{note}")
 
 
 #: the array of tables ``[[step]]`` (docs/gait.md, "Walks of several steps"): not in the defaults
